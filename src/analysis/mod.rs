@@ -1,0 +1,1 @@
+//! Analysis: head tracking (§3.2) and facial-organ localization (§3.3).

@@ -1,0 +1,1 @@
+//! Frame sources: y4m files, image sequences, cameras; the capture thread.

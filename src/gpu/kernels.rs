@@ -1,0 +1,77 @@
+//! The image kernels of the analysis, as one trait with two implementations: the plain-Rust
+//! references in `gpu::cpu` (`CpuKernels`) and the WGSL dispatches in `gpu::dispatch`
+//! (`GpuKernels`). The doc of each method is the contract both follow; tests in
+//! `tests/gpu_vs_cpu.rs` run both on lavapipe and compare.
+
+use super::types::{CameraMotion, ColorPlanes, Components, Mask, Plane, Rect};
+
+/// Seed colour and threshold for chessboard-distance region growing (eq. 3.9).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct GrowParams {
+    /// Seed colour (y, u, v) in the 0..255 scale of `ColorPlanes`.
+    pub seed: [f32; 3],
+    /// Per-component weights; the thesis uses (1/4, 1, 1).
+    pub weights: [f32; 3],
+    /// Pixel passes when `max_c(w_c * |p_c - seed_c|) <= threshold`.
+    pub threshold: f32,
+}
+
+pub trait Kernels: Send + Sync {
+    /// Short name for logs and benches ("cpu", "gpu:llvmpipe ...").
+    fn name(&self) -> String;
+
+    /// RGBA8 (row-major, 4 bytes a pixel, alpha ignored) to Y, U, V (BT.601 full range:
+    /// y = .299r + .587g + .114b; u = 128 + (-.168736r - .331264g + .5b);
+    /// v = 128 + (.5r - .418688g - .081312b)), HSV hue in [0,1) and saturation (see ColorPlanes).
+    fn color_planes(&self, rgba: &[u8], width: u32, height: u32) -> ColorPlanes;
+
+    /// Separable Gaussian low-pass, kernel radius `ceil(3 sigma)`, weights normalised to sum 1,
+    /// clamp-to-edge borders. `sigma <= 0` returns a copy.
+    fn gaussian_blur(&self, p: &Plane, sigma: f32) -> Plane;
+
+    /// 3x3 Sobel gradient magnitude sqrt(gx^2 + gy^2), clamp-to-edge, divided by its maximum
+    /// over the image so the result is in [0, 1] (all zero for a flat image).
+    fn sobel_magnitude(&self, p: &Plane) -> Plane;
+
+    /// Binary erosion with an n x n square mask (n odd, eq. 3.7): 1 where every pixel of the
+    /// window is 1. The window is clipped to the image (outside pixels are ignored), so an
+    /// all-ones image stays all ones.
+    fn erode(&self, m: &Mask, n: u32) -> Mask;
+
+    /// Binary dilation with an n x n square mask (eq. 3.8), window clipped to the image.
+    fn dilate(&self, m: &Mask, n: u32) -> Mask;
+
+    /// Opening = erosion then dilation, same n.
+    fn open(&self, m: &Mask, n: u32) -> Mask {
+        self.dilate(&self.erode(m, n), n)
+    }
+
+    /// Closing = dilation then erosion, same n.
+    fn close(&self, m: &Mask, n: u32) -> Mask {
+        self.erode(&self.dilate(m, n), n)
+    }
+
+    /// n x n median (n odd, n <= 7), window clipped to the image; for an even count of
+    /// in-image samples the lower of the two middle values.
+    fn median(&self, p: &Plane, n: u32) -> Plane;
+
+    /// Background-compensated, thresholded frame difference (§3.2.1–3.2.2). For each pixel
+    /// (x_t, y_t) of `cur` (relative to (cx, cy)), eqs. 3.5–3.6 give (x_{t-1}, y_{t-1}) in `prev`;
+    /// `prev` is sampled there bilinearly (clamp-to-edge). Output 1 where |cur - prev'| > threshold
+    /// and the source point lies inside `prev` (points that left the view are 0). With
+    /// alpha = gamma = 0 this is the plain frame difference.
+    fn frame_difference(&self, prev: &Plane, cur: &Plane, cam: &CameraMotion, threshold: f32) -> Mask;
+
+    /// Integral projections of `p` over the (image-clamped) window: `rows[j]` = sum over x of
+    /// p(x, top + j) (the horizontal projection, eq. 3.23), `cols[i]` = sum over y of p(left + i, y)
+    /// (the vertical projection, eq. 3.22). Empty vectors for an empty window.
+    fn integral_projections(&self, p: &Plane, window: Rect) -> (Vec<f32>, Vec<f32>);
+
+    /// Region-growing candidate mask: 1 where `roi` is 1 (or everywhere when `roi` is None) and
+    /// the weighted chessboard distance (eq. 3.9) of (y, u, v) to the seed is <= threshold.
+    fn grow_mask(&self, planes: &ColorPlanes, params: &GrowParams, roi: Option<&Mask>) -> Mask;
+
+    /// Connected components of the 1-pixels, 8-connected when `eight` else 4-connected; labels
+    /// and per-blob area / centroid / inclusive bbox (see `Components`).
+    fn label_components(&self, m: &Mask, eight: bool) -> Components;
+}

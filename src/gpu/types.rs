@@ -1,0 +1,145 @@
+//! Plain data shared by the WGSL kernels and their CPU twins (vello-style: one layout, two
+//! implementations). Everything here is row-major, `width * height` long, pixel centres at
+//! integer coordinates.
+
+/// A single-channel float image.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Plane {
+    pub width: u32,
+    pub height: u32,
+    pub data: Vec<f32>,
+}
+
+impl Plane {
+    pub fn new(width: u32, height: u32) -> Self {
+        Self { width, height, data: vec![0.0; (width as usize) * (height as usize)] }
+    }
+    pub fn from_vec(width: u32, height: u32, data: Vec<f32>) -> Self {
+        assert_eq!(data.len(), (width as usize) * (height as usize), "plane size mismatch");
+        Self { width, height, data }
+    }
+    #[inline]
+    pub fn get(&self, x: u32, y: u32) -> f32 {
+        self.data[(y * self.width + x) as usize]
+    }
+    /// Clamp-to-edge read with signed coordinates.
+    #[inline]
+    pub fn get_clamped(&self, x: i32, y: i32) -> f32 {
+        let x = x.clamp(0, self.width as i32 - 1) as u32;
+        let y = y.clamp(0, self.height as i32 - 1) as u32;
+        self.get(x, y)
+    }
+}
+
+/// A binary image: every byte is 0 or 1.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Mask {
+    pub width: u32,
+    pub height: u32,
+    pub data: Vec<u8>,
+}
+
+impl Mask {
+    pub fn new(width: u32, height: u32) -> Self {
+        Self { width, height, data: vec![0; (width as usize) * (height as usize)] }
+    }
+    #[inline]
+    pub fn get(&self, x: u32, y: u32) -> bool {
+        self.data[(y * self.width + x) as usize] != 0
+    }
+    #[inline]
+    pub fn set(&mut self, x: u32, y: u32, v: bool) {
+        self.data[(y * self.width + x) as usize] = v as u8;
+    }
+    pub fn count(&self) -> usize {
+        self.data.iter().filter(|&&v| v != 0).count()
+    }
+}
+
+/// Inclusive pixel rectangle `[left, top, right, bottom]`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+pub struct Rect {
+    pub left: i32,
+    pub top: i32,
+    pub right: i32,
+    pub bottom: i32,
+}
+
+impl Rect {
+    pub fn new(left: i32, top: i32, right: i32, bottom: i32) -> Self {
+        Self { left, top, right, bottom }
+    }
+    pub fn width(&self) -> i32 {
+        self.right - self.left + 1
+    }
+    pub fn height(&self) -> i32 {
+        self.bottom - self.top + 1
+    }
+    pub fn is_empty(&self) -> bool {
+        self.right < self.left || self.bottom < self.top
+    }
+    pub fn contains(&self, x: f32, y: f32) -> bool {
+        x >= self.left as f32 && x <= self.right as f32 && y >= self.top as f32 && y <= self.bottom as f32
+    }
+    /// Intersect with the image `[0, w-1] x [0, h-1]`.
+    pub fn clamp_to(&self, w: u32, h: u32) -> Rect {
+        Rect {
+            left: self.left.max(0),
+            top: self.top.max(0),
+            right: self.right.min(w as i32 - 1),
+            bottom: self.bottom.min(h as i32 - 1),
+        }
+    }
+    pub fn to_array(&self) -> [i32; 4] {
+        [self.left, self.top, self.right, self.bottom]
+    }
+}
+
+/// The five colour planes of §3.3/§3.4. Y, U, V are BT.601 full-range in 0..255
+/// (U, V centred on 128); hue in [0, 1) (0 = red, as HSV), saturation in [0, 1] (HSV: (max-min)/max,
+/// 0 where max = 0).
+#[derive(Clone, Debug, PartialEq)]
+pub struct ColorPlanes {
+    pub y: Plane,
+    pub u: Plane,
+    pub v: Plane,
+    pub hue: Plane,
+    pub sat: Plane,
+}
+
+/// Camera rotation between the previous and current frame for background compensation
+/// (thesis eqs. 3.5–3.6). Image coordinates in the equations are relative to the principal
+/// point (cx, cy), x right, y down; `f` in pixels; angles in radians.
+#[derive(Clone, Copy, Debug, PartialEq, Default)]
+pub struct CameraMotion {
+    pub f: f32,
+    pub theta: f32,
+    pub alpha: f32,
+    pub gamma: f32,
+    pub cx: f32,
+    pub cy: f32,
+}
+
+/// One connected component.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Blob {
+    /// The component's label: the smallest linear pixel index (y * width + x) in it.
+    pub label: u32,
+    pub area: u32,
+    /// Centroid (eqs. 3.11–3.12).
+    pub cx: f32,
+    pub cy: f32,
+    pub bbox: Rect,
+}
+
+/// Labelled image: `labels[i] == u32::MAX` for background, else the component's label.
+/// `blobs` sorted by label.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Components {
+    pub width: u32,
+    pub height: u32,
+    pub labels: Vec<u32>,
+    pub blobs: Vec<Blob>,
+}
+
+pub const NO_LABEL: u32 = u32::MAX;

@@ -1,0 +1,6 @@
+//! facecall: a model-based videophone (Yin 2000). The module tree follows the pipeline:
+//! capture -> analysis -> model -> codec -> net -> render/ui.
+
+pub mod analysis;
+pub mod capture;
+pub mod gpu;
