@@ -1,1 +1,206 @@
-fn main() {}
+//! The facecall command line.
+
+use anyhow::Context;
+use clap::{Args, Parser, Subcommand};
+use facecall::analysis::eval;
+use facecall::analysis::head::CameraMode;
+use facecall::analysis::run::{analyze_source, AnalyzeOptions};
+use facecall::capture;
+use facecall::gpu::Kernels;
+use std::path::PathBuf;
+
+#[derive(Parser)]
+#[command(name = "facecall", version, about = "Model-based face videophone (Yin 2000) — analysis stage")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Command,
+}
+
+#[derive(Args, Clone, Copy)]
+struct Backend {
+    /// Force the software Vulkan adapter (Mesa lavapipe).
+    #[arg(long, conflicts_with = "cpu")]
+    software_adapter: bool,
+    /// Run the plain-Rust CPU references instead of the GPU kernels.
+    #[arg(long)]
+    cpu: bool,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Track the head and locate the facial organs, one JSON object a frame.
+    Analyze {
+        /// A .y4m file, a directory or glob of PNG/JPEG frames, or "camera[:N]".
+        input: String,
+        /// Write one JSON object per frame here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+        /// Write one PNG of overlays per frame here.
+        #[arg(long)]
+        debug_dir: Option<PathBuf>,
+        /// Stop after this many frames.
+        #[arg(long)]
+        frames: Option<u64>,
+        /// Focal length in pixels (default: a 60° webcam, 0.866 × width).
+        #[arg(long)]
+        focal: Option<f32>,
+        /// Initial camera inclination θ in radians (eqs. 3.5–3.6).
+        #[arg(long)]
+        theta: Option<f32>,
+        /// Camera motion: "estimate" (default), "still", or "known:ALPHA,GAMMA" (radians a frame).
+        #[arg(long)]
+        camera: Option<String>,
+        #[command(flatten)]
+        backend: Backend,
+    },
+    /// Print the GPU adapter in use, its backend and limits.
+    Info {
+        #[arg(long)]
+        software_adapter: bool,
+    },
+    /// Score `analyze` output against reference landmarks, or compare two runs.
+    Score {
+        /// Our JSON lines.
+        ours: PathBuf,
+        /// Reference landmarks (`<clip>.ref.jsonl`).
+        #[arg(long, conflicts_with = "against")]
+        reference: Option<PathBuf>,
+        /// Another run of `analyze` to compare boxes with (e.g. GPU vs CPU).
+        #[arg(long)]
+        against: Option<PathBuf>,
+    },
+    /// Run `analyze` on every clip in DATA/clips and score it against DATA/landmarks.
+    Eval {
+        /// The shared data folder.
+        #[arg(long, default_value = "../shared/data")]
+        data: PathBuf,
+        /// Only clips whose name contains this.
+        #[arg(long)]
+        only: Option<String>,
+        /// Keep each clip's JSON lines in this folder.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[command(flatten)]
+        backend: Backend,
+    },
+}
+
+fn kernels(b: Backend) -> anyhow::Result<Box<dyn Kernels>> {
+    if b.cpu {
+        return Ok(Box::new(facecall::gpu::cpu::CpuKernels));
+    }
+    let ctx = facecall::gpu::context::GpuContext::new(b.software_adapter)?;
+    Ok(Box::new(facecall::gpu::dispatch::GpuKernels::new(std::sync::Arc::new(ctx))?))
+}
+
+fn parse_camera(s: &str) -> anyhow::Result<CameraMode> {
+    match s {
+        "estimate" => Ok(CameraMode::Estimate),
+        "still" => Ok(CameraMode::Still),
+        _ => {
+            let rest = s.strip_prefix("known:").context("--camera: expected estimate, still or known:ALPHA,GAMMA")?;
+            let (a, g) = rest.split_once(',').context("--camera known: expected ALPHA,GAMMA")?;
+            Ok(CameraMode::Known { alpha: a.trim().parse()?, gamma: g.trim().parse()? })
+        }
+    }
+}
+
+fn print_score(name: &str, s: &eval::ClipScore) {
+    let w = |k: &str| s.windows_ok.get(k).copied().unwrap_or(0.0) * 100.0;
+    println!(
+        "{:<22} {:>6} {:>6} {:>7.1} {:>7.1} {:>7.1} {:>7.1} {:>7.1} {:>7.1} {:>7.1}",
+        name, s.frames, s.face_frames, s.face_recall * 100.0, s.nonface_correct * 100.0, s.head_ok * 100.0,
+        w("eye_l"), w("eye_r"), w("nose"), w("mouth")
+    );
+}
+
+fn print_score_header() {
+    println!(
+        "{:<22} {:>6} {:>6} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7}",
+        "clip", "frames", "faces", "face%", "noface%", "head%", "eye_l%", "eye_r%", "nose%", "mouth%"
+    );
+}
+
+fn run() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    match cli.cmd {
+        Command::Info { software_adapter } => {
+            let ctx = facecall::gpu::context::GpuContext::new(software_adapter)?;
+            println!("{}", ctx.describe());
+        }
+        Command::Analyze { input, json, debug_dir, frames, focal, theta, camera, backend } => {
+            let k = kernels(backend)?;
+            let mut src = capture::open_source(&input)?;
+            let opts = AnalyzeOptions {
+                json,
+                debug_dir,
+                max_frames: frames,
+                focal,
+                theta,
+                camera: camera.as_deref().map(parse_camera).transpose()?,
+                progress: true,
+            };
+            let s = analyze_source(k.as_ref(), src.as_mut(), &opts)?;
+            let faces = s.records.iter().filter(|r| r.face).count();
+            eprintln!(
+                "analyze: {} frames in {:.1} s ({:.1} fps) on {}; face in {} frames",
+                s.records.len(), s.seconds, s.records.len() as f64 / s.seconds.max(1e-9), k.name(), faces
+            );
+        }
+        Command::Score { ours, reference, against } => {
+            let a = eval::read_jsonl(&ours)?;
+            if let Some(r) = reference {
+                let s = eval::score(&a, &eval::read_jsonl(&r)?);
+                print_score_header();
+                print_score(&ours.display().to_string(), &s);
+            } else if let Some(b) = against {
+                let (d, f) = eval::compare(&a, &eval::read_jsonl(&b)?);
+                println!("max box difference {d:.0} px; frames whose face decision differs: {f}");
+            } else {
+                anyhow::bail!("score: give --reference REF.jsonl or --against OTHER.jsonl");
+            }
+        }
+        Command::Eval { data, only, out, backend } => {
+            let k = kernels(backend)?;
+            let clips = data.join("clips");
+            let mut names: Vec<String> = std::fs::read_dir(&clips)
+                .with_context(|| format!("{}", clips.display()))?
+                .filter_map(|e| e.ok())
+                .filter_map(|e| e.file_name().to_str().and_then(|n| n.strip_suffix(".y4m")).map(str::to_string))
+                .filter(|n| only.as_ref().is_none_or(|o| n.contains(o.as_str())))
+                .collect();
+            names.sort();
+            if let Some(o) = &out {
+                std::fs::create_dir_all(o)?;
+            }
+            println!("backend: {}", k.name());
+            print_score_header();
+            for n in names {
+                let reference = data.join("landmarks").join(format!("{n}.ref.jsonl"));
+                if !reference.exists() {
+                    eprintln!("{n}: no reference landmarks, skipped");
+                    continue;
+                }
+                let json = out.as_ref().map(|o| o.join(format!("{n}.jsonl"))).unwrap_or_else(|| std::env::temp_dir().join(format!("facecall-eval-{n}-{}.jsonl", std::process::id())));
+                let mut src = capture::open_source(&clips.join(format!("{n}.y4m")).to_string_lossy())?;
+                let opts = AnalyzeOptions { json: Some(json.clone()), ..Default::default() };
+                let s = analyze_source(k.as_ref(), src.as_mut(), &opts)?;
+                let score = eval::score(&eval::read_jsonl(&json)?, &eval::read_jsonl(&reference)?);
+                print_score(&n, &score);
+                eprintln!("  {n}: {:.1} fps", s.records.len() as f64 / s.seconds.max(1e-9));
+                if out.is_none() {
+                    let _ = std::fs::remove_file(&json);
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+fn main() {
+    tracing_subscriber::fmt().with_env_filter(tracing_subscriber::EnvFilter::from_default_env()).with_writer(std::io::stderr).init();
+    if let Err(e) = run() {
+        eprintln!("facecall: {e:#}");
+        std::process::exit(1);
+    }
+}

@@ -1,1 +1,139 @@
-//! Analysis: head tracking (§3.2) and facial-organ localization (§3.3).
+//! Analysis: head tracking (§3.2) and facial-organ localization (§3.3), frame by frame.
+
+pub mod camera;
+pub mod eval;
+pub mod head;
+pub mod locate;
+pub mod overlay;
+pub mod run;
+
+use crate::gpu::{ColorPlanes, Kernels, Rect};
+use head::{HeadConfig, HeadObservation, HeadTracker};
+use locate::{Localization, LocateConfig, Locator, OrganWindows};
+
+/// The per-frame record written by `facecall analyze --json` (DESIGN.md, "Contracts").
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct FrameRecord {
+    pub frame: u64,
+    pub face: bool,
+    pub head: Option<[i32; 4]>,
+    pub windows: Option<WindowsJson>,
+    /// Where the head box came from: "skin", "motion" or "none".
+    pub head_source: &'static str,
+    /// Where the windows came from: "blobs", "tracked", "geometry" or "none".
+    pub loc: &'static str,
+    /// Eye-pair symmetry confidence (eq. 3.13).
+    pub symmetry: f32,
+    /// Estimated camera pan / tilt since the previous frame (radians).
+    pub camera: [f32; 2],
+}
+
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct WindowsJson {
+    pub eye_l: [i32; 4],
+    pub eye_r: [i32; 4],
+    pub nose: [i32; 4],
+    pub mouth: [i32; 4],
+}
+
+impl From<&OrganWindows> for WindowsJson {
+    fn from(w: &OrganWindows) -> Self {
+        Self {
+            eye_l: w.eye_l.to_array(),
+            eye_r: w.eye_r.to_array(),
+            nose: w.nose.to_array(),
+            mouth: w.mouth.to_array(),
+        }
+    }
+}
+
+/// Everything one frame produced, for the JSON record and the debug overlays.
+pub struct FrameAnalysis {
+    pub record: FrameRecord,
+    pub planes: ColorPlanes,
+    pub head: HeadObservation,
+    pub loc: Option<Localization>,
+}
+
+/// Frames a face found once by its features is kept while only tracked (≈ 0.5 s at 30 fps).
+const HOLD_FRAMES: u32 = 15;
+
+pub struct Analyzer {
+    head: HeadTracker,
+    locator: Locator,
+    since_confirmed: Option<u32>,
+    size: (u32, u32),
+}
+
+impl Analyzer {
+    pub fn new(width: u32, height: u32) -> Self {
+        Self::with_config(
+            HeadConfig::for_size(width, height),
+            LocateConfig::default(),
+            width,
+            height,
+        )
+    }
+
+    pub fn with_config(head: HeadConfig, loc: LocateConfig, width: u32, height: u32) -> Self {
+        Self {
+            head: HeadTracker::new(head),
+            locator: Locator::new(loc),
+            since_confirmed: None,
+            size: (width, height),
+        }
+    }
+
+    pub fn head_config(&self) -> &HeadConfig {
+        self.head.config()
+    }
+
+    pub fn process(&mut self, k: &dyn Kernels, rgba: &[u8], index: u64) -> FrameAnalysis {
+        let (w, h) = self.size;
+        let raw = k.color_planes(rgba, w, h);
+        // §3.3: low-pass first so the colours of a region look uniform.
+        let planes = ColorPlanes {
+            y: k.gaussian_blur(&raw.y, 1.0),
+            u: k.gaussian_blur(&raw.u, 1.0),
+            v: k.gaussian_blur(&raw.v, 1.0),
+            hue: raw.hue,
+            sat: raw.sat,
+        };
+        let obs = self.head.step(k, &planes, &planes.y);
+        let loc = obs.head.map(|hb| self.locator.locate(k, &planes, hb));
+        let confirmed_now = loc.as_ref().is_some_and(|l| l.source == "blobs");
+        self.since_confirmed = match (confirmed_now, self.since_confirmed, obs.head.is_some()) {
+            (true, _, _) => Some(0),
+            (false, Some(n), true) if n < HOLD_FRAMES => Some(n + 1),
+            _ => None,
+        };
+        let face = obs.head.is_some() && self.since_confirmed.is_some();
+        if !face {
+            self.locator.reset();
+        }
+        self.head.confirm_head(if face { obs.head } else { None });
+        let record = FrameRecord {
+            frame: index,
+            face,
+            head: obs.head.filter(|_| face).map(|r: Rect| r.to_array()),
+            windows: loc
+                .as_ref()
+                .filter(|_| face)
+                .map(|l| WindowsJson::from(&l.windows)),
+            head_source: obs.head_source,
+            loc: if face {
+                loc.as_ref().map_or("none", |l| l.source)
+            } else {
+                "none"
+            },
+            symmetry: loc.as_ref().map_or(0.0, |l| l.symmetry),
+            camera: [obs.camera.alpha, obs.camera.gamma],
+        };
+        FrameAnalysis {
+            record,
+            planes,
+            head: obs,
+            loc,
+        }
+    }
+}

@@ -1,0 +1,174 @@
+//! Scoring `analyze` output against reference landmarks (../shared/data/landmarks) with the
+//! bars of the localization issue, and comparing two runs (GPU vs CPU).
+
+use serde_json::Value;
+use std::collections::BTreeMap;
+use std::path::Path;
+
+/// Read a JSON-lines file into one `Value` per frame, keyed by its "frame" field.
+pub fn read_jsonl(path: &Path) -> anyhow::Result<BTreeMap<u64, Value>> {
+    let text =
+        std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let mut out = BTreeMap::new();
+    for (i, line) in text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+    {
+        let v: Value = serde_json::from_str(line)
+            .map_err(|e| anyhow::anyhow!("{}:{}: {e}", path.display(), i + 1))?;
+        let f = v
+            .get("frame")
+            .and_then(Value::as_u64)
+            .ok_or_else(|| anyhow::anyhow!("{}:{}: no \"frame\"", path.display(), i + 1))?;
+        out.insert(f, v);
+    }
+    Ok(out)
+}
+
+fn rect(v: Option<&Value>) -> Option<[f64; 4]> {
+    let a = v?.as_array()?;
+    if a.len() != 4 {
+        return None;
+    }
+    Some([
+        a[0].as_f64()?,
+        a[1].as_f64()?,
+        a[2].as_f64()?,
+        a[3].as_f64()?,
+    ])
+}
+
+fn inside(r: &[f64; 4], p: (f64, f64)) -> bool {
+    // Reference points are rounded to whole pixels: allow the half pixel.
+    p.0 >= r[0] - 0.5 && p.0 <= r[2] + 0.5 && p.1 >= r[1] - 0.5 && p.1 <= r[3] + 0.5
+}
+
+fn points(v: &Value) -> BTreeMap<u32, (f64, f64)> {
+    let mut out = BTreeMap::new();
+    if let Some(obj) = v.get("points").and_then(Value::as_object) {
+        for (k, p) in obj {
+            if let (Ok(i), Some(a)) = (k.parse::<u32>(), p.as_array()) {
+                if let (Some(x), Some(y)) = (
+                    a.first().and_then(Value::as_f64),
+                    a.get(1).and_then(Value::as_f64),
+                ) {
+                    out.insert(i, (x, y));
+                }
+            }
+        }
+    }
+    out
+}
+
+pub const ORGAN_POINTS: [(&str, std::ops::RangeInclusive<u32>); 4] = [
+    ("eye_l", 36..=41),
+    ("eye_r", 42..=47),
+    ("nose", 31..=35),
+    ("mouth", 48..=67),
+];
+
+/// The bars of one clip.
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct ClipScore {
+    pub frames: usize,
+    pub face_frames: usize,
+    pub nonface_frames: usize,
+    /// Fraction of reference-face frames we call face.
+    pub face_recall: f64,
+    /// Fraction of no-face frames we call no face (1 when there are none).
+    pub nonface_correct: f64,
+    /// Face frames with points: fraction whose head box holds ≥ 95 % of the 68 points.
+    pub head_ok: f64,
+    pub scored_frames: usize,
+    /// Per organ: fraction of face frames with points whose window holds all the organ's points.
+    pub windows_ok: BTreeMap<String, f64>,
+}
+
+pub fn score(ours: &BTreeMap<u64, Value>, reference: &BTreeMap<u64, Value>) -> ClipScore {
+    let mut s = ClipScore {
+        frames: reference.len(),
+        ..Default::default()
+    };
+    let (mut face_hits, mut nonface_hits, mut head_hits) = (0usize, 0usize, 0usize);
+    let mut win_hits: BTreeMap<&str, usize> = BTreeMap::new();
+    for (f, r) in reference {
+        let ref_face = r.get("face").and_then(Value::as_bool).unwrap_or(false);
+        let o = ours.get(f);
+        let our_face = o
+            .and_then(|o| o.get("face"))
+            .and_then(Value::as_bool)
+            .unwrap_or(false);
+        if !ref_face {
+            s.nonface_frames += 1;
+            nonface_hits += (!our_face) as usize;
+            continue;
+        }
+        s.face_frames += 1;
+        face_hits += our_face as usize;
+        let pts = points(r);
+        if pts.len() < 68 {
+            continue;
+        }
+        s.scored_frames += 1;
+        let Some(o) = o.filter(|_| our_face) else {
+            continue;
+        };
+        if let Some(hb) = rect(o.get("head")) {
+            let n_in = pts.values().filter(|&&p| inside(&hb, p)).count();
+            head_hits += (n_in as f64 >= 0.95 * pts.len() as f64) as usize;
+        }
+        for (name, range) in ORGAN_POINTS.iter() {
+            let win = rect(o.get("windows").and_then(|w| w.get(*name)));
+            let ok = win.is_some_and(|wr| {
+                range
+                    .clone()
+                    .all(|i| pts.get(&i).is_some_and(|&p| inside(&wr, p)))
+            });
+            *win_hits.entry(name).or_default() += ok as usize;
+        }
+    }
+    let frac = |a: usize, b: usize| if b == 0 { 1.0 } else { a as f64 / b as f64 };
+    s.face_recall = frac(face_hits, s.face_frames);
+    s.nonface_correct = frac(nonface_hits, s.nonface_frames);
+    s.head_ok = frac(head_hits, s.scored_frames);
+    for (name, _) in ORGAN_POINTS.iter() {
+        s.windows_ok.insert(
+            name.to_string(),
+            frac(*win_hits.get(name).unwrap_or(&0), s.scored_frames),
+        );
+    }
+    s
+}
+
+/// Largest coordinate difference between the windows and head boxes of two runs, and the
+/// number of frames whose face decision differs.
+pub fn compare(a: &BTreeMap<u64, Value>, b: &BTreeMap<u64, Value>) -> (f64, usize) {
+    let mut max_diff: f64 = 0.0;
+    let mut face_diff = 0;
+    for (f, va) in a {
+        let Some(vb) = b.get(f) else {
+            face_diff += 1;
+            continue;
+        };
+        if va.get("face") != vb.get("face") {
+            face_diff += 1;
+            continue;
+        }
+        let mut pairs = vec![(rect(va.get("head")), rect(vb.get("head")))];
+        for (name, _) in ORGAN_POINTS.iter() {
+            pairs.push((
+                rect(va.get("windows").and_then(|w| w.get(*name))),
+                rect(vb.get("windows").and_then(|w| w.get(*name))),
+            ));
+        }
+        for (ra, rb) in pairs {
+            if let (Some(ra), Some(rb)) = (ra, rb) {
+                for i in 0..4 {
+                    max_diff = max_diff.max((ra[i] - rb[i]).abs());
+                }
+            }
+        }
+    }
+    (max_diff, face_diff)
+}

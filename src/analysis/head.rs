@@ -1,0 +1,303 @@
+//! Head tracking (§3.2): compensated frame difference, 9×9 opening, progressive fusion of
+//! N = 8 motion masks with the median filter, closing, the largest contour as the silhouette;
+//! and beside it a chrominance skin map, since a seated speaker barely moves and the motion
+//! silhouette alone misses still heads (see `HeadTracker::step`).
+
+use super::camera::{estimate_rotation, CameraIntrinsics};
+use crate::gpu::{Blob, CameraMotion, ColorPlanes, Components, Kernels, Mask, Plane, Rect};
+
+/// How the camera rotation between frames is obtained.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum CameraMode {
+    /// Still camera: plain frame difference.
+    Still,
+    /// Known rotation per frame (a pan/tilt unit that reports its angles).
+    Known { alpha: f32, gamma: f32 },
+    /// Estimated from the frames (webcams).
+    Estimate,
+}
+
+#[derive(Clone, Debug)]
+pub struct HeadConfig {
+    pub intrinsics: CameraIntrinsics,
+    pub camera: CameraMode,
+    /// |ΔY| above this (0..255) is motion.
+    pub diff_threshold: f32,
+    /// Opening size; the thesis's 9×9 at its 320-pixel frames, scaled with the width.
+    pub open_n: u32,
+    /// Motion masks fused per block (thesis: 8).
+    pub fuse_n: usize,
+    pub median_n: u32,
+    pub close_n: u32,
+}
+
+impl HeadConfig {
+    pub fn for_size(width: u32, _height: u32) -> Self {
+        let scaled = |n: f32| -> u32 {
+            let v = (n * width as f32 / 320.0).round() as u32;
+            (v | 1).clamp(3, 15)
+        };
+        Self {
+            intrinsics: CameraIntrinsics::default_for(width),
+            camera: CameraMode::Estimate,
+            diff_threshold: 12.0,
+            open_n: scaled(9.0),
+            fuse_n: 8,
+            median_n: 3,
+            close_n: scaled(9.0),
+        }
+    }
+}
+
+/// What head tracking found in one frame.
+#[derive(Clone, Debug)]
+pub struct HeadObservation {
+    pub camera: CameraMotion,
+    /// Opened motion mask m_t (None on the first frame).
+    pub motion_mask: Option<Mask>,
+    /// Current fused image s_t.
+    pub fused: Plane,
+    /// Head silhouette from motion (kept from earlier frames while the head is still).
+    pub silhouette: Option<Mask>,
+    /// Head box from the motion silhouette alone (the thesis's method).
+    pub motion_head: Option<Rect>,
+    /// Skin map (closed) and its candidate blobs.
+    pub skin: Mask,
+    pub skin_blobs: Vec<Blob>,
+    /// The chosen head box, and where it came from ("skin", "motion").
+    pub head: Option<Rect>,
+    pub head_source: &'static str,
+}
+
+pub struct HeadTracker {
+    cfg: HeadConfig,
+    prev_y: Option<Plane>,
+    fused: Option<Plane>,
+    block_pos: usize,
+    silhouette: Option<Mask>,
+    prev_head: Option<Rect>,
+}
+
+/// Chai & Ngan's (1999) videophone skin map in YCbCr: Cb ∈ [77, 127], Cr ∈ [133, 173].
+pub fn skin_mask(planes: &ColorPlanes) -> Mask {
+    let (w, h) = (planes.u.width, planes.u.height);
+    let mut m = Mask::new(w, h);
+    for (i, (u, v)) in planes.u.data.iter().zip(&planes.v.data).enumerate() {
+        let skin = (77.0..=127.0).contains(u) && (133.0..=173.0).contains(v);
+        // Near-black and blown-out pixels carry no reliable chrominance.
+        let y = planes.y.data[i];
+        m.data[i] = (skin && (30.0..=250.0).contains(&y)) as u8;
+    }
+    m
+}
+
+fn largest_blob(c: &Components) -> Option<Blob> {
+    c.blobs.iter().copied().max_by_key(|b| b.area)
+}
+
+fn blob_mask(c: &Components, label: u32) -> Mask {
+    let mut m = Mask::new(c.width, c.height);
+    for (d, &l) in m.data.iter_mut().zip(&c.labels) {
+        *d = (l == label) as u8;
+    }
+    m
+}
+
+fn iou(a: &Rect, b: &Rect) -> f32 {
+    let ix = (a.right.min(b.right) - a.left.max(b.left) + 1).max(0) as f32;
+    let iy = (a.bottom.min(b.bottom) - a.top.max(b.top) + 1).max(0) as f32;
+    let inter = ix * iy;
+    let union = (a.width() * a.height() + b.width() * b.height()) as f32 - inter;
+    if union <= 0.0 {
+        0.0
+    } else {
+        inter / union
+    }
+}
+
+/// The head is the top of the silhouette: rows from its top until the outline widens into the
+/// shoulders; a head is about 1.35 times as tall as it is wide.
+pub fn head_from_silhouette(s: &Mask) -> Option<Rect> {
+    let (w, h) = (s.width as i32, s.height as i32);
+    let mut rows: Vec<(i32, i32, i32)> = Vec::new(); // (y, left, right)
+    for y in 0..h {
+        let row = &s.data[(y * w) as usize..((y + 1) * w) as usize];
+        let l = row.iter().position(|&v| v != 0);
+        let r = row.iter().rposition(|&v| v != 0);
+        if let (Some(l), Some(r)) = (l, r) {
+            rows.push((y, l as i32, r as i32));
+        }
+    }
+    let &(top, _, _) = rows.first()?;
+    let mut widths: Vec<i32> = Vec::new();
+    let mut head_w = 0;
+    let (mut left, mut right) = (i32::MAX, i32::MIN);
+    for &(y, l, r) in &rows {
+        let wd = r - l + 1;
+        if widths.len() >= 4 {
+            let mut sorted = widths.clone();
+            sorted.sort_unstable();
+            let med = sorted[sorted.len() / 2];
+            if wd as f32 > 1.6 * med as f32 && (y - top) as f32 > 0.8 * med as f32 {
+                break;
+            }
+        }
+        widths.push(wd);
+        head_w = head_w.max(wd);
+        left = left.min(l);
+        right = right.max(r);
+        if (y - top) as f32 > 1.5 * head_w as f32 {
+            break;
+        }
+    }
+    if head_w < 4 {
+        return None;
+    }
+    let bottom = (top as f32 + 1.35 * head_w as f32) as i32;
+    Some(Rect::new(left, top, right, bottom).clamp_to(s.width, s.height))
+}
+
+impl HeadTracker {
+    pub fn new(cfg: HeadConfig) -> Self {
+        Self {
+            cfg,
+            prev_y: None,
+            fused: None,
+            block_pos: 0,
+            silhouette: None,
+            prev_head: None,
+        }
+    }
+
+    pub fn config(&self) -> &HeadConfig {
+        &self.cfg
+    }
+
+    /// Forget the tracked head (e.g. after the face was lost for a while).
+    pub fn reset_head(&mut self) {
+        self.prev_head = None;
+    }
+
+    /// Tell the tracker which head box the analysis finally accepted for this frame.
+    pub fn confirm_head(&mut self, head: Option<Rect>) {
+        self.prev_head = head;
+    }
+
+    /// One frame: `y` is the low-passed luma, `planes` the low-passed colour planes.
+    pub fn step(&mut self, k: &dyn Kernels, planes: &ColorPlanes, y: &Plane) -> HeadObservation {
+        let (w, h) = (y.width, y.height);
+        let cfg = &self.cfg;
+        let mut camera = cfg.intrinsics.motion(w, h, 0.0, 0.0);
+        let mut motion_mask = None;
+        let fused_prev = self.fused.take().unwrap_or_else(|| Plane::new(w, h));
+        let mut fused = fused_prev.clone();
+        if let Some(prev) = self
+            .prev_y
+            .as_ref()
+            .filter(|p| p.width == w && p.height == h)
+        {
+            camera = match cfg.camera {
+                CameraMode::Still => camera,
+                CameraMode::Known { alpha, gamma } => cfg.intrinsics.motion(w, h, alpha, gamma),
+                CameraMode::Estimate => estimate_rotation(prev, y, &cfg.intrinsics),
+            };
+            let diff = k.frame_difference(prev, y, &camera, cfg.diff_threshold);
+            let m = k.open(&diff, cfg.open_n);
+            // Progressive fusion: I_t = m_t + s_{t-1}; s_t = Median{I_t}.
+            let mut it = fused_prev;
+            for (a, &b) in it.data.iter_mut().zip(&m.data) {
+                *a += b as f32;
+            }
+            fused = k.median(&it, cfg.median_n);
+            motion_mask = Some(m);
+            self.block_pos += 1;
+        }
+        // The fused image thresholded at one, closed, and its largest contour.
+        let mut moving = Mask::new(w, h);
+        for (d, &s) in moving.data.iter_mut().zip(&fused.data) {
+            *d = (s >= 1.0) as u8;
+        }
+        let closed = k.close(&moving, cfg.close_n);
+        let comps = k.label_components(&closed, true);
+        let min_area = ((w * h) as f32 * 0.004) as u32;
+        if let Some(b) = largest_blob(&comps).filter(|b| b.area >= min_area.max(16)) {
+            let keep_old = self
+                .silhouette
+                .as_ref()
+                .is_some_and(|s| s.count() as u32 > 2 * b.area)
+                && self.block_pos < cfg.fuse_n;
+            if !keep_old {
+                self.silhouette = Some(blob_mask(&comps, b.label));
+            }
+        }
+        if self.block_pos >= cfg.fuse_n {
+            self.block_pos = 0;
+            fused = Plane::new(w, h);
+        }
+        self.fused = Some(fused.clone());
+        self.prev_y = Some(y.clone());
+        let motion_head = self.silhouette.as_ref().and_then(head_from_silhouette);
+
+        // Skin candidates.
+        let skin = k.close(&k.open(&skin_mask(planes), 3), 5);
+        let sc = k.label_components(&skin, true);
+        let min_skin = ((w * h) as f32 * 0.003).max(64.0) as u32;
+        let skin_blobs: Vec<Blob> = sc
+            .blobs
+            .iter()
+            .copied()
+            .filter(|b| {
+                let aspect = b.bbox.height() as f32 / b.bbox.width().max(1) as f32;
+                b.area >= min_skin && (0.6..=3.5).contains(&aspect)
+            })
+            .collect();
+        let score = |b: &Blob| -> f32 {
+            let mut s = b.area as f32;
+            if let Some(sil) = &self.silhouette {
+                let mut inside = 0u32;
+                for (i, &l) in sc.labels.iter().enumerate() {
+                    if l == b.label && sil.data[i] != 0 {
+                        inside += 1;
+                    }
+                }
+                s *= 1.0 + 2.0 * inside as f32 / b.area as f32;
+            }
+            if let Some(p) = &self.prev_head {
+                s *= 1.0 + 4.0 * iou(p, &b.bbox);
+            }
+            s
+        };
+        let best = skin_blobs
+            .iter()
+            .max_by(|a, b| score(a).total_cmp(&score(b)));
+        let (head, head_source) = match best {
+            Some(b) => (Some(head_from_skin(&b.bbox, w, h)), "skin"),
+            None => (motion_head, "motion"),
+        };
+        HeadObservation {
+            camera,
+            motion_mask,
+            fused,
+            silhouette: self.silhouette.clone(),
+            motion_head,
+            skin,
+            skin_blobs,
+            head,
+            head_source: if head.is_some() { head_source } else { "none" },
+        }
+    }
+}
+
+/// A face's skin blob runs from the hairline to the chin and often down the neck: keep at most
+/// 1.5 widths of it, and pad for the forehead, the jaw line and the brows.
+pub fn head_from_skin(b: &Rect, w: u32, h: u32) -> Rect {
+    let bw = b.width() as f32;
+    let bottom = (b.top as f32 + 1.5 * bw).min(b.bottom as f32);
+    Rect::new(
+        (b.left as f32 - 0.08 * bw) as i32,
+        (b.top as f32 - 0.2 * bw) as i32,
+        (b.right as f32 + 0.08 * bw) as i32,
+        (bottom + 0.06 * bw) as i32,
+    )
+    .clamp_to(w, h)
+}

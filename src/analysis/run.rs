@@ -1,0 +1,105 @@
+//! Running the analysis over a whole source: JSON lines out, debug overlays, progress.
+
+use super::head::CameraMode;
+use super::{overlay, Analyzer, FrameRecord};
+use crate::capture::FrameSource;
+use crate::gpu::Kernels;
+use std::io::Write;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+#[derive(Clone, Debug, Default)]
+pub struct AnalyzeOptions {
+    pub json: Option<PathBuf>,
+    pub debug_dir: Option<PathBuf>,
+    pub max_frames: Option<u64>,
+    pub focal: Option<f32>,
+    pub theta: Option<f32>,
+    pub camera: Option<CameraMode>,
+    /// Print progress lines on stderr.
+    pub progress: bool,
+}
+
+pub struct AnalyzeSummary {
+    pub records: Vec<FrameRecord>,
+    pub seconds: f64,
+}
+
+pub fn analyze_source(
+    k: &dyn Kernels,
+    src: &mut dyn FrameSource,
+    opts: &AnalyzeOptions,
+) -> anyhow::Result<AnalyzeSummary> {
+    let info = src.info().clone();
+    if info.width == 0 || info.height == 0 {
+        anyhow::bail!("{}: zero-size frames", info.description);
+    }
+    let mut analyzer = Analyzer::new(info.width, info.height);
+    {
+        let cfg = analyzer.head_config().clone();
+        let mut cfg = cfg;
+        if let Some(f) = opts.focal {
+            cfg.intrinsics.f = f;
+        }
+        if let Some(t) = opts.theta {
+            cfg.intrinsics.theta = t;
+        }
+        if let Some(c) = opts.camera {
+            cfg.camera = c;
+        }
+        analyzer = Analyzer::with_config(cfg, Default::default(), info.width, info.height);
+    }
+    let mut json = match &opts.json {
+        Some(p) => Some(std::io::BufWriter::new(
+            std::fs::File::create(p).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?,
+        )),
+        None => None,
+    };
+    if let Some(d) = &opts.debug_dir {
+        std::fs::create_dir_all(d).map_err(|e| anyhow::anyhow!("{}: {e}", d.display()))?;
+    }
+    let start = Instant::now();
+    let mut last_report = Instant::now();
+    let mut records = Vec::new();
+    let total = info.frames.map(|n| opts.max_frames.map_or(n, |m| m.min(n)));
+    while opts.max_frames.is_none_or(|m| (records.len() as u64) < m) {
+        let Some(frame) = src.next_frame()? else {
+            break;
+        };
+        if frame.width != info.width || frame.height != info.height {
+            anyhow::bail!(
+                "{}: frame {} is {}x{}, the stream is {}x{}",
+                info.description,
+                frame.pts,
+                frame.width,
+                frame.height,
+                info.width,
+                info.height
+            );
+        }
+        let a = analyzer.process(k, &frame.rgba, records.len() as u64);
+        if let Some(j) = json.as_mut() {
+            serde_json::to_writer(&mut *j, &a.record)?;
+            j.write_all(b"\n")?;
+        }
+        if let Some(d) = &opts.debug_dir {
+            overlay::write(d, &frame.rgba, &a)?;
+        }
+        records.push(a.record);
+        if opts.progress && last_report.elapsed() > Duration::from_secs(1) {
+            last_report = Instant::now();
+            let fps = records.len() as f64 / start.elapsed().as_secs_f64();
+            match total {
+                Some(t) => eprintln!("analyze: {}/{} frames, {:.1} fps", records.len(), t, fps),
+                None => eprintln!("analyze: {} frames, {:.1} fps", records.len(), fps),
+            }
+        }
+    }
+    if let Some(mut j) = json {
+        j.flush()?;
+    }
+    Ok(AnalyzeSummary {
+        records,
+        seconds: start.elapsed().as_secs_f64(),
+    })
+}
