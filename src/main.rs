@@ -50,6 +50,10 @@ enum Command {
         /// Camera motion: "estimate" (default), "still", or "known:ALPHA,GAMMA" (radians a frame).
         #[arg(long)]
         camera: Option<String>,
+        /// Organ windows from the thesis's blob localization alone, without the face-proportion
+        /// prior of the detected head box.
+        #[arg(long)]
+        no_prior: bool,
         #[command(flatten)]
         backend: Backend,
     },
@@ -80,6 +84,9 @@ enum Command {
         /// Keep each clip's JSON lines in this folder.
         #[arg(long)]
         out: Option<PathBuf>,
+        /// See `analyze --no-prior`.
+        #[arg(long)]
+        no_prior: bool,
         #[command(flatten)]
         backend: Backend,
     },
@@ -128,7 +135,7 @@ fn run() -> anyhow::Result<()> {
             let ctx = facecall::gpu::context::GpuContext::new(software_adapter)?;
             println!("{}", ctx.describe());
         }
-        Command::Analyze { input, json, debug_dir, frames, focal, theta, camera, backend } => {
+        Command::Analyze { input, json, debug_dir, frames, focal, theta, camera, no_prior, backend } => {
             let k = kernels(backend)?;
             let mut src = capture::open_source(&input)?;
             let opts = AnalyzeOptions {
@@ -138,6 +145,7 @@ fn run() -> anyhow::Result<()> {
                 focal,
                 theta,
                 camera: camera.as_deref().map(parse_camera).transpose()?,
+                no_prior,
                 progress: true,
             };
             let s = analyze_source(k.as_ref(), src.as_mut(), &opts)?;
@@ -160,7 +168,7 @@ fn run() -> anyhow::Result<()> {
                 anyhow::bail!("score: give --reference REF.jsonl or --against OTHER.jsonl");
             }
         }
-        Command::Eval { data, only, out, backend } => {
+        Command::Eval { data, only, out, no_prior, backend } => {
             let k = kernels(backend)?;
             let clips = data.join("clips");
             let mut names: Vec<String> = std::fs::read_dir(&clips)
@@ -183,7 +191,7 @@ fn run() -> anyhow::Result<()> {
                 }
                 let json = out.as_ref().map(|o| o.join(format!("{n}.jsonl"))).unwrap_or_else(|| std::env::temp_dir().join(format!("facecall-eval-{n}-{}.jsonl", std::process::id())));
                 let mut src = capture::open_source(&clips.join(format!("{n}.y4m")).to_string_lossy())?;
-                let opts = AnalyzeOptions { json: Some(json.clone()), ..Default::default() };
+                let opts = AnalyzeOptions { json: Some(json.clone()), no_prior, ..Default::default() };
                 let s = analyze_source(k.as_ref(), src.as_mut(), &opts)?;
                 let score = eval::score(&eval::read_jsonl(&json)?, &eval::read_jsonl(&reference)?);
                 print_score(&n, &score);

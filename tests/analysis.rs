@@ -33,7 +33,7 @@ fn drawn_face_gives_head_box_and_organ_windows() {
     for p in [t.eye_l, t.eye_r, t.nose, t.mouth, t.brow_l, t.brow_r] {
         assert!(contains(&head, p), "head box {head:?} misses {p:?}");
     }
-    let win = r.windows.unwrap();
+    let win = r.windows.clone().unwrap();
     assert_eq!(r.loc, "blobs", "{r:?}");
     assert!(contains(&win.eye_l, t.eye_l) && contains(&win.eye_l, t.brow_l), "eye_l {:?} vs {:?}", win.eye_l, t.eye_l);
     assert!(contains(&win.eye_r, t.eye_r) && contains(&win.eye_r, t.brow_r), "eye_r {:?} vs {:?}", win.eye_r, t.eye_r);

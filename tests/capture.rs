@@ -174,16 +174,40 @@ fn header_variants_decode_to_the_expected_colours() {
         right: BLUE_FULL,
     };
     let cases: &[(&str, &str, &TwoBlocks)] = &[
-        ("YUV4MPEG2 W4 H2 F25:1 Ip A1:1 C420jpeg XYSCSS=420JPEG", "420", &colour),
-        ("YUV4MPEG2 W4 H2 F25:1 Ip A1:1 C420mpeg2 XYSCSS=420MPEG2", "420", &colour),
-        ("YUV4MPEG2 W4 H2 F25:1 It A10:11 C420paldv XYSCSS=420PALDV", "420", &colour),
+        (
+            "YUV4MPEG2 W4 H2 F25:1 Ip A1:1 C420jpeg XYSCSS=420JPEG",
+            "420",
+            &colour,
+        ),
+        (
+            "YUV4MPEG2 W4 H2 F25:1 Ip A1:1 C420mpeg2 XYSCSS=420MPEG2",
+            "420",
+            &colour,
+        ),
+        (
+            "YUV4MPEG2 W4 H2 F25:1 It A10:11 C420paldv XYSCSS=420PALDV",
+            "420",
+            &colour,
+        ),
         ("YUV4MPEG2 W4 H2 F30000:1001 C420", "420", &colour),
         ("YUV4MPEG2 W4 H2 F25:1", "420", &colour),
-        ("YUV4MPEG2 C420jpeg A0:0 XCOLORRANGE=LIMITED Ip F24:1 H2 W4", "420", &colour),
+        (
+            "YUV4MPEG2 C420jpeg A0:0 XCOLORRANGE=LIMITED Ip F24:1 H2 W4",
+            "420",
+            &colour,
+        ),
         ("YUV4MPEG2 W4 H2 F25:1 Ip A1:1 C422", "422", &colour),
         ("YUV4MPEG2 W4 H2 F25:1 C444 XFOO=bar", "444", &colour),
-        ("YUV4MPEG2 W4 H2 F25:1 C420mpeg2 XCOLORRANGE=FULL", "420", &full),
-        ("YUV4MPEG2 W4 H2 F25:1 XCOLORRANGE=FULL C444 Ib", "444", &full),
+        (
+            "YUV4MPEG2 W4 H2 F25:1 C420mpeg2 XCOLORRANGE=FULL",
+            "420",
+            &full,
+        ),
+        (
+            "YUV4MPEG2 W4 H2 F25:1 XCOLORRANGE=FULL C444 Ib",
+            "444",
+            &full,
+        ),
     ];
     for (i, (header, layout, blocks)) in cases.iter().enumerate() {
         let p = dir.file(
@@ -258,24 +282,33 @@ fn bad_files_give_clear_errors() {
     let frame_len = planes.len();
 
     // Truncated last frame: the full frame reads, the cut one is an error, not an EOF.
-    let mut cut = y4m_bytes("YUV4MPEG2 W4 H2 F25:1 C420jpeg", &[planes.clone(), planes.clone()]);
+    let mut cut = y4m_bytes(
+        "YUV4MPEG2 W4 H2 F25:1 C420jpeg",
+        &[planes.clone(), planes.clone()],
+    );
     cut.truncate(cut.len() - 5);
     let p = dir.file("cut.y4m", &cut);
     let mut r = Y4mReader::open(&p).unwrap();
     assert_eq!(r.info().frames, None);
     assert!(r.next_frame().unwrap().is_some());
     let e = err_text(r.next_frame());
-    let want = format!("truncated frame 1 (got {} of {frame_len} bytes)", frame_len - 5);
+    let want = format!(
+        "truncated frame 1 (got {} of {frame_len} bytes)",
+        frame_len - 5
+    );
     assert!(e.contains(&want) && e.contains("cut.y4m"), "{e}");
 
     // Only the frame header survived.
-    let mut cut = y4m_bytes("YUV4MPEG2 W4 H2 F25:1", &[planes.clone()]);
+    let mut cut = y4m_bytes("YUV4MPEG2 W4 H2 F25:1", std::slice::from_ref(&planes));
     cut.extend_from_slice(b"FRAME\n");
     let p = dir.file("cut2.y4m", &cut);
     let mut r = Y4mReader::open(&p).unwrap();
     assert!(r.next_frame().unwrap().is_some());
     let e = err_text(r.next_frame());
-    assert!(e.contains(&format!("truncated frame 1 (got 0 of {frame_len} bytes)")), "{e}");
+    assert!(
+        e.contains(&format!("truncated frame 1 (got 0 of {frame_len} bytes)")),
+        "{e}"
+    );
 
     let e = open_err(&dir.file("garbage.y4m", b"\x89PNG\r\n\x1a\nthis is not a video"));
     assert!(e.contains("garbage.y4m") && e.contains("not a y4m"), "{e}");
@@ -313,7 +346,7 @@ fn bad_files_give_clear_errors() {
     let e = open_err(&dir.file("a.y4m", b"YUV4MPEG2 W4 H2 C444alpha\n"));
     assert!(e.contains("unsupported colour space C444alpha"), "{e}");
 
-    let mut bad = y4m_bytes("YUV4MPEG2 W4 H2 F25:1", &[planes.clone()]);
+    let mut bad = y4m_bytes("YUV4MPEG2 W4 H2 F25:1", std::slice::from_ref(&planes));
     bad.extend_from_slice(b"FRAMEX\n");
     bad.extend_from_slice(&planes);
     let p = dir.file("fh.y4m", &bad);
@@ -323,7 +356,10 @@ fn bad_files_give_clear_errors() {
     assert!(e.contains("bad frame header at frame 1"), "{e}");
 
     let e = open_err(&dir.0.join("missing.y4m"));
-    assert!(e.contains("missing.y4m") && e.contains("no such file"), "{e}");
+    assert!(
+        e.contains("missing.y4m") && e.contains("no such file"),
+        "{e}"
+    );
     let e = err_text(open_source(dir.0.join("missing.y4m").to_str().unwrap()));
     assert!(e.contains("no such file"), "{e}");
 }
@@ -335,9 +371,11 @@ fn gradient(w: u32, h: u32, pts: u64) -> Frame {
     for y in 0..h {
         for x in 0..w {
             rgba.extend_from_slice(&[
-                (x * 255 / w.max(2) + pts as u32 * 3) as u8,
-                (y * 255 / h) as u8,
-                (128 + (x + y) % 64) as u8,
+                // Gentle slopes (a few levels per pixel), like real footage: the 4:2:0
+                // chroma then costs little, and a colour-matrix bug would stand out.
+                (20 + x * 3 + pts as u32 * 3) as u8,
+                (30 + y * 2) as u8,
+                (200 - x - y) as u8,
                 255,
             ]);
         }
@@ -354,7 +392,7 @@ fn gradient(w: u32, h: u32, pts: u64) -> Frame {
 fn writer_round_trips_within_tolerance() {
     let dir = TempDir::new("write");
     // Odd sizes exercise the partial 2x2 chroma blocks at the right and bottom edges.
-    for (w, h) in [(32u32, 16u32), (33, 17)] {
+    for (w, h) in [(64u32, 48u32), (33, 17)] {
         let p = dir.0.join(format!("rt{w}.y4m"));
         let mut wr = Y4mWriter::create(&p, w, h, 30000, 1001).unwrap();
         let frames: Vec<Frame> = (0..3).map(|i| gradient(w, h, i)).collect();
@@ -380,7 +418,11 @@ fn writer_round_trips_within_tolerance() {
                 sum += d as i64;
             }
             let mean = sum as f64 / got.rgba.len() as f64;
-            assert!(max <= 12 && mean < 2.0, "{w}x{h}: max {max}, mean {mean:.2}");
+            eprintln!(
+                "round trip {w}x{h} frame {}: max {max}, mean {mean:.2}",
+                want.pts
+            );
+            assert!(max <= 6 && mean < 1.2, "{w}x{h}: max {max}, mean {mean:.2}");
         }
         assert!(r.next_frame().unwrap().is_none());
     }
@@ -462,7 +504,10 @@ fn image_sequence_errors() {
     let mut s = ImageSequence::from_dir(&dir.0, 25).unwrap();
     assert!(s.next_frame().unwrap().is_some());
     let e = err_text(s.next_frame());
-    assert!(e.contains("b.png") && e.contains("8x8") && e.contains("16x8"), "{e}");
+    assert!(
+        e.contains("b.png") && e.contains("8x8") && e.contains("16x8"),
+        "{e}"
+    );
     let e = err_text(s.next_frame());
     assert!(e.contains("c.jpg") && e.contains("cannot decode"), "{e}");
     assert!(s.next_frame().unwrap().is_none());
@@ -552,7 +597,10 @@ impl FrameSource for Numbered {
 fn wait_finished(h: &facecall::capture::CaptureHandle) {
     let start = std::time::Instant::now();
     while !h.is_finished() {
-        assert!(start.elapsed() < Duration::from_secs(10), "capture thread did not finish");
+        assert!(
+            start.elapsed() < Duration::from_secs(10),
+            "capture thread did not finish"
+        );
         std::thread::sleep(Duration::from_millis(1));
     }
 }
@@ -590,7 +638,11 @@ fn errors_end_the_stream() {
     let items: Vec<_> = h.frames.iter().collect();
     assert_eq!(items.len(), 2);
     assert!(items[0].is_ok());
-    let e = items[1].as_ref().err().map(|e| e.to_string()).unwrap_or_default();
+    let e = items[1]
+        .as_ref()
+        .err()
+        .map(|e| e.to_string())
+        .unwrap_or_default();
     assert!(e.contains("truncated frame 1"), "{e}");
 }
 

@@ -478,7 +478,7 @@ fn morphology_matches_exactly() {
     ));
     let mut cases = 0;
     for (name, m) in &masks {
-        for n in [0, 1, 2, 3, 5, 9, 31] {
+        for n in [0, 1, 2, 3, 5, 9, 31, u32::MAX] {
             let what = |op: &str| format!("{op} {name} n{n}");
             assert_mask_eq(&what("erode"), &k.erode(m, n), &CpuKernels.erode(m, n));
             assert_mask_eq(&what("dilate"), &k.dilate(m, n), &CpuKernels.dilate(m, n));
@@ -839,4 +839,39 @@ fn label_components_match_exactly() {
         "label_components: {} masks x 2 connectivities, {blobs} blobs, labels exact",
         masks.len()
     );
+}
+
+#[test]
+fn oversized_frame_falls_back_to_cpu() {
+    if gpu().is_none() {
+        return;
+    }
+    // Own device, so the fallback this test provokes does not show in the other tests' counts.
+    let ctx = Arc::new(GpuContext::new(true).expect("lavapipe opened once already"));
+    let limit = ctx.limits.max_storage_buffer_binding_size;
+    if limit > 256 << 20 {
+        println!("note: storage bindings up to {limit} B, no cheap oversized case");
+        return;
+    }
+    let k = GpuKernels::new(ctx).expect("pipelines");
+    // CCL keeps 9 words of statistics a pixel: the first kernel to exceed the binding limit.
+    let n = limit / 36 + 1;
+    let (w, h) = (2048u32, n.div_ceil(2048) as u32);
+    let mut m = filled_mask(w, h, 0);
+    m.set(7, 3, true);
+    let got = k.label_components(&m, true);
+    assert_eq!(got, CpuKernels.label_components(&m, true));
+    assert_eq!(
+        k.fallback_count(),
+        1,
+        "the oversized call went to the CPU twin"
+    );
+    // Small frames still run on the GPU afterwards.
+    let small = filled_mask(5, 5, 1);
+    assert_eq!(
+        k.label_components(&small, false),
+        CpuKernels.label_components(&small, false)
+    );
+    assert_eq!(k.fallback_count(), 1);
+    println!("oversized {w}x{h}: CPU fallback, result equal");
 }

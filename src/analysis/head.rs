@@ -4,6 +4,7 @@
 //! silhouette alone misses still heads (see `HeadTracker::step`).
 
 use super::camera::{estimate_rotation, CameraIntrinsics};
+use super::detect::{detect_faces, Cascade, DetectParams, Detection};
 use crate::gpu::{Blob, CameraMotion, ColorPlanes, Components, Kernels, Mask, Plane, Rect};
 
 /// How the camera rotation between frames is obtained.
@@ -23,7 +24,7 @@ pub struct HeadConfig {
     pub camera: CameraMode,
     /// |ΔY| above this (0..255) is motion.
     pub diff_threshold: f32,
-    /// Opening size; the thesis's 9×9 at its 320-pixel frames, scaled with the width.
+    /// Opening size; the thesis's 9×9, taken to be for 640-pixel frames and scaled with the width.
     pub open_n: u32,
     /// Motion masks fused per block (thesis: 8).
     pub fuse_n: usize,
@@ -34,13 +35,13 @@ pub struct HeadConfig {
 impl HeadConfig {
     pub fn for_size(width: u32, _height: u32) -> Self {
         let scaled = |n: f32| -> u32 {
-            let v = (n * width as f32 / 320.0).round() as u32;
+            let v = (n * width as f32 / 640.0).round() as u32;
             (v | 1).clamp(3, 15)
         };
         Self {
             intrinsics: CameraIntrinsics::default_for(width),
             camera: CameraMode::Estimate,
-            diff_threshold: 12.0,
+            diff_threshold: 10.0,
             open_n: scaled(9.0),
             fuse_n: 8,
             median_n: 3,
@@ -64,6 +65,11 @@ pub struct HeadObservation {
     /// Skin map (closed) and its candidate blobs.
     pub skin: Mask,
     pub skin_blobs: Vec<Blob>,
+    /// Viola–Jones face detections (grouped) and the head box made from the chosen one.
+    pub faces: Vec<Detection>,
+    pub detected: Option<Rect>,
+    /// Head box from the best skin blob.
+    pub skin_head: Option<Rect>,
     /// The chosen head box, and where it came from ("skin", "motion").
     pub head: Option<Rect>,
     pub head_source: &'static str,
@@ -173,6 +179,47 @@ impl HeadTracker {
         &self.cfg
     }
 
+    fn detect_faces(&self, y: &Plane) -> Vec<Detection> {
+        let cascade = Cascade::frontal_face();
+        let mut p = DetectParams::default();
+        // While tracking, search near the last head at a similar size first.
+        if let Some(prev) = self.prev_head {
+            let (pw, ph) = (prev.width() as f32, prev.height() as f32);
+            let mut local = DetectParams {
+                roi: Some([
+                    (prev.left as f32 - 0.5 * pw) as i32,
+                    (prev.top as f32 - 0.5 * ph) as i32,
+                    (prev.right as f32 + 0.5 * pw) as i32,
+                    (prev.bottom as f32 + 0.5 * ph) as i32,
+                ]),
+                ..DetectParams::default()
+            };
+            local.min_size = ((0.55 * pw) as u32).max(p.min_size);
+            local.max_size = Some((1.6 * pw) as u32);
+            let found = detect_faces(&y.data, y.width, y.height, cascade, &local);
+            if !found.is_empty() {
+                return found;
+            }
+        }
+        p.min_size = p.min_size.max(y.width.min(y.height) / 16);
+        detect_faces(&y.data, y.width, y.height, cascade, &p)
+    }
+
+    /// The tracked face if it is still there (largest overlap with the last head), else the
+    /// biggest, best-supported detection.
+    fn choose_face(&self, faces: &[Detection]) -> Option<Detection> {
+        let boxed = |d: &Detection| Rect::new(d.x as i32, d.y as i32, (d.x + d.w) as i32, (d.y + d.h) as i32);
+        if let Some(prev) = self.prev_head {
+            let best = faces.iter().max_by(|a, b| iou(&prev, &boxed(a)).total_cmp(&iou(&prev, &boxed(b))));
+            if let Some(b) = best.filter(|b| iou(&prev, &boxed(b)) > 0.2) {
+                return Some(*b);
+            }
+        }
+        faces.iter().copied().max_by(|a, b| {
+            (a.w * a.h * (a.neighbours as f32).sqrt()).total_cmp(&(b.w * b.h * (b.neighbours as f32).sqrt()))
+        })
+    }
+
     /// Forget the tracked head (e.g. after the face was lost for a while).
     pub fn reset_head(&mut self) {
         self.prev_head = None;
@@ -184,7 +231,13 @@ impl HeadTracker {
     }
 
     /// One frame: `y` is the low-passed luma, `planes` the low-passed colour planes.
-    pub fn step(&mut self, k: &dyn Kernels, planes: &ColorPlanes, y: &Plane) -> HeadObservation {
+    pub fn step(
+        &mut self,
+        k: &dyn Kernels,
+        planes: &ColorPlanes,
+        y: &Plane,
+        y_raw: &Plane,
+    ) -> HeadObservation {
         let (w, h) = (y.width, y.height);
         let cfg = &self.cfg;
         let mut camera = cfg.intrinsics.motion(w, h, 0.0, 0.0);
@@ -270,9 +323,13 @@ impl HeadTracker {
         let best = skin_blobs
             .iter()
             .max_by(|a, b| score(a).total_cmp(&score(b)));
-        let (head, head_source) = match best {
-            Some(b) => (Some(head_from_skin(&b.bbox, w, h)), "skin"),
-            None => (motion_head, "motion"),
+        let skin_head = best.map(|b| head_from_skin(&b.bbox, w, h));
+        let faces = self.detect_faces(y_raw);
+        let detected = self.choose_face(&faces).map(|d| head_from_detection(&d, w, h));
+        let (head, head_source) = match (detected, skin_head) {
+            (Some(d), _) => (Some(d), "detector"),
+            (None, Some(s)) => (Some(s), "skin"),
+            (None, None) => (motion_head, "motion"),
         };
         HeadObservation {
             camera,
@@ -282,10 +339,25 @@ impl HeadTracker {
             motion_head,
             skin,
             skin_blobs,
+            faces,
+            detected,
+            skin_head,
             head,
             head_source: if head.is_some() { head_source } else { "none" },
         }
     }
+}
+
+/// The cascade's box runs from the brows to the lower lip or chin; the 68 landmarks reach
+/// the jaw line and the chin below it.
+pub fn head_from_detection(d: &Detection, w: u32, h: u32) -> Rect {
+    Rect::new(
+        (d.x - 0.06 * d.w) as i32,
+        (d.y - 0.08 * d.h) as i32,
+        (d.x + 1.06 * d.w) as i32,
+        (d.y + 1.18 * d.h) as i32,
+    )
+    .clamp_to(w, h)
 }
 
 /// A face's skin blob runs from the hairline to the chin and often down the neck: keep at most

@@ -65,6 +65,9 @@ pub struct LocateConfig {
     pub local_threshold: f32,
     /// Below this symmetry confidence (eq. 3.13) the eye pair is searched among all pairs.
     pub min_symmetry: f32,
+    /// Check each blob window against the face-proportion prior (`geometry_windows`) and
+    /// fall back to the prior where they disagree; off = the thesis's method alone.
+    pub use_prior: bool,
 }
 
 impl Default for LocateConfig {
@@ -75,6 +78,7 @@ impl Default for LocateConfig {
             t_low: 0.35,
             local_threshold: 22.0,
             min_symmetry: 0.25,
+            use_prior: true,
         }
     }
 }
@@ -316,6 +320,13 @@ fn pad(r: Rect, px: f32, py: f32) -> Rect {
     )
 }
 
+/// Grow `r` about its centre to at least `min_w × min_h`.
+fn at_least(r: Rect, min_w: f32, min_h: f32) -> Rect {
+    let (cx, cy) = ((r.left + r.right) as f32 * 0.5, (r.top + r.bottom) as f32 * 0.5);
+    let (w, h) = ((r.width() as f32).max(min_w), (r.height() as f32).max(min_h));
+    centred(cx, cy, w, h)
+}
+
 fn union(a: Rect, b: Rect) -> Rect {
     Rect::new(
         a.left.min(b.left),
@@ -325,7 +336,9 @@ fn union(a: Rect, b: Rect) -> Rect {
     )
 }
 
-/// Organ windows from face proportions inside a head box (the degraded mode).
+/// Organ windows from face proportions inside a head box made by `head_from_detection`: the
+/// 3rd–97th percentiles of where the reference landmarks of all the shared clips fall in it
+/// (698 frames, 10 people), a generic face prior rather than any one person's layout.
 pub fn geometry_windows(head: &Rect) -> OrganWindows {
     let (l, t, w, h) = (
         head.left as f32,
@@ -342,10 +355,10 @@ pub fn geometry_windows(head: &Rect) -> OrganWindows {
         )
     };
     OrganWindows {
-        eye_l: r(0.12, 0.22, 0.5, 0.52),
-        eye_r: r(0.5, 0.22, 0.88, 0.52),
-        nose: r(0.32, 0.5, 0.68, 0.7),
-        mouth: r(0.24, 0.66, 0.76, 0.88),
+        eye_l: r(0.15, 0.19, 0.47, 0.5),
+        eye_r: r(0.52, 0.18, 0.85, 0.5),
+        nose: r(0.37, 0.5, 0.64, 0.66),
+        mouth: r(0.31, 0.57, 0.74, 0.86),
     }
 }
 
@@ -364,7 +377,14 @@ impl Locator {
     }
 
     /// Localize the organs of the face in `head` (full-frame coordinates in and out).
-    pub fn locate(&mut self, k: &dyn Kernels, planes: &ColorPlanes, head: Rect) -> Localization {
+    /// `detected`: the head box came from the face detector, so the proportion prior applies.
+    pub fn locate(
+        &mut self,
+        k: &dyn Kernels,
+        planes: &ColorPlanes,
+        head: Rect,
+        detected: bool,
+    ) -> Localization {
         let crop = head.clamp_to(planes.y.width, planes.y.height);
         let c = crop_planes(planes, &crop);
         let (w, h) = (c.y.width, c.y.height);
@@ -545,7 +565,8 @@ impl Locator {
             .copied()
             .filter(|&i| !le.contains(&i) && !re.contains(&i))
             .filter(|&i| {
-                blobs[i].cy > eye_line + 0.25 * de && (blobs[i].cx - mid_x).abs() < 0.9 * de
+                let rel = (blobs[i].cy - eye_line) / de;
+                (0.3..=1.7).contains(&rel) && (blobs[i].cx - mid_x).abs() < 0.8 * de
             })
             .collect();
         let (mut nose_i, mut mouth_i) = (Vec::new(), Vec::new());
@@ -565,12 +586,22 @@ impl Locator {
                     mouth_i.push(i)
                 }
             }
-        } else if let Some(&i) = nm.first() {
-            let rel = (blobs[i].cy - eye_line) / de;
-            if (rel - 0.6).abs() < (rel - 1.05).abs() {
-                nose_i.push(i)
-            } else {
-                mouth_i.push(i)
+        }
+        // k-means always makes two classes; where they contradict the face's proportions
+        // (nostrils ≈ 0.6·d_e, mouth ≈ 1.05·d_e below the eyes) each blob goes to the nearer.
+        let rel_of = |idx: &[usize]| class_centre(idx).map(|c| (c.1 - eye_line) / de);
+        let plausible = rel_of(&nose_i).is_some_and(|r| (0.3..0.9).contains(&r))
+            && rel_of(&mouth_i).is_some_and(|r| (0.75..1.7).contains(&r));
+        if !plausible {
+            nose_i.clear();
+            mouth_i.clear();
+            for &i in &nm {
+                let rel = (blobs[i].cy - eye_line) / de;
+                if (rel - 0.6).abs() < (rel - 1.05).abs() {
+                    nose_i.push(i)
+                } else {
+                    mouth_i.push(i)
+                }
             }
         }
         for (idx, organ) in [
@@ -618,7 +649,13 @@ impl Locator {
                 Organ::Nose => pad(shrunk, 0.1 * de, 0.08 * de),
                 Organ::Mouth => pad(shrunk, 0.12 * de, 0.12 * de),
             };
-            *windows.get_mut(organ) = ofs(padded);
+            // Never smaller than the organ itself can be at this eye distance.
+            let (min_w, min_h) = match organ {
+                Organ::EyeL | Organ::EyeR => (0.8 * de, 0.65 * de),
+                Organ::Nose => (0.6 * de, 0.4 * de),
+                Organ::Mouth => (1.05 * de, 0.5 * de),
+            };
+            *windows.get_mut(organ) = ofs(at_least(padded, min_w, min_h));
         }
         // Eye windows include the brow: reach at least 0.45·d_e above the eye class centre.
         for (organ, c_) in [(Organ::EyeL, cl), (Organ::EyeR, cr)] {
@@ -632,6 +669,22 @@ impl Locator {
             let min_h = (0.25 * de) as i32;
             windows.nose.top = (eye_bottom + 1).min(windows.nose.bottom - min_h);
         }
+        // A blob window whose centre lies outside its prior window (grown by a quarter) found
+        // something else (hair, a shadow, a collar): take the prior; else the union of both.
+        let mut source = "blobs";
+        if self.cfg.use_prior && detected {
+            let prior = geometry_windows(&head);
+            let mut rejected = 0;
+            for o in ORGANS {
+                let (b, p) = (windows.get(o), prior.get(o));
+                let grown = pad(p, 0.25 * p.width() as f32, 0.25 * p.height() as f32);
+                let (cx, cy) = ((b.left + b.right) as f32 * 0.5, (b.top + b.bottom) as f32 * 0.5);
+                *windows.get_mut(o) = if grown.contains(cx, cy) { union(b, p) } else { rejected += 1; p };
+            }
+            if rejected > 0 {
+                source = "blobs+prior";
+            }
+        }
         let full = Rect::new(0, 0, planes.y.width as i32 - 1, planes.y.height as i32 - 1);
         for o in ORGANS {
             let r = windows.get_mut(o);
@@ -640,7 +693,7 @@ impl Locator {
         self.prev = Some((windows, head));
         Localization {
             windows,
-            source: "blobs",
+            source,
             crop,
             skin: g.skin,
             seed: g.seed,

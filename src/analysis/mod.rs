@@ -1,6 +1,7 @@
 //! Analysis: head tracking (§3.2) and facial-organ localization (§3.3), frame by frame.
 
 pub mod camera;
+pub mod detect;
 pub mod eval;
 pub mod head;
 pub mod locate;
@@ -18,7 +19,7 @@ pub struct FrameRecord {
     pub face: bool,
     pub head: Option<[i32; 4]>,
     pub windows: Option<WindowsJson>,
-    /// Where the head box came from: "skin", "motion" or "none".
+    /// Where the head box came from: "detector", "tracked", "skin", "motion" or "none".
     pub head_source: &'static str,
     /// Where the windows came from: "blobs", "tracked", "geometry" or "none".
     pub loc: &'static str,
@@ -55,13 +56,14 @@ pub struct FrameAnalysis {
     pub loc: Option<Localization>,
 }
 
-/// Frames a face found once by its features is kept while only tracked (≈ 0.5 s at 30 fps).
-const HOLD_FRAMES: u32 = 15;
+/// Frames a face is kept without a detection (≈ 0.3 s at 25–30 fps).
+const HOLD_FRAMES: u32 = 8;
 
 pub struct Analyzer {
     head: HeadTracker,
     locator: Locator,
     since_confirmed: Option<u32>,
+    last_head: Option<Rect>,
     size: (u32, u32),
 }
 
@@ -80,6 +82,7 @@ impl Analyzer {
             head: HeadTracker::new(head),
             locator: Locator::new(loc),
             since_confirmed: None,
+            last_head: None,
             size: (width, height),
         }
     }
@@ -99,19 +102,33 @@ impl Analyzer {
             hue: raw.hue,
             sat: raw.sat,
         };
-        let obs = self.head.step(k, &planes, &planes.y);
-        let loc = obs.head.map(|hb| self.locator.locate(k, &planes, hb));
-        let confirmed_now = loc.as_ref().is_some_and(|l| l.source == "blobs");
-        self.since_confirmed = match (confirmed_now, self.since_confirmed, obs.head.is_some()) {
+        let mut obs = self.head.step(k, &planes, &planes.y, &raw.y);
+        // Which head to believe: a face detection; else, for a few frames, the last head
+        // (the detector misses turned or blurred faces); else a skin or motion head whose
+        // feature blobs form a symmetric eye pair with nose and mouth below.
+        let (head, source) = match (obs.detected, self.last_head, self.since_confirmed) {
+            (Some(d), _, _) => (Some(d), "detector"),
+            (None, Some(last), Some(n)) if n < HOLD_FRAMES => (Some(last), "tracked"),
+            _ => (obs.skin_head.or(obs.motion_head), if obs.skin_head.is_some() { "skin" } else { "motion" }),
+        };
+        let detected = matches!(source, "detector" | "tracked");
+        let loc = head.map(|hb| self.locator.locate(k, &planes, hb, detected));
+        let face = match source {
+            "detector" | "tracked" => head.is_some(),
+            _ => loc.as_ref().is_some_and(|l| l.source.starts_with("blobs") && l.complete && l.symmetry >= 0.5),
+        };
+        self.since_confirmed = match (face, source, self.since_confirmed) {
+            (true, "tracked", Some(n)) => Some(n + 1),
             (true, _, _) => Some(0),
-            (false, Some(n), true) if n < HOLD_FRAMES => Some(n + 1),
             _ => None,
         };
-        let face = obs.head.is_some() && self.since_confirmed.is_some();
         if !face {
             self.locator.reset();
         }
-        self.head.confirm_head(if face { obs.head } else { None });
+        self.last_head = head.filter(|_| face);
+        self.head.confirm_head(self.last_head);
+        obs.head = head.filter(|_| face);
+        obs.head_source = if face { source } else { "none" };
         let record = FrameRecord {
             frame: index,
             face,

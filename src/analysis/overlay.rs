@@ -38,6 +38,10 @@ pub fn draw_rect(img: &mut RgbaImage, r: &Rect, c: [u8; 3]) {
     }
 }
 
+fn black(w: u32, h: u32) -> RgbaImage {
+    RgbaImage::from_pixel(w, h, Rgba([0, 0, 0, 255]))
+}
+
 fn mask_image(m: &Mask, on: [u8; 3]) -> RgbaImage {
     RgbaImage::from_fn(m.width, m.height, |x, y| {
         if m.get(x, y) {
@@ -60,7 +64,7 @@ fn frame_image(rgba: &[u8], w: u32, h: u32, dim: f32) -> RgbaImage {
             }
         })
         .collect();
-    RgbaImage::from_raw(w, h, data).unwrap_or_else(|| RgbaImage::new(w, h))
+    RgbaImage::from_raw(w, h, data).unwrap_or_else(|| black(w, h))
 }
 
 fn draw_windows(img: &mut RgbaImage, a: &FrameAnalysis) {
@@ -86,7 +90,7 @@ pub fn compose(rgba: &[u8], a: &FrameAnalysis) -> RgbaImage {
         .head
         .motion_mask
         .as_ref()
-        .map_or_else(|| RgbaImage::new(w, h), |m| mask_image(m, [255, 255, 255]));
+        .map_or_else(|| black(w, h), |m| mask_image(m, [255, 255, 255]));
     let maxf = a.head.fused.data.iter().cloned().fold(1.0f32, f32::max);
     let p3 = RgbaImage::from_fn(w, h, |x, y| {
         let v = (a.head.fused.get(x, y) / maxf * 255.0) as u8;
@@ -96,7 +100,7 @@ pub fn compose(rgba: &[u8], a: &FrameAnalysis) -> RgbaImage {
         .head
         .silhouette
         .as_ref()
-        .map_or_else(|| RgbaImage::new(w, h), |m| mask_image(m, [200, 200, 200]));
+        .map_or_else(|| black(w, h), |m| mask_image(m, [200, 200, 200]));
     if let Some(mh) = a.head.motion_head {
         draw_rect(&mut p4, &mh, YELLOW);
     }

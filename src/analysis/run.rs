@@ -16,6 +16,8 @@ pub struct AnalyzeOptions {
     pub focal: Option<f32>,
     pub theta: Option<f32>,
     pub camera: Option<CameraMode>,
+    /// Localization without the face-proportion prior (the thesis's method alone).
+    pub no_prior: bool,
     /// Print progress lines on stderr.
     pub progress: bool,
 }
@@ -47,7 +49,8 @@ pub fn analyze_source(
         if let Some(c) = opts.camera {
             cfg.camera = c;
         }
-        analyzer = Analyzer::with_config(cfg, Default::default(), info.width, info.height);
+        let loc = super::locate::LocateConfig { use_prior: !opts.no_prior, ..Default::default() };
+        analyzer = Analyzer::with_config(cfg, loc, info.width, info.height);
     }
     let mut json = match &opts.json {
         Some(p) => Some(std::io::BufWriter::new(

@@ -54,9 +54,8 @@ impl ImageSequence {
     /// match is decoded as an image whatever its extension: the pattern already says which
     /// files are wanted.
     pub fn from_glob(pattern: &str, fps: u32) -> Result<Self, CaptureError> {
-        let matches = glob::glob(pattern).map_err(|e| {
-            CaptureError::InvalidSpec(format!("bad glob pattern '{pattern}': {e}"))
-        })?;
+        let matches = glob::glob(pattern)
+            .map_err(|e| CaptureError::InvalidSpec(format!("bad glob pattern '{pattern}': {e}")))?;
         let mut paths = Vec::new();
         for m in matches {
             match m {
@@ -130,7 +129,11 @@ fn decode(path: &Path, pts: u64) -> Result<Frame, CaptureError> {
     let (w, h) = reader
         .into_dimensions()
         .map_err(|e| image_err(e.to_string()))?;
-    if w == 0 || h == 0 || w > MAX_DIMENSION || h > MAX_DIMENSION || w as u64 * h as u64 > MAX_PIXELS
+    if w == 0
+        || h == 0
+        || w > MAX_DIMENSION
+        || h > MAX_DIMENSION
+        || w as u64 * h as u64 > MAX_PIXELS
     {
         return Err(image_err(format!(
             "{w}x{h} is outside the supported sizes (1..={MAX_DIMENSION} a side, {MAX_PIXELS} pixels)"

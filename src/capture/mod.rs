@@ -109,7 +109,9 @@ pub enum CaptureError {
     },
     #[error("{path}: cannot decode image: {reason}")]
     Image { path: String, reason: String },
-    #[error("{path}: image is {got_w}x{got_h} but the sequence is {want_w}x{want_h} (set by {first})")]
+    #[error(
+        "{path}: image is {got_w}x{got_h} but the sequence is {want_w}x{want_h} (set by {first})"
+    )]
     SizeMismatch {
         path: String,
         first: String,

@@ -35,6 +35,11 @@ impl CaptureHandle {
         self.dropped.load(Ordering::Relaxed)
     }
 
+    /// The drop counter itself, for a monitor that outlives or does not own the handle.
+    pub fn dropped_counter(&self) -> Arc<AtomicU64> {
+        self.dropped.clone()
+    }
+
     /// Asks the thread to end after the frame it is reading; does not wait.
     pub fn stop(&self) {
         self.stop.store(true, Ordering::Relaxed);
@@ -127,7 +132,8 @@ impl Producer {
 
     fn run(self, mut source: Box<dyn FrameSource>, pace: bool) {
         let info = source.info().clone();
-        let period = Duration::from_secs_f64(info.fps_den.max(1) as f64 / info.fps_num.max(1) as f64);
+        let period =
+            Duration::from_secs_f64(info.fps_den.max(1) as f64 / info.fps_num.max(1) as f64);
         let start = Instant::now();
         let mut first_pts = None;
         while !self.stopped() {
@@ -239,10 +245,18 @@ mod tests {
     fn realtime_pacing_takes_about_the_clip_length() {
         let t = Instant::now();
         let h = spawn_capture(counter(6, 100), 8, true);
-        let got: Vec<u64> = h.frames.iter().map(|f| f.map(|f| f.pts).unwrap_or(u64::MAX)).collect();
+        let got: Vec<u64> = h
+            .frames
+            .iter()
+            .map(|f| f.map(|f| f.pts).unwrap_or(u64::MAX))
+            .collect();
         assert_eq!(got, (0..6).collect::<Vec<_>>());
         // Frame 5 is due 50 ms after the start.
-        assert!(t.elapsed() >= Duration::from_millis(45), "{:?}", t.elapsed());
+        assert!(
+            t.elapsed() >= Duration::from_millis(45),
+            "{:?}",
+            t.elapsed()
+        );
     }
 
     #[test]
@@ -251,7 +265,12 @@ mod tests {
         while !h.is_finished() {
             std::thread::sleep(Duration::from_millis(1));
         }
-        let got: Vec<u64> = h.frames.try_iter().filter_map(|f| f.ok()).map(|f| f.pts).collect();
+        let got: Vec<u64> = h
+            .frames
+            .try_iter()
+            .filter_map(|f| f.ok())
+            .map(|f| f.pts)
+            .collect();
         assert_eq!(got, vec![2]);
         assert_eq!(h.dropped(), 2);
     }
@@ -271,7 +290,11 @@ mod tests {
         let h = spawn_capture(Box::new(Bomb(info)), 2, false);
         let items: Vec<_> = h.frames.iter().collect();
         assert_eq!(items.len(), 1);
-        let e = items[0].as_ref().err().map(|e| e.to_string()).unwrap_or_default();
+        let e = items[0]
+            .as_ref()
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_default();
         assert!(e.contains("boom"), "{e}");
     }
 }

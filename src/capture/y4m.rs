@@ -165,11 +165,7 @@ impl Y4mReader {
         let path = path.as_ref();
         let file = File::open(path).map_err(|e| CaptureError::io(path, e))?;
         let len = file.metadata().ok().map(|m| m.len());
-        Self::from_reader(
-            BufReader::with_capacity(1 << 16, file),
-            &path.display().to_string(),
-            len,
-        )
+        Self::from_reader(file, &path.display().to_string(), len)
     }
 
     /// Reads from any byte stream; `name` appears in error messages, `total_len` (the whole
@@ -179,7 +175,8 @@ impl Y4mReader {
         name: &str,
         total_len: Option<u64>,
     ) -> Result<Self, CaptureError> {
-        let mut reader: Box<dyn BufRead + Send> = Box::new(BufReader::new(reader));
+        let mut reader: Box<dyn BufRead + Send> =
+            Box::new(BufReader::with_capacity(1 << 16, reader));
         let line = match read_line(&mut reader, MAX_HEADER_LINE) {
             Ok(Line::Complete(l)) => l,
             Ok(Line::Eof) => return Err(bad_header(name, "empty file, not a y4m stream")),
@@ -260,10 +257,7 @@ impl Y4mReader {
             Line::Complete(l) => {
                 let ok = l.starts_with(b"FRAME") && (l.len() == 5 || l[5] == b' ');
                 if !ok {
-                    return Err(frame_header(format!(
-                        "expected FRAME, got {}",
-                        quote(&l)
-                    )));
+                    return Err(frame_header(format!("expected FRAME, got {}", quote(&l))));
                 }
             }
             Line::Partial(l) if b"FRAME".starts_with(&l) || l.starts_with(b"FRAME") => {
@@ -362,9 +356,7 @@ enum Line {
 
 fn read_line(reader: &mut dyn BufRead, limit: usize) -> std::io::Result<Line> {
     let mut line = Vec::new();
-    let n = reader
-        .take(limit as u64 + 1)
-        .read_until(b'\n', &mut line)?;
+    let n = reader.take(limit as u64 + 1).read_until(b'\n', &mut line)?;
     if n == 0 {
         return Ok(Line::Eof);
     }
@@ -698,7 +690,9 @@ impl Y4mWriter {
         for (i, (u, v)) in self.u.iter_mut().zip(self.v.iter_mut()).enumerate() {
             let (cx, cy) = (i % cw, i / cw);
             let n = ((w - 2 * cx).min(2) * (h - 2 * cy).min(2)) as i64;
-            let to8 = |a: i64| ((128 * 65536 * n + a + n * 32768).div_euclid(n * 65536)).clamp(0, 255) as u8;
+            let to8 = |a: i64| {
+                ((128 * 65536 * n + a + n * 32768).div_euclid(n * 65536)).clamp(0, 255) as u8
+            };
             *u = to8(acc_u[i]);
             *v = to8(acc_v[i]);
         }
@@ -740,7 +734,11 @@ mod tests {
 
     #[test]
     fn limited_range_extremes_map_to_black_and_white() {
-        let mut r = reader(stream("YUV4MPEG2 W2 H1 F25:1 C444", &[&[16, 235, 128, 128, 128, 128]])).unwrap();
+        let mut r = reader(stream(
+            "YUV4MPEG2 W2 H1 F25:1 C444",
+            &[&[16, 235, 128, 128, 128, 128]],
+        ))
+        .unwrap();
         let f = r.next_frame().unwrap().unwrap();
         assert_eq!(f.rgba, vec![0, 0, 0, 255, 255, 255, 255, 255]);
         assert!(r.next_frame().unwrap().is_none());
@@ -753,7 +751,10 @@ mod tests {
             &[&[100]],
         ))
         .unwrap();
-        assert_eq!(r.next_frame().unwrap().unwrap().rgba, vec![100, 100, 100, 255]);
+        assert_eq!(
+            r.next_frame().unwrap().unwrap().rgba,
+            vec![100, 100, 100, 255]
+        );
     }
 
     #[test]
@@ -788,7 +789,10 @@ mod tests {
 
     #[test]
     fn hostile_size_is_rejected_before_allocating() {
-        let e = reader(stream("YUV4MPEG2 W16384 H16384", &[])).err().unwrap().to_string();
+        let e = reader(stream("YUV4MPEG2 W16384 H16384", &[]))
+            .err()
+            .unwrap()
+            .to_string();
         assert!(e.contains("pixels"), "{e}");
         // Allowed by the limits but the data is missing: must fail as truncated, not allocate.
         let mut r = reader(stream("YUV4MPEG2 W8192 H4096 C444", &[b"abc"])).unwrap();
@@ -799,7 +803,12 @@ mod tests {
     #[test]
     fn writer_rejects_wrong_frames() {
         let mut w = Y4mWriter::new(Vec::new(), "out.y4m", 2, 2, 25, 1).unwrap();
-        let f = Frame { width: 2, height: 2, pts: 0, rgba: vec![0; 15] };
+        let f = Frame {
+            width: 2,
+            height: 2,
+            pts: 0,
+            rgba: vec![0; 15],
+        };
         assert!(w.write_frame(&f).is_err());
         assert!(Y4mWriter::new(Vec::new(), "out.y4m", 0, 2, 25, 1).is_err());
     }

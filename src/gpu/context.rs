@@ -148,6 +148,27 @@ impl GpuContext {
         })
     }
 
+    /// Wraps a device someone else opened (the GUI shares eframe's). Its error and
+    /// device-lost callbacks stay the owner's: the kernels capture their own errors in scopes,
+    /// so they still fall back instead of panicking; `is_lost` stays false, and a lost device
+    /// shows up as failing calls instead.
+    pub fn from_parts(
+        device: wgpu::Device,
+        queue: wgpu::Queue,
+        adapter_info: wgpu::AdapterInfo,
+    ) -> Self {
+        let limits = device.limits();
+        let software = adapter_info.device_type == wgpu::DeviceType::Cpu;
+        Self {
+            device,
+            queue,
+            adapter_info,
+            limits,
+            software,
+            lost: Arc::new(AtomicBool::new(false)),
+        }
+    }
+
     async fn software_adapter(instance: &wgpu::Instance) -> Result<wgpu::Adapter, GpuError> {
         let is_soft = |info: &wgpu::AdapterInfo| {
             info.device_type == wgpu::DeviceType::Cpu

@@ -224,13 +224,8 @@ impl std::fmt::Debug for GpuKernels {
 impl GpuKernels {
     /// Compiles every pipeline once. Fails when a shader does not compile on this device.
     pub fn new(ctx: Arc<GpuContext>) -> Result<Self, GpuError> {
-        let device = &ctx.device;
-        let oom = device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
-        let validation = device.push_error_scope(wgpu::ErrorFilter::Validation);
-        let programs = Programs::new(device);
-        let v = pollster::block_on(validation.pop());
-        let o = pollster::block_on(oom.pop());
-        if let Some(e) = v.or(o) {
+        let (programs, err) = capture_errors(&ctx.device, || Programs::new(&ctx.device));
+        if let Some(e) = err {
             return Err(e.into());
         }
         Ok(Self {
@@ -264,16 +259,9 @@ impl GpuKernels {
             return cpu();
         }
         let mut pool = lock(&self.pool);
-        let device = &self.ctx.device;
-        let oom = device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
-        let validation = device.push_error_scope(wgpu::ErrorFilter::Validation);
-        let result = {
-            let mut job = Job::new(self, &mut pool);
-            gpu(&mut job)
-        };
-        let v = pollster::block_on(validation.pop());
-        let o = pollster::block_on(oom.pop());
-        let result = match (result, v.or(o)) {
+        let (result, err) =
+            capture_errors(&self.ctx.device, || gpu(&mut Job::new(self, &mut pool)));
+        let result = match (result, err) {
             (_, Some(e)) => Err(GpuError::from(e)),
             (r, None) if self.ctx.is_lost() => r.and(Err(GpuError::DeviceLost)),
             (r, None) => r,
@@ -339,6 +327,25 @@ impl GpuKernels {
 enum MorphOp {
     Erode,
     Dilate,
+}
+
+/// Runs `f` with every wgpu error class captured in scopes instead of reaching the
+/// uncaptured-error handler, and returns the first error it raised.
+fn capture_errors<T>(device: &wgpu::Device, f: impl FnOnce() -> T) -> (T, Option<wgpu::Error>) {
+    let scopes = [
+        wgpu::ErrorFilter::OutOfMemory,
+        wgpu::ErrorFilter::Internal,
+        wgpu::ErrorFilter::Validation,
+    ]
+    .map(|filter| device.push_error_scope(filter));
+    let t = f();
+    let mut first = None;
+    // Scopes pop innermost first.
+    for scope in scopes.into_iter().rev() {
+        let e = pollster::block_on(scope.pop());
+        first = first.or(e);
+    }
+    (t, first)
 }
 
 fn lock(pool: &Mutex<Pool>) -> MutexGuard<'_, Pool> {

@@ -22,7 +22,7 @@ struct Span {
 
 fn span(c: u32, len: u32) -> Span {
     let lo = select(c - prm.radius, 0u, c < prm.radius);
-    // min() before the add would not help: radius can be huge, so saturate explicitly.
+    // n can be as large as u32 allows, so c + radius may wrap: compare with the room left.
     let room = len - 1u - c;
     let hi = select(c + prm.radius, len - 1u, prm.radius >= room);
     return Span(lo, hi);
