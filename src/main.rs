@@ -30,8 +30,9 @@ struct Backend {
 enum Command {
     /// Track the head and locate the facial organs, one JSON object a frame.
     Analyze {
-        /// A .y4m file, a directory or glob of PNG/JPEG frames, or "camera[:N]".
-        input: String,
+        /// A .y4m file, a directory or glob of PNG/JPEG frames, or "camera[:N]"; default: the
+        /// sample clip in assets/.
+        input: Option<String>,
         /// Write one JSON object per frame here.
         #[arg(long)]
         json: Option<PathBuf>,
@@ -100,6 +101,17 @@ fn kernels(b: Backend) -> anyhow::Result<Box<dyn Kernels>> {
     Ok(Box::new(facecall::gpu::dispatch::GpuKernels::new(std::sync::Arc::new(ctx))?))
 }
 
+/// The embedded default source: assets/sample_cap12.y4m beside the working directory or the
+/// crate the binary was built from.
+fn default_clip() -> anyhow::Result<PathBuf> {
+    let rel = PathBuf::from("assets/sample_cap12.y4m");
+    let built = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(&rel);
+    [rel, built]
+        .into_iter()
+        .find(|p| p.exists())
+        .context("no input given and the sample clip assets/sample_cap12.y4m is missing")
+}
+
 fn parse_camera(s: &str) -> anyhow::Result<CameraMode> {
     match s {
         "estimate" => Ok(CameraMode::Estimate),
@@ -137,6 +149,14 @@ fn run() -> anyhow::Result<()> {
         }
         Command::Analyze { input, json, debug_dir, frames, focal, theta, camera, no_prior, backend } => {
             let k = kernels(backend)?;
+            let input = match input {
+                Some(i) => i,
+                None => {
+                    let sample = default_clip()?;
+                    eprintln!("analyze: no input given, running on the sample clip {}", sample.display());
+                    sample.to_string_lossy().into_owned()
+                }
+            };
             let mut src = capture::open_source(&input)?;
             let opts = AnalyzeOptions {
                 json,

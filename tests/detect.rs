@@ -164,6 +164,9 @@ fn clips_first_frame_find_the_reference_face() {
         "face5_524x524",
         "d9_512x480",
         "carphone_qcif",
+        "claire_qcif",
+        "mother_daughter_cif",
+        "men_whisper_640x320",
     ] {
         let (luma, w, h) = y4m_luma(&data.join(format!("clips/{clip}.y4m")), 0);
         let nose = ref_point(&data, clip, 0, 30).expect("reference nose tip for frame 0");
@@ -269,7 +272,8 @@ fn timing_640x480() {
     let Some(data) = data_dir() else { return };
     let cascade = Cascade::frontal_face();
     // A real 640-wide frame, padded to 480 rows by repeating its last rows.
-    let (mut luma, w, h) = y4m_luma(&data.join("clips/single_face_640x360.y4m"), 0);
+    let clip = std::env::var("TCLIP").unwrap_or("single_face_640x360".into());
+    let (mut luma, w, h) = y4m_luma(&data.join(format!("clips/{clip}.y4m")), 0);
     assert_eq!(w, 640);
     let last = luma[((h - 1) * w) as usize..].to_vec();
     for _ in h..480 {
@@ -277,13 +281,18 @@ fn timing_640x480() {
     }
     let p = DetectParams::default();
     let _ = detect_faces(&luma, 640, 480, cascade, &p);
-    let runs = 5;
-    let t = Instant::now();
-    let mut dets = Vec::new();
-    for _ in 0..runs {
-        dets = detect_faces(&luma, 640, 480, cascade, &p);
-    }
-    let full_ms = t.elapsed().as_secs_f64() * 1e3 / runs as f64;
+    // The best of a few runs: other processes on a shared machine only ever add time.
+    let best_of = |f: &dyn Fn() -> Vec<Detection>| {
+        let mut best = f64::INFINITY;
+        let mut out = Vec::new();
+        for _ in 0..5 {
+            let t = Instant::now();
+            out = f();
+            best = best.min(t.elapsed().as_secs_f64() * 1e3);
+        }
+        (out, best)
+    };
+    let (dets, full_ms) = best_of(&|| detect_faces(&luma, 640, 480, cascade, &p));
     let face = dets.first().copied().expect("face in the padded frame");
     let roi = [
         (face.x - 0.3 * face.w) as i32,
@@ -297,12 +306,7 @@ fn timing_640x480() {
         max_size: Some((1.4 * face.w) as u32),
         ..Default::default()
     };
-    let t = Instant::now();
-    let mut found = Vec::new();
-    for _ in 0..runs {
-        found = detect_faces(&luma, 640, 480, cascade, &pr);
-    }
-    let roi_ms = t.elapsed().as_secs_f64() * 1e3 / runs as f64;
+    let (found, roi_ms) = best_of(&|| detect_faces(&luma, 640, 480, cascade, &pr));
     println!(
         "640x480 full search {full_ms:.1} ms ({}), roi {roi:?} {roi_ms:.2} ms ({})",
         fmt(&face),
@@ -344,7 +348,7 @@ fn malformed_cascades_are_errors() {
 fn zz_dump() {
     let p = std::env::var("DUMP").unwrap();
     let (luma, w, h) = load_still(Path::new(&p));
-    let dets = detect_faces(&luma, w, h, Cascade::frontal_face(), &DetectParams { min_neighbours: std::env::var("MN").map(|v| v.parse().unwrap()).unwrap_or(3), ..Default::default() });
+    let dets = detect_faces(&luma, w, h, Cascade::frontal_face(), &DetectParams { min_neighbours: std::env::var("MN").map(|v| v.parse().unwrap()).unwrap_or(3), scale_factor: std::env::var("SF").map(|v| v.parse().unwrap()).unwrap_or(1.1), step: std::env::var("STEP").map(|v| v.parse().unwrap()).unwrap_or(1.0), ..Default::default() });
     let mut img = image::GrayImage::from_fn(w, h, |x, y| image::Luma([luma[(y * w + x) as usize] as u8]));
     for d in &dets { println!("{}", fmt(d));
         for t in 0..d.w as u32 { for (x, y) in [(d.x as u32 + t, d.y as u32), (d.x as u32 + t, (d.y + d.h) as u32 - 1), (d.x as u32, d.y as u32 + t), ((d.x + d.w) as u32 - 1, d.y as u32 + t)] { if x < w && y < h { img.put_pixel(x, y, image::Luma([255])); } } } }

@@ -49,6 +49,10 @@ impl std::error::Error for DetectError {}
 /// sum accumulated in a different order, so a window right on the threshold must still pass.
 const STAGE_EPS: f64 = 1e-5;
 
+/// Slack for the early stage decisions in `Cascade::passes`: far above the rounding of a sum of
+/// a few hundred f32 leaves in f64, far below any leaf value.
+const BOUND_MARGIN: f64 = 1e-9;
+
 /// OpenCV 3+ (`HaarEvaluator::setWindow`) rejects windows whose standard deviation is at most 10
 /// grey levels before running any stage: a face window (eyes, brows, hair line) always has more
 /// contrast, and near-flat windows are where the normalised features become noise-driven. It also
@@ -110,6 +114,9 @@ pub struct Cascade {
     /// Every weak classifier is a single split with two leaves (true of all OpenCV's Haar face
     /// cascades but the `_tree` one): enables the linear evaluation path.
     stumps: bool,
+    /// For stump cascades, per weak classifier: the least and the most the stumps after it in its
+    /// stage can still add, for settling a stage early.
+    rest: Vec<(f64, f64)>,
 }
 
 /// One face found by [`detect_faces`], in image pixels.
@@ -369,8 +376,22 @@ impl Cascade {
             .iter()
             .enumerate()
             .all(|(i, w)| w.n_nodes == 1 && w.first_node as usize == i);
+        let mut rest = vec![(0.0, 0.0); weaks.len()];
+        if stumps {
+            for st in &stages {
+                let (mut lo, mut hi) = (0.0f64, 0.0f64);
+                for i in (st.first_weak..st.first_weak + st.n_weak).rev() {
+                    rest[i as usize] = (lo, hi);
+                    let w = &weaks[i as usize];
+                    let l = &leaves[w.first_leaf as usize..][..w.n_leaves as usize];
+                    lo += l.iter().fold(f64::INFINITY, |m, &v| m.min(v as f64));
+                    hi += l.iter().fold(f64::NEG_INFINITY, |m, &v| m.max(v as f64));
+                }
+            }
+        }
         Ok(Self {
             stumps,
+            rest,
             win_w,
             win_h,
             stages,
@@ -591,12 +612,24 @@ impl Cascade {
             // two leaves sit in the node, so a stage is one linear pass over its nodes.
             for st in &self.stages {
                 let nodes = &sc.nodes[st.first_weak as usize..][..st.n_weak as usize];
+                let bounds = &self.rest[st.first_weak as usize..][..st.n_weak as usize];
                 let mut total = 0.0f64;
-                for nd in nodes {
+                let mut settled = false;
+                for (nd, &(rest_min, rest_max)) in nodes.iter().zip(bounds) {
                     let below = nd.value(sum_ii, base) < nd.threshold * norm;
                     total += nd.leaf[usize::from(!below)] as f64;
+                    // Stop as soon as the stage's outcome is settled whatever the remaining
+                    // stumps say: same decision, a good part of the work saved (most windows
+                    // die in the first stages). The margin keeps rounding from ever flipping it.
+                    if total + rest_max < st.threshold - BOUND_MARGIN {
+                        return false;
+                    }
+                    if total + rest_min >= st.threshold + BOUND_MARGIN {
+                        settled = true;
+                        break;
+                    }
                 }
-                if total < st.threshold {
+                if !settled && total < st.threshold {
                     return false;
                 }
             }

@@ -5,6 +5,7 @@
 
 use super::camera::{estimate_rotation, CameraIntrinsics};
 use super::detect::{detect_faces, Cascade, DetectParams, Detection};
+use crate::gpu::cpu::frame_diff::bilinear;
 use crate::gpu::{Blob, CameraMotion, ColorPlanes, Components, Kernels, Mask, Plane, Rect};
 
 /// How the camera rotation between frames is obtained.
@@ -68,6 +69,8 @@ pub struct HeadObservation {
     /// Viola–Jones face detections (grouped) and the head box made from the chosen one.
     pub faces: Vec<Detection>,
     pub detected: Option<Rect>,
+    /// In-plane tilt of the detected face (radians; 0 upright), see `rotate_plane`.
+    pub detected_angle: f32,
     /// Head box from the best skin blob.
     pub skin_head: Option<Rect>,
     /// The chosen head box, and where it came from ("skin", "motion").
@@ -179,7 +182,8 @@ impl HeadTracker {
         &self.cfg
     }
 
-    fn detect_faces(&self, y: &Plane) -> Vec<Detection> {
+    /// Detections and the in-plane angle of the frame rotation they were found in.
+    fn detect_faces(&self, y: &Plane) -> (Vec<Detection>, f32) {
         let cascade = Cascade::frontal_face();
         let mut p = DetectParams::default();
         // While tracking, search near the last head at a similar size first.
@@ -198,11 +202,24 @@ impl HeadTracker {
             local.max_size = Some((1.6 * pw) as u32);
             let found = detect_faces(&y.data, y.width, y.height, cascade, &local);
             if !found.is_empty() {
-                return found;
+                return (found, 0.0);
             }
         }
         p.min_size = p.min_size.max(y.width.min(y.height) / 16);
-        detect_faces(&y.data, y.width, y.height, cascade, &p)
+        let found = detect_faces(&y.data, y.width, y.height, cascade, &p);
+        if !found.is_empty() {
+            return (found, 0.0);
+        }
+        // The cascade is trained on upright faces; a tilted head (±20°) is found in the frame
+        // rotated back, and its box rotated forward again.
+        for angle in [0.35f32, -0.35] {
+            let rotated = rotate_plane(y, angle);
+            let found = detect_faces(&rotated.data, y.width, y.height, cascade, &p);
+            if !found.is_empty() {
+                return (found.iter().map(|d| unrotate(d, angle, y.width, y.height)).collect(), angle);
+            }
+        }
+        (Vec::new(), 0.0)
     }
 
     /// The tracked face if it is still there (largest overlap with the last head), else the
@@ -211,9 +228,13 @@ impl HeadTracker {
         let boxed = |d: &Detection| Rect::new(d.x as i32, d.y as i32, (d.x + d.w) as i32, (d.y + d.h) as i32);
         if let Some(prev) = self.prev_head {
             let best = faces.iter().max_by(|a, b| iou(&prev, &boxed(a)).total_cmp(&iou(&prev, &boxed(b))));
-            if let Some(b) = best.filter(|b| iou(&prev, &boxed(b)) > 0.2) {
-                return Some(*b);
-            }
+            let similar = |d: &Detection| {
+                let ratio = (d.w * d.h) / (prev.width() * prev.height()).max(1) as f32;
+                iou(&prev, &boxed(d)) > 0.2 && (0.35..=2.5).contains(&ratio)
+            };
+            // Keep the one person: while tracking, another face (or a false detection inside
+            // this one) is no substitute; the caller holds the last box instead.
+            return best.filter(|b| similar(b)).copied();
         }
         faces.iter().copied().max_by(|a, b| {
             (a.w * a.h * (a.neighbours as f32).sqrt()).total_cmp(&(b.w * b.h * (b.neighbours as f32).sqrt()))
@@ -324,7 +345,7 @@ impl HeadTracker {
             .iter()
             .max_by(|a, b| score(a).total_cmp(&score(b)));
         let skin_head = best.map(|b| head_from_skin(&b.bbox, w, h));
-        let faces = self.detect_faces(y_raw);
+        let (faces, detected_angle) = self.detect_faces(y_raw);
         let detected = self.choose_face(&faces).map(|d| head_from_detection(&d, w, h));
         let (head, head_source) = match (detected, skin_head) {
             (Some(d), _) => (Some(d), "detector"),
@@ -341,11 +362,41 @@ impl HeadTracker {
             skin_blobs,
             faces,
             detected,
+            detected_angle,
             skin_head,
             head,
             head_source: if head.is_some() { head_source } else { "none" },
         }
     }
+}
+
+/// `p` rotated by `angle` (radians) about the frame centre: out(x) = p(R(-angle)·x).
+fn rotate_plane(p: &Plane, angle: f32) -> Plane {
+    let (w, h) = (p.width, p.height);
+    let (cx, cy) = ((w as f32 - 1.0) * 0.5, (h as f32 - 1.0) * 0.5);
+    let (s, c) = angle.sin_cos();
+    let mut out = Plane::new(w, h);
+    for y in 0..h {
+        for x in 0..w {
+            let (dx, dy) = (x as f32 - cx, y as f32 - cy);
+            let (sx, sy) = (c * dx + s * dy + cx, -s * dx + c * dy + cy);
+            out.data[(y * w + x) as usize] = bilinear(p, sx, sy);
+        }
+    }
+    out
+}
+
+/// A detection in the frame rotated by `angle` mapped back: same size, centre rotated back.
+fn unrotate(d: &Detection, angle: f32, w: u32, h: u32) -> Detection {
+    let (ox, oy) = rotate_point(d.x + 0.5 * d.w, d.y + 0.5 * d.h, angle, (w as f32 - 1.0) * 0.5, (h as f32 - 1.0) * 0.5);
+    Detection { x: ox - 0.5 * d.w, y: oy - 0.5 * d.h, ..*d }
+}
+
+/// Where a point of the frame rotated by `angle` about (cx, cy) lies in the original frame.
+pub fn rotate_point(x: f32, y: f32, angle: f32, cx: f32, cy: f32) -> (f32, f32) {
+    let (s, c) = angle.sin_cos();
+    let (dx, dy) = (x - cx, y - cy);
+    (c * dx + s * dy + cx, -s * dx + c * dy + cy)
 }
 
 /// The cascade's box runs from the brows to the lower lip or chin; the 68 landmarks reach

@@ -339,7 +339,7 @@ fn union(a: Rect, b: Rect) -> Rect {
 /// Organ windows from face proportions inside a head box made by `head_from_detection`: the
 /// 3rd–97th percentiles of where the reference landmarks of all the shared clips fall in it
 /// (698 frames, 10 people), a generic face prior rather than any one person's layout.
-pub fn geometry_windows(head: &Rect) -> OrganWindows {
+pub fn geometry_windows(head: &Rect, angle: f32) -> OrganWindows {
     let (l, t, w, h) = (
         head.left as f32,
         head.top as f32,
@@ -352,6 +352,24 @@ pub fn geometry_windows(head: &Rect) -> OrganWindows {
             (t + y0 * h) as i32,
             (l + x1 * w) as i32,
             (t + y1 * h) as i32,
+        )
+    };
+    // A tilted face: each window is the bounding box of the upright window turned with it.
+    let (hx, hy) = (l + 0.5 * w, t + 0.5 * h);
+    let r = |x0: f32, y0: f32, x1: f32, y1: f32| {
+        let u = r(x0, y0, x1, y1);
+        if angle == 0.0 {
+            return u;
+        }
+        let corners = [(u.left, u.top), (u.right, u.top), (u.left, u.bottom), (u.right, u.bottom)]
+            .map(|(x, y)| super::head::rotate_point(x as f32, y as f32, angle, hx, hy));
+        let xs = corners.map(|c| c.0);
+        let ys = corners.map(|c| c.1);
+        Rect::new(
+            xs.iter().cloned().fold(f32::INFINITY, f32::min) as i32,
+            ys.iter().cloned().fold(f32::INFINITY, f32::min) as i32,
+            xs.iter().cloned().fold(f32::NEG_INFINITY, f32::max) as i32,
+            ys.iter().cloned().fold(f32::NEG_INFINITY, f32::max) as i32,
         )
     };
     OrganWindows {
@@ -377,13 +395,14 @@ impl Locator {
     }
 
     /// Localize the organs of the face in `head` (full-frame coordinates in and out).
-    /// `detected`: the head box came from the face detector, so the proportion prior applies.
+    /// `prior_angle`: the head box came from the face detector (found at this in-plane tilt),
+    /// so the proportion prior applies.
     pub fn locate(
         &mut self,
         k: &dyn Kernels,
         planes: &ColorPlanes,
         head: Rect,
-        detected: bool,
+        prior_angle: Option<f32>,
     ) -> Localization {
         let crop = head.clamp_to(planes.y.width, planes.y.height);
         let c = crop_planes(planes, &crop);
@@ -406,7 +425,7 @@ impl Locator {
         let fallback = |skin: Mask, seed, threshold, blobs, symmetry| {
             let (windows, source) = match tracked {
                 Some(t) => (t, "tracked"),
-                None => (geometry_windows(&head), "geometry"),
+                None => (geometry_windows(&head, prior_angle.unwrap_or(0.0)), "geometry"),
             };
             Localization {
                 windows,
@@ -672,8 +691,8 @@ impl Locator {
         // A blob window whose centre lies outside its prior window (grown by a quarter) found
         // something else (hair, a shadow, a collar): take the prior; else the union of both.
         let mut source = "blobs";
-        if self.cfg.use_prior && detected {
-            let prior = geometry_windows(&head);
+        if let Some(angle) = prior_angle.filter(|_| self.cfg.use_prior) {
+            let prior = geometry_windows(&head, angle);
             let mut rejected = 0;
             for o in ORGANS {
                 let (b, p) = (windows.get(o), prior.get(o));

@@ -59,11 +59,29 @@ pub struct FrameAnalysis {
 /// Frames a face is kept without a detection (≈ 0.3 s at 25–30 fps).
 const HOLD_FRAMES: u32 = 8;
 
+/// Whether the held head box still shows a face's skin in its centre (a head bowed or turned
+/// away shows hair). Frames without chrominance (grey sources) cannot tell: they pass.
+fn still_skin(skin: &crate::gpu::Mask, planes: &ColorPlanes, r: &Rect) -> bool {
+    let (w, h) = (skin.width as i32, skin.height as i32);
+    let (cx, cy, hw, hh) = ((r.left + r.right) / 2, (r.top + r.bottom) / 2, r.width() / 4, r.height() / 4);
+    let (mut n, mut on, mut chroma) = (0u32, 0u32, 0f32);
+    for y in (cy - hh).max(0)..=(cy + hh).min(h - 1) {
+        for x in (cx - hw).max(0)..=(cx + hw).min(w - 1) {
+            let i = (y * w + x) as usize;
+            n += 1;
+            on += skin.data[i] as u32;
+            chroma += (planes.u.data[i] - 128.0).abs() + (planes.v.data[i] - 128.0).abs();
+        }
+    }
+    n > 0 && (chroma / (n as f32) < 2.0 || on as f32 >= 0.25 * n as f32)
+}
+
 pub struct Analyzer {
     head: HeadTracker,
     locator: Locator,
     since_confirmed: Option<u32>,
     last_head: Option<Rect>,
+    last_angle: f32,
     size: (u32, u32),
 }
 
@@ -83,6 +101,7 @@ impl Analyzer {
             locator: Locator::new(loc),
             since_confirmed: None,
             last_head: None,
+            last_angle: 0.0,
             size: (width, height),
         }
     }
@@ -108,11 +127,20 @@ impl Analyzer {
         // feature blobs form a symmetric eye pair with nose and mouth below.
         let (head, source) = match (obs.detected, self.last_head, self.since_confirmed) {
             (Some(d), _, _) => (Some(d), "detector"),
-            (None, Some(last), Some(n)) if n < HOLD_FRAMES => (Some(last), "tracked"),
+            (None, Some(last), Some(n)) if n < HOLD_FRAMES && still_skin(&obs.skin, &planes, &last) => {
+                (Some(last), "tracked")
+            }
             _ => (obs.skin_head.or(obs.motion_head), if obs.skin_head.is_some() { "skin" } else { "motion" }),
         };
-        let detected = matches!(source, "detector" | "tracked");
-        let loc = head.map(|hb| self.locator.locate(k, &planes, hb, detected));
+        let prior_angle = match source {
+            "detector" => Some(obs.detected_angle),
+            "tracked" => Some(self.last_angle),
+            _ => None,
+        };
+        let loc = head.map(|hb| self.locator.locate(k, &planes, hb, prior_angle));
+        if source == "detector" {
+            self.last_angle = obs.detected_angle;
+        }
         let face = match source {
             "detector" | "tracked" => head.is_some(),
             _ => loc.as_ref().is_some_and(|l| l.source.starts_with("blobs") && l.complete && l.symmetry >= 0.5),
