@@ -26,15 +26,34 @@ fn backends() -> Vec<Box<dyn Kernels>> {
 
 fn stages(c: &mut Criterion) {
     let (w, h) = (640u32, 480u32);
-    let spec = common::FaceSpec { cx: 320.0, cy: 240.0, rx: 95.0 };
+    let spec = common::FaceSpec {
+        cx: 320.0,
+        cy: 240.0,
+        rx: 95.0,
+    };
     let (rgba, _) = common::draw_face(w, h, &spec, 1);
-    let spec2 = common::FaceSpec { cx: 324.0, cy: 241.0, rx: 95.0 };
+    let spec2 = common::FaceSpec {
+        cx: 324.0,
+        cy: 241.0,
+        rx: 95.0,
+    };
     let (rgba2, _) = common::draw_face(w, h, &spec2, 2);
     for k in backends() {
-        let name = if k.name().starts_with("cpu") { "cpu" } else { "gpu" };
+        let name = if k.name().starts_with("cpu") {
+            "cpu"
+        } else {
+            "gpu"
+        };
         let planes = k.color_planes(&rgba, w, h);
         let planes2 = k.color_planes(&rgba2, w, h);
-        let cam = CameraMotion { f: 550.0, theta: 0.0, alpha: 0.004, gamma: -0.002, cx: 319.5, cy: 239.5 };
+        let cam = CameraMotion {
+            f: 550.0,
+            theta: 0.0,
+            alpha: 0.004,
+            gamma: -0.002,
+            cx: 319.5,
+            cy: 239.5,
+        };
         let diff = k.frame_difference(&planes.y, &planes2.y, &cam, 12.0);
         let mut blobs = Mask::new(w, h);
         for (d, &y) in blobs.data.iter_mut().zip(&planes.y.data) {
@@ -43,21 +62,37 @@ fn stages(c: &mut Criterion) {
         let mut g = c.benchmark_group(format!("640x480/{name}"));
         g.sample_size(10);
         g.bench_function("color_planes", |b| b.iter(|| k.color_planes(&rgba, w, h)));
-        g.bench_function("gaussian_sigma1", |b| b.iter(|| k.gaussian_blur(&planes.y, 1.0)));
+        g.bench_function("gaussian_sigma1", |b| {
+            b.iter(|| k.gaussian_blur(&planes.y, 1.0))
+        });
         g.bench_function("sobel", |b| b.iter(|| k.sobel_magnitude(&planes.y)));
-        g.bench_function("frame_difference", |b| b.iter(|| k.frame_difference(&planes.y, &planes2.y, &cam, 12.0)));
+        g.bench_function("frame_difference", |b| {
+            b.iter(|| k.frame_difference(&planes.y, &planes2.y, &cam, 12.0))
+        });
         g.bench_function("open_9x9", |b| b.iter(|| k.open(&diff, 9)));
         g.bench_function("median_3x3", |b| b.iter(|| k.median(&planes.y, 3)));
-        g.bench_function("label_components", |b| b.iter(|| k.label_components(&blobs, true)));
-        let gp = GrowParams { seed: [200.0, 110.0, 150.0], weights: [0.25, 1.0, 1.0], threshold: 15.0 };
+        g.bench_function("label_components", |b| {
+            b.iter(|| k.label_components(&blobs, true))
+        });
+        let gp = GrowParams {
+            seed: [200.0, 110.0, 150.0],
+            weights: [0.25, 1.0, 1.0],
+            threshold: 15.0,
+        };
         g.bench_function("grow_mask", |b| b.iter(|| k.grow_mask(&planes, &gp, None)));
-        g.bench_function("projections", |b| b.iter(|| k.integral_projections(&planes.y, Rect::new(200, 150, 440, 330))));
+        g.bench_function("projections", |b| {
+            b.iter(|| k.integral_projections(&planes.y, Rect::new(200, 150, 440, 330)))
+        });
         g.bench_function("analyze_frame", |b| {
             let mut a = Analyzer::new(w, h);
             let mut i = 0u64;
             b.iter(|| {
                 i += 1;
-                a.process(k.as_ref(), if i % 2 == 0 { &rgba } else { &rgba2 }, i)
+                a.process(
+                    k.as_ref(),
+                    if i.is_multiple_of(2) { &rgba } else { &rgba2 },
+                    i,
+                )
             })
         });
         g.finish();

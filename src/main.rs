@@ -4,13 +4,17 @@ use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
 use facecall::analysis::eval;
 use facecall::analysis::head::CameraMode;
-use facecall::analysis::run::{analyze_source, AnalyzeOptions};
+use facecall::analysis::run::{analyze_source, AnalyzeOptions, LiveSource};
 use facecall::capture;
 use facecall::gpu::Kernels;
 use std::path::PathBuf;
 
 #[derive(Parser)]
-#[command(name = "facecall", version, about = "Model-based face videophone (Yin 2000) — analysis stage")]
+#[command(
+    name = "facecall",
+    version,
+    about = "Model-based face videophone (Yin 2000) — analysis stage"
+)]
 struct Cli {
     #[command(subcommand)]
     cmd: Command,
@@ -98,7 +102,9 @@ fn kernels(b: Backend) -> anyhow::Result<Box<dyn Kernels>> {
         return Ok(Box::new(facecall::gpu::cpu::CpuKernels));
     }
     let ctx = facecall::gpu::context::GpuContext::new(b.software_adapter)?;
-    Ok(Box::new(facecall::gpu::dispatch::GpuKernels::new(std::sync::Arc::new(ctx))?))
+    Ok(Box::new(facecall::gpu::dispatch::GpuKernels::new(
+        std::sync::Arc::new(ctx),
+    )?))
 }
 
 /// The embedded default source: assets/sample_cap12.y4m beside the working directory or the
@@ -117,9 +123,16 @@ fn parse_camera(s: &str) -> anyhow::Result<CameraMode> {
         "estimate" => Ok(CameraMode::Estimate),
         "still" => Ok(CameraMode::Still),
         _ => {
-            let rest = s.strip_prefix("known:").context("--camera: expected estimate, still or known:ALPHA,GAMMA")?;
-            let (a, g) = rest.split_once(',').context("--camera known: expected ALPHA,GAMMA")?;
-            Ok(CameraMode::Known { alpha: a.trim().parse()?, gamma: g.trim().parse()? })
+            let rest = s
+                .strip_prefix("known:")
+                .context("--camera: expected estimate, still or known:ALPHA,GAMMA")?;
+            let (a, g) = rest
+                .split_once(',')
+                .context("--camera known: expected ALPHA,GAMMA")?;
+            Ok(CameraMode::Known {
+                alpha: a.trim().parse()?,
+                gamma: g.trim().parse()?,
+            })
         }
     }
 }
@@ -127,16 +140,35 @@ fn parse_camera(s: &str) -> anyhow::Result<CameraMode> {
 fn print_score(name: &str, s: &eval::ClipScore) {
     let w = |k: &str| s.windows_ok.get(k).copied().unwrap_or(0.0) * 100.0;
     println!(
-        "{:<22} {:>6} {:>6} {:>7.1} {:>7.1} {:>7.1} {:>7.1} {:>7.1} {:>7.1} {:>7.1}",
-        name, s.frames, s.face_frames, s.face_recall * 100.0, s.nonface_correct * 100.0, s.head_ok * 100.0,
-        w("eye_l"), w("eye_r"), w("nose"), w("mouth")
+        "{:<22} {:>6} {:>6} {:>7.1} {:>7.1} {:>7.1} {:>7.1} {:>7.1} {:>7.1} {:>7.1} {:>7.1}",
+        name,
+        s.frames,
+        s.face_frames,
+        s.face_recall * 100.0,
+        s.nonface_correct * 100.0,
+        s.head_ok * 100.0,
+        w("eye_l"),
+        w("eye_r"),
+        w("nose"),
+        w("mouth"),
+        s.motion_head_ok * 100.0
     );
 }
 
 fn print_score_header() {
     println!(
-        "{:<22} {:>6} {:>6} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7}",
-        "clip", "frames", "faces", "face%", "noface%", "head%", "eye_l%", "eye_r%", "nose%", "mouth%"
+        "{:<22} {:>6} {:>6} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7}",
+        "clip",
+        "frames",
+        "faces",
+        "face%",
+        "noface%",
+        "head%",
+        "eye_l%",
+        "eye_r%",
+        "nose%",
+        "mouth%",
+        "mhead%"
     );
 }
 
@@ -147,17 +179,39 @@ fn run() -> anyhow::Result<()> {
             let ctx = facecall::gpu::context::GpuContext::new(software_adapter)?;
             println!("{}", ctx.describe());
         }
-        Command::Analyze { input, json, debug_dir, frames, focal, theta, camera, no_prior, backend } => {
+        Command::Analyze {
+            input,
+            json,
+            debug_dir,
+            frames,
+            focal,
+            theta,
+            camera,
+            no_prior,
+            backend,
+        } => {
             let k = kernels(backend)?;
             let input = match input {
                 Some(i) => i,
                 None => {
                     let sample = default_clip()?;
-                    eprintln!("analyze: no input given, running on the sample clip {}", sample.display());
+                    eprintln!(
+                        "analyze: no input given, running on the sample clip {}",
+                        sample.display()
+                    );
                     sample.to_string_lossy().into_owned()
                 }
             };
-            let mut src = capture::open_source(&input)?;
+            let src = capture::open_source(&input)?;
+            // Files: every frame is analysed. Cameras: through the drop-oldest capture thread.
+            let mut dropped = None;
+            let mut src: Box<dyn capture::FrameSource> = if src.is_live() {
+                let live = LiveSource::new(src);
+                dropped = Some(live.dropped_counter());
+                Box::new(live)
+            } else {
+                src
+            };
             let opts = AnalyzeOptions {
                 json,
                 debug_dir,
@@ -169,13 +223,27 @@ fn run() -> anyhow::Result<()> {
                 progress: true,
             };
             let s = analyze_source(k.as_ref(), src.as_mut(), &opts)?;
+            if let Some(d) = dropped {
+                eprintln!(
+                    "analyze: {} camera frames dropped while the analysis was busy",
+                    d.load(std::sync::atomic::Ordering::Relaxed)
+                );
+            }
             let faces = s.records.iter().filter(|r| r.face).count();
             eprintln!(
                 "analyze: {} frames in {:.1} s ({:.1} fps) on {}; face in {} frames",
-                s.records.len(), s.seconds, s.records.len() as f64 / s.seconds.max(1e-9), k.name(), faces
+                s.records.len(),
+                s.seconds,
+                s.records.len() as f64 / s.seconds.max(1e-9),
+                k.name(),
+                faces
             );
         }
-        Command::Score { ours, reference, against } => {
+        Command::Score {
+            ours,
+            reference,
+            against,
+        } => {
             let a = eval::read_jsonl(&ours)?;
             if let Some(r) = reference {
                 let s = eval::score(&a, &eval::read_jsonl(&r)?);
@@ -188,13 +256,24 @@ fn run() -> anyhow::Result<()> {
                 anyhow::bail!("score: give --reference REF.jsonl or --against OTHER.jsonl");
             }
         }
-        Command::Eval { data, only, out, no_prior, backend } => {
+        Command::Eval {
+            data,
+            only,
+            out,
+            no_prior,
+            backend,
+        } => {
             let k = kernels(backend)?;
             let clips = data.join("clips");
             let mut names: Vec<String> = std::fs::read_dir(&clips)
                 .with_context(|| format!("{}", clips.display()))?
                 .filter_map(|e| e.ok())
-                .filter_map(|e| e.file_name().to_str().and_then(|n| n.strip_suffix(".y4m")).map(str::to_string))
+                .filter_map(|e| {
+                    e.file_name()
+                        .to_str()
+                        .and_then(|n| n.strip_suffix(".y4m"))
+                        .map(str::to_string)
+                })
                 .filter(|n| only.as_ref().is_none_or(|o| n.contains(o.as_str())))
                 .collect();
             names.sort();
@@ -209,13 +288,27 @@ fn run() -> anyhow::Result<()> {
                     eprintln!("{n}: no reference landmarks, skipped");
                     continue;
                 }
-                let json = out.as_ref().map(|o| o.join(format!("{n}.jsonl"))).unwrap_or_else(|| std::env::temp_dir().join(format!("facecall-eval-{n}-{}.jsonl", std::process::id())));
-                let mut src = capture::open_source(&clips.join(format!("{n}.y4m")).to_string_lossy())?;
-                let opts = AnalyzeOptions { json: Some(json.clone()), no_prior, ..Default::default() };
+                let json = out
+                    .as_ref()
+                    .map(|o| o.join(format!("{n}.jsonl")))
+                    .unwrap_or_else(|| {
+                        std::env::temp_dir()
+                            .join(format!("facecall-eval-{n}-{}.jsonl", std::process::id()))
+                    });
+                let mut src =
+                    capture::open_source(&clips.join(format!("{n}.y4m")).to_string_lossy())?;
+                let opts = AnalyzeOptions {
+                    json: Some(json.clone()),
+                    no_prior,
+                    ..Default::default()
+                };
                 let s = analyze_source(k.as_ref(), src.as_mut(), &opts)?;
                 let score = eval::score(&eval::read_jsonl(&json)?, &eval::read_jsonl(&reference)?);
                 print_score(&n, &score);
-                eprintln!("  {n}: {:.1} fps", s.records.len() as f64 / s.seconds.max(1e-9));
+                eprintln!(
+                    "  {n}: {:.1} fps",
+                    s.records.len() as f64 / s.seconds.max(1e-9)
+                );
                 if out.is_none() {
                     let _ = std::fs::remove_file(&json);
                 }
@@ -226,7 +319,10 @@ fn run() -> anyhow::Result<()> {
 }
 
 fn main() {
-    tracing_subscriber::fmt().with_env_filter(tracing_subscriber::EnvFilter::from_default_env()).with_writer(std::io::stderr).init();
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
+        .with_writer(std::io::stderr)
+        .init();
     if let Err(e) = run() {
         eprintln!("facecall: {e:#}");
         std::process::exit(1);

@@ -1,13 +1,15 @@
 //! Regression tests on the real clips of ../shared/data (skipped, with a reason, where absent):
 //! the localization bars, and background compensation of a synthetic pan/tilt with known angles.
 
-use facecall::analysis::camera::{estimate_rotation, mean_residual_motion, CameraIntrinsics};
+use facecall::analysis::camera::{
+    estimate_rotation, mean_residual_motion, simulate_rotation, CameraIntrinsics,
+};
 use facecall::analysis::eval::{read_jsonl, score};
 use facecall::analysis::run::{analyze_source, AnalyzeOptions};
 use facecall::capture::open_source;
-use facecall::gpu::cpu::frame_diff::{bilinear, compensate, warp_point};
+use facecall::gpu::cpu::frame_diff::compensate;
 use facecall::gpu::cpu::CpuKernels;
-use facecall::gpu::{CameraMotion, Kernels, Plane};
+use facecall::gpu::{Kernels, Plane};
 use std::path::PathBuf;
 
 fn data() -> Option<PathBuf> {
@@ -24,20 +26,29 @@ fn luma_frames(path: &std::path::Path, n: usize) -> Vec<Plane> {
     let mut src = open_source(&path.to_string_lossy()).expect("clip opens");
     let mut out = Vec::new();
     while out.len() < n {
-        let Some(f) = src.next_frame().expect("frame decodes") else { break };
+        let Some(f) = src.next_frame().expect("frame decodes") else {
+            break;
+        };
         out.push(CpuKernels.color_planes(&f.rgba, f.width, f.height).y);
     }
     out
 }
 
 fn run_clip(d: &std::path::Path, clip: &str, frames: u64) -> facecall::analysis::eval::ClipScore {
-    let json = std::env::temp_dir().join(format!("facecall-test-{clip}-{}.jsonl", std::process::id()));
-    let mut src = open_source(&d.join(format!("clips/{clip}.y4m")).to_string_lossy()).expect("clip opens");
-    let opts = AnalyzeOptions { json: Some(json.clone()), max_frames: Some(frames), ..Default::default() };
+    let json =
+        std::env::temp_dir().join(format!("facecall-test-{clip}-{}.jsonl", std::process::id()));
+    let mut src =
+        open_source(&d.join(format!("clips/{clip}.y4m")).to_string_lossy()).expect("clip opens");
+    let opts = AnalyzeOptions {
+        json: Some(json.clone()),
+        max_frames: Some(frames),
+        ..Default::default()
+    };
     analyze_source(&CpuKernels, src.as_mut(), &opts).expect("analysis runs");
     let ours = read_jsonl(&json).expect("our output reads back");
     let _ = std::fs::remove_file(&json);
-    let mut reference = read_jsonl(&d.join(format!("landmarks/{clip}.ref.jsonl"))).expect("reference reads");
+    let mut reference =
+        read_jsonl(&d.join(format!("landmarks/{clip}.ref.jsonl"))).expect("reference reads");
     reference.retain(|f, _| *f < frames);
     score(&ours, &reference)
 }
@@ -47,28 +58,37 @@ fn localization_bars_hold_on_real_clips() {
     let Some(d) = data() else { return };
     // A still news reader, a face entering an empty room, an expressive talker, a tilting head
     // in a moving car, a webcam in a beige room.
-    for (clip, frames) in [("akiyo_cif", 40), ("bowing_qcif", 100), ("franck_360x288", 40), ("carphone_qcif", 120), ("cap12_400x300", 30)] {
+    for (clip, frames) in [
+        ("akiyo_cif", 40),
+        ("bowing_qcif", 100),
+        ("franck_360x288", 40),
+        ("carphone_qcif", 120),
+        ("cap12_400x300", 30),
+    ] {
         let s = run_clip(&d, clip, frames);
         eprintln!("{clip}: {s:?}");
-        assert!(s.face_recall >= 0.95, "{clip}: face found in {:.3} of face frames", s.face_recall);
-        assert!(s.nonface_correct >= 0.95, "{clip}: no face reported in {:.3} of empty frames", s.nonface_correct);
-        assert!(s.head_ok >= 0.95, "{clip}: head box holds the points in {:.3}", s.head_ok);
+        assert!(
+            s.face_recall >= 0.95,
+            "{clip}: face found in {:.3} of face frames",
+            s.face_recall
+        );
+        assert!(
+            s.nonface_correct >= 0.95,
+            "{clip}: no face reported in {:.3} of empty frames",
+            s.nonface_correct
+        );
+        assert!(
+            s.head_ok >= 0.95,
+            "{clip}: head box holds the points in {:.3}",
+            s.head_ok
+        );
         for (organ, v) in &s.windows_ok {
-            assert!(*v >= 0.8, "{clip}: {organ} window holds its points in {v:.3}");
+            assert!(
+                *v >= 0.8,
+                "{clip}: {organ} window holds its points in {v:.3}"
+            );
         }
     }
-}
-
-fn rotate(prev: &Plane, cam: &CameraMotion) -> Plane {
-    let mut cur = Plane::new(prev.width, prev.height);
-    for y in 0..prev.height {
-        for x in 0..prev.width {
-            if let Some((sx, sy)) = warp_point(cam, x as f32, y as f32) {
-                cur.data[(y * prev.width + x) as usize] = bilinear(prev, sx, sy);
-            }
-        }
-    }
-    cur
 }
 
 /// The next frame of a real clip (the speaker's own motion included) seen through a camera
@@ -93,11 +113,11 @@ fn synthetic_pan_tilt_of_real_clips_is_compensated() {
         let intr = CameraIntrinsics::default_for(prev.width);
         for (alpha, gamma) in [(0.01f32, -0.006f32), (-0.02, 0.012), (0.004, 0.0)] {
             let truth = intr.motion(prev.width, prev.height, alpha, gamma);
-            let cur = rotate(next, &truth);
+            let cur = simulate_rotation(next, &truth);
             // Known angles: the compensated previous frame against the current one, background
             // only (pixels whose own frame difference is small), away from the entering border.
             let comp = compensate(prev, &truth);
-            let undo = rotate(prev, &truth);
+            let undo = simulate_rotation(prev, &truth);
             let (w, h) = (prev.width as usize, prev.height as usize);
             let (mut err, mut n) = (0.0f64, 0usize);
             for y in h / 10..h - h / 10 {
@@ -119,7 +139,55 @@ fn synthetic_pan_tilt_of_real_clips_is_compensated() {
                 est.gamma
             );
             assert!(known_res == 0.0);
-            assert!(res <= 0.5, "{clip}: estimated angles leave {res} px of residual motion");
+            assert!(
+                res <= 0.5,
+                "{clip}: estimated angles leave {res} px of residual motion"
+            );
         }
+    }
+}
+
+/// The GPU kernels (lavapipe) and the CPU references give the same head boxes and windows.
+#[test]
+fn gpu_and_cpu_paths_give_the_same_windows() {
+    let Some(d) = data() else { return };
+    let ctx = match facecall::gpu::GpuContext::new(true) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("skipping: no software adapter ({e})");
+            return;
+        }
+    };
+    let gpu = facecall::gpu::GpuKernels::new(std::sync::Arc::new(ctx)).expect("pipelines build");
+    for (clip, frames) in [
+        ("foreman_cif", 8),
+        ("carphone_qcif", 8),
+        ("cap12_400x300", 4),
+    ] {
+        let run = |k: &dyn Kernels| {
+            let json = std::env::temp_dir().join(format!(
+                "facecall-cmp-{clip}-{}-{}.jsonl",
+                k.name().len(),
+                std::process::id()
+            ));
+            let mut src = open_source(&d.join(format!("clips/{clip}.y4m")).to_string_lossy())
+                .expect("clip opens");
+            let opts = AnalyzeOptions {
+                json: Some(json.clone()),
+                max_frames: Some(frames),
+                ..Default::default()
+            };
+            analyze_source(k, src.as_mut(), &opts).expect("analysis runs");
+            let out = read_jsonl(&json).expect("reads back");
+            let _ = std::fs::remove_file(&json);
+            out
+        };
+        let (a, b) = (run(&gpu), run(&CpuKernels));
+        let (diff, face_diff) = facecall::analysis::eval::compare(&a, &b);
+        assert!(
+            diff <= 1.0 && face_diff == 0,
+            "{clip}: boxes differ by {diff} px, {face_diff} face decisions"
+        );
+        assert_eq!(gpu.fallback_count(), 0, "the GPU path fell back to the CPU");
     }
 }

@@ -205,3 +205,18 @@ pub fn mean_residual_motion(
         (acc / n as f64) as f32
     }
 }
+
+/// The frame a camera sees after rotating by `cam` from where it saw `prev`:
+/// cur(x) = prev(warp(x)) by eqs. 3.5–3.6 (0 where the source point is undefined). Used to make
+/// synthetic pan/tilt sequences with known angles.
+pub fn simulate_rotation(prev: &Plane, cam: &CameraMotion) -> Plane {
+    let mut cur = Plane::new(prev.width, prev.height);
+    for y in 0..prev.height {
+        for x in 0..prev.width {
+            if let Some((sx, sy)) = warp_point(cam, x as f32, y as f32) {
+                cur.data[(y * prev.width + x) as usize] = bilinear(prev, sx, sy);
+            }
+        }
+    }
+    cur
+}

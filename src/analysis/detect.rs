@@ -6,52 +6,45 @@
 //! `CascadeClassifier::detectMultiScale`:
 //!
 //! * integral and squared integral images of the 8-bit luma;
-//! * classic Viola–Jones scanning: the image stays as it is and the features are scaled by
-//!   `s = scale_factor^k`, so one integral image serves every scale and a region of interest costs
-//!   only the windows inside it;
+//! * classic Viola–Jones scanning (OpenCV 2.x's `haar.cpp`): the image stays as it is and the
+//!   features are scaled by `s = scale_factor^k`, so one integral image serves every scale and a
+//!   region of interest costs only the windows inside it. Scaled rectangle edges are rounded and
+//!   each weight is compensated for its rectangle's rounded area, so a feature keeps measuring
+//!   differences of mean intensities (OpenCV 3+ gets the same by resizing the image);
 //! * OpenCV's variance normalisation: a weak classifier compares the weighted rectangle sum of
 //!   its feature with `threshold · area · σ`, where σ is the standard deviation of the window
 //!   shrunk by one (scaled) pixel on each side (`normrect = (1, 1, w−2, h−2)`) and `area` that
 //!   rectangle's area — OpenCV's `value · varianceNormFactor < threshold` with
 //!   `varianceNormFactor = 1 / sqrt(area·Σx² − (Σx)²)`;
+//! * windows with σ ≤ 10 grey levels are rejected before the first stage (OpenCV 3+);
 //! * a stage passes while its sum of leaf values is not below `stageThreshold − 1e-5`
 //!   (OpenCV's `THRESHOLD_EPS`);
 //! * `groupRectangles(rects, min_neighbours, 0.2)` to merge the raw hits.
+//!
+//! Checked against OpenCV 4.14 on the same grey images: at scale 1 the raw window hits are
+//! identical, at scale 2 they agree but for a few windows right on a stage threshold, and the
+//! grouped boxes of `tests/detect.rs` agree within a few pixels.
 
-use std::fmt;
 use std::sync::OnceLock;
 
 /// Why a cascade could not be read.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum DetectError {
     /// The text is not well-formed XML.
+    #[error("cascade XML is malformed: {0}")]
     Xml(String),
     /// Well-formed XML, but not a cascade this detector understands.
+    #[error("not a valid Haar cascade: {0}")]
     Format(String),
     /// A cascade kind this detector does not evaluate (LBP/HOG features, tilted Haar features,
     /// non-BOOST stages, the pre-2.4 `opencv-haar-classifier` layout).
+    #[error("unsupported cascade: {0}")]
     Unsupported(String),
 }
-
-impl fmt::Display for DetectError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            DetectError::Xml(m) => write!(f, "cascade XML is malformed: {m}"),
-            DetectError::Format(m) => write!(f, "not a valid Haar cascade: {m}"),
-            DetectError::Unsupported(m) => write!(f, "unsupported cascade: {m}"),
-        }
-    }
-}
-
-impl std::error::Error for DetectError {}
 
 /// OpenCV's `THRESHOLD_EPS`: stage thresholds were written from doubles and are compared with a
 /// sum accumulated in a different order, so a window right on the threshold must still pass.
 const STAGE_EPS: f64 = 1e-5;
-
-/// Slack for the early stage decisions in `Cascade::passes`: far above the rounding of a sum of
-/// a few hundred f32 leaves in f64, far below any leaf value.
-const BOUND_MARGIN: f64 = 1e-9;
 
 /// OpenCV 3+ (`HaarEvaluator::setWindow`) rejects windows whose standard deviation is at most 10
 /// grey levels before running any stage: a face window (eyes, brows, hair line) always has more
@@ -99,6 +92,9 @@ struct Stage {
     n_weak: u32,
     /// Already lowered by [`STAGE_EPS`].
     threshold: f64,
+    /// Stump cascades: how many of the stage's stumps (first in [`Cascade::stump_order`]) have
+    /// two-rectangle features; the rest have three.
+    n_two: u32,
 }
 
 /// A trained Haar cascade, parsed once and evaluated many times.
@@ -114,9 +110,10 @@ pub struct Cascade {
     /// Every weak classifier is a single split with two leaves (true of all OpenCV's Haar face
     /// cascades but the `_tree` one): enables the linear evaluation path.
     stumps: bool,
-    /// For stump cascades, per weak classifier: the least and the most the stumps after it in its
-    /// stage can still add, for settling a stage early.
-    rest: Vec<(f64, f64)>,
+    /// Stump cascades: node indices stage by stage, the two-rectangle features of each stage
+    /// before its three-rectangle ones. A stage's sum does not depend on the order of its terms,
+    /// and grouping them removes an unpredictable branch from the inner loop.
+    stump_order: Vec<u32>,
 }
 
 /// One face found by [`detect_faces`], in image pixels.
@@ -143,12 +140,15 @@ pub struct DetectParams {
     pub min_size: u32,
     /// Largest window side in pixels; `None`: up to the image (or roi) size.
     pub max_size: Option<u32>,
-    /// Window shift in units of `max(s, 2)` image pixels at scale `s`: 1.0 gives OpenCV's
-    /// classic grid (`ystep = max(2, factor)`), which the cascade's `min_neighbours = 3` was tuned
-    /// on; smaller is denser (more hits per face, slower), larger is sparser.
+    /// Window shift in units of `max(s, 2)` image pixels at scale `s`: 1.0 gives OpenCV 2.x's
+    /// classic grid (`ystep = max(2, factor)`), the one the cascade's `min_neighbours = 3` was
+    /// tuned on; smaller is denser (more hits per face, slower), larger is sparser. (OpenCV 3+
+    /// steps 2 resized pixels, i.e. `2s`, below scale 2: a third fewer windows, fewer
+    /// neighbours per face.)
     pub step: f32,
     /// `[left, top, right, bottom]`, inclusive: search only windows lying wholly inside it (for
-    /// tracking around the previous face). It is clipped to the image.
+    /// tracking around the previous face). It is clipped to the image. Set `min_size` and
+    /// `max_size` around the previous face's size too: small windows are most of the work.
     pub roi: Option<[i32; 4]>,
 }
 
@@ -302,7 +302,7 @@ impl Cascade {
             for wc in elems(req_child(s, "weakClassifiers")?) {
                 let inner: Vec<f64> = numbers(req_child(wc, "internalNodes")?, "internalNodes")?;
                 let leaf: Vec<f32> = numbers(req_child(wc, "leafValues")?, "leafValues")?;
-                if inner.is_empty() || inner.len() % 4 != 0 {
+                if inner.is_empty() || !inner.len().is_multiple_of(4) {
                     return Err(fmt_err(format!(
                         "stage {si}: internalNodes must be groups of `left right feature threshold`"
                     )));
@@ -334,7 +334,9 @@ impl Cascade {
                             ((-c) as usize) < leaf.len()
                         };
                         if !fine {
-                            return Err(fmt_err(format!("stage {si}: tree child {c} out of range")));
+                            return Err(fmt_err(format!(
+                                "stage {si}: tree child {c} out of range"
+                            )));
                         }
                     }
                     if feature < 0 || feature as usize >= features.len() {
@@ -351,7 +353,8 @@ impl Cascade {
                 }
                 // Forward-only children: node k may only point at nodes > k (no cycles).
                 for (k, n) in nodes[weak.first_node as usize..].iter().enumerate() {
-                    if (n.left > 0 && n.left as usize <= k) || (n.right > 0 && n.right as usize <= k)
+                    if (n.left > 0 && n.left as usize <= k)
+                        || (n.right > 0 && n.right as usize <= k)
                     {
                         return Err(fmt_err(format!("stage {si}: tree is not ordered")));
                     }
@@ -367,6 +370,7 @@ impl Cascade {
                 first_weak,
                 n_weak,
                 threshold: threshold - STAGE_EPS,
+                n_two: 0,
             });
         }
         if stages.is_empty() {
@@ -376,22 +380,20 @@ impl Cascade {
             .iter()
             .enumerate()
             .all(|(i, w)| w.n_nodes == 1 && w.first_node as usize == i);
-        let mut rest = vec![(0.0, 0.0); weaks.len()];
+        let mut stump_order = Vec::new();
         if stumps {
-            for st in &stages {
-                let (mut lo, mut hi) = (0.0f64, 0.0f64);
-                for i in (st.first_weak..st.first_weak + st.n_weak).rev() {
-                    rest[i as usize] = (lo, hi);
-                    let w = &weaks[i as usize];
-                    let l = &leaves[w.first_leaf as usize..][..w.n_leaves as usize];
-                    lo += l.iter().fold(f64::INFINITY, |m, &v| m.min(v as f64));
-                    hi += l.iter().fold(f64::NEG_INFINITY, |m, &v| m.max(v as f64));
-                }
+            for st in &mut stages {
+                let range = st.first_weak..st.first_weak + st.n_weak;
+                let rects = |i: &u32| features[nodes[*i as usize].feature as usize].rects.len();
+                let two: Vec<u32> = range.clone().filter(|i| rects(i) <= 2).collect();
+                st.n_two = two.len() as u32;
+                stump_order.extend(two);
+                stump_order.extend(range.filter(|i| rects(i) == 3));
             }
         }
         Ok(Self {
             stumps,
-            rest,
+            stump_order,
             win_w,
             win_h,
             stages,
@@ -431,7 +433,7 @@ struct Integral {
     /// Wrapping u32 sums: a rectangle's sum, taken with wrapping arithmetic, is exact as long as
     /// it is below 2³², i.e. for any rectangle under 16 M pixels, whatever the image size.
     sum: Vec<u32>,
-    /// Exact squared sums (255² · 2³² pixels before overflow).
+    /// Exact squared sums (they would overflow only past 2⁴⁸ pixels).
     sq: Vec<u64>,
 }
 
@@ -477,15 +479,25 @@ impl ScaledRect {
         }
     }
 
+    /// The rectangle's sum from `win`, the integral image from the window's top-left corner
+    /// on, at least [`Scaled::span`] long.
     #[inline(always)]
-    fn sum<T: Copy>(&self, ii: &[T], base: usize, sub: impl Fn(T, T, T, T) -> T) -> T {
+    fn sum<T: Copy>(&self, win: &[T], sub: impl Fn(T, T, T, T) -> T) -> T {
         let [a, b, c, d] = self.o;
-        sub(
-            ii[base + a as usize],
-            ii[base + b as usize],
-            ii[base + c as usize],
-            ii[base + d as usize],
-        )
+        let p = win.as_ptr();
+        // SAFETY: every offset of a `Scaled` is below its `span` (see `Cascade::scaled`) and
+        // `Cascade::passes`, the only caller, hands in windows exactly `span` long, so all four
+        // reads are inside `win`. Unchecked reads make the whole search about 1.4× faster in the
+        // dev profile: bounds checks (and `get_unchecked`'s debug-build precondition checks) are
+        // half the instructions of the inner loop.
+        unsafe {
+            sub(
+                *p.add(a as usize),
+                *p.add(b as usize),
+                *p.add(c as usize),
+                *p.add(d as usize),
+            )
+        }
     }
 }
 
@@ -499,26 +511,29 @@ fn rect_sum_u32(tl: u32, tr: u32, bl: u32, br: u32) -> u32 {
 #[derive(Clone, Copy)]
 struct ScaledNode {
     rects: [ScaledRect; 3],
-    /// 2 or 3 (a one-rect feature gets a zero-weight second rect).
-    n_rects: u8,
     threshold: f32,
     left: i32,
     right: i32,
     /// The leaves below / not below the threshold, when the cascade is made of stumps.
-    leaf: [f32; 2],
+    leaf: [f64; 2],
 }
 
 impl ScaledNode {
+    /// The feature value from its first two rectangles (a one-rectangle feature has a
+    /// zero-weight second one).
     #[inline(always)]
-    fn value(&self, ii: &[u32], base: usize) -> f32 {
+    fn value2(&self, win: &[u32]) -> f32 {
         let r = &self.rects;
-        // True rectangle sums are < 2³¹ for any window the scan produces, so `as i32` is exact.
-        let mut v = r[0].weight * r[0].sum(ii, base, rect_sum_u32) as i32 as f32
-            + r[1].weight * r[1].sum(ii, base, rect_sum_u32) as i32 as f32;
-        if self.n_rects == 3 {
-            v += r[2].weight * r[2].sum(ii, base, rect_sum_u32) as i32 as f32;
-        }
-        v
+        // Rectangle sums are exact u32 (see `Integral::sum`); f32 keeps 24 bits of them, as
+        // OpenCV's float feature values do.
+        r[0].weight * r[0].sum(win, rect_sum_u32) as f32
+            + r[1].weight * r[1].sum(win, rect_sum_u32) as f32
+    }
+
+    #[inline(always)]
+    fn value3(&self, win: &[u32]) -> f32 {
+        let r = &self.rects[2];
+        self.value2(win) + r.weight * r.sum(win, rect_sum_u32) as f32
     }
 }
 
@@ -532,6 +547,8 @@ struct Scaled {
     /// `s² · (W−2)(H−2)`: the base normalisation area at this scale; multiplied by σ it is what
     /// OpenCV's `1 / varianceNormFactor` is for the resized image.
     area_scale: f32,
+    /// One past the largest integral-image offset any rectangle here reads.
+    span: usize,
 }
 
 /// Rounds `a · s` for edge coordinates: rounding edges rather than positions and sizes keeps
@@ -565,7 +582,6 @@ impl Cascade {
                 }
                 ScaledNode {
                     rects,
-                    n_rects: f.rects.len().max(2) as u8,
                     threshold: n.threshold,
                     left: n.left,
                     right: n.right,
@@ -575,17 +591,32 @@ impl Cascade {
             .collect();
         if self.stumps {
             for (nd, wk) in nodes.iter_mut().zip(&self.weaks) {
-                let leaf = |c: i32| self.leaves[(wk.first_leaf as i32 - c) as usize];
+                let leaf = |c: i32| self.leaves[(wk.first_leaf as i32 - c) as usize] as f64;
                 nd.leaf = [leaf(nd.left), leaf(nd.right)];
             }
+            nodes = self
+                .stump_order
+                .iter()
+                .map(|&i| nodes[i as usize])
+                .collect();
         }
         let (nx0, ny0) = (edge(1, s), edge(1, s));
         let nx1 = edge(self.win_w - 1, s).clamp(nx0 + 1, win);
         let ny1 = edge(self.win_h - 1, s).clamp(ny0 + 1, win_h);
+        let norm = ScaledRect::new(nx0, ny0, nx1, ny1, stride, 1.0);
+        let span = nodes
+            .iter()
+            .flat_map(|n| n.rects.iter())
+            .chain([&norm])
+            .flat_map(|r| r.o)
+            .max()
+            .unwrap_or(0) as usize
+            + 1;
         Scaled {
             win,
             nodes,
-            norm: ScaledRect::new(nx0, ny0, nx1, ny1, stride, 1.0),
+            span,
+            norm,
             norm_area: ((nx1 - nx0) * (ny1 - ny0)) as f32,
             area_scale: (s * s) as f32 * ((self.win_w - 2) * (self.win_h - 2)) as f32,
         }
@@ -594,42 +625,43 @@ impl Cascade {
     /// Runs the cascade on the window whose top-left integral index is `base`.
     #[inline]
     fn passes(&self, sc: &Scaled, ii: &Integral, base: usize) -> bool {
+        // The scan only asks for windows inside the image, so these never fail; they are what
+        // makes the unchecked reads in `ScaledRect::sum` sound whatever the caller does.
+        let (Some(sum_ii), Some(sq_ii)) = (
+            ii.sum.get(base..base + sc.span),
+            ii.sq.get(base..base + sc.span),
+        ) else {
+            return false;
+        };
         let n = sc.norm_area as f64;
-        let s = sc.norm.sum(&ii.sum, base, rect_sum_u32) as f64;
-        let q = sc.norm.sum(&ii.sq, base, |tl, tr, bl, br| {
+        let s = sc.norm.sum(sum_ii, rect_sum_u32) as f64;
+        let q = sc.norm.sum(sq_ii, |tl, tr, bl, br| {
             br.wrapping_sub(tr).wrapping_sub(bl).wrapping_add(tl)
         }) as f64;
         let mean = s / n;
         let var = (q / n - mean * mean) as f32;
-        // `!(x > t)` also rejects NaN; σ ≤ MIN_WINDOW_STD is OpenCV 3+'s early rejection.
-        if !(var > MIN_WINDOW_STD * MIN_WINDOW_STD) {
+        // σ ≤ MIN_WINDOW_STD is OpenCV 3+'s early rejection; NaN (incomparable) is rejected too.
+        if var.partial_cmp(&(MIN_WINDOW_STD * MIN_WINDOW_STD)) != Some(std::cmp::Ordering::Greater)
+        {
             return false;
         }
         let norm = sc.area_scale * var.sqrt();
-        let sum_ii = &ii.sum[..];
         if self.stumps {
             // Every weak classifier is one split: node i belongs to weak classifier i, and its
             // two leaves sit in the node, so a stage is one linear pass over its nodes.
             for st in &self.stages {
                 let nodes = &sc.nodes[st.first_weak as usize..][..st.n_weak as usize];
-                let bounds = &self.rest[st.first_weak as usize..][..st.n_weak as usize];
+                let (two, three) = nodes.split_at(st.n_two as usize);
                 let mut total = 0.0f64;
-                let mut settled = false;
-                for (nd, &(rest_min, rest_max)) in nodes.iter().zip(bounds) {
-                    let below = nd.value(sum_ii, base) < nd.threshold * norm;
-                    total += nd.leaf[usize::from(!below)] as f64;
-                    // Stop as soon as the stage's outcome is settled whatever the remaining
-                    // stumps say: same decision, a good part of the work saved (most windows
-                    // die in the first stages). The margin keeps rounding from ever flipping it.
-                    if total + rest_max < st.threshold - BOUND_MARGIN {
-                        return false;
-                    }
-                    if total + rest_min >= st.threshold + BOUND_MARGIN {
-                        settled = true;
-                        break;
-                    }
+                for nd in two {
+                    let below = nd.value2(sum_ii) < nd.threshold * norm;
+                    total += nd.leaf[usize::from(!below)];
                 }
-                if !settled && total < st.threshold {
+                for nd in three {
+                    let below = nd.value3(sum_ii) < nd.threshold * norm;
+                    total += nd.leaf[usize::from(!below)];
+                }
+                if total < st.threshold {
                     return false;
                 }
             }
@@ -644,7 +676,7 @@ impl Cascade {
                 let mut k = 0usize;
                 loop {
                     let nd = &tree[k];
-                    let child = if nd.value(sum_ii, base) < nd.threshold * norm {
+                    let child = if nd.value3(sum_ii) < nd.threshold * norm {
                         nd.left
                     } else {
                         nd.right
@@ -718,12 +750,14 @@ fn scan(
             let sc = cascade.scaled(s, ii.stride);
             let (ww, wh) = (win_w as usize, win_h as usize);
             let shift = (step * s.max(2.0)).max(1.0);
+            // `k · shift ≤ M` for an integer M implies `round(k · shift) ≤ M`: every window
+            // lies inside the region, and none is visited twice.
             let ny = ((rh - wh) as f64 / shift).floor() as usize + 1;
             let nx = ((rw - ww) as f64 / shift).floor() as usize + 1;
             for iy in 0..ny {
-                let y = ((iy as f64 * shift).round() as usize).min(rh - wh);
+                let y = (iy as f64 * shift).round() as usize;
                 for ix in 0..nx {
-                    let x = ((ix as f64 * shift).round() as usize).min(rw - ww);
+                    let x = (ix as f64 * shift).round() as usize;
                     if cascade.passes(&sc, &ii, y * ii.stride + x) {
                         hits.push([
                             (x + x0) as f32,
@@ -787,15 +821,15 @@ fn group(rects: &[[f32; 4]], threshold: u32, eps: f32) -> Vec<Detection> {
     }
     let mut class_of = vec![usize::MAX; n];
     let mut acc: Vec<([f64; 4], u32)> = Vec::new();
-    for i in 0..n {
+    for (i, r) in rects.iter().enumerate() {
         let root = find(&mut parent, i);
         if class_of[root] == usize::MAX {
             class_of[root] = acc.len();
             acc.push(([0.0; 4], 0));
         }
         let c = &mut acc[class_of[root]];
-        for k in 0..4 {
-            c.0[k] += rects[i][k] as f64;
+        for (sum, &v) in c.0.iter_mut().zip(r) {
+            *sum += v as f64;
         }
         c.1 += 1;
     }
@@ -890,21 +924,21 @@ mod tests {
         let c = Cascade::frontal_face();
         for s in [1.0, 1.1, 1.21, 1.7, 3.3] {
             let sc = c.scaled(s, 100);
-            for (node, n) in sc.nodes.iter().zip(&c.nodes) {
-                let f = &c.features[n.feature as usize];
-                let total: f64 = f
-                    .rects
-                    .iter()
-                    .zip(&node.rects)
-                    .map(|(r, sr)| {
-                        let [tl, tr, bl, _] = sr.o;
-                        let w = (tr - tl) as f64;
-                        let h = ((bl - tl) / 100) as f64;
-                        sr.weight as f64 * w * h
-                    })
-                    .sum();
-                let scale: f64 = f.rects.iter().map(|r| r.weight.abs() as f64).sum();
-                assert!(total.abs() < 1e-3 * scale * s * s * 576.0, "{total} at {s}");
+            // The bundled cascade is made of stumps, so `sc.nodes` follows `stump_order`.
+            assert!(c.stumps);
+            for (node, &i) in sc.nodes.iter().zip(&c.stump_order) {
+                let f = &c.features[c.nodes[i as usize].feature as usize];
+                let (mut total, mut magnitude) = (0.0f64, 0.0f64);
+                for sr in &node.rects[..f.rects.len()] {
+                    let [tl, tr, bl, _] = sr.o;
+                    let area = ((tr - tl) * ((bl - tl) / 100)) as f64;
+                    total += sr.weight as f64 * area;
+                    magnitude += (sr.weight as f64 * area).abs();
+                }
+                assert!(
+                    total.abs() < 1e-5 * magnitude,
+                    "{total} of {magnitude} at {s}"
+                );
             }
         }
     }

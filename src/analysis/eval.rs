@@ -81,6 +81,8 @@ pub struct ClipScore {
     /// Face frames with points: fraction whose head box holds ≥ 95 % of the 68 points.
     pub head_ok: f64,
     pub scored_frames: usize,
+    /// The same bar for the motion-silhouette head box alone (frames without one count as misses).
+    pub motion_head_ok: f64,
     /// Per organ: fraction of face frames with points whose window holds all the organ's points.
     pub windows_ok: BTreeMap<String, f64>,
 }
@@ -91,6 +93,7 @@ pub fn score(ours: &BTreeMap<u64, Value>, reference: &BTreeMap<u64, Value>) -> C
         ..Default::default()
     };
     let (mut face_hits, mut nonface_hits, mut head_hits) = (0usize, 0usize, 0usize);
+    let mut motion_hits = 0usize;
     let mut win_hits: BTreeMap<&str, usize> = BTreeMap::new();
     for (f, r) in reference {
         let ref_face = r.get("face").and_then(Value::as_bool).unwrap_or(false);
@@ -111,6 +114,13 @@ pub fn score(ours: &BTreeMap<u64, Value>, reference: &BTreeMap<u64, Value>) -> C
             continue;
         }
         s.scored_frames += 1;
+        let holds = |r: &[f64; 4]| {
+            let n_in = pts.values().filter(|&&p| inside(r, p)).count();
+            n_in as f64 >= 0.95 * pts.len() as f64
+        };
+        if let Some(mh) = rect(o.and_then(|o| o.get("motion_head"))) {
+            motion_hits += holds(&mh) as usize;
+        }
         let Some(o) = o.filter(|_| our_face) else {
             continue;
         };
@@ -132,6 +142,7 @@ pub fn score(ours: &BTreeMap<u64, Value>, reference: &BTreeMap<u64, Value>) -> C
     s.face_recall = frac(face_hits, s.face_frames);
     s.nonface_correct = frac(nonface_hits, s.nonface_frames);
     s.head_ok = frac(head_hits, s.scored_frames);
+    s.motion_head_ok = frac(motion_hits, s.scored_frames);
     for (name, _) in ORGAN_POINTS.iter() {
         s.windows_ok.insert(
             name.to_string(),

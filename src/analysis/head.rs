@@ -124,46 +124,46 @@ fn iou(a: &Rect, b: &Rect) -> f32 {
     }
 }
 
-/// The head is the top of the silhouette: rows from its top until the outline widens into the
-/// shoulders; a head is about 1.35 times as tall as it is wide.
+/// The head is the top of the silhouette: from the first row that is more than a spur (a
+/// third of the widest row) down to 1.35 head widths, the head width being the median width
+/// of the rows in the upper part.
 pub fn head_from_silhouette(s: &Mask) -> Option<Rect> {
-    let (w, h) = (s.width as i32, s.height as i32);
-    let mut rows: Vec<(i32, i32, i32)> = Vec::new(); // (y, left, right)
-    for y in 0..h {
-        let row = &s.data[(y * w) as usize..((y + 1) * w) as usize];
-        let l = row.iter().position(|&v| v != 0);
-        let r = row.iter().rposition(|&v| v != 0);
-        if let (Some(l), Some(r)) = (l, r) {
-            rows.push((y, l as i32, r as i32));
-        }
-    }
-    let &(top, _, _) = rows.first()?;
-    let mut widths: Vec<i32> = Vec::new();
-    let mut head_w = 0;
-    let (mut left, mut right) = (i32::MAX, i32::MIN);
-    for &(y, l, r) in &rows {
-        let wd = r - l + 1;
-        if widths.len() >= 4 {
-            let mut sorted = widths.clone();
-            sorted.sort_unstable();
-            let med = sorted[sorted.len() / 2];
-            if wd as f32 > 1.6 * med as f32 && (y - top) as f32 > 0.8 * med as f32 {
-                break;
-            }
-        }
-        widths.push(wd);
-        head_w = head_w.max(wd);
-        left = left.min(l);
-        right = right.max(r);
-        if (y - top) as f32 > 1.5 * head_w as f32 {
-            break;
-        }
-    }
+    let (w, h) = (s.width as usize, s.height as usize);
+    let rows: Vec<(usize, usize, usize, usize)> = (0..h)
+        .filter_map(|y| {
+            let row = &s.data[y * w..(y + 1) * w];
+            let n = row.iter().filter(|&&v| v != 0).count();
+            let l = row.iter().position(|&v| v != 0)?;
+            let r = row.iter().rposition(|&v| v != 0)?;
+            Some((y, l, r, n))
+        })
+        .collect();
+    let max_n = rows.iter().map(|r| r.3).max()?;
+    let top_i = rows.iter().position(|r| r.3 * 3 >= max_n)?;
+    let top = rows[top_i].0;
+    let mut upper: Vec<usize> = rows[top_i..]
+        .iter()
+        .take_while(|r| r.0 < top + max_n / 2)
+        .map(|r| r.3)
+        .collect();
+    upper.sort_unstable();
+    let head_w = *upper.get(upper.len() / 2)?;
     if head_w < 4 {
         return None;
     }
-    let bottom = (top as f32 + 1.35 * head_w as f32) as i32;
-    Some(Rect::new(left, top, right, bottom).clamp_to(s.width, s.height))
+    let bottom = top + (1.35 * head_w as f32) as usize;
+    let band = rows[top_i..].iter().take_while(|r| r.0 <= bottom);
+    let (mut left, mut right) = (usize::MAX, 0);
+    for r in band.clone().filter(|r| r.3 * 3 >= head_w) {
+        left = left.min(r.1);
+        right = right.max(r.2);
+    }
+    if left > right {
+        return None;
+    }
+    Some(
+        Rect::new(left as i32, top as i32, right as i32, bottom as i32).clamp_to(s.width, s.height),
+    )
 }
 
 impl HeadTracker {
@@ -216,7 +216,13 @@ impl HeadTracker {
             let rotated = rotate_plane(y, angle);
             let found = detect_faces(&rotated.data, y.width, y.height, cascade, &p);
             if !found.is_empty() {
-                return (found.iter().map(|d| unrotate(d, angle, y.width, y.height)).collect(), angle);
+                return (
+                    found
+                        .iter()
+                        .map(|d| unrotate(d, angle, y.width, y.height))
+                        .collect(),
+                    angle,
+                );
             }
         }
         (Vec::new(), 0.0)
@@ -225,9 +231,18 @@ impl HeadTracker {
     /// The tracked face if it is still there (largest overlap with the last head), else the
     /// biggest, best-supported detection.
     fn choose_face(&self, faces: &[Detection]) -> Option<Detection> {
-        let boxed = |d: &Detection| Rect::new(d.x as i32, d.y as i32, (d.x + d.w) as i32, (d.y + d.h) as i32);
+        let boxed = |d: &Detection| {
+            Rect::new(
+                d.x as i32,
+                d.y as i32,
+                (d.x + d.w) as i32,
+                (d.y + d.h) as i32,
+            )
+        };
         if let Some(prev) = self.prev_head {
-            let best = faces.iter().max_by(|a, b| iou(&prev, &boxed(a)).total_cmp(&iou(&prev, &boxed(b))));
+            let best = faces
+                .iter()
+                .max_by(|a, b| iou(&prev, &boxed(a)).total_cmp(&iou(&prev, &boxed(b))));
             let similar = |d: &Detection| {
                 let ratio = (d.w * d.h) / (prev.width() * prev.height()).max(1) as f32;
                 iou(&prev, &boxed(d)) > 0.2 && (0.35..=2.5).contains(&ratio)
@@ -237,7 +252,8 @@ impl HeadTracker {
             return best.filter(|b| similar(b)).copied();
         }
         faces.iter().copied().max_by(|a, b| {
-            (a.w * a.h * (a.neighbours as f32).sqrt()).total_cmp(&(b.w * b.h * (b.neighbours as f32).sqrt()))
+            (a.w * a.h * (a.neighbours as f32).sqrt())
+                .total_cmp(&(b.w * b.h * (b.neighbours as f32).sqrt()))
         })
     }
 
@@ -346,7 +362,9 @@ impl HeadTracker {
             .max_by(|a, b| score(a).total_cmp(&score(b)));
         let skin_head = best.map(|b| head_from_skin(&b.bbox, w, h));
         let (faces, detected_angle) = self.detect_faces(y_raw);
-        let detected = self.choose_face(&faces).map(|d| head_from_detection(&d, w, h));
+        let detected = self
+            .choose_face(&faces)
+            .map(|d| head_from_detection(&d, w, h));
         let (head, head_source) = match (detected, skin_head) {
             (Some(d), _) => (Some(d), "detector"),
             (None, Some(s)) => (Some(s), "skin"),
@@ -388,8 +406,18 @@ fn rotate_plane(p: &Plane, angle: f32) -> Plane {
 
 /// A detection in the frame rotated by `angle` mapped back: same size, centre rotated back.
 fn unrotate(d: &Detection, angle: f32, w: u32, h: u32) -> Detection {
-    let (ox, oy) = rotate_point(d.x + 0.5 * d.w, d.y + 0.5 * d.h, angle, (w as f32 - 1.0) * 0.5, (h as f32 - 1.0) * 0.5);
-    Detection { x: ox - 0.5 * d.w, y: oy - 0.5 * d.h, ..*d }
+    let (ox, oy) = rotate_point(
+        d.x + 0.5 * d.w,
+        d.y + 0.5 * d.h,
+        angle,
+        (w as f32 - 1.0) * 0.5,
+        (h as f32 - 1.0) * 0.5,
+    );
+    Detection {
+        x: ox - 0.5 * d.w,
+        y: oy - 0.5 * d.h,
+        ..*d
+    }
 }
 
 /// Where a point of the frame rotated by `angle` about (cx, cy) lies in the original frame.

@@ -322,8 +322,14 @@ fn pad(r: Rect, px: f32, py: f32) -> Rect {
 
 /// Grow `r` about its centre to at least `min_w × min_h`.
 fn at_least(r: Rect, min_w: f32, min_h: f32) -> Rect {
-    let (cx, cy) = ((r.left + r.right) as f32 * 0.5, (r.top + r.bottom) as f32 * 0.5);
-    let (w, h) = ((r.width() as f32).max(min_w), (r.height() as f32).max(min_h));
+    let (cx, cy) = (
+        (r.left + r.right) as f32 * 0.5,
+        (r.top + r.bottom) as f32 * 0.5,
+    );
+    let (w, h) = (
+        (r.width() as f32).max(min_w),
+        (r.height() as f32).max(min_h),
+    );
     centred(cx, cy, w, h)
 }
 
@@ -361,8 +367,13 @@ pub fn geometry_windows(head: &Rect, angle: f32) -> OrganWindows {
         if angle == 0.0 {
             return u;
         }
-        let corners = [(u.left, u.top), (u.right, u.top), (u.left, u.bottom), (u.right, u.bottom)]
-            .map(|(x, y)| super::head::rotate_point(x as f32, y as f32, angle, hx, hy));
+        let corners = [
+            (u.left, u.top),
+            (u.right, u.top),
+            (u.left, u.bottom),
+            (u.right, u.bottom),
+        ]
+        .map(|(x, y)| super::head::rotate_point(x as f32, y as f32, angle, hx, hy));
         let xs = corners.map(|c| c.0);
         let ys = corners.map(|c| c.1);
         Rect::new(
@@ -425,7 +436,10 @@ impl Locator {
         let fallback = |skin: Mask, seed, threshold, blobs, symmetry| {
             let (windows, source) = match tracked {
                 Some(t) => (t, "tracked"),
-                None => (geometry_windows(&head, prior_angle.unwrap_or(0.0)), "geometry"),
+                None => (
+                    geometry_windows(&head, prior_angle.unwrap_or(0.0)),
+                    "geometry",
+                ),
             };
             Localization {
                 windows,
@@ -697,8 +711,16 @@ impl Locator {
             for o in ORGANS {
                 let (b, p) = (windows.get(o), prior.get(o));
                 let grown = pad(p, 0.25 * p.width() as f32, 0.25 * p.height() as f32);
-                let (cx, cy) = ((b.left + b.right) as f32 * 0.5, (b.top + b.bottom) as f32 * 0.5);
-                *windows.get_mut(o) = if grown.contains(cx, cy) { union(b, p) } else { rejected += 1; p };
+                let (cx, cy) = (
+                    (b.left + b.right) as f32 * 0.5,
+                    (b.top + b.bottom) as f32 * 0.5,
+                );
+                *windows.get_mut(o) = if grown.contains(cx, cy) {
+                    union(b, p)
+                } else {
+                    rejected += 1;
+                    p
+                };
             }
             if rejected > 0 {
                 source = "blobs+prior";

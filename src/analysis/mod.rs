@@ -25,6 +25,8 @@ pub struct FrameRecord {
     pub loc: &'static str,
     /// Eye-pair symmetry confidence (eq. 3.13).
     pub symmetry: f32,
+    /// The head box of the thesis's motion-silhouette method alone (§3.2), for comparison.
+    pub motion_head: Option<[i32; 4]>,
     /// Estimated camera pan / tilt since the previous frame (radians).
     pub camera: [f32; 2],
 }
@@ -63,7 +65,12 @@ const HOLD_FRAMES: u32 = 8;
 /// away shows hair). Frames without chrominance (grey sources) cannot tell: they pass.
 fn still_skin(skin: &crate::gpu::Mask, planes: &ColorPlanes, r: &Rect) -> bool {
     let (w, h) = (skin.width as i32, skin.height as i32);
-    let (cx, cy, hw, hh) = ((r.left + r.right) / 2, (r.top + r.bottom) / 2, r.width() / 4, r.height() / 4);
+    let (cx, cy, hw, hh) = (
+        (r.left + r.right) / 2,
+        (r.top + r.bottom) / 2,
+        r.width() / 4,
+        r.height() / 4,
+    );
     let (mut n, mut on, mut chroma) = (0u32, 0u32, 0f32);
     for y in (cy - hh).max(0)..=(cy + hh).min(h - 1) {
         for x in (cx - hw).max(0)..=(cx + hw).min(w - 1) {
@@ -127,10 +134,19 @@ impl Analyzer {
         // feature blobs form a symmetric eye pair with nose and mouth below.
         let (head, source) = match (obs.detected, self.last_head, self.since_confirmed) {
             (Some(d), _, _) => (Some(d), "detector"),
-            (None, Some(last), Some(n)) if n < HOLD_FRAMES && still_skin(&obs.skin, &planes, &last) => {
+            (None, Some(last), Some(n))
+                if n < HOLD_FRAMES && still_skin(&obs.skin, &planes, &last) =>
+            {
                 (Some(last), "tracked")
             }
-            _ => (obs.skin_head.or(obs.motion_head), if obs.skin_head.is_some() { "skin" } else { "motion" }),
+            _ => (
+                obs.skin_head.or(obs.motion_head),
+                if obs.skin_head.is_some() {
+                    "skin"
+                } else {
+                    "motion"
+                },
+            ),
         };
         let prior_angle = match source {
             "detector" => Some(obs.detected_angle),
@@ -143,7 +159,9 @@ impl Analyzer {
         }
         let face = match source {
             "detector" | "tracked" => head.is_some(),
-            _ => loc.as_ref().is_some_and(|l| l.source.starts_with("blobs") && l.complete && l.symmetry >= 0.5),
+            _ => loc
+                .as_ref()
+                .is_some_and(|l| l.source.starts_with("blobs") && l.complete && l.symmetry >= 0.5),
         };
         self.since_confirmed = match (face, source, self.since_confirmed) {
             (true, "tracked", Some(n)) => Some(n + 1),
@@ -172,6 +190,7 @@ impl Analyzer {
                 "none"
             },
             symmetry: loc.as_ref().map_or(0.0, |l| l.symmetry),
+            motion_head: obs.motion_head.map(|r| r.to_array()),
             camera: [obs.camera.alpha, obs.camera.gamma],
         };
         FrameAnalysis {

@@ -2,7 +2,7 @@
 
 use super::head::CameraMode;
 use super::{overlay, Analyzer, FrameRecord};
-use crate::capture::FrameSource;
+use crate::capture::{spawn_capture, CaptureError, CaptureHandle, Frame, FrameSource, SourceInfo};
 use crate::gpu::Kernels;
 use std::io::Write;
 use std::path::PathBuf;
@@ -49,7 +49,10 @@ pub fn analyze_source(
         if let Some(c) = opts.camera {
             cfg.camera = c;
         }
-        let loc = super::locate::LocateConfig { use_prior: !opts.no_prior, ..Default::default() };
+        let loc = super::locate::LocateConfig {
+            use_prior: !opts.no_prior,
+            ..Default::default()
+        };
         analyzer = Analyzer::with_config(cfg, loc, info.width, info.height);
     }
     let mut json = match &opts.json {
@@ -105,4 +108,42 @@ pub fn analyze_source(
         records,
         seconds: start.elapsed().as_secs_f64(),
     })
+}
+
+/// A live source (a camera) read through the capture thread: the analysis gets the newest
+/// frames and the ones it was too slow for are dropped and counted, instead of queueing up.
+pub struct LiveSource {
+    handle: CaptureHandle,
+    info: SourceInfo,
+}
+
+impl LiveSource {
+    pub fn new(source: Box<dyn FrameSource>) -> Self {
+        let info = source.info().clone();
+        Self {
+            handle: spawn_capture(source, 2, false),
+            info,
+        }
+    }
+
+    pub fn dropped_counter(&self) -> std::sync::Arc<std::sync::atomic::AtomicU64> {
+        self.handle.dropped_counter()
+    }
+}
+
+impl FrameSource for LiveSource {
+    fn info(&self) -> &SourceInfo {
+        &self.info
+    }
+
+    fn next_frame(&mut self) -> Result<Option<Frame>, CaptureError> {
+        match self.handle.frames.recv() {
+            Ok(r) => r.map(Some),
+            Err(_) => Ok(None),
+        }
+    }
+
+    fn is_live(&self) -> bool {
+        true
+    }
 }

@@ -60,7 +60,13 @@ pub trait Kernels: Send + Sync {
     /// `prev` is sampled there bilinearly (clamp-to-edge). Output 1 where |cur - prev'| > threshold
     /// and the source point lies inside `prev` (points that left the view are 0). With
     /// alpha = gamma = 0 this is the plain frame difference.
-    fn frame_difference(&self, prev: &Plane, cur: &Plane, cam: &CameraMotion, threshold: f32) -> Mask;
+    fn frame_difference(
+        &self,
+        prev: &Plane,
+        cur: &Plane,
+        cam: &CameraMotion,
+        threshold: f32,
+    ) -> Mask;
 
     /// Integral projections of `p` over the (image-clamped) window: `rows[j]` = sum over x of
     /// p(x, top + j) (the horizontal projection, eq. 3.23), `cols[i]` = sum over y of p(left + i, y)

@@ -12,11 +12,23 @@ pub struct Plane {
 
 impl Plane {
     pub fn new(width: u32, height: u32) -> Self {
-        Self { width, height, data: vec![0.0; (width as usize) * (height as usize)] }
+        Self {
+            width,
+            height,
+            data: vec![0.0; (width as usize) * (height as usize)],
+        }
     }
     pub fn from_vec(width: u32, height: u32, data: Vec<f32>) -> Self {
-        assert_eq!(data.len(), (width as usize) * (height as usize), "plane size mismatch");
-        Self { width, height, data }
+        assert_eq!(
+            data.len(),
+            (width as usize) * (height as usize),
+            "plane size mismatch"
+        );
+        Self {
+            width,
+            height,
+            data,
+        }
     }
     #[inline]
     pub fn get(&self, x: u32, y: u32) -> f32 {
@@ -41,7 +53,11 @@ pub struct Mask {
 
 impl Mask {
     pub fn new(width: u32, height: u32) -> Self {
-        Self { width, height, data: vec![0; (width as usize) * (height as usize)] }
+        Self {
+            width,
+            height,
+            data: vec![0; (width as usize) * (height as usize)],
+        }
     }
     #[inline]
     pub fn get(&self, x: u32, y: u32) -> bool {
@@ -67,7 +83,12 @@ pub struct Rect {
 
 impl Rect {
     pub fn new(left: i32, top: i32, right: i32, bottom: i32) -> Self {
-        Self { left, top, right, bottom }
+        Self {
+            left,
+            top,
+            right,
+            bottom,
+        }
     }
     pub fn width(&self) -> i32 {
         self.right - self.left + 1
@@ -79,7 +100,10 @@ impl Rect {
         self.right < self.left || self.bottom < self.top
     }
     pub fn contains(&self, x: f32, y: f32) -> bool {
-        x >= self.left as f32 && x <= self.right as f32 && y >= self.top as f32 && y <= self.bottom as f32
+        x >= self.left as f32
+            && x <= self.right as f32
+            && y >= self.top as f32
+            && y <= self.bottom as f32
     }
     /// Intersect with the image `[0, w-1] x [0, h-1]`.
     pub fn clamp_to(&self, w: u32, h: u32) -> Rect {

@@ -63,7 +63,14 @@ pub fn draw_face(w: u32, h: u32, f: &FaceSpec, seed: u32) -> (Vec<u8>, Truth) {
                 }
             }
             for sx in [-1.0f32, 1.0] {
-                if ellipse(xf, yf, t.nose.0 + sx * 0.1 * de, t.nose.1, 0.06 * de, 0.04 * de) {
+                if ellipse(
+                    xf,
+                    yf,
+                    t.nose.0 + sx * 0.1 * de,
+                    t.nose.1,
+                    0.06 * de,
+                    0.04 * de,
+                ) {
                     c = [70, 40, 35];
                 }
             }
