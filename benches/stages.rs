@@ -83,7 +83,9 @@ fn stages(c: &mut Criterion) {
         g.bench_function("projections", |b| {
             b.iter(|| k.integral_projections(&planes.y, Rect::new(200, 150, 440, 330)))
         });
-        g.bench_function("analyze_frame", |b| {
+        // The drawn face is not found by the cascade, so this runs the full detector search (three
+        // passes) and the skin-head path every frame.
+        g.bench_function("analyze_frame_drawn", |b| {
             let mut a = Analyzer::new(w, h);
             let mut i = 0u64;
             b.iter(|| {
@@ -95,6 +97,27 @@ fn stages(c: &mut Criterion) {
                 )
             })
         });
+        // A real webcam clip (640×360) where the detector finds the face and tracks it.
+        let clip = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../shared/data/clips/single_face_640x360.y4m");
+        if let Ok(mut src) = facecall::capture::open_source(&clip.to_string_lossy()) {
+            let frames: Vec<_> = std::iter::from_fn(|| src.next_frame().ok().flatten())
+                .take(8)
+                .collect();
+            if let Some(f0) = frames.first() {
+                let (fw, fh) = (f0.width, f0.height);
+                g.bench_function("analyze_frame_webcam_640x360", |b| {
+                    let mut a = Analyzer::new(fw, fh);
+                    let mut i = 0usize;
+                    b.iter(|| {
+                        i += 1;
+                        a.process(k.as_ref(), &frames[i % frames.len()].rgba, i as u64)
+                    })
+                });
+            }
+        } else {
+            eprintln!("skipping the webcam-clip bench: ../shared/data is absent");
+        }
         g.finish();
     }
 }

@@ -343,8 +343,10 @@ fn union(a: Rect, b: Rect) -> Rect {
 }
 
 /// Organ windows from face proportions inside a head box made by `head_from_detection`: the
-/// 3rd–97th percentiles of where the reference landmarks of all the shared clips fall in it
-/// (698 frames, 10 people), a generic face prior rather than any one person's layout.
+/// 3rd–97th percentiles of where the reference landmarks of the shared clips fall in it
+/// (698 frames, 10 people), widened by 5 % of the box on every side: fitted leaving each clip
+/// out, that prior alone holds each organ's points in ≥ 98 % of the left-out clip's upright
+/// frames, so it is a generic face layout rather than these people's.
 pub fn geometry_windows(head: &Rect, angle: f32) -> OrganWindows {
     let (l, t, w, h) = (
         head.left as f32,
@@ -384,10 +386,10 @@ pub fn geometry_windows(head: &Rect, angle: f32) -> OrganWindows {
         )
     };
     OrganWindows {
-        eye_l: r(0.15, 0.19, 0.47, 0.5),
-        eye_r: r(0.52, 0.18, 0.85, 0.5),
-        nose: r(0.37, 0.5, 0.64, 0.66),
-        mouth: r(0.31, 0.57, 0.74, 0.86),
+        eye_l: r(0.10, 0.14, 0.52, 0.55),
+        eye_r: r(0.47, 0.13, 0.90, 0.55),
+        nose: r(0.32, 0.45, 0.69, 0.71),
+        mouth: r(0.26, 0.52, 0.79, 0.91),
     }
 }
 

@@ -56,9 +56,13 @@ pub fn analyze_source(
         analyzer = Analyzer::with_config(cfg, loc, info.width, info.height);
     }
     let mut json = match &opts.json {
-        Some(p) => Some(std::io::BufWriter::new(
-            std::fs::File::create(p).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?,
-        )),
+        Some(p) => Some(std::io::BufWriter::new({
+            if let Some(dir) = p.parent().filter(|d| !d.as_os_str().is_empty()) {
+                std::fs::create_dir_all(dir)
+                    .map_err(|e| anyhow::anyhow!("{}: {e}", dir.display()))?;
+            }
+            std::fs::File::create(p).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?
+        })),
         None => None,
     };
     if let Some(d) = &opts.debug_dir {
