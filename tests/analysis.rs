@@ -7,6 +7,8 @@ use common::{draw_face, FaceSpec};
 use facecall::analysis::camera::{
     estimate_rotation, mean_residual_motion, simulate_rotation, CameraIntrinsics,
 };
+use facecall::analysis::head::HeadConfig;
+use facecall::analysis::locate::LocateConfig;
 use facecall::analysis::Analyzer;
 use facecall::gpu::cpu::frame_diff::compensate;
 use facecall::gpu::cpu::CpuKernels;
@@ -18,9 +20,20 @@ fn contains(r: &[i32; 4], p: (f32, f32)) -> bool {
 
 #[test]
 fn drawn_face_gives_head_box_and_organ_windows() {
+    // The thesis's blob windows alone are tight; with the proportion prior they are search
+    // windows up to twice the eye distance wide.
+    drawn_face_case(false, 1.6);
+    drawn_face_case(true, 2.0);
+}
+
+fn drawn_face_case(use_prior: bool, max_width_in_de: f32) {
     let (w, h) = (320u32, 240u32);
     let k = CpuKernels;
-    let mut a = Analyzer::new(w, h);
+    let loc = LocateConfig {
+        use_prior,
+        ..LocateConfig::default()
+    };
+    let mut a = Analyzer::with_config(HeadConfig::for_size(w, h), loc, w, h);
     let mut last = None;
     for i in 0..12 {
         // The head sways a few pixels, as a speaker does.
@@ -40,7 +53,7 @@ fn drawn_face_gives_head_box_and_organ_windows() {
         assert!(contains(&head, p), "head box {head:?} misses {p:?}");
     }
     let win = r.windows.clone().unwrap();
-    assert_eq!(r.loc, "blobs", "{r:?}");
+    assert!(r.loc.starts_with("blobs"), "{r:?}");
     assert!(
         contains(&win.eye_l, t.eye_l) && contains(&win.eye_l, t.brow_l),
         "eye_l {:?} vs {:?}",
@@ -65,10 +78,13 @@ fn drawn_face_gives_head_box_and_organ_windows() {
         win.mouth,
         t.mouth
     );
-    // Windows are tight, not the whole face: each is narrower than the eye distance times 1.6.
+    // Windows are organ windows, not the whole face.
     let de = t.eye_r.0 - t.eye_l.0;
     for r in [win.eye_l, win.eye_r, win.nose, win.mouth] {
-        assert!(((r[2] - r[0]) as f32) < 1.6 * de, "window {r:?} too wide");
+        assert!(
+            ((r[2] - r[0]) as f32) < max_width_in_de * de,
+            "window {r:?} too wide (prior {use_prior})"
+        );
     }
     assert!(r.symmetry > 0.5, "symmetry {}", r.symmetry);
 }
