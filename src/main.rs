@@ -28,6 +28,10 @@ struct Backend {
     /// Run the plain-Rust CPU references instead of the GPU kernels.
     #[arg(long)]
     cpu: bool,
+    /// Run every kernel on the GPU, small organ crops included (by default images under
+    /// 256×256 run on the CPU twins, where a dispatch costs more than the work).
+    #[arg(long, conflicts_with = "cpu")]
+    all_gpu: bool,
 }
 
 #[derive(Subcommand)]
@@ -102,9 +106,14 @@ fn kernels(b: Backend) -> anyhow::Result<Box<dyn Kernels>> {
         return Ok(Box::new(facecall::gpu::cpu::CpuKernels));
     }
     let ctx = facecall::gpu::context::GpuContext::new(b.software_adapter)?;
-    Ok(Box::new(facecall::gpu::dispatch::GpuKernels::new(
-        std::sync::Arc::new(ctx),
-    )?))
+    let gpu = facecall::gpu::dispatch::GpuKernels::new(std::sync::Arc::new(ctx))?;
+    if b.all_gpu {
+        return Ok(Box::new(gpu));
+    }
+    Ok(Box::new(facecall::gpu::RoutedKernels::new(
+        gpu,
+        facecall::gpu::RoutedKernels::DEFAULT_MIN_GPU_PIXELS,
+    )))
 }
 
 /// The embedded default source: assets/sample_cap12.y4m beside the working directory or the
@@ -238,6 +247,7 @@ fn run() -> anyhow::Result<()> {
                 k.name(),
                 faces
             );
+            eprintln!("analyze: mean per frame: {}", s.mean_times);
         }
         Command::Score {
             ours,

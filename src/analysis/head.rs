@@ -69,6 +69,8 @@ pub struct HeadObservation {
     /// Viola–Jones face detections (grouped) and the head box made from the chosen one.
     pub faces: Vec<Detection>,
     pub detected: Option<Rect>,
+    /// Milliseconds spent on motion (§3.2), the skin map and the face detector.
+    pub times_ms: [f32; 3],
     /// In-plane tilt of the detected face (radians; 0 upright), see `rotate_plane`.
     pub detected_angle: f32,
     /// Head box from the best skin blob.
@@ -276,6 +278,7 @@ impl HeadTracker {
         y_raw: &Plane,
     ) -> HeadObservation {
         let (w, h) = (y.width, y.height);
+        let t0 = std::time::Instant::now();
         let cfg = &self.cfg;
         let mut camera = cfg.intrinsics.motion(w, h, 0.0, 0.0);
         let mut motion_mask = None;
@@ -328,43 +331,51 @@ impl HeadTracker {
         self.prev_y = Some(y.clone());
         let motion_head = self.silhouette.as_ref().and_then(head_from_silhouette);
 
-        // Skin candidates.
-        let skin = k.close(&k.open(&skin_mask(planes), 3), 5);
-        let sc = k.label_components(&skin, true);
-        let min_skin = ((w * h) as f32 * 0.003).max(64.0) as u32;
-        let skin_blobs: Vec<Blob> = sc
-            .blobs
-            .iter()
-            .copied()
-            .filter(|b| {
-                let aspect = b.bbox.height() as f32 / b.bbox.width().max(1) as f32;
-                b.area >= min_skin && (0.6..=3.5).contains(&aspect)
-            })
-            .collect();
-        let score = |b: &Blob| -> f32 {
-            let mut s = b.area as f32;
-            if let Some(sil) = &self.silhouette {
-                let mut inside = 0u32;
-                for (i, &l) in sc.labels.iter().enumerate() {
-                    if l == b.label && sil.data[i] != 0 {
-                        inside += 1;
-                    }
-                }
-                s *= 1.0 + 2.0 * inside as f32 / b.area as f32;
-            }
-            if let Some(p) = &self.prev_head {
-                s *= 1.0 + 4.0 * iou(p, &b.bbox);
-            }
-            s
-        };
-        let best = skin_blobs
-            .iter()
-            .max_by(|a, b| score(a).total_cmp(&score(b)));
-        let skin_head = best.map(|b| head_from_skin(&b.bbox, w, h));
+        let motion_ms = t0.elapsed().as_secs_f32() * 1e3;
+        let t2 = std::time::Instant::now();
         let (faces, detected_angle) = self.detect_faces(y_raw);
         let detected = self
             .choose_face(&faces)
             .map(|d| head_from_detection(&d, w, h));
+        let detect_ms = t2.elapsed().as_secs_f32() * 1e3;
+        // Skin: the map always (the analysis checks held boxes against it); its blobs, a
+        // whole-frame labelling, only when there is no detection and no tracked head to hold.
+        let t1 = std::time::Instant::now();
+        let skin = k.close(&k.open(&skin_mask(planes), 3), 5);
+        let mut skin_blobs = Vec::new();
+        let mut skin_head = None;
+        if detected.is_none() && self.prev_head.is_none() {
+            let sc = k.label_components(&skin, true);
+            let min_skin = ((w * h) as f32 * 0.003).max(64.0) as u32;
+            skin_blobs = sc
+                .blobs
+                .iter()
+                .copied()
+                .filter(|b| {
+                    let aspect = b.bbox.height() as f32 / b.bbox.width().max(1) as f32;
+                    b.area >= min_skin && (0.6..=3.5).contains(&aspect)
+                })
+                .collect();
+            // Blobs that moved (inside the silhouette) are likelier the speaker.
+            let score = |b: &Blob| -> f32 {
+                let mut s = b.area as f32;
+                if let Some(sil) = &self.silhouette {
+                    let inside = sc
+                        .labels
+                        .iter()
+                        .zip(&sil.data)
+                        .filter(|(&l, &m)| l == b.label && m != 0)
+                        .count();
+                    s *= 1.0 + 2.0 * inside as f32 / b.area as f32;
+                }
+                s
+            };
+            let best = skin_blobs
+                .iter()
+                .max_by(|a, b| score(a).total_cmp(&score(b)));
+            skin_head = best.map(|b| head_from_skin(&b.bbox, w, h));
+        }
+        let skin_ms = t1.elapsed().as_secs_f32() * 1e3;
         let (head, head_source) = match (detected, skin_head) {
             (Some(d), _) => (Some(d), "detector"),
             (None, Some(s)) => (Some(s), "skin"),
@@ -381,6 +392,7 @@ impl HeadTracker {
             faces,
             detected,
             detected_angle,
+            times_ms: [motion_ms, skin_ms, detect_ms],
             skin_head,
             head,
             head_source: if head.is_some() { head_source } else { "none" },

@@ -50,8 +50,52 @@ impl From<&OrganWindows> for WindowsJson {
     }
 }
 
+/// Milliseconds a frame spent in each stage.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct StageTimes {
+    /// Colour planes and the low-pass filter.
+    pub planes: f32,
+    /// Camera estimation, compensated difference, opening, fusion, closing, silhouette.
+    pub motion: f32,
+    pub skin: f32,
+    pub detect: f32,
+    /// Organ localization (region growing, blobs, windows).
+    pub locate: f32,
+}
+
+impl StageTimes {
+    pub fn add(&mut self, o: &StageTimes) {
+        self.planes += o.planes;
+        self.motion += o.motion;
+        self.skin += o.skin;
+        self.detect += o.detect;
+        self.locate += o.locate;
+    }
+
+    pub fn scaled(&self, f: f32) -> StageTimes {
+        StageTimes {
+            planes: self.planes * f,
+            motion: self.motion * f,
+            skin: self.skin * f,
+            detect: self.detect * f,
+            locate: self.locate * f,
+        }
+    }
+}
+
+impl std::fmt::Display for StageTimes {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "planes {:.1} ms, motion {:.1} ms, skin {:.1} ms, detector {:.1} ms, localization {:.1} ms",
+            self.planes, self.motion, self.skin, self.detect, self.locate
+        )
+    }
+}
+
 /// Everything one frame produced, for the JSON record and the debug overlays.
 pub struct FrameAnalysis {
+    pub times: StageTimes,
     pub record: FrameRecord,
     pub planes: ColorPlanes,
     pub head: HeadObservation,
@@ -119,6 +163,7 @@ impl Analyzer {
 
     pub fn process(&mut self, k: &dyn Kernels, rgba: &[u8], index: u64) -> FrameAnalysis {
         let (w, h) = self.size;
+        let t0 = std::time::Instant::now();
         let raw = k.color_planes(rgba, w, h);
         // §3.3: low-pass first so the colours of a region look uniform.
         let planes = ColorPlanes {
@@ -128,7 +173,9 @@ impl Analyzer {
             hue: raw.hue,
             sat: raw.sat,
         };
+        let planes_ms = t0.elapsed().as_secs_f32() * 1e3;
         let mut obs = self.head.step(k, &planes, &planes.y, &raw.y);
+        let t1 = std::time::Instant::now();
         // Which head to believe: a face detection; else, for a few frames, the last head
         // (the detector misses turned or blurred faces); else a skin or motion head whose
         // feature blobs form a symmetric eye pair with nose and mouth below.
@@ -193,7 +240,15 @@ impl Analyzer {
             motion_head: obs.motion_head.map(|r| r.to_array()),
             camera: [obs.camera.alpha, obs.camera.gamma],
         };
+        let times = StageTimes {
+            planes: planes_ms,
+            motion: obs.times_ms[0],
+            skin: obs.times_ms[1],
+            detect: obs.times_ms[2],
+            locate: t1.elapsed().as_secs_f32() * 1e3,
+        };
         FrameAnalysis {
+            times,
             record,
             planes,
             head: obs,

@@ -24,6 +24,8 @@ pub struct AnalyzeOptions {
 
 pub struct AnalyzeSummary {
     pub records: Vec<FrameRecord>,
+    /// Mean time a frame spent in each stage.
+    pub mean_times: super::StageTimes,
     pub seconds: f64,
 }
 
@@ -71,6 +73,7 @@ pub fn analyze_source(
     let start = Instant::now();
     let mut last_report = Instant::now();
     let mut records = Vec::new();
+    let mut total_times = super::StageTimes::default();
     let total = info.frames.map(|n| opts.max_frames.map_or(n, |m| m.min(n)));
     while opts.max_frames.is_none_or(|m| (records.len() as u64) < m) {
         let Some(frame) = src.next_frame()? else {
@@ -95,6 +98,7 @@ pub fn analyze_source(
         if let Some(d) = &opts.debug_dir {
             overlay::write(d, &frame.rgba, &a)?;
         }
+        total_times.add(&a.times);
         records.push(a.record);
         if opts.progress && last_report.elapsed() > Duration::from_secs(1) {
             last_report = Instant::now();
@@ -108,8 +112,10 @@ pub fn analyze_source(
     if let Some(mut j) = json {
         j.flush()?;
     }
+    let mean_times = total_times.scaled(1.0 / records.len().max(1) as f32);
     Ok(AnalyzeSummary {
         records,
+        mean_times,
         seconds: start.elapsed().as_secs_f64(),
     })
 }

@@ -5,9 +5,11 @@ pub mod context;
 pub mod cpu;
 pub mod dispatch;
 pub mod kernels;
+pub mod routed;
 pub mod types;
 
 pub use context::{GpuContext, GpuError};
 pub use dispatch::GpuKernels;
 pub use kernels::{GrowParams, Kernels};
+pub use routed::RoutedKernels;
 pub use types::*;
