@@ -8,18 +8,30 @@ mod common;
 use criterion::{criterion_group, criterion_main, Criterion};
 use facecall::analysis::Analyzer;
 use facecall::gpu::cpu::CpuKernels;
-use facecall::gpu::{CameraMotion, GrowParams, Kernels, Mask, Rect};
+use facecall::gpu::dispatch::GpuKernels;
+use facecall::gpu::{CameraMotion, GrowParams, Kernels, Mask, Rect, RoutedKernels};
 use std::sync::Arc;
 
-fn backends() -> Vec<Box<dyn Kernels>> {
-    let mut v: Vec<Box<dyn Kernels>> = vec![Box::new(CpuKernels)];
+/// The CPU twins, every kernel on the GPU, and the routed split the CLI uses by default.
+fn backends() -> Vec<(&'static str, Box<dyn Kernels>)> {
+    let mut v: Vec<(&'static str, Box<dyn Kernels>)> = vec![("cpu", Box::new(CpuKernels))];
     let software = std::env::var("FACECALL_BENCH_HARDWARE").is_err();
-    match facecall::gpu::context::GpuContext::new(software) {
-        Ok(ctx) => match facecall::gpu::dispatch::GpuKernels::new(Arc::new(ctx)) {
-            Ok(g) => v.push(Box::new(g)),
-            Err(e) => eprintln!("no GPU kernels: {e}"),
-        },
-        Err(e) => eprintln!("no GPU adapter: {e}"),
+    let gpu = || -> Option<GpuKernels> {
+        let ctx = facecall::gpu::context::GpuContext::new(software)
+            .map_err(|e| eprintln!("no GPU adapter: {e}"))
+            .ok()?;
+        GpuKernels::new(Arc::new(ctx))
+            .map_err(|e| eprintln!("no GPU kernels: {e}"))
+            .ok()
+    };
+    if let Some(g) = gpu() {
+        v.push(("gpu", Box::new(g)));
+    }
+    if let Some(g) = gpu() {
+        v.push((
+            "routed",
+            Box::new(RoutedKernels::new(g, RoutedKernels::DEFAULT_MIN_GPU_PIXELS)),
+        ));
     }
     v
 }
@@ -38,12 +50,7 @@ fn stages(c: &mut Criterion) {
         rx: 95.0,
     };
     let (rgba2, _) = common::draw_face(w, h, &spec2, 2);
-    for k in backends() {
-        let name = if k.name().starts_with("cpu") {
-            "cpu"
-        } else {
-            "gpu"
-        };
+    for (name, k) in backends() {
         let planes = k.color_planes(&rgba, w, h);
         let planes2 = k.color_planes(&rgba2, w, h);
         let cam = CameraMotion {
@@ -61,28 +68,31 @@ fn stages(c: &mut Criterion) {
         }
         let mut g = c.benchmark_group(format!("640x480/{name}"));
         g.sample_size(10);
-        g.bench_function("color_planes", |b| b.iter(|| k.color_planes(&rgba, w, h)));
-        g.bench_function("gaussian_sigma1", |b| {
-            b.iter(|| k.gaussian_blur(&planes.y, 1.0))
-        });
-        g.bench_function("sobel", |b| b.iter(|| k.sobel_magnitude(&planes.y)));
-        g.bench_function("frame_difference", |b| {
-            b.iter(|| k.frame_difference(&planes.y, &planes2.y, &cam, 12.0))
-        });
-        g.bench_function("open_9x9", |b| b.iter(|| k.open(&diff, 9)));
-        g.bench_function("median_3x3", |b| b.iter(|| k.median(&planes.y, 3)));
-        g.bench_function("label_components", |b| {
-            b.iter(|| k.label_components(&blobs, true))
-        });
-        let gp = GrowParams {
-            seed: [200.0, 110.0, 150.0],
-            weights: [0.25, 1.0, 1.0],
-            threshold: 15.0,
-        };
-        g.bench_function("grow_mask", |b| b.iter(|| k.grow_mask(&planes, &gp, None)));
-        g.bench_function("projections", |b| {
-            b.iter(|| k.integral_projections(&planes.y, Rect::new(200, 150, 440, 330)))
-        });
+        // Per kernel at 640×480 the routed split is the GPU: only the whole frame differs.
+        if name != "routed" {
+            g.bench_function("color_planes", |b| b.iter(|| k.color_planes(&rgba, w, h)));
+            g.bench_function("gaussian_sigma1", |b| {
+                b.iter(|| k.gaussian_blur(&planes.y, 1.0))
+            });
+            g.bench_function("sobel", |b| b.iter(|| k.sobel_magnitude(&planes.y)));
+            g.bench_function("frame_difference", |b| {
+                b.iter(|| k.frame_difference(&planes.y, &planes2.y, &cam, 12.0))
+            });
+            g.bench_function("open_9x9", |b| b.iter(|| k.open(&diff, 9)));
+            g.bench_function("median_3x3", |b| b.iter(|| k.median(&planes.y, 3)));
+            g.bench_function("label_components", |b| {
+                b.iter(|| k.label_components(&blobs, true))
+            });
+            let gp = GrowParams {
+                seed: [200.0, 110.0, 150.0],
+                weights: [0.25, 1.0, 1.0],
+                threshold: 15.0,
+            };
+            g.bench_function("grow_mask", |b| b.iter(|| k.grow_mask(&planes, &gp, None)));
+            g.bench_function("projections", |b| {
+                b.iter(|| k.integral_projections(&planes.y, Rect::new(200, 150, 440, 330)))
+            });
+        }
         // The drawn face is not found by the cascade, so this runs the full detector search (three
         // passes) and the skin-head path every frame.
         g.bench_function("analyze_frame_drawn", |b| {

@@ -339,12 +339,12 @@ impl HeadTracker {
             .map(|d| head_from_detection(&d, w, h));
         let detect_ms = t2.elapsed().as_secs_f32() * 1e3;
         // Skin: the map always (the analysis checks held boxes against it); its blobs, a
-        // whole-frame labelling, only when there is no detection and no tracked head to hold.
+        // whole-frame labelling, only when the detector found nothing.
         let t1 = std::time::Instant::now();
         let skin = k.close(&k.open(&skin_mask(planes), 3), 5);
         let mut skin_blobs = Vec::new();
         let mut skin_head = None;
-        if detected.is_none() && self.prev_head.is_none() {
+        if detected.is_none() {
             let sc = k.label_components(&skin, true);
             let min_skin = ((w * h) as f32 * 0.003).max(64.0) as u32;
             skin_blobs = sc
