@@ -29,7 +29,7 @@ struct Backend {
     #[arg(long)]
     cpu: bool,
     /// Run every kernel on the GPU, small organ crops included (by default images under
-    /// 256×256 run on the CPU twins, where a dispatch costs more than the work).
+    /// 512×512 px run on the CPU twins, where a dispatch costs more than the work).
     #[arg(long, conflicts_with = "cpu")]
     all_gpu: bool,
 }

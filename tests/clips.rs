@@ -159,6 +159,11 @@ fn gpu_and_cpu_paths_give_the_same_windows() {
         }
     };
     let gpu = facecall::gpu::GpuKernels::new(std::sync::Arc::new(ctx)).expect("pipelines build");
+    let ctx2 = facecall::gpu::GpuContext::new(true).expect("the adapter found above");
+    let routed = facecall::gpu::RoutedKernels::new(
+        facecall::gpu::GpuKernels::new(std::sync::Arc::new(ctx2)).expect("pipelines build"),
+        facecall::gpu::RoutedKernels::DEFAULT_MIN_GPU_PIXELS,
+    );
     for (clip, frames) in [
         ("foreman_cif", 8),
         ("carphone_qcif", 8),
@@ -183,6 +188,12 @@ fn gpu_and_cpu_paths_give_the_same_windows() {
             out
         };
         let (a, b) = (run(&gpu), run(&CpuKernels));
+        let c = run(&routed);
+        let (diff_r, face_r) = facecall::analysis::eval::compare(&c, &b);
+        assert!(
+            diff_r <= 1.0 && face_r == 0,
+            "{clip}: routed kernels differ by {diff_r} px"
+        );
         let (diff, face_diff) = facecall::analysis::eval::compare(&a, &b);
         assert!(
             diff <= 1.0 && face_diff == 0,

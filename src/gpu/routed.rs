@@ -18,8 +18,11 @@ pub struct RoutedKernels {
 }
 
 impl RoutedKernels {
-    /// 256 × 256: above the organ crops of CIF and webcam frames, below any whole frame.
-    pub const DEFAULT_MIN_GPU_PIXELS: u64 = 65_536;
+    /// 512 × 512: above the head crops of close-up webcam faces (≈ 330 × 370), below a
+    /// 640 × 480 frame. Smaller whole frames (CIF) then run on the CPU too: measured on
+    /// lavapipe, the round trips cost more than the work there (see the closing note of the
+    /// localization issue); a hardware GPU may want a lower value.
+    pub const DEFAULT_MIN_GPU_PIXELS: u64 = 262_144;
 
     pub fn new(gpu: GpuKernels, min_gpu_pixels: u64) -> Self {
         Self {
