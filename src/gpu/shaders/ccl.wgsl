@@ -71,7 +71,8 @@ fn propagate(@builtin(global_invocation_id) gid: vec3<u32>) {
     }
     let x = i32(gid.x);
     let y = i32(gid.y);
-    var m = atomicLoad(&labels[i]);
+    let cur = atomicLoad(&labels[i]);
+    var m = cur;
     m = take(m, x, y, -1, 0);
     m = take(m, x, y, 1, 0);
     m = take(m, x, y, 0, -1);
@@ -84,6 +85,12 @@ fn propagate(@builtin(global_invocation_id) gid: vec3<u32>) {
     }
     // One pointer jump on the way: m is a foreground index, and labels[m] <= m.
     m = min(m, atomicLoad(&labels[m]));
+    if (m < cur) {
+        // Hook the pixel this one pointed at to m as well (label equivalence, Hawick et al.
+        // 2010): cur and m lie in this component, so the invariant holds, and the whole tree
+        // under cur moves to m in this round instead of one pixel a round.
+        atomicMin(&labels[cur], m);
+    }
     let old = atomicMin(&labels[i], m);
     if (m < old) {
         atomicStore(&ctl[0], 1u);
