@@ -28,10 +28,7 @@ fn backends() -> Vec<(&'static str, Box<dyn Kernels>)> {
         v.push(("gpu", Box::new(g)));
     }
     if let Some(g) = gpu() {
-        v.push((
-            "routed",
-            Box::new(RoutedKernels::new(g, RoutedKernels::DEFAULT_MIN_GPU_PIXELS)),
-        ));
+        v.push(("routed", Box::new(RoutedKernels::new(g))));
     }
     v
 }

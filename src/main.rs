@@ -28,8 +28,8 @@ struct Backend {
     /// Run the plain-Rust CPU references instead of the GPU kernels.
     #[arg(long)]
     cpu: bool,
-    /// Run every kernel on the GPU, small organ crops included (by default images under
-    /// 512×512 px run on the CPU twins, where a dispatch costs more than the work).
+    /// Run every kernel on the GPU, the organ crops included (by default they run on the CPU
+    /// twins, where a dispatch costs more than the work).
     #[arg(long, conflicts_with = "cpu")]
     all_gpu: bool,
 }
@@ -110,10 +110,7 @@ fn kernels(b: Backend) -> anyhow::Result<Box<dyn Kernels>> {
     if b.all_gpu {
         return Ok(Box::new(gpu));
     }
-    Ok(Box::new(facecall::gpu::RoutedKernels::new(
-        gpu,
-        facecall::gpu::RoutedKernels::DEFAULT_MIN_GPU_PIXELS,
-    )))
+    Ok(Box::new(facecall::gpu::RoutedKernels::new(gpu)))
 }
 
 /// The embedded default source: assets/sample_cap12.y4m beside the working directory or the

@@ -162,7 +162,6 @@ fn gpu_and_cpu_paths_give_the_same_windows() {
     let ctx2 = facecall::gpu::GpuContext::new(true).expect("the adapter found above");
     let routed = facecall::gpu::RoutedKernels::new(
         facecall::gpu::GpuKernels::new(std::sync::Arc::new(ctx2)).expect("pipelines build"),
-        facecall::gpu::RoutedKernels::DEFAULT_MIN_GPU_PIXELS,
     );
     for (clip, frames) in [
         ("foreman_cif", 8),

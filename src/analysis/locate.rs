@@ -417,6 +417,7 @@ impl Locator {
         head: Rect,
         prior_angle: Option<f32>,
     ) -> Localization {
+        let k = k.for_crops();
         let crop = head.clamp_to(planes.y.width, planes.y.height);
         let c = crop_planes(planes, &crop);
         let (w, h) = (c.y.width, c.y.height);

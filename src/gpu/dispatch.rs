@@ -608,6 +608,10 @@ impl<'a> Job<'a> {
 }
 
 impl Kernels for GpuKernels {
+    fn for_crops(&self) -> &dyn Kernels {
+        self
+    }
+
     fn name(&self) -> String {
         format!(
             "gpu:{} ({})",

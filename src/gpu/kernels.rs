@@ -20,6 +20,10 @@ pub trait Kernels: Send + Sync {
     /// Short name for logs and benches ("cpu", "gpu:llvmpipe ...").
     fn name(&self) -> String;
 
+    /// The kernels to use on small crops (the organ localization calls them dozens of times a
+    /// frame on a few thousand pixels); by default these same kernels.
+    fn for_crops(&self) -> &dyn Kernels;
+
     /// RGBA8 (row-major, 4 bytes a pixel, alpha ignored) to Y, U, V (BT.601 full range:
     /// y = .299r + .587g + .114b; u = 128 + (-.168736r - .331264g + .5b);
     /// v = 128 + (.5r - .418688g - .081312b)), HSV hue in [0,1) and saturation (see ColorPlanes).

@@ -27,6 +27,10 @@ impl Kernels for CpuKernels {
         "cpu".to_string()
     }
 
+    fn for_crops(&self) -> &dyn Kernels {
+        self
+    }
+
     fn color_planes(&self, rgba: &[u8], width: u32, height: u32) -> ColorPlanes {
         color::color_planes(rgba, width, height)
     }
