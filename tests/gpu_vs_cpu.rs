@@ -377,15 +377,7 @@ fn color_planes_match() {
 fn gaussian_blur_matches() {
     let Some(k) = gpu() else { return };
     let mut rng = Rng(2);
-    let mut planes: Vec<(String, Plane)> = ODD_SIZES
-        .iter()
-        .map(|&(w, h)| {
-            (
-                format!("random {w}x{h}"),
-                random_plane(&mut rng, w, h, 255.0),
-            )
-        })
-        .collect();
+    let mut planes = random_planes(&mut rng);
     planes.push((
         "constant".into(),
         Plane::from_vec(37, 23, vec![77.25; 37 * 23]),
@@ -410,19 +402,19 @@ fn gaussian_blur_matches() {
     println!("gaussian: max |gpu - cpu| {worst:.2e} (0..255 scale)");
 }
 
+/// One random 0..255 plane of each of the odd sizes.
+fn random_planes(rng: &mut Rng) -> Vec<(String, Plane)> {
+    ODD_SIZES
+        .iter()
+        .map(|&(w, h)| (format!("random {w}x{h}"), random_plane(rng, w, h, 255.0)))
+        .collect()
+}
+
 #[test]
 fn sobel_magnitude_matches() {
     let Some(k) = gpu() else { return };
     let mut rng = Rng(3);
-    let mut planes: Vec<(String, Plane)> = ODD_SIZES
-        .iter()
-        .map(|&(w, h)| {
-            (
-                format!("random {w}x{h}"),
-                random_plane(&mut rng, w, h, 255.0),
-            )
-        })
-        .collect();
+    let mut planes = random_planes(&mut rng);
     planes.push(("smooth".into(), smooth_plane(&mut rng, 97, 61)));
     planes.push((
         "constant".into(),
@@ -501,15 +493,7 @@ fn morphology_matches_exactly() {
 fn median_matches_exactly() {
     let Some(k) = gpu() else { return };
     let mut rng = Rng(5);
-    let mut planes: Vec<(String, Plane)> = ODD_SIZES
-        .iter()
-        .map(|&(w, h)| {
-            (
-                format!("random {w}x{h}"),
-                random_plane(&mut rng, w, h, 255.0),
-            )
-        })
-        .collect();
+    let mut planes = random_planes(&mut rng);
     // Few distinct values: ties everywhere; signed zeros and negatives for the sort order.
     let q: Vec<f32> = (0..37 * 23)
         .map(|i| [-0.0, 0.0, -3.5, 2.0, 2.0][(rng.next() % 5) as usize] + (i % 2) as f32)
