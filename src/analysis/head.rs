@@ -63,21 +63,16 @@ pub struct HeadObservation {
     pub silhouette: Option<Mask>,
     /// Head box from the motion silhouette alone (the thesis's method).
     pub motion_head: Option<Rect>,
-    /// Skin map (closed) and its candidate blobs.
+    /// Skin map (closed).
     pub skin: Mask,
-    pub skin_blobs: Vec<Blob>,
-    /// Viola–Jones face detections (grouped) and the head box made from the chosen one.
-    pub faces: Vec<Detection>,
+    /// Head box made from the chosen Viola–Jones face detection.
     pub detected: Option<Rect>,
     /// Milliseconds spent on motion (§3.2), the skin map and the face detector.
     pub times_ms: [f32; 3],
     /// In-plane tilt of the detected face (radians; 0 upright), see `rotate_plane`.
     pub detected_angle: f32,
-    /// Head box from the best skin blob.
+    /// Head box from the best skin blob (only looked for when nothing was detected).
     pub skin_head: Option<Rect>,
-    /// The chosen head box, and where it came from ("skin", "motion").
-    pub head: Option<Rect>,
-    pub head_source: &'static str,
 }
 
 pub struct HeadTracker {
@@ -104,14 +99,6 @@ pub fn skin_mask(planes: &ColorPlanes) -> Mask {
 
 fn largest_blob(c: &Components) -> Option<Blob> {
     c.blobs.iter().copied().max_by_key(|b| b.area)
-}
-
-fn blob_mask(c: &Components, label: u32) -> Mask {
-    let mut m = Mask::new(c.width, c.height);
-    for (d, &l) in m.data.iter_mut().zip(&c.labels) {
-        *d = (l == label) as u8;
-    }
-    m
 }
 
 fn iou(a: &Rect, b: &Rect) -> f32 {
@@ -178,10 +165,6 @@ impl HeadTracker {
             silhouette: None,
             prev_head: None,
         }
-    }
-
-    pub fn config(&self) -> &HeadConfig {
-        &self.cfg
     }
 
     /// Detections and the in-plane angle of the frame rotation they were found in.
@@ -259,14 +242,14 @@ impl HeadTracker {
         })
     }
 
-    /// Forget the tracked head (e.g. after the face was lost for a while).
-    pub fn reset_head(&mut self) {
-        self.prev_head = None;
-    }
-
     /// Tell the tracker which head box the analysis finally accepted for this frame.
     pub fn confirm_head(&mut self, head: Option<Rect>) {
         self.prev_head = head;
+    }
+
+    /// The head box accepted for the previous frame.
+    pub fn tracked_head(&self) -> Option<Rect> {
+        self.prev_head
     }
 
     /// One frame: `y` is the low-passed luma, `planes` the low-passed colour planes.
@@ -282,8 +265,7 @@ impl HeadTracker {
         let cfg = &self.cfg;
         let mut camera = cfg.intrinsics.motion(w, h, 0.0, 0.0);
         let mut motion_mask = None;
-        let fused_prev = self.fused.take().unwrap_or_else(|| Plane::new(w, h));
-        let mut fused = fused_prev.clone();
+        let mut fused = self.fused.take().unwrap_or_else(|| Plane::new(w, h));
         if let Some(prev) = self
             .prev_y
             .as_ref()
@@ -297,11 +279,10 @@ impl HeadTracker {
             let diff = k.frame_difference(prev, y, &camera, cfg.diff_threshold);
             let m = k.open(&diff, cfg.open_n);
             // Progressive fusion: I_t = m_t + s_{t-1}; s_t = Median{I_t}.
-            let mut it = fused_prev;
-            for (a, &b) in it.data.iter_mut().zip(&m.data) {
+            for (a, &b) in fused.data.iter_mut().zip(&m.data) {
                 *a += b as f32;
             }
-            fused = k.median(&it, cfg.median_n);
+            fused = k.median(&fused, cfg.median_n);
             motion_mask = Some(m);
             self.block_pos += 1;
         }
@@ -320,7 +301,7 @@ impl HeadTracker {
                 .is_some_and(|s| s.count() as u32 > 2 * b.area)
                 && self.block_pos < cfg.fuse_n;
             if !keep_old {
-                self.silhouette = Some(blob_mask(&comps, b.label));
+                self.silhouette = Some(comps.mask_of(b.label));
             }
         }
         if self.block_pos >= cfg.fuse_n {
@@ -342,12 +323,11 @@ impl HeadTracker {
         // whole-frame labelling, only when the detector found nothing.
         let t1 = std::time::Instant::now();
         let skin = k.close(&k.open(&skin_mask(planes), 3), 5);
-        let mut skin_blobs = Vec::new();
         let mut skin_head = None;
         if detected.is_none() {
             let sc = k.label_components(&skin, true);
             let min_skin = ((w * h) as f32 * 0.003).max(64.0) as u32;
-            skin_blobs = sc
+            let skin_blobs: Vec<Blob> = sc
                 .blobs
                 .iter()
                 .copied()
@@ -376,11 +356,6 @@ impl HeadTracker {
             skin_head = best.map(|b| head_from_skin(&b.bbox, w, h));
         }
         let skin_ms = t1.elapsed().as_secs_f32() * 1e3;
-        let (head, head_source) = match (detected, skin_head) {
-            (Some(d), _) => (Some(d), "detector"),
-            (None, Some(s)) => (Some(s), "skin"),
-            (None, None) => (motion_head, "motion"),
-        };
         HeadObservation {
             camera,
             motion_mask,
@@ -388,14 +363,10 @@ impl HeadTracker {
             silhouette: self.silhouette.clone(),
             motion_head,
             skin,
-            skin_blobs,
-            faces,
             detected,
             detected_angle,
             times_ms: [motion_ms, skin_ms, detect_ms],
             skin_head,
-            head,
-            head_source: if head.is_some() { head_source } else { "none" },
         }
     }
 }
@@ -404,12 +375,10 @@ impl HeadTracker {
 fn rotate_plane(p: &Plane, angle: f32) -> Plane {
     let (w, h) = (p.width, p.height);
     let (cx, cy) = ((w as f32 - 1.0) * 0.5, (h as f32 - 1.0) * 0.5);
-    let (s, c) = angle.sin_cos();
     let mut out = Plane::new(w, h);
     for y in 0..h {
         for x in 0..w {
-            let (dx, dy) = (x as f32 - cx, y as f32 - cy);
-            let (sx, sy) = (c * dx + s * dy + cx, -s * dx + c * dy + cy);
+            let (sx, sy) = rotate_point(x as f32, y as f32, angle, cx, cy);
             out.data[(y * w + x) as usize] = bilinear(p, sx, sy);
         }
     }

@@ -259,19 +259,16 @@ fn global_grow(k: &dyn Kernels, c: &ColorPlanes, cfg: &LocateConfig) -> Option<G
                 continue;
             };
             let size = b.area as f32;
-            let mut skin = Mask::new(w, h);
-            for (d, &l) in skin.data.iter_mut().zip(&comps.labels) {
-                *d = (l == label) as u8;
-            }
-            let g = Grown {
-                skin,
-                seed: (sx, sy),
-                threshold: t,
-            };
-            if size >= t_low && size <= t_high {
-                return Some(g);
-            }
-            if best.as_ref().is_none_or(|(a, _)| b.area > *a) {
+            let fits = size >= t_low && size <= t_high;
+            if fits || best.as_ref().is_none_or(|(a, _)| b.area > *a) {
+                let g = Grown {
+                    skin: comps.mask_of(label),
+                    seed: (sx, sy),
+                    threshold: t,
+                };
+                if fits {
+                    return Some(g);
+                }
                 best = Some((b.area, g));
             }
         }

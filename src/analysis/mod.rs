@@ -131,7 +131,6 @@ pub struct Analyzer {
     head: HeadTracker,
     locator: Locator,
     since_confirmed: Option<u32>,
-    last_head: Option<Rect>,
     last_angle: f32,
     size: (u32, u32),
 }
@@ -151,14 +150,9 @@ impl Analyzer {
             head: HeadTracker::new(head),
             locator: Locator::new(loc),
             since_confirmed: None,
-            last_head: None,
             last_angle: 0.0,
             size: (width, height),
         }
-    }
-
-    pub fn head_config(&self) -> &HeadConfig {
-        self.head.config()
     }
 
     pub fn process(&mut self, k: &dyn Kernels, rgba: &[u8], index: u64) -> FrameAnalysis {
@@ -174,12 +168,12 @@ impl Analyzer {
             sat: raw.sat,
         };
         let planes_ms = t0.elapsed().as_secs_f32() * 1e3;
-        let mut obs = self.head.step(k, &planes, &planes.y, &raw.y);
+        let obs = self.head.step(k, &planes, &planes.y, &raw.y);
         let t1 = std::time::Instant::now();
         // Which head to believe: a face detection; else, for a few frames, the last head
         // (the detector misses turned or blurred faces); else a skin or motion head whose
         // feature blobs form a symmetric eye pair with nose and mouth below.
-        let (head, source) = match (obs.detected, self.last_head, self.since_confirmed) {
+        let (head, source) = match (obs.detected, self.head.tracked_head(), self.since_confirmed) {
             (Some(d), _, _) => (Some(d), "detector"),
             (None, Some(last), Some(n))
                 if n < HOLD_FRAMES && still_skin(&obs.skin, &planes, &last) =>
@@ -218,19 +212,17 @@ impl Analyzer {
         if !face {
             self.locator.reset();
         }
-        self.last_head = head.filter(|_| face);
-        self.head.confirm_head(self.last_head);
-        obs.head = head.filter(|_| face);
-        obs.head_source = if face { source } else { "none" };
+        let head = head.filter(|_| face);
+        self.head.confirm_head(head);
         let record = FrameRecord {
             frame: index,
             face,
-            head: obs.head.filter(|_| face).map(|r: Rect| r.to_array()),
+            head: head.map(|r: Rect| r.to_array()),
             windows: loc
                 .as_ref()
                 .filter(|_| face)
                 .map(|l| WindowsJson::from(&l.windows)),
-            head_source: obs.head_source,
+            head_source: if face { source } else { "none" },
             loc: if face {
                 loc.as_ref().map_or("none", |l| l.source)
             } else {

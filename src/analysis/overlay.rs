@@ -73,8 +73,8 @@ fn draw_windows(img: &mut RgbaImage, a: &FrameAnalysis) {
             draw_rect(img, &l.windows.get(o), organ_colour(o));
         }
     }
-    if let Some(hb) = a.head.head {
-        draw_rect(img, &hb, GREEN);
+    if let Some([l, t, r, b]) = a.record.head {
+        draw_rect(img, &Rect::new(l, t, r, b), GREEN);
     }
 }
 

@@ -38,10 +38,8 @@ pub fn analyze_source(
     if info.width == 0 || info.height == 0 {
         anyhow::bail!("{}: zero-size frames", info.description);
     }
-    let mut analyzer = Analyzer::new(info.width, info.height);
-    {
-        let cfg = analyzer.head_config().clone();
-        let mut cfg = cfg;
+    let mut analyzer = {
+        let mut cfg = super::head::HeadConfig::for_size(info.width, info.height);
         if let Some(f) = opts.focal {
             cfg.intrinsics.f = f;
         }
@@ -55,8 +53,8 @@ pub fn analyze_source(
             use_prior: !opts.no_prior,
             ..Default::default()
         };
-        analyzer = Analyzer::with_config(cfg, loc, info.width, info.height);
-    }
+        Analyzer::with_config(cfg, loc, info.width, info.height)
+    };
     let mut json = match &opts.json {
         Some(p) => Some(std::io::BufWriter::new({
             if let Some(dir) = p.parent().filter(|d| !d.as_os_str().is_empty()) {

@@ -166,4 +166,15 @@ pub struct Components {
     pub blobs: Vec<Blob>,
 }
 
+impl Components {
+    /// The pixels of one component as a mask.
+    pub fn mask_of(&self, label: u32) -> Mask {
+        Mask {
+            width: self.width,
+            height: self.height,
+            data: self.labels.iter().map(|&l| (l == label) as u8).collect(),
+        }
+    }
+}
+
 pub const NO_LABEL: u32 = u32::MAX;
