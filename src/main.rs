@@ -63,6 +63,9 @@ enum Command {
         /// prior of the detected head box.
         #[arg(long)]
         no_prior: bool,
+        /// Report the templates' points as fitted, without the temporal smoothing.
+        #[arg(long)]
+        raw_points: bool,
         #[command(flatten)]
         backend: Backend,
     },
@@ -96,6 +99,9 @@ enum Command {
         /// See `analyze --no-prior`.
         #[arg(long)]
         no_prior: bool,
+        /// See `analyze --raw-points`.
+        #[arg(long)]
+        raw_points: bool,
         #[command(flatten)]
         backend: Backend,
     },
@@ -194,6 +200,7 @@ fn run() -> anyhow::Result<()> {
             theta,
             camera,
             no_prior,
+            raw_points,
             backend,
         } => {
             let k = kernels(backend)?;
@@ -226,6 +233,7 @@ fn run() -> anyhow::Result<()> {
                 theta,
                 camera: camera.as_deref().map(parse_camera).transpose()?,
                 no_prior,
+                raw_points,
                 progress: true,
             };
             let s = analyze_source(k.as_ref(), src.as_mut(), &opts)?;
@@ -268,6 +276,7 @@ fn run() -> anyhow::Result<()> {
             only,
             out,
             no_prior,
+            raw_points,
             backend,
         } => {
             let k = kernels(backend)?;
@@ -289,6 +298,7 @@ fn run() -> anyhow::Result<()> {
             }
             println!("backend: {}", k.name());
             print_score_header();
+            let mut landmarks = Vec::new();
             for n in names {
                 let reference = data.join("landmarks").join(format!("{n}.ref.jsonl"));
                 if !reference.exists() {
@@ -307,11 +317,14 @@ fn run() -> anyhow::Result<()> {
                 let opts = AnalyzeOptions {
                     json: Some(json.clone()),
                     no_prior,
+                    raw_points,
                     ..Default::default()
                 };
                 let s = analyze_source(k.as_ref(), src.as_mut(), &opts)?;
-                let score = eval::score(&eval::read_jsonl(&json)?, &eval::read_jsonl(&reference)?);
+                let (ours, refs) = (eval::read_jsonl(&json)?, eval::read_jsonl(&reference)?);
+                let score = eval::score(&ours, &refs);
                 print_score(&n, &score);
+                landmarks.push((n.clone(), eval::score_landmarks(&ours, &refs)));
                 eprintln!(
                     "  {n}: {:.1} fps",
                     s.records.len() as f64 / s.seconds.max(1e-9)
@@ -320,9 +333,65 @@ fn run() -> anyhow::Result<()> {
                     let _ = std::fs::remove_file(&json);
                 }
             }
+            print_landmarks(&landmarks);
         }
     }
     Ok(())
+}
+
+/// The landmark table: NME per group, over all group points, jitter against the reference's,
+/// and the mean over the single-face clips (the bars of the templates issue).
+fn print_landmarks(rows: &[(String, eval::LandmarkScore)]) {
+    print!("\n{:<22} {:>7}", "landmarks (NME)", "frames");
+    for (g, _) in eval::LANDMARK_GROUPS.iter() {
+        print!(" {:>10}", g);
+    }
+    println!(
+        " {:>7} {:>7} {:>8} {:>7}",
+        "all", "px", "reported", "jitter×"
+    );
+    let single: Vec<_> = rows
+        .iter()
+        .filter(|(n, _)| !n.starts_with("mother_daughter") && !n.starts_with("men_"))
+        .collect();
+    for (n, s) in rows {
+        print!("{:<22} {:>3}/{:<3}", n, s.scored_frames, s.ref_frames);
+        for (g, _) in eval::LANDMARK_GROUPS.iter() {
+            print!(" {:>10.4}", s.nme.get(*g).copied().unwrap_or(f64::NAN));
+        }
+        println!(
+            " {:>7.4} {:>7.2} {:>8.4} {:>7.2}",
+            s.nme_all,
+            s.px_all,
+            s.nme_reported,
+            s.jitter / s.jitter_ref.max(1e-12)
+        );
+    }
+    if single.is_empty() {
+        return;
+    }
+    let avg = |f: &dyn Fn(&eval::LandmarkScore) -> f64| {
+        let v: Vec<f64> = single
+            .iter()
+            .map(|(_, s)| f(s))
+            .filter(|x| x.is_finite())
+            .collect();
+        v.iter().sum::<f64>() / v.len().max(1) as f64
+    };
+    print!("{:<22} {:>7}", "mean, single-face", "");
+    for (g, _) in eval::LANDMARK_GROUPS.iter() {
+        print!(
+            " {:>10.4}",
+            avg(&|s| s.nme.get(*g).copied().unwrap_or(f64::NAN))
+        );
+    }
+    println!(
+        " {:>7.4} {:>7.2} {:>8.4} {:>7.2}",
+        avg(&|s| s.nme_all),
+        avg(&|s| s.px_all),
+        avg(&|s| s.nme_reported),
+        avg(&|s| s.jitter / s.jitter_ref.max(1e-12))
+    );
 }
 
 fn main() {

@@ -183,3 +183,129 @@ pub fn compare(a: &BTreeMap<u64, Value>, b: &BTreeMap<u64, Value>) -> (f64, usiz
     }
     (max_diff, face_diff)
 }
+
+/// The organ groups of the thesis's Table 3.1, as iBUG-68 indices (both sides).
+pub const LANDMARK_GROUPS: [(&str, &[u32]); 6] = [
+    ("eyes", &[36, 39, 37, 38, 40, 41, 42, 45, 43, 44, 46, 47]),
+    ("brows", &[17, 19, 21, 22, 24, 26]),
+    ("nose_sides", &[31, 35]),
+    ("nostrils", &[32, 33, 34]),
+    ("mouth", &[48, 51, 54, 57, 62, 66]),
+    ("chin", &[8]),
+];
+
+/// Landmark accuracy of one clip against the reference points.
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct LandmarkScore {
+    /// Frames where the reference has points.
+    pub ref_frames: usize,
+    /// Of those, frames where we reported points.
+    pub scored_frames: usize,
+    /// Mean NME (error / reference outer-eye-corner distance 36–45) per group.
+    pub nme: BTreeMap<String, f64>,
+    /// Mean NME over all points of the groups.
+    pub nme_all: f64,
+    /// Mean NME over every point we reported.
+    pub nme_reported: f64,
+    /// Mean error in pixels over the group points (for the thesis's Table 3.1 scale).
+    pub px_all: f64,
+    /// RMS second difference of the group points' tracks, ours and the reference's, over the
+    /// same frame triples, in units of the eye-corner distance.
+    pub jitter: f64,
+    pub jitter_ref: f64,
+}
+
+fn iod(p: &BTreeMap<u32, (f64, f64)>) -> Option<f64> {
+    let (a, b) = (p.get(&36)?, p.get(&45)?);
+    let d = ((a.0 - b.0).powi(2) + (a.1 - b.1).powi(2)).sqrt();
+    (d > 1.0).then_some(d)
+}
+
+pub fn score_landmarks(
+    ours: &BTreeMap<u64, Value>,
+    reference: &BTreeMap<u64, Value>,
+) -> LandmarkScore {
+    let mut s = LandmarkScore::default();
+    let mut group_sum: BTreeMap<&str, (f64, usize)> = BTreeMap::new();
+    let (mut all, mut rep, mut px) = ((0.0, 0usize), (0.0, 0usize), 0.0);
+    for (f, r) in reference {
+        let rp = points(r);
+        let Some(d) = iod(&rp) else { continue };
+        s.ref_frames += 1;
+        let Some(op) = ours.get(f).map(points).filter(|p| !p.is_empty()) else {
+            continue;
+        };
+        s.scored_frames += 1;
+        let err = |i: u32| -> Option<f64> {
+            let (a, b) = (op.get(&i)?, rp.get(&i)?);
+            Some(((a.0 - b.0).powi(2) + (a.1 - b.1).powi(2)).sqrt())
+        };
+        for (name, idx) in LANDMARK_GROUPS.iter() {
+            for &i in idx.iter() {
+                if let Some(e) = err(i) {
+                    let g = group_sum.entry(name).or_default();
+                    g.0 += e / d;
+                    g.1 += 1;
+                    all.0 += e / d;
+                    all.1 += 1;
+                    px += e;
+                }
+            }
+        }
+        for &i in op.keys() {
+            if let Some(e) = err(i) {
+                rep.0 += e / d;
+                rep.1 += 1;
+            }
+        }
+    }
+    let mean = |x: (f64, usize)| if x.1 == 0 { f64::NAN } else { x.0 / x.1 as f64 };
+    for (name, _) in LANDMARK_GROUPS.iter() {
+        s.nme.insert(
+            name.to_string(),
+            mean(*group_sum.get(name).unwrap_or(&(0.0, 0))),
+        );
+    }
+    s.nme_all = mean(all);
+    s.nme_reported = mean(rep);
+    s.px_all = if all.1 == 0 {
+        f64::NAN
+    } else {
+        px / all.1 as f64
+    };
+    // Jitter over frame triples where both tracks have the point.
+    let (mut j_ours, mut j_ref, mut n) = (0.0, 0.0, 0usize);
+    let frames: Vec<u64> = reference.keys().cloned().collect();
+    for w in frames.windows(3) {
+        if w[1] != w[0] + 1 || w[2] != w[1] + 1 {
+            continue;
+        }
+        let rs: Vec<_> = w.iter().map(|f| points(&reference[f])).collect();
+        let os: Vec<_> = w
+            .iter()
+            .map(|f| ours.get(f).map(points).unwrap_or_default())
+            .collect();
+        let Some(d) = iod(&rs[1]) else { continue };
+        for (_, idx) in LANDMARK_GROUPS.iter() {
+            for &i in idx.iter() {
+                let get = |v: &Vec<BTreeMap<u32, (f64, f64)>>| -> Option<[(f64, f64); 3]> {
+                    Some([*v[0].get(&i)?, *v[1].get(&i)?, *v[2].get(&i)?])
+                };
+                if let (Some(o), Some(r)) = (get(&os), get(&rs)) {
+                    let dd = |p: [(f64, f64); 3]| {
+                        (p[2].0 - 2.0 * p[1].0 + p[0].0).powi(2)
+                            + (p[2].1 - 2.0 * p[1].1 + p[0].1).powi(2)
+                    };
+                    j_ours += dd(o) / (d * d);
+                    j_ref += dd(r) / (d * d);
+                    n += 1;
+                }
+            }
+        }
+    }
+    if n > 0 {
+        s.jitter = (j_ours / n as f64).sqrt();
+        s.jitter_ref = (j_ref / n as f64).sqrt();
+    }
+    s
+}

@@ -7,6 +7,7 @@ pub mod head;
 pub mod locate;
 pub mod overlay;
 pub mod run;
+pub mod templates;
 
 use crate::gpu::{ColorPlanes, Kernels, Rect};
 use head::{HeadConfig, HeadObservation, HeadTracker};
@@ -29,6 +30,17 @@ pub struct FrameRecord {
     pub motion_head: Option<[i32; 4]>,
     /// Estimated camera pan / tilt since the previous frame (radians).
     pub camera: [f32; 2],
+    /// Template parameters per organ with confidences (§3.4).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub shapes: Option<serde_json::Value>,
+    /// iBUG-68 points the templates measured, keyed by index.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub points: Option<serde_json::Value>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub iris: Option<serde_json::Value>,
+    /// The 27 fiducial points of §5.2 in `templates::FIDUCIALS` order (null where missing).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub fiducials: Option<serde_json::Value>,
 }
 
 #[derive(Clone, Debug, serde::Serialize)]
@@ -61,6 +73,8 @@ pub struct StageTimes {
     pub detect: f32,
     /// Organ localization (region growing, blobs, windows).
     pub locate: f32,
+    /// Deformable templates, fiducial points (§3.4, §5.2).
+    pub templates: f32,
 }
 
 impl StageTimes {
@@ -70,6 +84,7 @@ impl StageTimes {
         self.skin += o.skin;
         self.detect += o.detect;
         self.locate += o.locate;
+        self.templates += o.templates;
     }
 
     pub fn scaled(&self, f: f32) -> StageTimes {
@@ -79,6 +94,7 @@ impl StageTimes {
             skin: self.skin * f,
             detect: self.detect * f,
             locate: self.locate * f,
+            templates: self.templates * f,
         }
     }
 }
@@ -87,8 +103,8 @@ impl std::fmt::Display for StageTimes {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(
             f,
-            "planes {:.1} ms, motion {:.1} ms, skin {:.1} ms, detector {:.1} ms, localization {:.1} ms",
-            self.planes, self.motion, self.skin, self.detect, self.locate
+            "planes {:.1} ms, motion {:.1} ms, skin {:.1} ms, detector {:.1} ms, localization {:.1} ms, templates {:.1} ms",
+            self.planes, self.motion, self.skin, self.detect, self.locate, self.templates
         )
     }
 }
@@ -100,6 +116,7 @@ pub struct FrameAnalysis {
     pub planes: ColorPlanes,
     pub head: HeadObservation,
     pub loc: Option<Localization>,
+    pub features: Option<templates::FeatureSet>,
 }
 
 /// Frames a face is kept without a detection (≈ 0.3 s at 25–30 fps).
@@ -130,6 +147,7 @@ fn still_skin(skin: &crate::gpu::Mask, planes: &ColorPlanes, r: &Rect) -> bool {
 pub struct Analyzer {
     head: HeadTracker,
     locator: Locator,
+    fitter: templates::FeatureFitter,
     since_confirmed: Option<u32>,
     last_angle: f32,
     size: (u32, u32),
@@ -149,10 +167,21 @@ impl Analyzer {
         Self {
             head: HeadTracker::new(head),
             locator: Locator::new(loc),
+            fitter: templates::FeatureFitter::default(),
             since_confirmed: None,
             last_angle: 0.0,
             size: (width, height),
         }
+    }
+
+    /// The source's frame rate (for the temporal smoothing of the points).
+    pub fn set_frame_rate(&mut self, fps: f32) {
+        self.fitter.set_frame_rate(fps);
+    }
+
+    /// Smoothing of the reported points (`templates::temporal`).
+    pub fn set_smoothing(&mut self, p: templates::temporal::OneEuroParams) {
+        self.fitter.set_smoothing(p);
     }
 
     pub fn process(&mut self, k: &dyn Kernels, rgba: &[u8], index: u64) -> FrameAnalysis {
@@ -211,7 +240,27 @@ impl Analyzer {
         };
         if !face {
             self.locator.reset();
+            self.fitter.reset();
         }
+        let t2 = std::time::Instant::now();
+        let features = match (head.filter(|_| face), loc.as_ref()) {
+            (Some(hb), Some(l)) => {
+                let f = self.fitter.fit(
+                    k,
+                    &planes,
+                    hb,
+                    [l.windows.eye_l, l.windows.eye_r],
+                    prior_angle.unwrap_or(0.0),
+                    Some((&l.skin, l.crop)),
+                );
+                if f.is_none() {
+                    self.fitter.reset();
+                }
+                f
+            }
+            _ => None,
+        };
+        let templates_ms = t2.elapsed().as_secs_f32() * 1e3;
         let head = head.filter(|_| face);
         self.head.confirm_head(head);
         let record = FrameRecord {
@@ -231,13 +280,18 @@ impl Analyzer {
             symmetry: loc.as_ref().map_or(0.0, |l| l.symmetry),
             motion_head: obs.motion_head.map(|r| r.to_array()),
             camera: [obs.camera.alpha, obs.camera.gamma],
+            shapes: features.as_ref().map(templates::json::shapes),
+            points: features.as_ref().map(templates::json::points),
+            iris: features.as_ref().map(templates::json::iris),
+            fiducials: features.as_ref().map(templates::json::fiducials),
         };
         let times = StageTimes {
             planes: planes_ms,
             motion: obs.times_ms[0],
             skin: obs.times_ms[1],
             detect: obs.times_ms[2],
-            locate: t1.elapsed().as_secs_f32() * 1e3,
+            locate: (t2 - t1).as_secs_f32() * 1e3,
+            templates: templates_ms,
         };
         FrameAnalysis {
             times,
@@ -245,6 +299,7 @@ impl Analyzer {
             planes,
             head: obs,
             loc,
+            features,
         }
     }
 }

@@ -1,7 +1,9 @@
 //! Debug overlays for `analyze --debug-dir`: one PNG a frame, six panels in a 3×2 grid —
 //! the frame with head box and organ windows; the motion mask m_t; the fused image s_t; the
 //! silhouette (thesis Fig. 3.31); the grown skin region with the feature blobs; the classified
-//! blobs with the windows (Figs. 3.8–3.10).
+//! blobs with the windows (Figs. 3.8–3.10); and a third row with the fitted templates (thesis
+//! Figs. 3.13, 3.16, 3.25, 3.28, 3.30): on the frame, on the face enlarged with the iBUG-68
+//! points, and the 27 fiducial points.
 
 use super::locate::{Organ, ORGANS};
 use super::FrameAnalysis;
@@ -145,8 +147,37 @@ pub fn compose(rgba: &[u8], a: &FrameAnalysis) -> RgbaImage {
         draw_rect(&mut p5, &Rect::new(sx - 1, sy - 1, sx + 1, sy + 1), GREEN);
     }
     draw_windows(&mut p6, a);
-    let mut out = RgbaImage::new(w * 3, h * 2);
-    for (i, p) in [p1, p2, p3, p4, p5, p6].iter().enumerate() {
+    let mut p7 = frame_image(rgba, w, h, 1.0);
+    let mut p9 = frame_image(rgba, w, h, 0.6);
+    let mut p8 = black(w, h);
+    if let (Some(fs), Some([l, t, r, b])) = (&a.features, a.record.head) {
+        draw_features(&mut p7, fs, &|x, y| (x, y), 1.0);
+        // The face enlarged to the panel.
+        let (cw, ch) = ((r - l + 1) as f32 * 0.8, (b - t + 1) as f32 * 0.85);
+        let (cx, cy) = (0.5 * (l + r) as f32, 0.5 * (t + b) as f32 + 0.05 * ch);
+        let scale = (w as f32 / cw).min(h as f32 / ch);
+        let (x0, y0) = (cx - 0.5 * w as f32 / scale, cy - 0.5 * h as f32 / scale);
+        let src = frame_image(rgba, w, h, 1.0);
+        p8 = RgbaImage::from_fn(w, h, |x, y| {
+            let (sx, sy) = (x0 + x as f32 / scale, y0 + y as f32 / scale);
+            if sx >= 0.0 && sy >= 0.0 && sx < w as f32 && sy < h as f32 {
+                *src.get_pixel(sx as u32, sy as u32)
+            } else {
+                Rgba([0, 0, 0, 255])
+            }
+        });
+        let tf = move |x: f32, y: f32| ((x - x0) * scale, (y - y0) * scale);
+        draw_features(&mut p8, fs, &tf, scale);
+        for &p in fs.points.values() {
+            let (x, y) = tf(p.0, p.1);
+            dot(&mut p8, x, y, 1, [255, 40, 40]);
+        }
+        for &p in fs.fiducial_points.iter().flatten() {
+            dot(&mut p9, p.0, p.1, 1, [60, 160, 255]);
+        }
+    }
+    let mut out = RgbaImage::new(w * 3, h * 3);
+    for (i, p) in [p1, p2, p3, p4, p5, p6, p7, p8, p9].iter().enumerate() {
         image::imageops::overlay(
             &mut out,
             p,
@@ -162,4 +193,88 @@ pub fn write(dir: &Path, rgba: &[u8], a: &FrameAnalysis) -> anyhow::Result<()> {
     compose(rgba, a)
         .save(&path)
         .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
+}
+
+fn dot(img: &mut RgbaImage, x: f32, y: f32, r: i32, c: [u8; 3]) {
+    let (w, h) = (img.width() as i32, img.height() as i32);
+    let (xi, yi) = (x.round() as i32, y.round() as i32);
+    for yy in yi - r..=yi + r {
+        for xx in xi - r..=xi + r {
+            if xx >= 0 && yy >= 0 && xx < w && yy < h {
+                img.put_pixel(xx as u32, yy as u32, Rgba([c[0], c[1], c[2], 255]));
+            }
+        }
+    }
+}
+
+/// A polyline through `pts` (image coordinates, mapped by `tf`).
+fn polyline(
+    img: &mut RgbaImage,
+    pts: &[(f32, f32)],
+    tf: &dyn Fn(f32, f32) -> (f32, f32),
+    c: [u8; 3],
+) {
+    for seg in pts.windows(2) {
+        let (a, b) = (tf(seg[0].0, seg[0].1), tf(seg[1].0, seg[1].1));
+        let n = ((b.0 - a.0).abs().max((b.1 - a.1).abs()).ceil() as usize).clamp(1, 4000);
+        for i in 0..=n {
+            let t = i as f32 / n as f32;
+            dot(img, a.0 + t * (b.0 - a.0), a.1 + t * (b.1 - a.1), 0, c);
+        }
+    }
+}
+
+fn draw_features(
+    img: &mut RgbaImage,
+    fs: &super::templates::FeatureSet,
+    tf: &dyn Fn(f32, f32) -> (f32, f32),
+    _scale: f32,
+) {
+    let sample = |n: usize, f: &dyn Fn(f32) -> (f32, f32)| -> Vec<(f32, f32)> {
+        (0..=n).map(|i| f(i as f32 / n as f32)).collect()
+    };
+    for e in &fs.eyes {
+        let i = e.iris;
+        let circle = sample(40, &|t| {
+            let a = t * std::f32::consts::TAU;
+            (i.x + i.r * a.cos(), i.y + i.r * a.sin())
+        });
+        polyline(img, &circle, tf, YELLOW);
+        let l = e.lids;
+        for upper in [true, false] {
+            let c = sample(24, &|t| l.lid_point(upper, (2.0 * t - 1.0) * l.w));
+            polyline(img, &c, tf, GREEN);
+        }
+    }
+    for b in fs.brows.iter().flatten() {
+        for depth in [0.0, 1.0] {
+            let c = sample(12, &|t| b.point(t, depth));
+            polyline(img, &c, tf, [255, 150, 30]);
+        }
+    }
+    if let Some(m) = &fs.mouth {
+        let n = if m.open { 4 } else { 3 };
+        let col = if m.accepted {
+            [240, 60, 240]
+        } else {
+            [140, 60, 140]
+        };
+        for c in 0..n {
+            let pts = sample(24, &|t| m.curve_point(c, (2.0 * t - 1.0) * m.l));
+            polyline(img, &pts, tf, col);
+        }
+    }
+    for n in fs.nostrils.iter().flatten() {
+        polyline(img, &n.outline(24), tf, [40, 230, 230]);
+    }
+    for s in fs.sides.iter().flatten() {
+        let c = sample(12, &|t| s.point(t));
+        polyline(img, &c, tf, [40, 230, 230]);
+    }
+    if let Some(c) = &fs.chin {
+        for side in [-1.0, 1.0] {
+            let pts = sample(16, &|t| c.point(side, t));
+            polyline(img, &pts, tf, [255, 255, 255]);
+        }
+    }
 }

@@ -18,6 +18,8 @@ pub struct AnalyzeOptions {
     pub camera: Option<CameraMode>,
     /// Localization without the face-proportion prior (the thesis's method alone).
     pub no_prior: bool,
+    /// Points as fitted, without temporal smoothing.
+    pub raw_points: bool,
     /// Print progress lines on stderr.
     pub progress: bool,
 }
@@ -53,7 +55,17 @@ pub fn analyze_source(
             use_prior: !opts.no_prior,
             ..Default::default()
         };
-        Analyzer::with_config(cfg, loc, info.width, info.height)
+        let mut a = Analyzer::with_config(cfg, loc, info.width, info.height);
+        if info.fps_num > 0 && info.fps_den > 0 {
+            a.set_frame_rate(info.fps_num as f32 / info.fps_den as f32);
+        }
+        if opts.raw_points {
+            a.set_smoothing(super::templates::temporal::OneEuroParams {
+                min_cutoff: f32::INFINITY,
+                ..Default::default()
+            });
+        }
+        a
     };
     let mut json = match &opts.json {
         Some(p) => Some(std::io::BufWriter::new({

@@ -16,8 +16,11 @@ use std::time::Duration;
 
 use super::context::{GpuContext, GpuError};
 use super::cpu;
+use super::kernels::HoughRadii;
 use super::kernels::{GrowParams, Kernels};
-use super::types::{Blob, CameraMotion, ColorPlanes, Components, Mask, Plane, Rect};
+use super::types::{
+    Blob, CameraMotion, ColorPlanes, Components, FieldStack, Mask, Plane, ProbeBatch, Rect, SlotSum,
+};
 
 /// Side of the 2-D workgroups; every 2-D shader declares `@workgroup_size(16, 16)`.
 const WG: u32 = 16;
@@ -123,6 +126,8 @@ struct Programs {
     projections: Program,
     grow: Program,
     ccl: Program,
+    hough: Program,
+    probes: Program,
 }
 
 impl Programs {
@@ -178,6 +183,18 @@ impl Programs {
                 "grow.wgsl",
                 include_str!("shaders/grow.wgsl"),
                 &[U, R, R, W],
+                &["main"],
+            ),
+            hough: p(
+                "hough.wgsl",
+                include_str!("shaders/hough.wgsl"),
+                &[U, R, W],
+                &["vote"],
+            ),
+            probes: p(
+                "probes.wgsl",
+                include_str!("shaders/probes.wgsl"),
+                &[U, R, R, R, W],
                 &["main"],
             ),
             ccl: p(
@@ -509,6 +526,10 @@ impl<'a> Job<'a> {
         let (gx, gy) = (width.div_ceil(WG), height.div_ceil(WG));
         self.check_groups(gx.max(gy))?;
         Ok((gx, gy))
+    }
+
+    fn max_groups(&self) -> u32 {
+        self.ctx.limits.max_compute_workgroups_per_dimension
     }
 
     fn check_groups(&self, g: u32) -> Result<(), GpuError> {
@@ -892,6 +913,114 @@ impl Kernels for GpuKernels {
         self.run(
             "label_components",
             |job| self.ccl(job, m, n, eight),
+            fallback,
+        )
+    }
+
+    fn hough_circles(
+        &self,
+        p: &Plane,
+        window: Rect,
+        radii: HoughRadii,
+        grad_threshold: f32,
+    ) -> Vec<u32> {
+        let fallback = || cpu::hough::hough_circles(p, window, radii, grad_threshold);
+        let r = window.clamp_to(p.width, p.height);
+        if r.is_empty() || radii.count == 0 || pixels(p.width, p.height, p.data.len()).is_none() {
+            return fallback();
+        }
+        let (ww, wh) = (r.width() as u32, r.height() as u32);
+        let cells = ww as u64 * wh as u64 * radii.count as u64;
+        self.run(
+            "hough_circles",
+            |job| {
+                let src = job.upload_f32("hough_src", &[&p.data])?;
+                let acc = job.storage("hough_acc", cells * 4)?;
+                job.clear(&acc, cells * 4);
+                let u = job.uniform(&[
+                    p.width,
+                    p.height,
+                    r.left as u32,
+                    r.top as u32,
+                    ww,
+                    wh,
+                    radii.count,
+                    0,
+                    radii.r_min.to_bits(),
+                    radii.r_step.to_bits(),
+                    grad_threshold.to_bits(),
+                    0,
+                ])?;
+                let prog = &self.programs.hough;
+                let bind = job.bind(prog, &[&u, &src, &acc]);
+                let groups = job.groups_2d(ww, wh)?;
+                job.dispatch(prog.pipeline("vote")?, &bind, groups);
+                Ok(job.read(&[(&acc, cells)])?.swap_remove(0))
+            },
+            fallback,
+        )
+    }
+
+    fn score_probes(&self, fields: &FieldStack, batch: &ProbeBatch) -> Vec<SlotSum> {
+        let fallback = || cpu::probes::score_probes(fields, batch);
+        let n = batch.candidates();
+        let consistent = fields.width > 0
+            && fields.height > 0
+            && fields.data.len() == (fields.width * fields.height * fields.layers) as usize
+            && batch.slots > 0
+            && batch.slots <= crate::gpu::types::MAX_SLOTS
+            && batch.starts.windows(2).all(|w| w[0] <= w[1])
+            && batch
+                .starts
+                .last()
+                .is_some_and(|&e| e as usize == batch.probes.len());
+        if n == 0 || batch.probes.is_empty() || !consistent {
+            return fallback();
+        }
+        let slots = batch.slots as u64;
+        let words = n as u64 * slots * 3;
+        self.run(
+            "score_probes",
+            |job| {
+                let f = job.upload_f32("probe_fields", &[&fields.data])?;
+                let pr = job.upload("probe_list", &[bytemuck::cast_slice(&batch.probes)])?;
+                let st = job.upload_u32("probe_starts", &batch.starts)?;
+                let out = job.storage("probe_out", words * 4)?;
+                let limit = job.max_groups();
+                let prog = &self.programs.probes;
+                let mut first = 0u32;
+                // One uniform a call: batches over the per-dimension group limit go as
+                // separate submissions.
+                let mut result = Vec::with_capacity(words as usize);
+                while (first as usize) < n {
+                    let count = ((n - first as usize) as u32).min(limit);
+                    let u = job.uniform(&[
+                        fields.width,
+                        fields.height,
+                        fields.layers,
+                        batch.slots,
+                        n as u32,
+                        first,
+                        0,
+                        0,
+                    ])?;
+                    let bind = job.bind(prog, &[&u, &f, &pr, &st, &out]);
+                    job.dispatch(prog.pipeline("main")?, &bind, (count, 1));
+                    let part = job.read(&[(&out, words)])?.swap_remove(0);
+                    let a = first as usize * batch.slots as usize * 3;
+                    let b = (first as usize + count as usize) * batch.slots as usize * 3;
+                    result.extend_from_slice(&part[a..b]);
+                    first += count;
+                }
+                Ok(result
+                    .chunks_exact(3)
+                    .map(|t| SlotSum {
+                        n: f32::from_bits(t[0]),
+                        sum: f32::from_bits(t[1]),
+                        sum_sq: f32::from_bits(t[2]),
+                    })
+                    .collect())
+            },
             fallback,
         )
     }

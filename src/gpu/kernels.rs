@@ -3,7 +3,10 @@
 //! (`GpuKernels`). The doc of each method is the contract both follow; tests in
 //! `tests/gpu_vs_cpu.rs` run both on lavapipe and compare.
 
-use super::types::{CameraMotion, ColorPlanes, Components, Mask, Plane, Rect};
+pub use super::cpu::hough::HoughRadii;
+use super::types::{
+    CameraMotion, ColorPlanes, Components, FieldStack, Mask, Plane, ProbeBatch, Rect, SlotSum,
+};
 
 /// Seed colour and threshold for chessboard-distance region growing (eq. 3.9).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -84,4 +87,21 @@ pub trait Kernels: Send + Sync {
     /// Connected components of the 1-pixels, 8-connected when `eight` else 4-connected; labels
     /// and per-blob area / centroid / inclusive bbox (see `Components`).
     fn label_components(&self, m: &Mask, eight: bool) -> Components;
+
+    /// Gradient-based Hough transform for dark circles over the (image-clamped) window: every
+    /// pixel whose 3x3 Sobel magnitude (unnormalised) is >= `grad_threshold` votes once per
+    /// radius at `round(p - r * g / |g|)` (round = floor(v + 0.5)); the result is
+    /// `acc[(i * wh + y) * ww + x]` (window coordinates), votes outside the window dropped.
+    fn hough_circles(
+        &self,
+        p: &Plane,
+        window: Rect,
+        radii: HoughRadii,
+        grad_threshold: f32,
+    ) -> Vec<u32>;
+
+    /// Scores a batch of template candidates: for candidate c and slot s, the count, sum and
+    /// sum of squares of the fields sampled (bilinear, clamp-to-edge) at c's probes of slot s;
+    /// `out[c * slots + s]`. Probes with a layer or slot out of range are skipped.
+    fn score_probes(&self, fields: &FieldStack, batch: &ProbeBatch) -> Vec<SlotSum>;
 }

@@ -8,8 +8,11 @@
 
 use super::cpu::CpuKernels;
 use super::dispatch::GpuKernels;
+use super::kernels::HoughRadii;
 use super::kernels::{GrowParams, Kernels};
-use super::types::{CameraMotion, ColorPlanes, Components, Mask, Plane, Rect};
+use super::types::{
+    CameraMotion, ColorPlanes, Components, FieldStack, Mask, Plane, ProbeBatch, Rect, SlotSum,
+};
 
 pub struct RoutedKernels {
     gpu: GpuKernels,
@@ -73,5 +76,17 @@ impl Kernels for RoutedKernels {
     }
     fn label_components(&self, m: &Mask, eight: bool) -> Components {
         self.gpu.label_components(m, eight)
+    }
+    fn hough_circles(
+        &self,
+        p: &Plane,
+        window: Rect,
+        radii: HoughRadii,
+        grad_threshold: f32,
+    ) -> Vec<u32> {
+        self.gpu.hough_circles(p, window, radii, grad_threshold)
+    }
+    fn score_probes(&self, fields: &FieldStack, batch: &ProbeBatch) -> Vec<SlotSum> {
+        self.gpu.score_probes(fields, batch)
     }
 }

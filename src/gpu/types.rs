@@ -178,3 +178,130 @@ impl Components {
 }
 
 pub const NO_LABEL: u32 = u32::MAX;
+
+/// Image fields a template energy samples: `layers` planes of `width * height`, stacked
+/// (layer-major). Used by `Kernels::score_probes`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FieldStack {
+    pub width: u32,
+    pub height: u32,
+    pub layers: u32,
+    pub data: Vec<f32>,
+}
+
+impl FieldStack {
+    /// Stacks same-sized planes; None when they differ in size or there are none.
+    pub fn from_planes(planes: &[&Plane]) -> Option<Self> {
+        let first = planes.first()?;
+        if planes
+            .iter()
+            .any(|p| p.width != first.width || p.height != first.height)
+        {
+            return None;
+        }
+        let mut data = Vec::with_capacity(first.data.len() * planes.len());
+        for p in planes {
+            data.extend_from_slice(&p.data);
+        }
+        Some(Self {
+            width: first.width,
+            height: first.height,
+            layers: planes.len() as u32,
+            data,
+        })
+    }
+
+    /// Bilinear sample of one layer at sub-pixel (x, y), clamp-to-edge. The GPU twin
+    /// (`probes.wgsl`) does the same arithmetic in the same order.
+    #[inline]
+    pub fn sample(&self, layer: u32, x: f32, y: f32) -> f32 {
+        let (w, h) = (self.width as i32, self.height as i32);
+        let xc = x.clamp(0.0, (w - 1) as f32);
+        let yc = y.clamp(0.0, (h - 1) as f32);
+        let x0 = xc.floor();
+        let y0 = yc.floor();
+        let fx = xc - x0;
+        let fy = yc - y0;
+        let (x0, y0) = (x0 as i32, y0 as i32);
+        let x1 = (x0 + 1).min(w - 1);
+        let y1 = (y0 + 1).min(h - 1);
+        let base = (layer as usize) * (w as usize) * (h as usize);
+        let at = |xx: i32, yy: i32| self.data[base + (yy * w + xx) as usize];
+        let top = at(x0, y0) + fx * (at(x1, y0) - at(x0, y0));
+        let bottom = at(x0, y1) + fx * (at(x1, y1) - at(x0, y1));
+        top + fy * (bottom - top)
+    }
+}
+
+/// One sample of a template energy: a sub-pixel position, the field layer to read and the
+/// accumulator (region or boundary of the template) it adds to.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct Probe {
+    pub x: f32,
+    pub y: f32,
+    pub layer: u32,
+    pub slot: u32,
+}
+
+/// The samples of many candidate parameter vectors, scored in one call: candidate `c` owns
+/// `probes[starts[c]..starts[c + 1]]`; each probe adds to one of `slots` accumulators.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct ProbeBatch {
+    pub slots: u32,
+    pub probes: Vec<Probe>,
+    pub starts: Vec<u32>,
+}
+
+/// At most this many accumulators per candidate (the GPU kernel keeps them in registers).
+pub const MAX_SLOTS: u32 = 8;
+
+impl ProbeBatch {
+    pub fn new(slots: u32) -> Self {
+        assert!(slots > 0 && slots <= MAX_SLOTS, "1..=8 slots");
+        Self {
+            slots,
+            probes: Vec::new(),
+            starts: vec![0],
+        }
+    }
+    pub fn candidates(&self) -> usize {
+        self.starts.len().saturating_sub(1)
+    }
+    #[inline]
+    pub fn push(&mut self, x: f32, y: f32, layer: u32, slot: u32) {
+        debug_assert!(slot < self.slots);
+        self.probes.push(Probe { x, y, layer, slot });
+    }
+    /// Closes the current candidate (the probes pushed since the last call).
+    pub fn end_candidate(&mut self) {
+        self.starts.push(self.probes.len() as u32);
+    }
+}
+
+/// What a slot accumulated: sample count, sum and sum of squares of the sampled values.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct SlotSum {
+    pub n: f32,
+    pub sum: f32,
+    pub sum_sq: f32,
+}
+
+impl SlotSum {
+    pub fn mean(&self) -> f32 {
+        if self.n > 0.0 {
+            self.sum / self.n
+        } else {
+            0.0
+        }
+    }
+    /// Standard deviation (population).
+    pub fn std(&self) -> f32 {
+        if self.n > 0.0 {
+            let m = self.sum / self.n;
+            (self.sum_sq / self.n - m * m).max(0.0).sqrt()
+        } else {
+            0.0
+        }
+    }
+}

@@ -10,13 +10,18 @@ pub mod color;
 pub mod frame_diff;
 pub mod gaussian;
 pub mod grow;
+pub mod hough;
 pub mod median;
 pub mod morphology;
+pub mod probes;
 pub mod projections;
 pub mod sobel;
 
 use super::kernels::{GrowParams, Kernels};
-use super::types::{CameraMotion, ColorPlanes, Components, Mask, Plane, Rect};
+use super::types::{
+    CameraMotion, ColorPlanes, Components, FieldStack, Mask, Plane, ProbeBatch, Rect, SlotSum,
+};
+use hough::HoughRadii;
 
 /// The CPU implementation of [`Kernels`].
 #[derive(Clone, Copy, Debug, Default)]
@@ -75,6 +80,20 @@ impl Kernels for CpuKernels {
 
     fn label_components(&self, m: &Mask, eight: bool) -> Components {
         ccl::label_components(m, eight)
+    }
+
+    fn hough_circles(
+        &self,
+        p: &Plane,
+        window: Rect,
+        radii: HoughRadii,
+        grad_threshold: f32,
+    ) -> Vec<u32> {
+        hough::hough_circles(p, window, radii, grad_threshold)
+    }
+
+    fn score_probes(&self, fields: &FieldStack, batch: &ProbeBatch) -> Vec<SlotSum> {
+        probes::score_probes(fields, batch)
     }
 }
 
