@@ -859,3 +859,112 @@ fn oversized_frame_falls_back_to_cpu() {
     assert_eq!(k.fallback_count(), 1);
     println!("oversized {w}x{h}: CPU fallback, result equal");
 }
+
+#[test]
+fn hough_circles_match() {
+    use facecall::gpu::HoughRadii;
+    let Some(k) = gpu() else { return };
+    let mut rng = Rng(21);
+    // A dark disc on a textured background, plus pure noise and a real frame.
+    let mut planes = vec![Plane::from_vec(
+        96,
+        80,
+        (0..96 * 80)
+            .map(|i| {
+                let (x, y) = ((i % 96) as f32, (i / 96) as f32);
+                let d = ((x - 40.3).powi(2) + (y - 37.6).powi(2)).sqrt();
+                (if d < 9.0 { 40.0 } else { 190.0 }) + 10.0 * rng.unit()
+            })
+            .collect(),
+    )];
+    planes.push(random_plane(&mut rng, 61, 47, 255.0));
+    let radii = HoughRadii {
+        r_min: 4.0,
+        r_step: 0.75,
+        count: 12,
+    };
+    for p in &planes {
+        let (w, h) = (p.width as i32, p.height as i32);
+        for r in [
+            Rect::new(0, 0, w - 1, h - 1),
+            Rect::new(5, 3, w / 2 + 7, h / 2 + 4),
+        ] {
+            let g = k.hough_circles(p, r, radii, 60.0);
+            let c = CpuKernels.hough_circles(p, r, radii, 60.0);
+            assert_eq!(g.len(), c.len());
+            // Integer atomics: equal except where a centre rounds on an exact half pixel
+            // (FMA contraction may differ); allow 0.5 % of the votes.
+            let total: u64 = c.iter().map(|&v| v as u64).sum();
+            let diff: u64 = g
+                .iter()
+                .zip(&c)
+                .map(|(&a, &b)| (a as i64 - b as i64).unsigned_abs())
+                .sum();
+            assert!(
+                diff as f64 <= 0.005 * total as f64 + 2.0,
+                "hough {}x{} {:?}: {diff} of {total} votes differ",
+                p.width,
+                p.height,
+                r.to_array()
+            );
+            let argmax = |a: &[u32]| a.iter().enumerate().max_by_key(|(_, &v)| v).map(|(i, _)| i);
+            if c.iter().any(|&v| v > 0)
+                && c.iter()
+                    .filter(|&&v| v == *c.iter().max().unwrap_or(&0))
+                    .count()
+                    == 1
+            {
+                assert_eq!(argmax(&g), argmax(&c), "hough peak moved");
+            }
+        }
+    }
+    assert_no_fallback(k);
+}
+
+#[test]
+fn score_probes_match() {
+    use facecall::gpu::{FieldStack, ProbeBatch};
+    let Some(k) = gpu() else { return };
+    let mut rng = Rng(22);
+    let layers: Vec<Plane> = (0..4).map(|_| smooth_plane(&mut rng, 83, 61)).collect();
+    let refs: Vec<&Plane> = layers.iter().collect();
+    let fields = FieldStack::from_planes(&refs).expect("same sizes");
+    // 300 candidates of 0..400 probes over 7 slots, some outside the image (clamped), some
+    // naming a missing layer or slot (skipped), one candidate empty.
+    let mut batch = ProbeBatch::new(7);
+    for c in 0..300 {
+        let n = if c == 17 {
+            0
+        } else {
+            (rng.unit() * 400.0) as usize
+        };
+        for _ in 0..n {
+            let x = rng.unit() * 95.0 - 6.0;
+            let y = rng.unit() * 73.0 - 6.0;
+            let layer = (rng.unit() * 4.2) as u32;
+            let slot = (rng.unit() * 7.0) as u32;
+            batch.push(x, y, layer, slot);
+        }
+        batch.end_candidate();
+    }
+    let g = k.score_probes(&fields, &batch);
+    let c = CpuKernels.score_probes(&fields, &batch);
+    assert_eq!(g.len(), 300 * 7);
+    assert_eq!(g.len(), c.len());
+    let mut worst = 0.0f32;
+    for (i, (a, b)) in g.iter().zip(&c).enumerate() {
+        assert_eq!(a.n, b.n, "count of candidate {} slot {}", i / 7, i % 7);
+        for (x, y) in [(a.sum, b.sum), (a.sum_sq, b.sum_sq)] {
+            let rel = (x - y).abs() / y.abs().max(1.0);
+            worst = worst.max(rel);
+            assert!(
+                rel <= 1e-4,
+                "candidate {} slot {}: {x} vs {y}",
+                i / 7,
+                i % 7
+            );
+        }
+    }
+    assert_no_fallback(k);
+    println!("score_probes: max relative diff {worst:.2e}");
+}

@@ -135,7 +135,8 @@ pub fn iris_candidates(
     if acc.len() != ww * wh * count as usize {
         return Vec::new();
     }
-    // Best radius per cell by the box-summed votes per unit circumference.
+    // Best radius per cell by the box-summed votes per unit circumference (the radius is
+    // refined afterwards: see `refine_radius`).
     let mut best = vec![(0f32, 0u32); ww * wh];
     for i in 0..count as usize {
         let r = radii.radius(i as u32);
@@ -172,7 +173,7 @@ pub fn iris_candidates(
         {
             continue;
         }
-        let r = radii.radius(best[i].1);
+        let r = refine_radius(f, x, y, radii.radius(best[i].1), (r_lo, r_hi));
         out.push(Iris {
             x,
             y,
@@ -184,6 +185,32 @@ pub fn iris_candidates(
     out.sort_by(|a, b| b.score().total_cmp(&a.score()));
     out.truncate(keep);
     out
+}
+
+/// The Hough's radius is coarse and biased small (the blurred border is a band of strong
+/// gradients, and the inner part of it votes for smaller circles as well); refine it to the
+/// radius with the strongest mean outward derivative of the luminance, sampled every 0.25 px
+/// over the lower two thirds of the circle (the upper lid often covers the top).
+fn refine_radius(f: &FaceFields, x: f32, y: f32, r0: f32, (r_lo, r_hi): (f32, f32)) -> f32 {
+    let mut best = (f32::NEG_INFINITY, r0);
+    let mut r = (0.7 * r0).max(r_lo);
+    while r <= (1.4 * r0).min(r_hi) + 1e-3 {
+        let mut s = 0.0;
+        let n = 32;
+        for k in 0..n {
+            // Angles from -30° to 210° (y down: the sides and the bottom).
+            let a = (-30.0 + 240.0 * k as f32 / (n - 1) as f32).to_radians();
+            let (c, si) = (a.cos(), a.sin());
+            let out = f.at(LUMA, x + (r + 0.5) * c, y + (r + 0.5) * si);
+            let inn = f.at(LUMA, x + (r - 0.5) * c, y + (r - 0.5) * si);
+            s += out - inn;
+        }
+        if s > best.0 {
+            best = (s, r);
+        }
+        r += 0.25;
+    }
+    best.1
 }
 
 /// Ring (r..2r) minus disc (0..0.8r) mean luminance, over 255: an iris is darker than the
@@ -278,6 +305,10 @@ fn lid_region(l: &Lids, iris: &Iris, b: &mut ProbeBatch, bounds: (u32, u32)) {
     );
 }
 
+/// Lid boundary probes closer than this many radii to the iris centre are not measured: the
+/// blurred iris border reaches ~1.3 r.
+pub const IRIS_EXCLUSION: f32 = 1.4;
+
 /// B_w of eq. 3.21, without the stretches that cross the iris: there the iris's own strong
 /// border would pull the corners inwards (measured: both corners ~0.05 eye-distances too far
 /// in with it). Those probes go to slot 1, which the energy ignores.
@@ -286,11 +317,21 @@ fn lid_boundary(l: &Lids, iris: &Iris, b: &mut ProbeBatch) {
     let start = b.probes.len();
     push_curve(b, &frame, -l.w, l.w, |u| parabola(l.h1, l.w, u), EDGE, 0);
     push_curve(b, &frame, -l.w, l.w, |u| -parabola(l.h2, l.w, u), EDGE, 0);
-    let r2 = (1.15 * iris.r).powi(2);
+    let r2 = (IRIS_EXCLUSION * iris.r).powi(2);
     for p in &mut b.probes[start..] {
         if (p.x - iris.x).powi(2) + (p.y - iris.y).powi(2) < r2 {
             p.slot = 1;
         }
+    }
+}
+
+/// -mean edge over the lid boundary outside the iris; a template may not hide more than
+/// 40 % of its boundary inside the iris (where nothing is measured).
+fn lid_edge_energy(s: &[SlotSum]) -> f32 {
+    if s[0].n < 0.6 * (s[0].n + s[1].n) {
+        f32::INFINITY
+    } else {
+        mean_or_inf(&s[0], 4.0)
     }
 }
 
@@ -300,6 +341,19 @@ fn mean_or_inf(s: &SlotSum, min_n: f32) -> f32 {
     } else {
         -s.mean()
     }
+}
+
+/// E_edge (eq. 3.21, iris stretches left out) of one lid template.
+pub fn edge_energy_of(k: &dyn Kernels, f: &FaceFields, l: &Lids, iris: &Iris) -> f32 {
+    super::search::energy_of(
+        k,
+        &f.stack,
+        2,
+        &l.params(),
+        &|p, b| lid_boundary(&Lids::from_params(p), iris, b),
+        &|_, s| lid_edge_energy(s),
+    )
+    .0
 }
 
 /// Eq. 3.19 from the iris, the two epochs, and the result. `start` replaces the eq. 3.19
@@ -348,16 +402,20 @@ pub fn fit_lids(
         2,
         &moved.params(),
         &[
-            Range::new(moved.cx - r, moved.cx + r, 0.4 * r),
-            Range::new(moved.cy - r, moved.cy + r, 0.4 * r),
-            Range::new(angle - 0.25, angle + 0.25, 0.08),
+            // "The location of the template and the size of the template are determined
+            // separately" (§3.4.1): the edge epoch may only nudge the saturation epoch's
+            // location; free, it slides the template into an eye corner, where both lids'
+            // edges are strong (drawn eye: w 9 px for 17).
+            Range::new(moved.cx - 0.3 * r, moved.cx + 0.3 * r, 0.15 * r),
+            Range::new(moved.cy - 0.3 * r, moved.cy + 0.3 * r, 0.15 * r),
+            Range::new(angle - 0.12, angle + 0.12, 0.04),
             Range::new(1.6 * r, 3.8 * r, 0.3 * r),
             Range::new(0.6 * r, 2.2 * r, 0.25 * r),
             Range::new(0.3 * r, 1.6 * r, 0.2 * r),
         ],
-        8,
+        16,
         &|p, b| lid_boundary(&Lids::from_params(p), iris, b),
-        &|_, s| mean_or_inf(&s[0], 4.0),
+        &|_, s| lid_edge_energy(s),
     );
     EyeFit {
         iris: *iris,

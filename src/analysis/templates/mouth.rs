@@ -78,8 +78,10 @@ fn flat(g: &[Vec<f32>]) -> bool {
     var.sqrt() < 0.01
 }
 
-/// Region slots: open 0 = A_u, 1 = A_o, 2 = A_l; closed 0 = A_u, 1 = A_l.
+/// Region slots from `base`: open A_u, A_o, A_l; closed A_u, A_l.
+#[allow(clippy::too_many_arguments)]
 fn regions(
+    base: u32,
     frame: &Frame,
     l: f32,
     h: &[f32],
@@ -103,7 +105,7 @@ fn regions(
             (-top, -bot),
             |u, v| v >= parabola(ha, l, u) && v < parabola(hc, l, u),
             layer,
-            slot as u32,
+            base + slot as u32,
             bounds,
         );
     }
@@ -132,14 +134,19 @@ fn region_energy(open: bool, s: &[SlotSum]) -> f32 {
     }
 }
 
+/// The curves in order, each lip at least `MIN_LIP` thick (the closed-mouth edge energy
+/// otherwise collapses both lip curves onto the two sides of the dark line between the lips).
 fn ordered(h: &[f32], open: bool, l: f32) -> bool {
-    let gap = 0.02 * l;
+    let lip = MIN_LIP * l;
     if open {
-        h[0] > h[1] + gap && h[1] >= h[2] && h[2] > h[3] + gap && h[0] > 0.0 && h[3] < 0.0
+        h[0] > h[1] + lip && h[1] >= h[2] && h[2] > h[3] + lip && h[0] > 0.0 && h[3] < 0.0
     } else {
-        h[0] > h[1] + gap && h[1] > h[2] + gap && h[0] > 0.0 && h[2] < 0.0
+        h[0] > h[1] + lip && h[1] > h[2] + lip && h[0] > 0.0 && h[2] < 0.0
     }
 }
+
+/// Thinnest lip, in mouth half-widths (reference lips: 0.21 upper, 0.37 lower).
+pub const MIN_LIP: f32 = 0.1;
 
 /// `eyes` = the midpoint between the irises (crop coordinates), `angle` the eye line, `ipd`
 /// the iris distance. `prev` is the previous frame's fit, already moved with the face.
@@ -205,7 +212,24 @@ pub fn fit_mouth(
     let nu = band[0].len();
     let cols: Vec<f32> = (0..nu).map(|i| band.iter().map(|r| r[i]).sum()).collect();
     let d = derivative(&smooth(&smooth(&cols)));
-    let (a, b) = opposite_gradients(&d, (0.5 * ipd).round() as usize)?;
+    let (mut a, mut b) = opposite_gradients(&d, (0.5 * ipd).round() as usize)?;
+    // The lips thin out towards the corners, so the steepest change of the projection lies
+    // inside them (drawn lips: 3 px in at 26-px half-widths): walk out while the projection
+    // stays 15 % of the lips' depth below the skin level outside.
+    let sm = smooth(&cols);
+    let mut outside: Vec<f32> = sm[..a].iter().chain(&sm[b + 1..]).cloned().collect();
+    if !outside.is_empty() {
+        outside.sort_by(f32::total_cmp);
+        let skin = outside[outside.len() / 2];
+        let lip = sm[a..=b].iter().cloned().fold(f32::INFINITY, f32::min);
+        let thr = skin - 0.15 * (skin - lip);
+        while a > 0 && sm[a - 1] < thr {
+            a -= 1;
+        }
+        while b + 1 < nu && sm[b + 1] < thr {
+            b += 1;
+        }
+    }
     // Corners: the horizontal projection of a narrow strip just inside each end.
     let corner = |i: usize, inward: i32| -> (f32, f32) {
         let u = u_lo + i as f32;
@@ -325,7 +349,7 @@ pub fn fit_mouth(
     let slots_region = if open { 3 } else { 2 };
     let build_r = |p: &[f32], bt: &mut ProbeBatch| {
         if ordered(p, open, l) {
-            regions(&frame, l, p, open, layer, bt, bounds);
+            regions(0, &frame, l, p, open, layer, bt, bounds);
         }
     };
     let e_r = |p: &[f32], s: &[SlotSum]| {
@@ -338,31 +362,35 @@ pub fn fit_mouth(
     let reg = pattern_search(k, &f.stack, slots_region, &h0, &ranges, 8, &build_r, &e_r);
     // Edge epoch: the same heights, tuned on the edge magnitude.
     for (i, r) in ranges.iter_mut().enumerate().take(n_curves) {
+        // The closed-mouth region energy (3.36-3.39) has no term against the skin around the
+        // lips, so it may shrink a lip to its reddest core; the edge epoch may use the whole
+        // anatomical range to find the lip border again.
         let (lo, hi) = bound(i);
-        *r = Range::new(
-            (reg.params[i] - 0.2 * l).max(lo),
-            (reg.params[i] + 0.2 * l).min(hi),
-            0.05 * l,
-        );
+        *r = Range::new(lo, hi, 0.08 * l);
     }
+    // E_2 (eqs. 3.35 / 3.40) plus E_1: the edge energy alone cannot tell the lip's outer
+    // border from the two sides of the dark line between the lips (drawn lips: the curves
+    // collapse onto the line), the region term keeps each lip on lip-coloured pixels.
     let build_e = |p: &[f32], bt: &mut ProbeBatch| {
         if ordered(p, open, l) {
             for (c, &h) in p.iter().enumerate().take(n_curves) {
                 push_curve(bt, &frame, -l, l, |u| parabola(h, l, u), EDGE, c as u32);
             }
+            regions(n_curves as u32, &frame, l, p, open, layer, bt, bounds);
         }
     };
     let e_e = |p: &[f32], s: &[SlotSum]| {
         if !ordered(p, open, l) || s.iter().any(|x| x.n < 2.0) {
             f32::INFINITY
         } else {
-            -s.iter().map(SlotSum::mean).sum::<f32>()
+            -s[..n_curves].iter().map(SlotSum::mean).sum::<f32>()
+                + region_energy(open, &s[n_curves..])
         }
     };
     let edge = pattern_search(
         k,
         &f.stack,
-        n_curves as u32,
+        (n_curves + slots_region as usize) as u32,
         &reg.params,
         &ranges,
         8,
