@@ -1,4 +1,4 @@
-//! Per-stage time of the analysis at 640×480 on the CPU references and on the GPU kernels
+//! Per-stage time of the analysis (head tracking through the templates' fiducials) at 640×480 on the CPU references and on the GPU kernels
 //! (lavapipe here, a real adapter where one exists): `cargo bench --bench stages`.
 //! Compare the two columns of one run; absolute times drift on shared machines.
 
@@ -89,6 +89,40 @@ fn stages(c: &mut Criterion) {
             g.bench_function("projections", |b| {
                 b.iter(|| k.integral_projections(&planes.y, Rect::new(200, 150, 440, 330)))
             });
+            // One Hough of an eye window and one batch of the lid edge epoch: 729 candidates
+            // (3^6) of ~160 boundary probes, over a 4-layer 240x280 face crop.
+            let radii = facecall::gpu::HoughRadii {
+                r_min: 4.0,
+                r_step: 0.75,
+                count: 10,
+            };
+            g.bench_function("hough_eye_window", |b| {
+                b.iter(|| k.hough_circles(&planes.y, Rect::new(250, 180, 330, 240), radii, 40.0))
+            });
+            let crop: Vec<facecall::gpu::Plane> = (0..4)
+                .map(|_| {
+                    facecall::gpu::Plane::from_vec(240, 280, planes.y.data[..240 * 280].to_vec())
+                })
+                .collect();
+            let refs: Vec<&facecall::gpu::Plane> = crop.iter().collect();
+            if let Some(fields) = facecall::gpu::FieldStack::from_planes(&refs) {
+                let mut batch = facecall::gpu::ProbeBatch::new(2);
+                for c in 0..729 {
+                    for i in 0..160 {
+                        let t = i as f32 / 160.0;
+                        batch.push(
+                            60.0 + 40.0 * t + (c % 9) as f32 * 0.3,
+                            90.0 + 8.0 * (t * std::f32::consts::TAU).sin(),
+                            3,
+                            (i % 2) as u32,
+                        );
+                    }
+                    batch.end_candidate();
+                }
+                g.bench_function("score_probes_729x160", |b| {
+                    b.iter(|| k.score_probes(&fields, &batch))
+                });
+            }
         }
         // The drawn face is not found by the cascade, so this runs the full detector search (three
         // passes) and the skin-head path every frame.

@@ -266,7 +266,9 @@ fn run() -> anyhow::Result<()> {
                 print_score(&ours.display().to_string(), &s);
             } else if let Some(b) = against {
                 let (d, f) = eval::compare(&a, &eval::read_jsonl(&b)?);
-                println!("max box difference {d:.0} px; frames whose face decision differs: {f}");
+                println!(
+                    "max box / point difference {d:.2} px; frames whose face decision differs: {f}"
+                );
             } else {
                 anyhow::bail!("score: give --reference REF.jsonl or --against OTHER.jsonl");
             }

@@ -4,7 +4,7 @@
 use facecall::analysis::camera::{
     estimate_rotation, mean_residual_motion, simulate_rotation, CameraIntrinsics,
 };
-use facecall::analysis::eval::{read_jsonl, score};
+use facecall::analysis::eval::{read_jsonl, score, score_landmarks, LandmarkScore};
 use facecall::analysis::run::{analyze_source, AnalyzeOptions};
 use facecall::capture::open_source;
 use facecall::gpu::cpu::frame_diff::compensate;
@@ -35,8 +35,21 @@ fn luma_frames(path: &std::path::Path, n: usize) -> Vec<Plane> {
 }
 
 fn run_clip(d: &std::path::Path, clip: &str, frames: u64) -> facecall::analysis::eval::ClipScore {
-    let json =
-        std::env::temp_dir().join(format!("facecall-test-{clip}-{}.jsonl", std::process::id()));
+    run_clip_scores(d, clip, frames).0
+}
+
+fn run_clip_scores(
+    d: &std::path::Path,
+    clip: &str,
+    frames: u64,
+) -> (facecall::analysis::eval::ClipScore, LandmarkScore) {
+    // Tests of this file run in parallel and may analyse the same clip: one file each.
+    static RUN: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+    let n = RUN.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let json = std::env::temp_dir().join(format!(
+        "facecall-test-{clip}-{}-{n}.jsonl",
+        std::process::id()
+    ));
     let mut src =
         open_source(&d.join(format!("clips/{clip}.y4m")).to_string_lossy()).expect("clip opens");
     let opts = AnalyzeOptions {
@@ -50,7 +63,38 @@ fn run_clip(d: &std::path::Path, clip: &str, frames: u64) -> facecall::analysis:
     let mut reference =
         read_jsonl(&d.join(format!("landmarks/{clip}.ref.jsonl"))).expect("reference reads");
     reference.retain(|f, _| *f < frames);
-    score(&ours, &reference)
+    (score(&ours, &reference), score_landmarks(&ours, &reference))
+}
+
+#[test]
+fn landmarks_regress_on_real_clips() {
+    let Some(d) = data() else { return };
+    // Where the templates work (webcams, a close-up with glasses, a news reader): NME (error
+    // over the reference eye-corner distance) and jitter against the reference tracks, each
+    // bound ~30 % above what `facecall eval` measured when this test was written.
+    for (clip, frames, all, eyes, jitter) in [
+        ("cap12_400x300", 60, 0.075, 0.055, 1.0),
+        ("d9_512x480", 45, 0.075, 0.045, 1.2),
+        ("single_face_640x360", 40, 0.085, 0.06, 2.5),
+        ("akiyo_cif", 40, 0.12, 0.09, 2.0),
+    ] {
+        let (_, lm) = run_clip_scores(&d, clip, frames);
+        eprintln!("{clip}: {lm:?}");
+        assert!(
+            lm.scored_frames as f64 >= 0.95 * lm.ref_frames as f64,
+            "{clip}: points in {} of {} frames",
+            lm.scored_frames,
+            lm.ref_frames
+        );
+        assert!(lm.nme_all <= all, "{clip}: NME {:.4} > {all}", lm.nme_all);
+        let e = lm.nme.get("eyes").copied().unwrap_or(f64::NAN);
+        assert!(e <= eyes, "{clip}: eye NME {e:.4} > {eyes}");
+        let j = lm.jitter / lm.jitter_ref.max(1e-12);
+        assert!(
+            j <= jitter,
+            "{clip}: jitter {j:.2} x the reference's > {jitter}"
+        );
+    }
 }
 
 #[test]

@@ -152,8 +152,8 @@ pub fn score(ours: &BTreeMap<u64, Value>, reference: &BTreeMap<u64, Value>) -> C
     s
 }
 
-/// Largest coordinate difference between the windows and head boxes of two runs, and the
-/// number of frames whose face decision differs.
+/// Largest coordinate difference between the windows, head boxes and template points of two
+/// runs, and the number of frames whose face decision (or set of points) differs.
 pub fn compare(a: &BTreeMap<u64, Value>, b: &BTreeMap<u64, Value>) -> (f64, usize) {
     let mut max_diff: f64 = 0.0;
     let mut face_diff = 0;
@@ -178,6 +178,17 @@ pub fn compare(a: &BTreeMap<u64, Value>, b: &BTreeMap<u64, Value>) -> (f64, usiz
                 for i in 0..4 {
                     max_diff = max_diff.max((ra[i] - rb[i]).abs());
                 }
+            }
+        }
+        // The template points too (a point only one run reports counts as a face difference).
+        let (pa, pb) = (points(va), points(vb));
+        if pa.len() != pb.len() {
+            face_diff += 1;
+            continue;
+        }
+        for (i, a) in &pa {
+            if let Some(b) = pb.get(i) {
+                max_diff = max_diff.max((a.0 - b.0).abs()).max((a.1 - b.1).abs());
             }
         }
     }

@@ -84,6 +84,7 @@ pub fn shapes(s: &FeatureSet) -> Value {
         );
     }
     m.insert("tracked".into(), json!(s.tracked));
+    m.insert("cost".into(), json!(s.stats));
     Value::Object(m)
 }
 

@@ -43,6 +43,7 @@ pub struct FeatureSet {
     pub ipd: f32,
     /// Whether the irises came from the tracking-restricted Hough space.
     pub tracked: bool,
+    pub stats: FitStats,
     /// The iBUG-68 points and the fiducials after temporal smoothing (`temporal`): what
     /// `analyze` reports. Fiducial i has id 100 + i in the smoother.
     pub points: BTreeMap<u32, (f32, f32)>,
@@ -269,11 +270,14 @@ impl FeatureSet {
 /// Where the iBUG brow points sit between the brow's upper (0) and lower (1) edge.
 pub const BROW_DEPTH: f32 = 0.0;
 
-/// Per-stage counts for the speed notes.
-#[derive(Clone, Copy, Debug, Default)]
+/// What one frame's fit cost: `score_probes` calls (one dispatch each on the GPU), the
+/// candidate parameter vectors and the probes they sampled, and the Hough calls.
+#[derive(Clone, Copy, Debug, Default, serde::Serialize)]
 pub struct FitStats {
     pub dispatches: usize,
     pub candidates: usize,
+    pub probes: usize,
+    pub hough: usize,
 }
 
 pub struct FeatureFitter {
@@ -324,6 +328,8 @@ impl FeatureFitter {
         skin: Option<(&Mask, Rect)>,
     ) -> Option<FeatureSet> {
         let kc = k.for_crops();
+        search::take_counts();
+        let hough_calls = std::cell::Cell::new(0usize);
         // Crop units: small faces are resampled so the head box is >= 200 px wide.
         let scale = (200.0 / head.width().max(1) as f32).clamp(1.0, 3.0);
         let hw = head.width() as f32 * scale;
@@ -356,6 +362,7 @@ impl FeatureFitter {
         };
         let search = |windows: [Rect; 2], rr: [(f32, f32); 2]| {
             let rr = rr.map(clamp_r);
+            hough_calls.set(hough_calls.get() + 2);
             let l = eye::iris_candidates(kc, &f, windows[0], rr[0], 5);
             let r = eye::iris_candidates(kc, &f, windows[1], rr[1], 5);
             tracing::debug!(?windows, ?l, ?r, "iris candidates (crop {:?})", f.crop);
@@ -515,6 +522,15 @@ impl FeatureFitter {
             angle,
             ipd,
             tracked,
+            stats: {
+                let (dispatches, candidates, probes) = search::take_counts();
+                FitStats {
+                    dispatches,
+                    candidates,
+                    probes,
+                    hough: hough_calls.get(),
+                }
+            },
             points: BTreeMap::new(),
             fiducial_points: Vec::new(),
         }

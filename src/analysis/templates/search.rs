@@ -6,6 +6,25 @@
 //! does not depend on a gradient of the (piecewise-constant in pixels) region energies.
 
 use crate::gpu::{FieldStack, Kernels, ProbeBatch, SlotSum};
+use std::cell::Cell;
+
+thread_local! {
+    /// (score_probes calls, candidates, probes) on this thread since the last `take_counts`.
+    static COUNTS: Cell<(usize, usize, usize)> = const { Cell::new((0, 0, 0)) };
+}
+
+/// The scoring calls, candidates and probes of this thread since the last call (the
+/// per-frame dispatch count of the templates).
+pub fn take_counts() -> (usize, usize, usize) {
+    COUNTS.with(|c| c.replace((0, 0, 0)))
+}
+
+fn count(candidates: usize, probes: usize) {
+    COUNTS.with(|c| {
+        let (a, b, p) = c.get();
+        c.set((a + 1, b + candidates, p + probes));
+    });
+}
 
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Range {
@@ -82,6 +101,7 @@ pub fn pattern_search(
             batch.end_candidate();
         }
         let sums = k.score_probes(fields, &batch);
+        count(cands.len(), batch.probes.len());
         scored += cands.len();
         dispatches += 1;
         let s = slots as usize;
@@ -133,5 +153,6 @@ pub fn energy_of(
     build(x, &mut batch);
     batch.end_candidate();
     let sums = k.score_probes(fields, &batch);
+    count(1, batch.probes.len());
     (energy(x, &sums), sums)
 }
