@@ -387,7 +387,12 @@ impl FeatureFitter {
                 [(0.8 * a.r, 1.25 * a.r), (0.8 * b.r, 1.25 * b.r)],
             )
             // A tracked iris that lost its darkness has drifted off the eye: search afresh.
-            .filter(|(na, nb, _)| na.contrast > 0.5 * a.contrast && nb.contrast > 0.5 * b.contrast);
+            .filter(|(na, nb, _)| na.contrast > 0.5 * a.contrast && nb.contrast > 0.5 * b.contrast)
+            // Nor may tracking leave this frame's eye windows (which follow the detected head).
+            .filter(|(na, nb, _)| {
+                let (w0, w1) = (to_crop(eye_windows[0]), to_crop(eye_windows[1]));
+                w0.contains(na.x, na.y) && w1.contains(nb.x, nb.y)
+            });
             tracked = pair.is_some();
         }
         if pair.is_none() {

@@ -148,6 +148,39 @@ fn ordered(h: &[f32], open: bool, l: f32) -> bool {
 /// Thinnest lip, in mouth half-widths (reference lips: 0.21 upper, 0.37 lower).
 pub const MIN_LIP: f32 = 0.1;
 
+/// Minus the per-column sum of each pixel's distance from the skin colour (the median of the
+/// band's outer quarters), in luminance and lip hue: lips, teeth and cavity all stand out.
+fn skin_distance_columns(
+    f: &FaceFields,
+    frame: &Frame,
+    us: (f32, f32),
+    vs: (f32, f32),
+    ipd: f32,
+) -> Vec<f32> {
+    let gh = f.grid(HUE, frame, us, vs);
+    let gl = f.grid(LUMA, frame, us, vs);
+    let nu = gh.first().map_or(0, Vec::len);
+    let outer = |g: &[Vec<f32>]| {
+        let q = ((0.2 * ipd) as usize).max(1).min(nu / 2);
+        let mut v: Vec<f32> = g
+            .iter()
+            .flat_map(|r| r[..q].iter().chain(&r[nu - q..]))
+            .cloned()
+            .collect();
+        v.sort_by(f32::total_cmp);
+        v.get(v.len() / 2).copied().unwrap_or(0.0)
+    };
+    let (hs, ls) = (outer(&gh), outer(&gl));
+    (0..nu)
+        .map(|i| {
+            -gh.iter()
+                .zip(&gl)
+                .map(|(h, l)| 4.0 * ((h[i] - hs).abs() + (l[i] - ls).abs()))
+                .sum::<f32>()
+        })
+        .collect()
+}
+
 /// `eyes` = the midpoint between the irises (crop coordinates), `angle` the eye line, `ipd`
 /// the iris distance. `prev` is the previous frame's fit, already moved with the face.
 pub fn fit_mouth(
@@ -172,6 +205,9 @@ pub fn fit_mouth(
     let (v_lo, v_hi) = match prev {
         Some(p) => {
             let (_, v) = eye_frame.to_local(p.frame.ox, p.frame.oy);
+            // Near the previous mouth, but never outside the face's proportions: unbounded,
+            // the window creeps down the chin frame after frame (foreman: 2.2 ipd below).
+            let v = v.clamp(0.9 * ipd, 1.45 * ipd);
             (v - 0.2 * ipd, v + 0.2 * ipd)
         }
         None => (0.9 * ipd, 1.45 * ipd),
@@ -210,9 +246,18 @@ pub fn fit_mouth(
         (vm - 0.15 * ipd, vm + 0.15 * ipd),
     );
     let nu = band[0].len();
-    let cols: Vec<f32> = (0..nu).map(|i| band.iter().map(|r| r[i]).sum()).collect();
-    let d = derivative(&smooth(&smooth(&cols)));
-    let (mut a, mut b) = opposite_gradients(&d, (0.5 * ipd).round() as usize)?;
+    let min_w = (0.5 * ipd).round() as usize;
+    let plausible = |ab: &(usize, usize)| (ab.1 - ab.0) as f32 <= 1.35 * ipd;
+    let mut cols: Vec<f32> = (0..nu).map(|i| band.iter().map(|r| r[i]).sum()).collect();
+    let mut found = opposite_gradients(&derivative(&smooth(&smooth(&cols))), min_w).filter(plausible);
+    if found.is_none() {
+        // The hue projection shows no dark band when the mouth is wide open (teeth and the
+        // dark cavity are not "small hue"): project instead how far each pixel is from the
+        // skin beside the mouth, in luminance and hue together (not in the thesis).
+        cols = skin_distance_columns(f, &eye_frame, (u_lo, u_hi), (vm - 0.15 * ipd, vm + 0.15 * ipd), ipd);
+        found = opposite_gradients(&derivative(&smooth(&smooth(&cols))), min_w).filter(plausible);
+    }
+    let (mut a, mut b) = found?;
     // The lips thin out towards the corners, so the steepest change of the projection lies
     // inside them (drawn lips: 3 px in at 26-px half-widths): walk out while the projection
     // stays 15 % of the lips' depth below the skin level outside.
