@@ -170,7 +170,9 @@ impl FeatureSet {
                 let l = &self.eyes[e].lids;
                 Some(l.lid_point(upper, frac * l.w))
             }
-            Src::Brow(b, t) => self.brows[b].as_ref().map(|br| br.point(t, BROW_DEPTH)),
+            Src::Brow(b, t) => self.brows[b]
+                .as_ref()
+                .map(|br| br.point(t, BROW_TAIL_DEPTH * (2.0 * t - 1.0).powi(2))),
             Src::Nostril(s) => self.nostrils[s].map(|n| n.bottom(&self.eye_frame())),
             Src::NoseBase => match self.nostrils {
                 [Some(a), Some(b)] => {
@@ -267,8 +269,10 @@ impl FeatureSet {
     }
 }
 
-/// Where the iBUG brow points sit between the brow's upper (0) and lower (1) edge.
-pub const BROW_DEPTH: f32 = 0.0;
+/// Where the iBUG brow points sit between the brow's upper (0) and lower (1) edge: on the
+/// upper edge in the middle, lower towards the ends, where the brow tapers and the iBUG
+/// contour runs along its centre (`depth = BROW_TAIL_DEPTH * (2t - 1)^2`).
+pub const BROW_TAIL_DEPTH: f32 = 0.6;
 
 /// What one frame's fit cost: `score_probes` calls (one dispatch each on the GPU), the
 /// candidate parameter vectors and the probes they sampled, and the Hough calls.
