@@ -175,7 +175,8 @@ fn draw_mouth(cx: f32, cy: f32, l: f32, h: [f32; 4], open: bool) -> ColorPlanes 
 #[test]
 fn closed_mouth_template_recovers_drawn_lips() {
     let (cx, cy, l) = (80.0, 70.0, 26.0);
-    let h = [8.0, 0.0, -11.0, -11.0];
+    // The lower lip clearly thicker, as criterion 3.43 expects of a closed mouth.
+    let h = [7.0, 0.0, -12.0, -12.0];
     let planes = draw_mouth(cx, cy, l, h, false);
     let f = fields(&planes);
     let ipd = 2.0 * l / 0.84;

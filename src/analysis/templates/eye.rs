@@ -413,7 +413,7 @@ pub fn fit_lids(
             Range::new(0.6 * r, 2.2 * r, 0.25 * r),
             Range::new(0.3 * r, 1.6 * r, 0.2 * r),
         ],
-        16,
+        10,
         &|p, b| lid_boundary(&Lids::from_params(p), iris, b),
         &|_, s| lid_edge_energy(s),
     );

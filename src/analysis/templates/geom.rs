@@ -57,7 +57,15 @@ pub fn parabola(h: f32, l: f32, u: f32) -> f32 {
     -h * (1.0 - t * t)
 }
 
-/// Boundary probes every ~0.5 px along a local curve `u -> (u, v(u))`, u in [u0, u1]
+/// Spacing of the boundary probes, in pixels (positions are sub-pixel: bilinear samples).
+pub const CURVE_STEP: f32 = 0.75;
+
+/// A region's probes are a regular lattice with at most about this many points: the
+/// energies are region means, which a lattice estimates without bias at a fraction of the
+/// cost (a 3^5 nostril batch otherwise samples every pixel of 243 leaves).
+pub const REGION_PROBES: f32 = 400.0;
+
+/// Boundary probes every `CURVE_STEP` along a local curve `u -> (u, v(u))`, u in [u0, u1]
 /// (sub-pixel sampling along the boundary, thesis §3.6).
 pub fn push_curve(
     batch: &mut ProbeBatch,
@@ -78,7 +86,7 @@ pub fn push_curve(
         len += ((p.0 - prev.0).powi(2) + (p.1 - prev.1).powi(2)).sqrt();
         prev = p;
     }
-    let n = ((len / 0.5).ceil() as usize).clamp(4, 2000);
+    let n = ((len / CURVE_STEP).ceil() as usize).clamp(4, 2000);
     for i in 0..=n {
         let u = u0 + (u1 - u0) * i as f32 / n as f32;
         let (x, y) = frame.to_image(u, v(u));
@@ -86,7 +94,7 @@ pub fn push_curve(
     }
 }
 
-/// Probes at every pixel centre whose local coordinates satisfy `inside`, within the local
+/// Probes at the pixel centres (every `stride`-th, see `REGION_PROBES`) whose local coordinates satisfy `inside`, within the local
 /// box [u0, u1] x [v0, v1]; returns how many were pushed.
 #[allow(clippy::too_many_arguments)]
 pub fn push_region(
@@ -108,9 +116,17 @@ pub fn push_region(
     let x1 = fmax(xs).ceil().min(bounds.0 as f32 - 1.0) as i32;
     let y0 = fmin(ys).floor().max(0.0) as i32;
     let y1 = fmax(ys).ceil().min(bounds.1 as f32 - 1.0) as i32;
+    let area = ((x1 - x0 + 1).max(0) * (y1 - y0 + 1).max(0)) as f32;
+    let stride = ((area / REGION_PROBES).sqrt().ceil() as i32).max(1);
+    // The lattice is fixed in crop coordinates, so neighbouring candidates sample the same
+    // pixels where they overlap.
+    let (x0, y0) = (
+        x0.div_euclid(stride) * stride,
+        y0.div_euclid(stride) * stride,
+    );
     let mut n = 0;
-    for y in y0..=y1 {
-        for x in x0..=x1 {
+    for y in (y0.max(0)..=y1).step_by(stride as usize) {
+        for x in (x0.max(0)..=x1).step_by(stride as usize) {
             let (u, v) = frame.to_local(x as f32, y as f32);
             if u >= u0 && u <= u1 && v >= v0 && v <= v1 && inside(u, v) {
                 batch.push(x as f32, y as f32, layer, slot);

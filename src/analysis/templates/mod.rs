@@ -331,6 +331,7 @@ impl FeatureFitter {
         angle: f32,
         skin: Option<(&Mask, Rect)>,
     ) -> Option<FeatureSet> {
+        let t_start = std::time::Instant::now();
         let kc = k.for_crops();
         search::take_counts();
         let hough_calls = std::cell::Cell::new(0usize);
@@ -418,10 +419,12 @@ impl FeatureFitter {
                 Lids { angle, ..l }
             })
         };
+        let t_eyes = std::time::Instant::now();
         let eyes = [
             eye::fit_lids(kc, &f, &il, angle, start(0, &il)),
             eye::fit_lids(kc, &f, &ir, angle, start(1, &ir)),
         ];
+        let t_brows = std::time::Instant::now();
         let brows = [0usize, 1].map(|e| {
             let l = &eyes[e].lids;
             let prev_w = prev
@@ -452,11 +455,13 @@ impl FeatureFitter {
                 .map(|m| m.affine(1.0, mid.0 - pm.0, mid.1 - pm.1)),
             _ => None,
         };
+        let t_mouth = std::time::Instant::now();
         let mouth = mouth::fit_mouth(kc, &f, mid, angle, ipd, prev_mouth.as_ref());
         let eye_frame = Frame::new(mid.0, mid.1, angle);
         let v_mouth = mouth
             .as_ref()
             .map_or(1.1 * ipd, |m| eye_frame.to_local(m.frame.ox, m.frame.oy).1);
+        let t_nose = std::time::Instant::now();
         let found = nose::nostril_blobs(
             kc,
             &f,
@@ -486,6 +491,7 @@ impl FeatureFitter {
             let start = prev.as_ref().and_then(|p| p.sides[s]).map(|n| (n.len, n.h));
             Some(nose::fit_side(kc, &f, ns1, sign, angle, ipd, start).0)
         });
+        let t_chin = std::time::Instant::now();
         let chin = mouth.as_ref().map(|m| {
             let nose_c = match nostrils {
                 [Some(a), Some(b)] => {
@@ -510,6 +516,15 @@ impl FeatureFitter {
                 start.as_ref(),
             )
         });
+        tracing::debug!(
+            "templates: irises {:.1} ms, lids {:.1}, brows {:.1}, mouth {:.1}, nose {:.1}, chin {:.1}",
+            (t_eyes - t_start).as_secs_f32() * 1e3,
+            (t_brows - t_eyes).as_secs_f32() * 1e3,
+            (t_mouth - t_brows).as_secs_f32() * 1e3,
+            (t_nose - t_mouth).as_secs_f32() * 1e3,
+            (t_chin - t_nose).as_secs_f32() * 1e3,
+            t_chin.elapsed().as_secs_f32() * 1e3
+        );
         let hair_u = [-0.75, -0.35, 0.0, 0.35, 0.75].map(|u: f32| u * ipd);
         let brow_v = brows
             .iter()

@@ -249,12 +249,19 @@ pub fn fit_mouth(
     let min_w = (0.5 * ipd).round() as usize;
     let plausible = |ab: &(usize, usize)| (ab.1 - ab.0) as f32 <= 1.35 * ipd;
     let mut cols: Vec<f32> = (0..nu).map(|i| band.iter().map(|r| r[i]).sum()).collect();
-    let mut found = opposite_gradients(&derivative(&smooth(&smooth(&cols))), min_w).filter(plausible);
+    let mut found =
+        opposite_gradients(&derivative(&smooth(&smooth(&cols))), min_w).filter(plausible);
     if found.is_none() {
         // The hue projection shows no dark band when the mouth is wide open (teeth and the
         // dark cavity are not "small hue"): project instead how far each pixel is from the
         // skin beside the mouth, in luminance and hue together (not in the thesis).
-        cols = skin_distance_columns(f, &eye_frame, (u_lo, u_hi), (vm - 0.15 * ipd, vm + 0.15 * ipd), ipd);
+        cols = skin_distance_columns(
+            f,
+            &eye_frame,
+            (u_lo, u_hi),
+            (vm - 0.15 * ipd, vm + 0.15 * ipd),
+            ipd,
+        );
         found = opposite_gradients(&derivative(&smooth(&smooth(&cols))), min_w).filter(plausible);
     }
     let (mut a, mut b) = found?;

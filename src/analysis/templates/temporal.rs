@@ -19,7 +19,7 @@ pub struct OneEuroParams {
 impl Default for OneEuroParams {
     fn default() -> Self {
         Self {
-            min_cutoff: 1.0,
+            min_cutoff: 0.5,
             beta: 2.0,
             d_cutoff: 1.0,
         }
