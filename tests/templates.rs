@@ -5,7 +5,7 @@ use facecall::analysis::templates::fields::FaceFields;
 use facecall::analysis::templates::geom::{parabola, Frame};
 use facecall::analysis::templates::{brow, eye, mouth, nose};
 use facecall::gpu::cpu::CpuKernels;
-use facecall::gpu::{ColorPlanes, Kernels, Rect};
+use facecall::gpu::{ColorPlanes, Rect};
 
 const SKIN: [f32; 3] = [214.0, 160.0, 130.0];
 
@@ -37,15 +37,7 @@ fn render(w: u32, h: u32, paint: &dyn Fn(f32, f32) -> [f32; 3]) -> (Vec<u8>, Col
             rgba[i + 3] = 255;
         }
     }
-    let k = CpuKernels;
-    let raw = k.color_planes(&rgba, w, h);
-    let planes = ColorPlanes {
-        y: k.gaussian_blur(&raw.y, 1.0),
-        u: k.gaussian_blur(&raw.u, 1.0),
-        v: k.gaussian_blur(&raw.v, 1.0),
-        hue: raw.hue,
-        sat: raw.sat,
-    };
+    let planes = facecall::analysis::analysis_planes(&CpuKernels, &rgba, w, h).0;
     (rgba, planes)
 }
 

@@ -3,6 +3,7 @@
 //! feature blobs, k-means into eyes / nose / mouth with the symmetry check (eq. 3.13), local
 //! region growing on luminance with a smaller threshold, and window shrinking (eqs. 3.14–3.18).
 
+use super::templates::fields::crop_plane;
 use crate::gpu::{Blob, ColorPlanes, GrowParams, Kernels, Mask, Plane, Rect};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
@@ -100,17 +101,6 @@ pub struct Localization {
     pub local_features: Mask,
     /// True when eyes, nose and mouth all came from blobs of this frame.
     pub complete: bool,
-}
-
-fn crop_plane(p: &Plane, r: &Rect) -> Plane {
-    let (w, h) = (r.width().max(0) as u32, r.height().max(0) as u32);
-    let mut out = Plane::new(w, h);
-    for y in 0..h {
-        let src = ((r.top as u32 + y) * p.width + r.left as u32) as usize;
-        out.data[(y * w) as usize..((y + 1) * w) as usize]
-            .copy_from_slice(&p.data[src..src + w as usize]);
-    }
-    out
 }
 
 fn crop_planes(c: &ColorPlanes, r: &Rect) -> ColorPlanes {

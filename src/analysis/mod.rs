@@ -119,6 +119,25 @@ pub struct FrameAnalysis {
     pub features: Option<templates::FeatureSet>,
 }
 
+/// The colour planes the analysis works on, and the unfiltered luminance: §3.3 low-passes Y,
+/// U and V first so the colours of a region look uniform (hue and saturation stay raw).
+pub fn analysis_planes(
+    k: &dyn Kernels,
+    rgba: &[u8],
+    w: u32,
+    h: u32,
+) -> (ColorPlanes, crate::gpu::Plane) {
+    let raw = k.color_planes(rgba, w, h);
+    let planes = ColorPlanes {
+        y: k.gaussian_blur(&raw.y, 1.0),
+        u: k.gaussian_blur(&raw.u, 1.0),
+        v: k.gaussian_blur(&raw.v, 1.0),
+        hue: raw.hue,
+        sat: raw.sat,
+    };
+    (planes, raw.y)
+}
+
 /// Frames a face is kept without a detection (≈ 0.3 s at 25–30 fps).
 const HOLD_FRAMES: u32 = 8;
 
@@ -187,17 +206,9 @@ impl Analyzer {
     pub fn process(&mut self, k: &dyn Kernels, rgba: &[u8], index: u64) -> FrameAnalysis {
         let (w, h) = self.size;
         let t0 = std::time::Instant::now();
-        let raw = k.color_planes(rgba, w, h);
-        // §3.3: low-pass first so the colours of a region look uniform.
-        let planes = ColorPlanes {
-            y: k.gaussian_blur(&raw.y, 1.0),
-            u: k.gaussian_blur(&raw.u, 1.0),
-            v: k.gaussian_blur(&raw.v, 1.0),
-            hue: raw.hue,
-            sat: raw.sat,
-        };
+        let (planes, raw_y) = analysis_planes(k, rgba, w, h);
         let planes_ms = t0.elapsed().as_secs_f32() * 1e3;
-        let obs = self.head.step(k, &planes, &planes.y, &raw.y);
+        let obs = self.head.step(k, &planes, &planes.y, &raw_y);
         let t1 = std::time::Instant::now();
         // Which head to believe: a face detection; else, for a few frames, the last head
         // (the detector misses turned or blurred faces); else a skin or motion head whose

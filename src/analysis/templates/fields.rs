@@ -22,6 +22,7 @@ pub struct FaceFields {
     pub stack: FieldStack,
 }
 
+/// `r` of `p` (r must lie inside p).
 pub fn crop_plane(p: &Plane, r: &Rect) -> Plane {
     let (w, h) = (r.width().max(0) as u32, r.height().max(0) as u32);
     let mut out = Plane::new(w, h);
