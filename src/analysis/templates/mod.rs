@@ -478,6 +478,27 @@ impl FeatureFitter {
             [None, Some(b)] => [Some(nose::mirror(&b, &eye_frame)), Some(b)],
             [None, None] => [None, None],
         };
+        // Tracking (§3.4.4: "the obtained parameters of the previous frame can be also used as
+        // the initial parameters"): start from the previous leaf moved with the eyes, unless
+        // this frame's blob lies elsewhere (re-anchor). Re-initialising from the blobs every
+        // frame made the nose points jitter 5x the reference's.
+        let inits = [0usize, 1].map(|s| {
+            let tracked = match (&prev, prev_mid) {
+                (Some(p), Some(pm)) => p.nostrils[s]
+                    .filter(|l| l.found)
+                    .map(|l| l.affine(1.0, mid.0 - pm.0, mid.1 - pm.1)),
+                _ => None,
+            };
+            match (tracked, inits[s]) {
+                (Some(t), Some(b)) if b.found => {
+                    let (ct, cb) = (t.centre(), b.centre());
+                    let d = ((ct.0 - cb.0).powi(2) + (ct.1 - cb.1).powi(2)).sqrt();
+                    Some(if d <= 0.5 * b.a.max(t.a) { t } else { b })
+                }
+                (Some(t), _) => Some(t),
+                (None, b) => b,
+            }
+        });
         let nostrils = inits.map(|i| i.map(|l| nose::fit_leaf(kc, &f, &l).0));
         let sides = [0usize, 1].map(|s| {
             let leaf = nostrils[s]?;

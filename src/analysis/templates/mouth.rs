@@ -365,6 +365,13 @@ pub fn fit_mouth(
         let line = -(vt + gi as f32);
         [-vt, line, -vb, -vb]
     };
+    // Tracking (§3.4.3): "the height parameters of the mouth in the previous frame can be
+    // used as the initial parameters for the current frame" (same template, scaled to this
+    // frame's width).
+    let h0 = match prev {
+        Some(p) if p.open == open && p.accepted && p.l > 0.0 => p.h.map(|h| h * l / p.l),
+        _ => h0,
+    };
     let n_curves = if open { 4 } else { 3 };
     let bound = |i: usize| -> (f32, f32) {
         let lower = if open { 3 } else { 2 };
