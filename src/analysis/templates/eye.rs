@@ -343,19 +343,6 @@ fn mean_or_inf(s: &SlotSum, min_n: f32) -> f32 {
     }
 }
 
-/// E_edge (eq. 3.21, iris stretches left out) of one lid template.
-pub fn edge_energy_of(k: &dyn Kernels, f: &FaceFields, l: &Lids, iris: &Iris) -> f32 {
-    super::search::energy_of(
-        k,
-        &f.stack,
-        2,
-        &l.params(),
-        &|p, b| lid_boundary(&Lids::from_params(p), iris, b),
-        &|_, s| lid_edge_energy(s),
-    )
-    .0
-}
-
 /// Eq. 3.19 from the iris, the two epochs, and the result. `start` replaces the eq. 3.19
 /// initialisation when tracking (the previous frame's lids, moved with the iris).
 pub fn fit_lids(

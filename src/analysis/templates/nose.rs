@@ -229,20 +229,6 @@ pub fn mirror(l: &Leaf, eye_frame: &Frame) -> Leaf {
     }
 }
 
-/// Eq. 3.48 for one leaf (tests, confidences).
-pub fn leaf_energy_of(k: &dyn Kernels, f: &FaceFields, l: &Leaf) -> f32 {
-    let bounds = f.bounds();
-    super::search::energy_of(
-        k,
-        &f.stack,
-        2,
-        &l.params(),
-        &|p, b| leaf_probes(&l.with(p), b, bounds),
-        &|_, s| leaf_energy(s),
-    )
-    .0
-}
-
 pub fn fit_leaf(k: &dyn Kernels, f: &FaceFields, init: &Leaf) -> (Leaf, f32) {
     let a = init.a;
     let bounds = f.bounds();
