@@ -56,7 +56,7 @@ pub struct SearchResult {
 
 /// Minimises `energy(params, slot_sums)` from `x0`. `build` pushes one candidate's probes
 /// (it must not call `end_candidate`); `energy` gets that candidate's `slots` sums and returns
-/// f32::INFINITY for invalid geometry. Steps halve down to `min_step` times their start.
+/// f32::INFINITY for invalid geometry. Steps halve (when the centre wins) down to 1/8 of their start, or `max_iters` rounds.
 #[allow(clippy::too_many_arguments)]
 pub fn pattern_search(
     k: &dyn Kernels,
