@@ -151,7 +151,7 @@ pub fn compose(rgba: &[u8], a: &FrameAnalysis) -> RgbaImage {
     let mut p9 = frame_image(rgba, w, h, 0.6);
     let mut p8 = black(w, h);
     if let (Some(fs), Some([l, t, r, b])) = (&a.features, a.record.head) {
-        draw_features(&mut p7, fs, &|x, y| (x, y), 1.0);
+        draw_features(&mut p7, fs, &|x, y| (x, y));
         // The face enlarged to the panel.
         let (cw, ch) = ((r - l + 1) as f32 * 0.8, (b - t + 1) as f32 * 0.85);
         let (cx, cy) = (0.5 * (l + r) as f32, 0.5 * (t + b) as f32 + 0.05 * ch);
@@ -167,7 +167,7 @@ pub fn compose(rgba: &[u8], a: &FrameAnalysis) -> RgbaImage {
             }
         });
         let tf = move |x: f32, y: f32| ((x - x0) * scale, (y - y0) * scale);
-        draw_features(&mut p8, fs, &tf, scale);
+        draw_features(&mut p8, fs, &tf);
         for &p in fs.points.values() {
             let (x, y) = tf(p.0, p.1);
             dot(&mut p8, x, y, 1, [255, 40, 40]);
@@ -228,7 +228,6 @@ fn draw_features(
     img: &mut RgbaImage,
     fs: &super::templates::FeatureSet,
     tf: &dyn Fn(f32, f32) -> (f32, f32),
-    _scale: f32,
 ) {
     let sample = |n: usize, f: &dyn Fn(f32) -> (f32, f32)| -> Vec<(f32, f32)> {
         (0..=n).map(|i| f(i as f32 / n as f32)).collect()

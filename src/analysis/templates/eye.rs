@@ -61,7 +61,7 @@ impl Lids {
     pub fn frame(&self) -> Frame {
         Frame::new(self.cx, self.cy, self.angle)
     }
-    /// Point on the upper (sign -1) or lower (+1) lid at local u.
+    /// Point on the upper (`upper`) or lower lid at local u.
     pub fn lid_point(&self, upper: bool, u: f32) -> (f32, f32) {
         let v = if upper {
             parabola(self.h1, self.w, u)
@@ -128,8 +128,8 @@ pub fn iris_candidates(
             mags.push((gx * gx + gy * gy).sqrt());
         }
     }
-    mags.sort_by(f32::total_cmp);
-    let thr = mags[mags.len() * 3 / 4].max(16.0);
+    let n75 = mags.len() * 3 / 4;
+    let thr = mags.select_nth_unstable_by(n75, f32::total_cmp).1.max(16.0);
     let acc = k.hough_circles(&f.luma, window, radii, thr);
     let (ww, wh) = (window.width() as usize, window.height() as usize);
     if acc.len() != ww * wh * count as usize {
@@ -363,7 +363,6 @@ pub fn fit_lids(
     });
     let bounds = f.bounds();
     // Saturation epoch: location only (no shrinking, §3.4.1).
-    let shape = init;
     let sat = pattern_search(
         k,
         &f.stack,
@@ -372,10 +371,10 @@ pub fn fit_lids(
         &[
             Range::new(iris.x - 1.5 * r, iris.x + 1.5 * r, 0.5 * r),
             Range::new(iris.y - 1.5 * r, iris.y + 1.5 * r, 0.5 * r),
-            Range::fixed(shape.angle),
-            Range::fixed(shape.w),
-            Range::fixed(shape.h1),
-            Range::fixed(shape.h2),
+            Range::fixed(init.angle),
+            Range::fixed(init.w),
+            Range::fixed(init.h1),
+            Range::fixed(init.h2),
         ],
         8,
         &|p, b| lid_region(&Lids::from_params(p), iris, b, bounds),

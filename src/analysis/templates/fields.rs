@@ -92,9 +92,9 @@ impl FaceFields {
         let mut edge = k.sobel_magnitude(&luma);
         // Sobel output is divided by its maximum; rescale so the 98th percentile is 1 and one
         // specular highlight does not flatten every other edge.
-        let mut sorted = edge.data.clone();
-        sorted.sort_by(f32::total_cmp);
-        let p98 = sorted[(sorted.len() * 98 / 100).min(sorted.len() - 1)];
+        let mut order = edge.data.clone();
+        let n98 = (order.len() * 98 / 100).min(order.len() - 1);
+        let p98 = *order.select_nth_unstable_by(n98, f32::total_cmp).1;
         if p98 > 0.0 {
             for v in &mut edge.data {
                 *v = (*v / p98).min(1.5);

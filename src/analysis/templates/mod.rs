@@ -443,10 +443,8 @@ impl FeatureFitter {
         let mid = (0.5 * (il.x + ir.x), 0.5 * (il.y + ir.y));
         // The previous mouth moves with the eyes.
         let prev_mid = prev.as_ref().map(|p| {
-            (
-                0.5 * (p.eyes[0].iris.x + p.eyes[1].iris.x),
-                0.5 * (p.eyes[0].iris.y + p.eyes[1].iris.y),
-            )
+            let e = p.eye_frame();
+            (e.ox, e.oy)
         });
         let prev_mouth = match (&prev, prev_mid) {
             (Some(p), Some(pm)) => p
@@ -607,6 +605,31 @@ fn skin_at(mask: &Mask, mcrop: Rect, x: f32, y: f32) -> Option<bool> {
     Some(mask.get(mx as u32, my as u32))
 }
 
+/// Walks `at(t0 + i * step)` (crop coordinates) in 1-px steps while `t` stays short of
+/// `t1`, and returns the first `t` of two in a row off the skin region (or outside it).
+fn skin_edge(
+    f: &FaceFields,
+    (mask, mcrop): (&Mask, Rect),
+    (t0, t1, step): (f32, f32, f32),
+    at: impl Fn(f32) -> (f32, f32),
+) -> Option<f32> {
+    let mut off = 0;
+    let mut t = t0;
+    while (t1 - t) * step > 0.0 {
+        let (x, y) = at(t);
+        let (x, y) = f.to_image(x, y);
+        match skin_at(mask, mcrop, x, y) {
+            Some(true) => off = 0,
+            _ => off += 1,
+        }
+        if off >= 2 {
+            return Some(t - step);
+        }
+        t += step;
+    }
+    None
+}
+
 /// Where the skin region ends along the mouth line on each side (chin end points b_l, b_r):
 /// local u, searched from 1.2 to 3.5 mouth half-widths out.
 fn silhouette_ends(
@@ -616,22 +639,11 @@ fn silhouette_ends(
     mask: &Mask,
     mcrop: Rect,
 ) -> Option<(f32, f32)> {
-    let end = |sign: f32| -> Option<f32> {
-        let mut off = 0;
-        let mut u = 1.2 * l;
-        while u < 3.5 * l {
-            let (x, y) = frame.to_image(sign * u, 0.0);
-            let (x, y) = f.to_image(x, y);
-            match skin_at(mask, mcrop, x, y) {
-                Some(true) => off = 0,
-                _ => off += 1,
-            }
-            if off >= 2 {
-                return Some(sign * (u - 1.0));
-            }
-            u += 1.0;
-        }
-        None
+    let end = |sign: f32| {
+        skin_edge(f, (mask, mcrop), (1.2 * l, 3.5 * l, 1.0), |u| {
+            frame.to_image(sign * u, 0.0)
+        })
+        .map(|u| sign * u)
     };
     Some((end(-1.0)?, end(1.0)?))
 }
@@ -647,21 +659,11 @@ fn hair_point(
     skin: Option<(&Mask, Rect)>,
 ) -> (f32, f32) {
     let (v_start, v_end) = (brow_v - 0.1 * ipd, brow_v - 1.6 * ipd);
-    if let Some((mask, mcrop)) = skin {
-        let mut off = 0;
-        let mut v = v_start;
-        while v > v_end {
-            let (x, y) = eye_frame.to_image(u, v);
-            let (x, y) = f.to_image(x, y);
-            match skin_at(mask, mcrop, x, y) {
-                Some(true) => off = 0,
-                _ => off += 1,
-            }
-            if off >= 2 {
-                return eye_frame.to_image(u, v + 2.0);
-            }
-            v -= 1.0;
-        }
+    // The last skin pixel above the brows.
+    if let Some(v) =
+        skin.and_then(|s| skin_edge(f, s, (v_start, v_end, -1.0), |v| eye_frame.to_image(u, v)))
+    {
+        return eye_frame.to_image(u, v + 1.0);
     }
     let n = (v_start - v_end).round().max(2.0) as usize;
     let prof: Vec<f32> = (0..n)

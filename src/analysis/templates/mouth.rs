@@ -6,7 +6,7 @@
 
 use super::fields::{derivative, opposite_gradients, smooth, FaceFields, EDGE, HUE, LUMA};
 use super::geom::{parabola, push_curve, push_region, Frame};
-use super::search::{energy_of, pattern_search, Range};
+use super::search::{pattern_search, Range};
 use crate::gpu::{Kernels, ProbeBatch, SlotSum};
 
 /// Closed-mouth criterion 2 (eq. 3.44): the thesis's T = 0.5 on a hue scale we read as the six
@@ -457,8 +457,10 @@ pub fn fit_mouth(
         &e_e,
     );
     let h = edge.params.clone();
-    // Confidence (eqs. 3.41–3.44) on the final heights; means of the hue field.
-    let (e_region, s) = energy_of(k, &f.stack, slots_region, &h, &build_r, &e_r);
+    // Confidence (eqs. 3.41–3.44) on the final heights; means of the hue field, from the
+    // region slots the edge epoch scored with them.
+    let s = &edge.sums[n_curves..];
+    let e_region = e_r(&h, s);
     let accepted = e_region.is_finite()
         && if open {
             (h[0] - h[1]).abs() <= (h[2] - h[3]).abs()

@@ -50,8 +50,8 @@ impl Range {
 pub struct SearchResult {
     pub params: Vec<f32>,
     pub energy: f32,
-    pub candidates_scored: usize,
-    pub dispatches: usize,
+    /// The slot sums of the result (so a caller needs no second dispatch to read them).
+    pub sums: Vec<SlotSum>,
 }
 
 /// Minimises `energy(params, slot_sums)` from `x0`. `build` pushes one candidate's probes
@@ -80,7 +80,7 @@ pub fn pattern_search(
     clamp(&mut x);
     let mut steps: Vec<f32> = ranges.iter().map(|r| r.step).collect();
     let mut best_e = f32::INFINITY;
-    let (mut scored, mut dispatches) = (0, 0);
+    let mut best_sums = vec![SlotSum::default(); slots as usize];
     let combos = 3usize.pow(active.len() as u32);
     for _ in 0..max_iters.max(1) {
         let mut cands: Vec<Vec<f32>> = Vec::with_capacity(combos);
@@ -102,8 +102,6 @@ pub fn pattern_search(
         }
         let sums = k.score_probes(fields, &batch);
         count(cands.len(), batch.probes.len());
-        scored += cands.len();
-        dispatches += 1;
         let s = slots as usize;
         // The centre (all offsets 0) is candidate (3^k - 1) / 2; ties keep it.
         let centre = (combos - 1) / 2;
@@ -117,6 +115,7 @@ pub fn pattern_search(
             }
         }
         best_e = be;
+        best_sums = sums[best * s..(best + 1) * s].to_vec();
         if best == centre {
             let mut any = false;
             for &i in &active {
@@ -135,24 +134,6 @@ pub fn pattern_search(
     SearchResult {
         params: x,
         energy: best_e,
-        candidates_scored: scored,
-        dispatches,
+        sums: best_sums,
     }
-}
-
-/// The energy of one parameter vector (for confidences and tests).
-pub fn energy_of(
-    k: &dyn Kernels,
-    fields: &FieldStack,
-    slots: u32,
-    x: &[f32],
-    build: &dyn Fn(&[f32], &mut ProbeBatch),
-    energy: &dyn Fn(&[f32], &[SlotSum]) -> f32,
-) -> (f32, Vec<SlotSum>) {
-    let mut batch = ProbeBatch::new(slots);
-    build(x, &mut batch);
-    batch.end_candidate();
-    let sums = k.score_probes(fields, &batch);
-    count(1, batch.probes.len());
-    (energy(x, &sums), sums)
 }
