@@ -288,7 +288,10 @@ pub fn fit_mouth(
         let strip = f.grid(
             layer,
             &eye_frame,
-            (u + inward as f32, u + 3.0 * inward as f32),
+            {
+                let (a, b) = (u + inward as f32, u + 3.0 * inward as f32);
+                (a.min(b), a.max(b))
+            },
             (vm - 0.2 * ipd, vm + 0.2 * ipd),
         );
         let prof = smooth(
