@@ -4,3 +4,5 @@
 pub mod analysis;
 pub mod capture;
 pub mod gpu;
+pub mod model;
+pub mod render;

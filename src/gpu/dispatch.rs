@@ -348,7 +348,7 @@ enum MorphOp {
 
 /// Runs `f` with every wgpu error class captured in scopes instead of reaching the
 /// uncaptured-error handler, and returns the first error it raised.
-fn capture_errors<T>(device: &wgpu::Device, f: impl FnOnce() -> T) -> (T, Option<wgpu::Error>) {
+pub(crate) fn capture_errors<T>(device: &wgpu::Device, f: impl FnOnce() -> T) -> (T, Option<wgpu::Error>) {
     let scopes = [
         wgpu::ErrorFilter::OutOfMemory,
         wgpu::ErrorFilter::Internal,

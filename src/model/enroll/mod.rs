@@ -1,0 +1,2 @@
+//! Enrollment: building a person's `FaceModel` from two orthogonal photos (thesis ch. 2,
+//! `two_view`) or from the first frames of a frontal clip (`video`).

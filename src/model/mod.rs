@@ -1,0 +1,10 @@
+//! The face model (thesis ch. 2 and 4): the generic mesh, the individual model a user enrolls,
+//! and its global + local adaptation to each frame.
+
+pub mod enroll;
+pub mod individual;
+pub mod mesh;
+pub mod obj;
+
+pub use individual::FaceModel;
+pub use mesh::{FaceMesh, Region};

@@ -1,0 +1,78 @@
+//! The CPU twin of `gpu::MeshRenderer`: z-buffered triangles, texture sampled bilinearly with
+//! clamp-to-edge at `uv * size - 0.5` (what a linear sampler does), pixel centres at integers.
+
+use glam::Vec2;
+use image::RgbaImage;
+
+use super::{MeshDraw, Rendered};
+
+/// Draws `mesh` textured with `texture` over `background` (whose size is the output's).
+pub fn rasterize(mesh: &MeshDraw, texture: &RgbaImage, background: &RgbaImage) -> Rendered {
+    let (w, h) = background.dimensions();
+    let mut image = background.clone();
+    let mut depth = vec![f32::INFINITY; (w * h) as usize];
+    let mut coverage = vec![false; (w * h) as usize];
+    if texture.width() == 0 || texture.height() == 0 {
+        return Rendered { image, coverage };
+    }
+    let ds = mesh.depth_scale();
+    for t in mesh.valid_triangles() {
+        let p = t.map(|i| mesh.positions[i as usize]);
+        let uv = t.map(|i| mesh.uvs[i as usize]);
+        let area = (p[1].x - p[0].x) * (p[2].y - p[0].y) - (p[2].x - p[0].x) * (p[1].y - p[0].y);
+        if !area.is_finite() || area.abs() < 1e-9 {
+            continue;
+        }
+        let min_x = p.iter().map(|q| q.x).fold(f32::INFINITY, f32::min).ceil().max(0.0);
+        let max_x = p.iter().map(|q| q.x).fold(f32::NEG_INFINITY, f32::max).floor();
+        let min_y = p.iter().map(|q| q.y).fold(f32::INFINITY, f32::min).ceil().max(0.0);
+        let max_y = p.iter().map(|q| q.y).fold(f32::NEG_INFINITY, f32::max).floor();
+        let max_x = max_x.min(w as f32 - 1.0);
+        let max_y = max_y.min(h as f32 - 1.0);
+        if min_x > max_x || min_y > max_y {
+            continue;
+        }
+        for y in min_y as u32..=max_y as u32 {
+            for x in min_x as u32..=max_x as u32 {
+                let (fx, fy) = (x as f32, y as f32);
+                let e = |a: usize, b: usize| {
+                    ((p[b].x - p[a].x) * (fy - p[a].y) - (fx - p[a].x) * (p[b].y - p[a].y)) / area
+                };
+                let (b0, b1, b2) = (e(1, 2), e(2, 0), e(0, 1));
+                if b0 < 0.0 || b1 < 0.0 || b2 < 0.0 {
+                    continue;
+                }
+                let z = b0 * p[0].z + b1 * p[1].z + b2 * p[2].z;
+                let d = (0.5 - z * ds).clamp(0.0, 1.0);
+                let k = (y * w + x) as usize;
+                if d >= depth[k] {
+                    continue;
+                }
+                depth[k] = d;
+                coverage[k] = true;
+                let u = uv[0] * b0 + uv[1] * b1 + uv[2] * b2;
+                image.put_pixel(x, y, image::Rgba(sample_bilinear(texture, u)));
+            }
+        }
+    }
+    Rendered { image, coverage }
+}
+
+/// Bilinear, clamp-to-edge, at normalised coordinates.
+pub fn sample_bilinear(tex: &RgbaImage, uv: Vec2) -> [u8; 4] {
+    let (tw, th) = tex.dimensions();
+    let x = (uv.x * tw as f32 - 0.5).clamp(0.0, tw as f32 - 1.0);
+    let y = (uv.y * th as f32 - 0.5).clamp(0.0, th as f32 - 1.0);
+    let (x0, y0) = (x.floor() as u32, y.floor() as u32);
+    let (x1, y1) = ((x0 + 1).min(tw - 1), (y0 + 1).min(th - 1));
+    let (fx, fy) = (x - x0 as f32, y - y0 as f32);
+    let px = |x, y| tex.get_pixel(x, y).0;
+    let (a, b, c, d) = (px(x0, y0), px(x1, y0), px(x0, y1), px(x1, y1));
+    let mut out = [0u8; 4];
+    for i in 0..4 {
+        let top = a[i] as f32 * (1.0 - fx) + b[i] as f32 * fx;
+        let bottom = c[i] as f32 * (1.0 - fx) + d[i] as f32 * fx;
+        out[i] = (top * (1.0 - fy) + bottom * fy).round().clamp(0.0, 255.0) as u8;
+    }
+    out
+}
