@@ -7,6 +7,7 @@ use facecall::analysis::head::CameraMode;
 use facecall::analysis::run::{analyze_source, AnalyzeOptions, LiveSource};
 use facecall::capture;
 use facecall::gpu::Kernels;
+use facecall::model::adapt::EomOrder;
 use std::path::PathBuf;
 
 #[derive(Parser)]
@@ -66,6 +67,53 @@ enum Command {
         /// Report the templates' points as fitted, without the temporal smoothing.
         #[arg(long)]
         raw_points: bool,
+        #[command(flatten)]
+        backend: Backend,
+    },
+    /// Build a person's face model (.fcm): from the first frames of a frontal clip
+    /// (`--video`), or from a front and a profile photo (`--front`, `--side`, thesis ch. 2).
+    Enroll {
+        /// A frontal clip (.y4m, image folder or camera); default: the sample clip.
+        #[arg(long, conflicts_with_all = ["front", "side"])]
+        video: Option<String>,
+        #[arg(long, requires = "side")]
+        front: Option<PathBuf>,
+        #[arg(long, requires = "front")]
+        side: Option<PathBuf>,
+        /// Frames of the clip to look at.
+        #[arg(long, default_value_t = 10)]
+        frames: usize,
+        /// Where to write the model.
+        #[arg(short, long)]
+        output: PathBuf,
+        /// Also write a PNG of the enrolled model drawn over its frame.
+        #[arg(long)]
+        overlay: Option<PathBuf>,
+        #[command(flatten)]
+        backend: Backend,
+    },
+    /// The synthetic sequence of thesis Experiment II: a real face's texture on its model,
+    /// deformed by known expressions and head motion, rendered, adapted; prints Table 4.1.
+    Synth {
+        /// The clip whose first frames give the face (default: the sample clip).
+        #[arg(long)]
+        video: Option<String>,
+        #[arg(long, default_value_t = 120)]
+        frames: usize,
+        /// Write the rendered sequence (synthetic.y4m), the true vertices (truth.jsonl) and
+        /// the adaptation (adapted.jsonl) here.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// EOM order: "sequential" (the thesis, the default with --cpu) or "coloured" (the
+        /// GPU's parallel sweeps, the default otherwise).
+        #[arg(long)]
+        eom: Option<String>,
+        /// Enlarge the frame (and the face) this many times.
+        #[arg(long, default_value_t = 2)]
+        scale: u32,
+        /// The DM's stopping |v| and |a| (the thesis: 60).
+        #[arg(long)]
+        dm_threshold: Option<f32>,
         #[command(flatten)]
         backend: Backend,
     },
@@ -187,6 +235,24 @@ fn print_score_header() {
 fn run() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.cmd {
+        Command::Enroll {
+            video,
+            front,
+            side,
+            frames,
+            output,
+            overlay,
+            backend,
+        } => enroll(video, front, side, frames, &output, overlay, backend)?,
+        Command::Synth {
+            video,
+            frames,
+            out,
+            eom,
+            scale,
+            dm_threshold,
+            backend,
+        } => synth(video, frames, out, eom, scale, dm_threshold, backend)?,
         Command::Info { software_adapter } => {
             let ctx = facecall::gpu::context::GpuContext::new(software_adapter)?;
             println!("{}", ctx.describe());
@@ -394,6 +460,219 @@ fn print_landmarks(rows: &[(String, eval::LandmarkScore)]) {
         avg(&|s| s.nme_reported),
         avg(&|s| s.jitter / s.jitter_ref.max(1e-12))
     );
+}
+
+fn open_clip(video: Option<String>) -> anyhow::Result<Box<dyn capture::FrameSource>> {
+    let input = match video {
+        Some(v) => v,
+        None => default_clip()?.to_string_lossy().into_owned(),
+    };
+    Ok(capture::open_source(&input)?)
+}
+
+fn eom_order(eom: Option<&str>, k: &dyn Kernels) -> anyhow::Result<EomOrder> {
+    match eom {
+        Some("sequential") => Ok(EomOrder::Sequential),
+        Some("coloured") | Some("colored") => Ok(EomOrder::Coloured),
+        Some(o) => anyhow::bail!("--eom: expected sequential or coloured, not {o:?}"),
+        None if k.name() == "cpu" => Ok(EomOrder::Sequential),
+        None => Ok(EomOrder::Coloured),
+    }
+}
+
+fn enroll(
+    video: Option<String>,
+    front: Option<PathBuf>,
+    side: Option<PathBuf>,
+    frames: usize,
+    output: &std::path::Path,
+    overlay: Option<PathBuf>,
+    backend: Backend,
+) -> anyhow::Result<()> {
+    let k = kernels(backend)?;
+    let model = match (front, side) {
+        (Some(f), Some(s)) => {
+            let load = |p: &PathBuf| -> anyhow::Result<image::RgbaImage> {
+                Ok(image::open(p)
+                    .with_context(|| format!("reading {}", p.display()))?
+                    .to_rgba8())
+            };
+            let r = facecall::model::enroll::two_view::enroll_two_view(&load(&f)?, &load(&s)?)?;
+            eprintln!(
+                "enroll: two-view model from {} and {}",
+                f.display(),
+                s.display()
+            );
+            r.model
+        }
+        _ => {
+            let mut src = open_clip(video)?;
+            let e = facecall::model::enroll::video::enroll_video(k.as_ref(), src.as_mut(), frames)?;
+            eprintln!(
+                "enroll: model from frame {} of {} (pose: roll {:.1}°, scale {:.2} x {:.2}; DM {} steps, EOM {} moves)",
+                e.frame_index,
+                src.info().description,
+                e.adapted.pose.angle.to_degrees(),
+                e.adapted.pose.sx,
+                e.adapted.pose.sy,
+                e.adapted.stats.dm_steps,
+                e.adapted.stats.eom_moves
+            );
+            if let Some(o) = &overlay {
+                let mut img = e.frame.clone();
+                facecall::render::overlay::wireframe(
+                    &mut img,
+                    &e.adapted.fine,
+                    &e.model.mesh.edges,
+                    [0, 255, 0, 255],
+                );
+                img.save(o).with_context(|| format!("writing {}", o.display()))?;
+            }
+            e.model
+        }
+    };
+    model.save(output)?;
+    eprintln!(
+        "enroll: wrote {} ({} vertices, texture {}x{})",
+        output.display(),
+        model.positions.len(),
+        model.texture.width(),
+        model.texture.height()
+    );
+    Ok(())
+}
+
+fn synth(
+    video: Option<String>,
+    frames: usize,
+    out: Option<PathBuf>,
+    eom: Option<String>,
+    scale: u32,
+    dm_threshold: Option<f32>,
+    backend: Backend,
+) -> anyhow::Result<()> {
+    use facecall::model::adapt::Adapter;
+    use facecall::model::synth::{evaluate, Synthesizer};
+    use std::io::Write;
+    let k = kernels(backend)?;
+    let order = eom_order(eom.as_deref(), k.as_ref())?;
+    let mut src = open_clip(video)?;
+    let e = facecall::model::enroll::video::enroll_video(k.as_ref(), src.as_mut(), 10)?;
+    let renderer = if backend.cpu {
+        None
+    } else {
+        let ctx = facecall::gpu::context::GpuContext::new(backend.software_adapter)?;
+        Some(facecall::render::MeshRenderer::new(std::sync::Arc::new(ctx))?)
+    };
+    if !(1..=4).contains(&scale) {
+        anyhow::bail!("--scale: 1 to 4");
+    }
+    // The base pose maps the normalised model onto the enrollment frame.
+    let mut base = {
+        let a = Adapter::new(e.model.clone(), order);
+        a.adapt(
+            k.as_ref(),
+            &facecall::model::synth::luma(&e.frame),
+            facecall::model::adapt::Targets::Points(&e.points),
+        )
+        .context("the enrolled model does not fit its own frame")?
+        .pose
+    };
+    let s = scale as f32;
+    // Pixel centres at integers: x' = s x + (s - 1) / 2.
+    let off = 0.5 * (s - 1.0);
+    base.tx = base.tx * s + off;
+    base.ty = base.ty * s + off;
+    base.sx *= s;
+    base.sy *= s;
+    base.sz *= s;
+    let background = image::imageops::resize(
+        &e.frame,
+        e.frame.width() * scale,
+        e.frame.height() * scale,
+        image::imageops::FilterType::Triangle,
+    );
+    let synth = Synthesizer {
+        model: &e.model,
+        base,
+        background,
+        frames,
+        renderer: renderer.as_ref(),
+    };
+    let mut adapter = Adapter::new(e.model.clone(), order);
+    if let Some(t) = dm_threshold {
+        adapter.dm.v_threshold = t;
+        adapter.dm.a_threshold = t;
+    }
+    let mut writers = match &out {
+        Some(dir) => {
+            std::fs::create_dir_all(dir)?;
+            let (w, h) = synth.background.dimensions();
+            Some((
+                capture::Y4mWriter::create(dir.join("synthetic.y4m"), w, h, 25, 1)?,
+                std::io::BufWriter::new(std::fs::File::create(dir.join("truth.jsonl"))?),
+                std::io::BufWriter::new(std::fs::File::create(dir.join("adapted.jsonl"))?),
+            ))
+        }
+        None => None,
+    };
+    let (errors, stats) = evaluate(k.as_ref(), &synth, &adapter, |t, f, a| {
+        if let Some((y4m, truth, adapted)) = writers.as_mut() {
+            y4m.write_frame(&capture::Frame {
+                width: f.image.width(),
+                height: f.image.height(),
+                pts: t as u64,
+                rgba: f.image.as_raw().clone(),
+            })?;
+            let v: Vec<[f32; 3]> = f.truth.iter().map(|p| p.to_array()).collect();
+            serde_json::to_writer(&mut *truth, &serde_json::json!({"frame": t, "vertices": v}))?;
+            truth.write_all(b"\n")?;
+            if let Some(a) = a {
+                let v: Vec<[f32; 3]> = a.vertices.iter().map(|p| p.to_array()).collect();
+                serde_json::to_writer(
+                    &mut *adapted,
+                    &serde_json::json!({"frame": t, "pose": a.pose, "vertices": v, "stats": a.stats}),
+                )?;
+                adapted.write_all(b"\n")?;
+            }
+        }
+        Ok(())
+    })?;
+    if let Some((y4m, mut truth, mut adapted)) = writers {
+        y4m.finish()?;
+        truth.flush()?;
+        adapted.flush()?;
+    }
+    println!(
+        "synthetic sequence: {frames} frames of {} (model from frame {}), {} on {}",
+        src.info().description,
+        e.frame_index,
+        match order {
+            EomOrder::Sequential => "EOM sequential (thesis order)",
+            EomOrder::Coloured => "EOM graph-coloured",
+        },
+        k.name()
+    );
+    println!("{:<14} {:>10} {:>10} {:>10}", "region", "coarse px", "fine px", "vertex-frames");
+    for (label, c, f, n) in errors.table() {
+        println!("{label:<14} {c:>10.3} {f:>10.3} {n:>10}");
+    }
+    let n = stats.len().max(1) as f32;
+    let mean = |f: &dyn Fn(&facecall::model::adapt::AdaptStats) -> f32| {
+        stats.iter().map(f).sum::<f32>() / n
+    };
+    println!(
+        "per frame: DM {:.0} steps {:.1} ms, EOM {:.0} rounds {:.0} moves {:.1} ms; energy global {:.0} -> coarse {:.0} -> fine {:.0}",
+        mean(&|s| s.dm_steps as f32),
+        mean(&|s| s.dm_ms),
+        mean(&|s| s.eom_rounds as f32),
+        mean(&|s| s.eom_moves as f32),
+        mean(&|s| s.eom_ms),
+        mean(&|s| s.energy[0]),
+        mean(&|s| s.energy[1]),
+        mean(&|s| s.energy[2]),
+    );
+    Ok(())
 }
 
 fn main() {

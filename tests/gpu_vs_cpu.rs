@@ -968,3 +968,114 @@ fn score_probes_match() {
     assert_no_fallback(k);
     println!("score_probes: max relative diff {worst:.2e}");
 }
+
+// ---------------------------------------------------------------------------------------------
+// Spring mesh (thesis §4.3): relax.wgsl against gpu/cpu/relax.rs
+
+/// The generic face mesh at ~180 px across over a smooth random image, its fixed nodes (feature
+/// contours, outline) pushed by up to 3 px, the free ones at the pose's positions.
+fn spring_case(rng: &mut Rng) -> (facecall::gpu::SpringMesh, Vec<u32>) {
+    use facecall::model::adapt::{Adapter, EomOrder, Pose};
+    use facecall::model::FaceModel;
+    let model = FaceModel::generic();
+    let colours = model.mesh.colouring();
+    let adapter = Adapter::new(model, EomOrder::Coloured);
+    let pose = Pose {
+        angle: 0.05,
+        sx: 12.0,
+        sy: 12.5,
+        sz: 12.2,
+        tx: 200.0,
+        ty: 140.0,
+        centre: [0.0, 2.6, 0.0],
+    };
+    let global: Vec<glam::Vec2> = adapter
+        .model
+        .positions
+        .iter()
+        .map(|&p| pose.project(p).truncate())
+        .collect();
+    let fixed = adapter.fixed().to_vec();
+    let start: Vec<glam::Vec2> = global
+        .iter()
+        .zip(&fixed)
+        .map(|(p, &f)| {
+            if f {
+                *p + glam::Vec2::new(rng.unit() - 0.5, rng.unit() - 0.5) * 6.0
+            } else {
+                *p
+            }
+        })
+        .collect();
+    let luma = smooth_plane(rng, 400, 300);
+    let mesh = adapter
+        .spring_mesh(&CpuKernels, &luma, &pose, &global, &start, &fixed)
+        .expect("mesh inside the image");
+    (mesh, colours)
+}
+
+#[test]
+fn relax_dm_matches() {
+    let Some(g) = gpu() else { return };
+    let mut rng = Rng(0x5eed_0042);
+    let (mesh, _) = spring_case(&mut rng);
+    for threshold in [60.0, 0.5] {
+        let p = facecall::gpu::DmParams {
+            v_threshold: threshold,
+            a_threshold: threshold,
+            ..facecall::model::adapt::DM
+        };
+        let cpu = CpuKernels.relax_dm(&mesh, &p);
+        let gpu = g.relax_dm(&mesh, &p);
+        assert_no_fallback(g);
+        let worst = cpu
+            .positions
+            .iter()
+            .zip(&gpu.positions)
+            .map(|(a, b)| (a[0] - b[0]).abs().max((a[1] - b[1]).abs()))
+            .fold(0f32, f32::max);
+        println!(
+            "DM threshold {threshold}: cpu {} steps, gpu {} steps, max diff {worst:.2e} px",
+            cpu.iterations, gpu.iterations
+        );
+        assert!(cpu.iterations.abs_diff(gpu.iterations) <= 1, "steps differ");
+        assert!(worst < 1e-2, "DM positions differ by {worst} px");
+    }
+}
+
+#[test]
+fn relax_eom_matches_and_both_orders_lower_the_energy() {
+    use facecall::gpu::cpu::relax::total_energy;
+    use facecall::model::adapt::{colour_sets, eom, EOM};
+    let Some(g) = gpu() else { return };
+    let mut rng = Rng(0x5eed_0043);
+    let (mesh, colours) = spring_case(&mut rng);
+    let start = CpuKernels
+        .relax_dm(&mesh, &facecall::model::adapt::DM)
+        .positions;
+    let sets = colour_sets(&colours, &mesh.fixed);
+    let cpu = CpuKernels.relax_eom(&mesh, &start, &sets, &EOM);
+    let gpu = g.relax_eom(&mesh, &start, &sets, &EOM);
+    assert_no_fallback(g);
+    let seq = eom::sequential(&mesh, &start, &EOM);
+    let e = |p: &[[f32; 2]]| total_energy(&mesh, p, EOM.k1, EOM.k2);
+    let (e0, ec, eg, es) = (e(&start), e(&cpu.positions), e(&gpu.positions), e(&seq.positions));
+    let close = cpu
+        .positions
+        .iter()
+        .zip(&gpu.positions)
+        .filter(|(a, b)| (a[0] - b[0]).abs().max((a[1] - b[1]).abs()) < 0.05)
+        .count();
+    println!(
+        "EOM energy: start {e0:.1}, coloured cpu {ec:.1} ({} sweeps), gpu {eg:.1} ({} sweeps), sequential {es:.1} ({} moves); {close}/{} nodes within 0.05 px",
+        cpu.iterations,
+        gpu.iterations,
+        seq.moves,
+        mesh.len()
+    );
+    assert!(ec < e0 && eg < e0 && es < e0, "every order lowers the energy");
+    // The parallel order converges to the sequential order's energy (or lower), within 2 %.
+    assert!(eg <= es * 1.02, "coloured GPU {eg} vs sequential {es}");
+    assert!((eg - ec).abs() <= 0.01 * ec, "GPU {eg} vs its CPU twin {ec}");
+    assert!(close * 100 >= mesh.len() * 99, "GPU and CPU twin positions differ");
+}

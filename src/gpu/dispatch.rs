@@ -17,9 +17,10 @@ use std::time::Duration;
 use super::context::{GpuContext, GpuError};
 use super::cpu;
 use super::kernels::HoughRadii;
-use super::kernels::{GrowParams, Kernels};
+use super::kernels::{ColourSets, GrowParams, Kernels};
 use super::types::{
-    Blob, CameraMotion, ColorPlanes, Components, FieldStack, Mask, Plane, ProbeBatch, Rect, SlotSum,
+    Blob, CameraMotion, ColorPlanes, Components, DmParams, EomParams, FieldStack, Mask, Plane,
+    ProbeBatch, Rect, Relaxed, SlotSum, SpringMesh,
 };
 
 /// Side of the 2-D workgroups; every 2-D shader declares `@workgroup_size(16, 16)`.
@@ -128,6 +129,7 @@ struct Programs {
     ccl: Program,
     hough: Program,
     probes: Program,
+    relax: Program,
 }
 
 impl Programs {
@@ -196,6 +198,12 @@ impl Programs {
                 include_str!("shaders/probes.wgsl"),
                 &[U, R, R, R, W],
                 &["main"],
+            ),
+            relax: p(
+                "relax.wgsl",
+                include_str!("shaders/relax.wgsl"),
+                &[U, W, W, W, R, R, R, R, R, R, R, W],
+                &["dm_main", "eom_main"],
             ),
             ccl: p(
                 "ccl.wgsl",
@@ -1024,9 +1032,119 @@ impl Kernels for GpuKernels {
             fallback,
         )
     }
+
+    fn relax_dm(&self, mesh: &SpringMesh, params: &DmParams) -> Relaxed {
+        let fallback = || cpu::relax::dm(mesh, params);
+        if mesh.is_empty() || !mesh.is_consistent() {
+            return fallback();
+        }
+        let mut u = relax_uniform(mesh, params.k1, params.k2, params.max_steps, 0);
+        u[8] = params.mass.to_bits();
+        u[9] = params.damping.to_bits();
+        u[10] = params.dt.to_bits();
+        u[11] = params.v_threshold.to_bits();
+        u[12] = params.a_threshold.to_bits();
+        self.run(
+            "relax_dm",
+            |job| self.relax(job, mesh, &mesh.positions, &[], &[0, 0], &u, "dm_main"),
+            fallback,
+        )
+    }
+
+    fn relax_eom(
+        &self,
+        mesh: &SpringMesh,
+        start: &[[f32; 2]],
+        colours: &ColourSets,
+        params: &EomParams,
+    ) -> Relaxed {
+        let fallback =
+            || cpu::relax::eom_coloured(mesh, start, &colours.offsets, &colours.order, params);
+        let n = mesh.len();
+        let in_range = colours.order.iter().all(|&i| (i as usize) < n)
+            && colours.offsets.windows(2).all(|w| w[0] <= w[1])
+            && colours.offsets.last().map(|&e| e as usize) == Some(colours.order.len());
+        if mesh.is_empty() || !mesh.is_consistent() || start.len() != n || !in_range {
+            return fallback();
+        }
+        let c = colours.offsets.len().saturating_sub(1) as u32;
+        let mut u = relax_uniform(mesh, params.k1, params.k2, params.max_rounds, c);
+        u[13] = params.force_threshold.to_bits();
+        u[14] = params.max_step.to_bits();
+        let list = [&colours.offsets[..], &colours.order[..]].concat();
+        self.run(
+            "relax_eom",
+            |job| self.relax(job, mesh, start, &list, &[0, 0], &u, "eom_main"),
+            fallback,
+        )
+    }
+}
+
+/// The 16 words of `relax.wgsl`'s Params, DM/EOM-specific ones zero.
+fn relax_uniform(mesh: &SpringMesh, k1: f32, k2: f32, rounds: u32, colours: u32) -> Vec<u32> {
+    let mut u = vec![0u32; 16];
+    u[0] = mesh.len() as u32;
+    u[1] = mesh.field.width;
+    u[2] = mesh.field.height;
+    u[3] = rounds;
+    u[4] = mesh.field_origin[0].to_bits();
+    u[5] = mesh.field_origin[1].to_bits();
+    u[6] = k1.to_bits();
+    u[7] = k2.to_bits();
+    u[15] = colours;
+    u
 }
 
 impl GpuKernels {
+    /// One relaxation dispatch: a single workgroup runs every step (see `relax.wgsl`).
+    #[allow(clippy::too_many_arguments)]
+    fn relax(
+        &self,
+        job: &mut Job,
+        mesh: &SpringMesh,
+        start: &[[f32; 2]],
+        list: &[u32],
+        stats: &[u32],
+        uniform: &[u32],
+        entry: &str,
+    ) -> Result<Relaxed, GpuError> {
+        let n = mesh.len() as u64;
+        // Zero-length bindings are invalid; the DM reads no colour list.
+        let list = if list.is_empty() { &[0u32][..] } else { list };
+        let prog = &self.programs.relax;
+        let u = job.uniform(uniform)?;
+        let pos = job.upload("relax_pos", &[bytemuck::cast_slice(start)])?;
+        let scratch = job.storage("relax_scratch", n * 8)?;
+        let vel = job.upload_u32("relax_vel", &vec![0u32; 2 * n as usize])?;
+        let fixed = job.upload_u32("relax_fixed", &mesh.fixed)?;
+        let offsets = job.upload_u32("relax_offsets", &mesh.offsets)?;
+        let nbr = job.upload_u32("relax_nbr", &mesh.neighbours)?;
+        let rest = job.upload_f32("relax_rest", &[&mesh.rest])?;
+        let dist = job.upload_f32("relax_dist", &[&mesh.feature_distance])?;
+        let field = job.upload_f32("relax_field", &[&mesh.field.data])?;
+        let colour = job.upload_u32("relax_colours", list)?;
+        let st = job.upload_u32("relax_stats", stats)?;
+        let bind = job.bind(
+            prog,
+            &[
+                &u, &pos, &scratch, &vel, &fixed, &offsets, &nbr, &rest, &dist, &field, &colour,
+                &st,
+            ],
+        );
+        job.dispatch(prog.pipeline(entry)?, &bind, (1, 1));
+        let mut out = job.read(&[(&pos, 2 * n), (&st, 2)])?;
+        let words = std::mem::take(&mut out[0]);
+        let positions = words
+            .chunks_exact(2)
+            .map(|w| [f32::from_bits(w[0]), f32::from_bits(w[1])])
+            .collect();
+        Ok(Relaxed {
+            positions,
+            iterations: out[1].first().copied().unwrap_or(0),
+            moves: out[1].get(1).copied().unwrap_or(0),
+        })
+    }
+
     fn ccl(&self, job: &mut Job, m: &Mask, n: u64, eight: bool) -> Result<Components, GpuError> {
         let prog = &self.programs.ccl;
         let (w, h) = (m.width, m.height);

@@ -5,7 +5,8 @@
 
 pub use super::cpu::hough::HoughRadii;
 use super::types::{
-    CameraMotion, ColorPlanes, Components, FieldStack, Mask, Plane, ProbeBatch, Rect, SlotSum,
+    CameraMotion, ColorPlanes, Components, DmParams, EomParams, FieldStack, Mask, Plane,
+    ProbeBatch, Rect, Relaxed, SlotSum, SpringMesh,
 };
 
 /// Seed colour and threshold for chessboard-distance region growing (eq. 3.9).
@@ -104,4 +105,27 @@ pub trait Kernels: Send + Sync {
     /// sum of squares of the fields sampled (bilinear, clamp-to-edge) at c's probes of slot s;
     /// `out[c * slots + s]`. Probes with a layer or slot out of range are skipped.
     fn score_probes(&self, fields: &FieldStack, batch: &ProbeBatch) -> Vec<SlotSum>;
+
+    /// Coarse adaptation (thesis eqs. 4.1–4.7): explicit Euler on every free node at once from
+    /// `mesh.positions` with zero velocities, until every free node's |v| < v_threshold and
+    /// |a| < a_threshold, or max_steps (see `cpu::relax::dm`).
+    fn relax_dm(&self, mesh: &SpringMesh, params: &DmParams) -> Relaxed;
+
+    /// Fine adaptation (eqs. 4.12–4.13) in graph-colour order: `colours` is
+    /// `[offsets of each colour..., count]` followed by the free nodes grouped by colour, no
+    /// two of one colour neighbours (see `cpu::relax::eom_coloured`).
+    fn relax_eom(
+        &self,
+        mesh: &SpringMesh,
+        start: &[[f32; 2]],
+        colours: &ColourSets,
+        params: &EomParams,
+    ) -> Relaxed;
+}
+
+/// Free nodes grouped by graph colour: `order[offsets[c]..offsets[c + 1]]` is colour c.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct ColourSets {
+    pub offsets: Vec<u32>,
+    pub order: Vec<u32>,
 }

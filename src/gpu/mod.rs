@@ -10,6 +10,6 @@ pub mod types;
 
 pub use context::{GpuContext, GpuError};
 pub use dispatch::GpuKernels;
-pub use kernels::{GrowParams, HoughRadii, Kernels};
+pub use kernels::{ColourSets, GrowParams, HoughRadii, Kernels};
 pub use routed::RoutedKernels;
 pub use types::*;

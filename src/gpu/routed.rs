@@ -9,9 +9,10 @@
 use super::cpu::CpuKernels;
 use super::dispatch::GpuKernels;
 use super::kernels::HoughRadii;
-use super::kernels::{GrowParams, Kernels};
+use super::kernels::{ColourSets, GrowParams, Kernels};
 use super::types::{
-    CameraMotion, ColorPlanes, Components, FieldStack, Mask, Plane, ProbeBatch, Rect, SlotSum,
+    CameraMotion, ColorPlanes, Components, DmParams, EomParams, FieldStack, Mask, Plane,
+    ProbeBatch, Rect, Relaxed, SlotSum, SpringMesh,
 };
 
 pub struct RoutedKernels {
@@ -88,5 +89,19 @@ impl Kernels for RoutedKernels {
     }
     fn score_probes(&self, fields: &FieldStack, batch: &ProbeBatch) -> Vec<SlotSum> {
         self.gpu.score_probes(fields, batch)
+    }
+
+    fn relax_dm(&self, mesh: &SpringMesh, params: &DmParams) -> Relaxed {
+        self.gpu.relax_dm(mesh, params)
+    }
+
+    fn relax_eom(
+        &self,
+        mesh: &SpringMesh,
+        start: &[[f32; 2]],
+        colours: &ColourSets,
+        params: &EomParams,
+    ) -> Relaxed {
+        self.gpu.relax_eom(mesh, start, colours, params)
     }
 }

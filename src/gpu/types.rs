@@ -305,3 +305,85 @@ impl SlotSum {
         }
     }
 }
+
+/// A spring mesh over an image (thesis §4.3): nodes in image pixels, springs in CSR order, the
+/// normalised gradient image the stiffness reads (eqs. 4.6–4.7), sampled at sub-pixel positions
+/// by the two-triangle split of each pixel square (eqs. 4.8–4.11).
+#[derive(Clone, Debug, PartialEq)]
+pub struct SpringMesh {
+    /// Node positions (x, y) in the image.
+    pub positions: Vec<[f32; 2]>,
+    /// 1 for a fixed node (feature vertex, face outline), 0 for a free one.
+    pub fixed: Vec<u32>,
+    /// `neighbours[offsets[i]..offsets[i + 1]]` are node i's springs; `offsets.len() == n + 1`.
+    pub offsets: Vec<u32>,
+    pub neighbours: Vec<u32>,
+    /// Natural length of each directed spring, same order as `neighbours`.
+    pub rest: Vec<f32>,
+    /// d_i of eq. 4.7: distance from node i to the nearest feature vertex (0 on them).
+    pub feature_distance: Vec<f32>,
+    /// Sobel magnitude normalised to [0, 1] over the field (eq. 4.6's I).
+    pub field: Plane,
+    /// Image position of the field's pixel (0, 0) (the field is a crop around the face).
+    pub field_origin: [f32; 2],
+}
+
+impl SpringMesh {
+    pub fn len(&self) -> usize {
+        self.positions.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.positions.is_empty()
+    }
+    /// Lengths agree, indices are in range and the field is non-empty: what both kernels need.
+    pub fn is_consistent(&self) -> bool {
+        let n = self.positions.len();
+        self.fixed.len() == n
+            && self.feature_distance.len() == n
+            && self.offsets.len() == n + 1
+            && self.offsets.windows(2).all(|w| w[0] <= w[1])
+            && self.offsets.last().is_some_and(|&e| e as usize == self.neighbours.len())
+            && self.rest.len() == self.neighbours.len()
+            && self.neighbours.iter().all(|&j| (j as usize) < n)
+            && self.field.width > 0
+            && self.field.height > 0
+            && self.field.data.len() == (self.field.width * self.field.height) as usize
+    }
+}
+
+/// Coarse adaptation, the dynamic mesh (eqs. 4.1–4.5, explicit Euler).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct DmParams {
+    pub mass: f32,
+    pub damping: f32,
+    /// k1 (minimum stiffness) and k2 (k1 + k2 the maximum), eq. 4.6.
+    pub k1: f32,
+    pub k2: f32,
+    pub dt: f32,
+    /// Stop when every node's |v| and |a| are below these.
+    pub v_threshold: f32,
+    pub a_threshold: f32,
+    pub max_steps: u32,
+}
+
+/// Fine adaptation, the energy-oriented mesh (eqs. 4.12–4.13 and the two move conditions).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct EomParams {
+    pub k1: f32,
+    pub k2: f32,
+    /// Stop when the largest nodal force is below this (the thesis stops at 0.05).
+    pub force_threshold: f32,
+    /// At most one pixel a move (the thesis's triangle domain).
+    pub max_step: f32,
+    /// Colour sweeps of the parallel version; moves (in units of node count) of the sequential.
+    pub max_rounds: u32,
+}
+
+/// What a relaxation did.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Relaxed {
+    pub positions: Vec<[f32; 2]>,
+    /// Euler steps (DM), colour sweeps (parallel EOM) or single-node moves (sequential EOM).
+    pub iterations: u32,
+    pub moves: u32,
+}

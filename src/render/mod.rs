@@ -3,6 +3,7 @@
 //! Nothing here knows about UI types, so headless decode, tests and the app share it.
 
 pub mod gpu;
+pub mod overlay;
 pub mod raster;
 
 use glam::{Vec2, Vec3};

@@ -15,11 +15,13 @@ pub mod median;
 pub mod morphology;
 pub mod probes;
 pub mod projections;
+pub mod relax;
 pub mod sobel;
 
-use super::kernels::{GrowParams, Kernels};
+use super::kernels::{ColourSets, GrowParams, Kernels};
 use super::types::{
-    CameraMotion, ColorPlanes, Components, FieldStack, Mask, Plane, ProbeBatch, Rect, SlotSum,
+    CameraMotion, ColorPlanes, Components, DmParams, EomParams, FieldStack, Mask, Plane,
+    ProbeBatch, Rect, Relaxed, SlotSum, SpringMesh,
 };
 use hough::HoughRadii;
 
@@ -94,6 +96,20 @@ impl Kernels for CpuKernels {
 
     fn score_probes(&self, fields: &FieldStack, batch: &ProbeBatch) -> Vec<SlotSum> {
         probes::score_probes(fields, batch)
+    }
+
+    fn relax_dm(&self, mesh: &SpringMesh, params: &DmParams) -> Relaxed {
+        relax::dm(mesh, params)
+    }
+
+    fn relax_eom(
+        &self,
+        mesh: &SpringMesh,
+        start: &[[f32; 2]],
+        colours: &ColourSets,
+        params: &EomParams,
+    ) -> Relaxed {
+        relax::eom_coloured(mesh, start, &colours.offsets, &colours.order, params)
     }
 }
 

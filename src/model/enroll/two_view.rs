@@ -1,0 +1,881 @@
+//! Two-view individualization (thesis §2.2, Fig. 2.1): a frontal photo and a 90° profile of
+//! the same head, same scale, on a plain background. Stage 1 separates the head from the
+//! background, finds s1–s8 on the profile by LMCT (`profile`), Lf1–Lf3 / Rf1–Rf3 on the front
+//! outline and the interior points V_f2 in search windows placed from them; stage 2
+//! (`two_view_fit`) moves the generic model onto each view by displacement vectors (eqs.
+//! 2.4–2.7), combines the two (eq. 2.8) and blends the two views' texture (eqs. 2.9–2.12).
+
+use anyhow::{bail, Context, Result};
+use glam::Vec2;
+use image::RgbaImage;
+
+use super::profile::{lmct, Kind, Lmct};
+use super::two_view_fit::{build_model, ViewFeatures, Views};
+use crate::model::{FaceMesh, FaceModel};
+
+pub struct TwoViewResult {
+    pub model: FaceModel,
+    /// Detected fiducials in the front image (pixels), by name.
+    pub front_points: Vec<(String, [f32; 2])>,
+    /// Detected fiducials in the side image (pixels), by name: s1–s8 and the chin bottom.
+    pub side_points: Vec<(String, [f32; 2])>,
+}
+
+/// Generic-model vertices of the profile features, top to bottom: s1 nasion, s2 nose tip,
+/// s3 under the nose, s4 upper lip, s5 mouth, s6 lower lip, s7 under the lip, s8 chin, and
+/// the chin's bottom. Each is the extreme of z along the generic midline that the thesis's
+/// convex/concave rule would find there (s1–s8 alternate concave/convex), so the generic and
+/// the image features mean the same thing.
+pub(super) const PROFILE_VERTS: [u32; 9] = [168, 4, 164, 0, 13, 16, 18, 199, 152];
+const PROFILE_NAMES: [&str; 9] = ["s1", "s2", "s3", "s4", "s5", "s6", "s7", "s8", "chin bottom"];
+/// The concave/convex kind of s3..s8 (s1 concave, s2 convex are found on their own).
+const BELOW_NOSE: [Kind; 6] = [
+    Kind::Concave,
+    Kind::Convex,
+    Kind::Concave,
+    Kind::Convex,
+    Kind::Concave,
+    Kind::Convex,
+];
+/// The generic midline, top to bottom (x = 0 in the generic model).
+pub(super) const MIDLINE: [u32; 28] = [
+    10, 151, 9, 8, 168, 6, 197, 195, 5, 4, 1, 19, 94, 2, 164, 0, 11, 12, 13, 14, 15, 16, 17, 18,
+    200, 199, 175, 152,
+];
+
+/// Builds an individual model from a frontal and a profile photo (see the module doc).
+/// Errors, one line each, when either image shows no head or no usable profile.
+pub fn enroll_two_view(front: &RgbaImage, side: &RgbaImage) -> Result<TwoViewResult> {
+    let fmask = segment(front).context("front view")?;
+    let smask = segment(side).context("side view")?;
+    let side_a = analyse_side(&smask).context("side view")?;
+    let mesh = FaceMesh::generic();
+    let front_a = analyse_front(front, &fmask, &side_a, &mesh).context("front view")?;
+    let views = Views {
+        front,
+        side,
+        front_features: &front_a.features,
+        side_features: &side_a.features,
+        side_facing_right: side_a.right,
+        side_row_offset: fmask_top(&fmask) as f32 - side_a.top as f32,
+    };
+    let model = build_model(mesh, &views)?;
+    Ok(TwoViewResult {
+        model,
+        front_points: front_a.points,
+        side_points: side_a.points,
+    })
+}
+
+/// A binary image: the head.
+pub(super) struct Mask {
+    pub w: usize,
+    pub h: usize,
+    pub on: Vec<bool>,
+}
+
+impl Mask {
+    pub fn get(&self, x: i32, y: i32) -> bool {
+        x >= 0
+            && y >= 0
+            && (x as usize) < self.w
+            && (y as usize) < self.h
+            && self.on[y as usize * self.w + x as usize]
+    }
+
+    /// Per row, the leftmost and rightmost head pixel.
+    fn extents(&self) -> Vec<Option<(i32, i32)>> {
+        (0..self.h)
+            .map(|y| {
+                let row = &self.on[y * self.w..(y + 1) * self.w];
+                let l = row.iter().position(|&b| b)?;
+                let r = row.iter().rposition(|&b| b)?;
+                Some((l as i32, r as i32))
+            })
+            .collect()
+    }
+
+    fn mirrored(&self) -> Mask {
+        let mut on = vec![false; self.on.len()];
+        for y in 0..self.h {
+            for x in 0..self.w {
+                on[y * self.w + x] = self.on[y * self.w + self.w - 1 - x];
+            }
+        }
+        Mask {
+            w: self.w,
+            h: self.h,
+            on,
+        }
+    }
+}
+
+/// Head/background separation (§2.2.1, Figs. 2.3–2.4): the background colour is the median
+/// of the image border; a pixel's distance from it is thresholded by Otsu's method; the
+/// largest 4-connected region, holes filled, is the head.
+pub(super) fn segment(img: &RgbaImage) -> Result<Mask> {
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    if w < 32 || h < 32 {
+        bail!("image {w}x{h} is too small to show a head (32 px a side at least)");
+    }
+    let px = |x: usize, y: usize| img.get_pixel(x as u32, y as u32).0;
+    let mut border: [Vec<u8>; 3] = Default::default();
+    for y in 0..h {
+        for x in 0..w {
+            if x < 2 || y < 2 || x + 2 >= w || y + 2 >= h {
+                let p = px(x, y);
+                for c in 0..3 {
+                    border[c].push(p[c]);
+                }
+            }
+        }
+    }
+    let bg: Vec<f32> = border
+        .iter_mut()
+        .map(|v| {
+            let mid = v.len() / 2;
+            *v.select_nth_unstable(mid).1 as f32
+        })
+        .collect();
+    let dist: Vec<u8> = (0..w * h)
+        .map(|i| {
+            let p = px(i % w, i / w);
+            let d: f32 = (0..3).map(|c| (p[c] as f32 - bg[c]).powi(2)).sum::<f32>().sqrt();
+            d.min(255.0) as u8
+        })
+        .collect();
+    let mut hist = [0u64; 256];
+    for &d in &dist {
+        hist[d as usize] += 1;
+    }
+    let t = otsu(&hist);
+    let max_d = dist.iter().copied().max().unwrap_or(0);
+    if max_d < 24 || t < 8 {
+        bail!("no head found: nothing in the image stands out from its background");
+    }
+    let fg: Vec<bool> = dist.iter().map(|&d| d > t).collect();
+    let (comp, area) = largest_component(&fg, w, h);
+    if area < (w * h / 100).max(400) {
+        bail!("no head found: the largest region that differs from the background is only {area} px");
+    }
+    // Holes: what the border cannot reach through non-head pixels.
+    let outside = {
+        let inv: Vec<bool> = comp.iter().map(|&b| !b).collect();
+        flood_from_border(&inv, w, h)
+    };
+    let on: Vec<bool> = outside.iter().map(|&o| !o).collect();
+    Ok(Mask { w, h, on })
+}
+
+/// Otsu's threshold: the level maximising the between-class variance.
+fn otsu(hist: &[u64; 256]) -> u8 {
+    let total: u64 = hist.iter().sum();
+    let sum: f64 = hist.iter().enumerate().map(|(i, &c)| i as f64 * c as f64).sum();
+    let (mut w0, mut s0, mut best, mut best_t) = (0f64, 0f64, -1f64, 0u8);
+    for (t, &c) in hist.iter().enumerate() {
+        w0 += c as f64;
+        s0 += t as f64 * c as f64;
+        let w1 = total as f64 - w0;
+        if w0 == 0.0 || w1 == 0.0 {
+            continue;
+        }
+        let (m0, m1) = (s0 / w0, (sum - s0) / w1);
+        let v = w0 * w1 * (m0 - m1).powi(2);
+        if v > best {
+            best = v;
+            best_t = t as u8;
+        }
+    }
+    best_t
+}
+
+fn largest_component(on: &[bool], w: usize, h: usize) -> (Vec<bool>, usize) {
+    let mut label = vec![0u32; w * h];
+    let (mut best, mut best_area, mut next) = (0u32, 0usize, 1u32);
+    let mut stack = Vec::new();
+    for s in 0..w * h {
+        if !on[s] || label[s] != 0 {
+            continue;
+        }
+        let mut area = 0;
+        label[s] = next;
+        stack.push(s);
+        while let Some(i) = stack.pop() {
+            area += 1;
+            let (x, y) = (i % w, i / w);
+            let mut visit = |j: usize| {
+                if on[j] && label[j] == 0 {
+                    label[j] = next;
+                    stack.push(j);
+                }
+            };
+            if x > 0 {
+                visit(i - 1);
+            }
+            if x + 1 < w {
+                visit(i + 1);
+            }
+            if y > 0 {
+                visit(i - w);
+            }
+            if y + 1 < h {
+                visit(i + w);
+            }
+        }
+        if area > best_area {
+            best_area = area;
+            best = next;
+        }
+        next += 1;
+    }
+    (label.iter().map(|&l| l == best && best != 0).collect(), best_area)
+}
+
+fn flood_from_border(open: &[bool], w: usize, h: usize) -> Vec<bool> {
+    let mut seen = vec![false; w * h];
+    let mut stack: Vec<usize> = (0..w * h)
+        .filter(|&i| {
+            let (x, y) = (i % w, i / w);
+            (x == 0 || y == 0 || x + 1 == w || y + 1 == h) && open[i]
+        })
+        .collect();
+    for &i in &stack {
+        seen[i] = true;
+    }
+    while let Some(i) = stack.pop() {
+        let (x, y) = (i % w, i / w);
+        let mut n = [usize::MAX; 4];
+        if x > 0 {
+            n[0] = i - 1;
+        }
+        if x + 1 < w {
+            n[1] = i + 1;
+        }
+        if y > 0 {
+            n[2] = i - w;
+        }
+        if y + 1 < h {
+            n[3] = i + w;
+        }
+        for j in n.into_iter().filter(|&j| j != usize::MAX) {
+            if open[j] && !seen[j] {
+                seen[j] = true;
+                stack.push(j);
+            }
+        }
+    }
+    seen
+}
+
+/// The outline facing +x of rows `y0..=y1` of `mask` as an edge image: the edge operator is
+/// the inner boundary (a head pixel with a non-head 4-neighbour) of the region behind the
+/// outline, so interior holes and the far side of the head give no edges. Returns the edge
+/// image and the per-row outline column.
+fn front_facing_edge(mask: &Mask, y0: usize, y1: usize) -> (Vec<bool>, Vec<i32>) {
+    let ext = mask.extents();
+    let mut e = vec![0i32; mask.h];
+    let mut last = None;
+    for y in y0..=y1 {
+        let v = ext[y].map(|(_, r)| r).or(last).unwrap_or(0);
+        e[y] = v;
+        last = Some(v);
+    }
+    let xb = (y0..=y1).map(|y| e[y]).min().unwrap_or(0) - 2;
+    let mut edge = vec![false; mask.w * mask.h];
+    for y in y0..=y1 {
+        for x in (xb + 1).max(0)..=e[y] {
+            let above = y > y0 && x > e[y - 1];
+            let below = y < y1 && x > e[y + 1];
+            if x == e[y] || above || below {
+                edge[y * mask.w + x as usize] = true;
+            }
+        }
+    }
+    (edge, e)
+}
+
+/// Cumulative arc length along a traced path.
+pub(super) fn arc_lengths(path: &[(i32, i32)]) -> Vec<f32> {
+    let mut a = vec![0f32; path.len()];
+    for i in 1..path.len() {
+        let (dx, dy) = (path[i].0 - path[i - 1].0, path[i].1 - path[i - 1].1);
+        a[i] = a[i - 1] + ((dx * dx + dy * dy) as f32).sqrt();
+    }
+    a
+}
+
+pub(super) struct SideAnalysis {
+    pub features: ViewFeatures,
+    pub points: Vec<(String, [f32; 2])>,
+    /// Image rows of the profile features (`PROFILE_VERTS` order), side-image rows.
+    pub rows: [f32; 9],
+    /// First head row (the top of the head) in the side image.
+    pub top: usize,
+    /// The face looks towards the image's right (else its left, and the features are in
+    /// mirrored columns).
+    pub right: bool,
+}
+
+fn fmask_top(m: &Mask) -> usize {
+    m.on.iter().position(|&b| b).map(|i| i / m.w).unwrap_or(0)
+}
+
+fn analyse_side(mask: &Mask) -> Result<SideAnalysis> {
+    let ext = mask.extents();
+    let Some(top) = ext.iter().position(|e| e.is_some()) else {
+        bail!("no head found");
+    };
+    let bottom = ext.iter().rposition(|e| e.is_some()).unwrap_or(top);
+    let hh = bottom - top;
+    if hh < 32 {
+        bail!("the head is only {hh} px tall");
+    }
+    // Which way the face looks: the nose tip is the extreme point of the profile, a bump on an
+    // otherwise smooth outline; the back of the head has none of that size.
+    let d = (hh / 20).max(2);
+    let bump = |right: bool| -> (f32, usize) {
+        let v = |y: usize| -> Option<f32> {
+            ext[y].map(|(l, r)| if right { r as f32 } else { -(l as f32) })
+        };
+        let mut best = (f32::MIN, top);
+        for y in top + d..(top + hh * 8 / 10).min(bottom - d) {
+            if let (Some(a), Some(b), Some(c)) = (v(y - d), v(y), v(y + d)) {
+                let s = b - 0.5 * (a + c);
+                if s > best.0 {
+                    best = (s, y);
+                }
+            }
+        }
+        best
+    };
+    let (br, bl) = (bump(true), bump(false));
+    let right = br.0 >= bl.0;
+    let (prom, yb) = if right { br } else { bl };
+    if prom < (hh as f32 * 0.01).max(2.0) {
+        bail!("no profile found: neither side of the head has a nose-like protrusion");
+    }
+    // Work in coordinates where the face looks towards +x.
+    let m = if right { mask.mirrored().mirrored() } else { mask.mirrored() };
+    let unmirror = |x: f32| if right { x } else { (mask.w - 1) as f32 - x };
+    let mext = m.extents();
+    let col = |y: usize| mext[y].map(|(_, r)| r).unwrap_or(i32::MIN);
+    let s2_row = (yb.saturating_sub(d)..=(yb + d).min(bottom))
+        .max_by_key(|&y| (col(y), std::cmp::Reverse(y)))
+        .unwrap_or(yb);
+    let dd = (s2_row - top) as f32;
+    if dd < 12.0 {
+        bail!("no profile found: the nose-like protrusion is at the top of the head");
+    }
+    let y1 = bottom.min(s2_row + dd as usize);
+    let (edge, _) = front_facing_edge(&m, top, y1);
+    let start = (col(top), top as i32);
+    let r = lmct(&edge, m.w, m.h, start, 2, [0.0, 1.0], [1.0, 0.0]);
+    if r.path.len() < 16 {
+        bail!("the profile outline could not be traced");
+    }
+    let idx = select_profile(&r, s2_row, dd);
+    let arc = arc_lengths(&r.path);
+    let mut rows = [0f32; 9];
+    let mut points = Vec::new();
+    let mut targets = Vec::new();
+    for k in 0..9 {
+        let p = r.path[idx[k]];
+        rows[k] = p.1 as f32;
+        points.push((
+            PROFILE_NAMES[k].to_string(),
+            [unmirror(p.0 as f32), p.1 as f32],
+        ));
+        targets.push((PROFILE_VERTS[k], Vec2::new(p.0 as f32, p.1 as f32)));
+    }
+    // The rest of the midline by direct proportional assignment: each vertex between two
+    // features sits at its generic arc-length fraction of the path between them; above s1 the
+    // path is followed up at the scale of the whole s1..chin span.
+    let g = FaceMesh::generic();
+    let gp = |v: u32| Vec2::new(g.positions[v as usize].z, -g.positions[v as usize].y);
+    let mut garc = vec![0f32; MIDLINE.len()];
+    for i in 1..MIDLINE.len() {
+        garc[i] = garc[i - 1] + gp(MIDLINE[i]).distance(gp(MIDLINE[i - 1]));
+    }
+    let gpos = |v: u32| MIDLINE.iter().position(|&m| m == v).unwrap_or(0);
+    let anchors: Vec<(usize, usize)> = PROFILE_VERTS
+        .iter()
+        .zip(idx)
+        .map(|(&v, i)| (gpos(v), i))
+        .collect();
+    let scale = (arc[idx[8]] - arc[idx[0]]) / (garc[anchors[8].0] - garc[anchors[0].0]).max(1e-3);
+    let at_arc = |a: f32| -> Vec2 {
+        let i = arc.partition_point(|&x| x < a).min(r.path.len() - 1);
+        Vec2::new(r.path[i].0 as f32, r.path[i].1 as f32)
+    };
+    for (mi, &v) in MIDLINE.iter().enumerate() {
+        if PROFILE_VERTS.contains(&v) || v == 14 {
+            continue;
+        }
+        let a = if mi < anchors[0].0 {
+            arc[idx[0]] - (garc[anchors[0].0] - garc[mi]) * scale
+        } else {
+            let Some(w) = anchors.windows(2).find(|w| mi > w[0].0 && mi < w[1].0) else {
+                continue;
+            };
+            let t = (garc[mi] - garc[w[0].0]) / (garc[w[1].0] - garc[w[0].0]).max(1e-6);
+            arc[w[0].1] + t * (arc[w[1].1] - arc[w[0].1])
+        };
+        if a < 0.0 {
+            continue;
+        }
+        targets.push((v, at_arc(a)));
+    }
+    // The mouth is closed in a neutral photo: both inner lips' midpoints are s5.
+    targets.push((14, targets[4].1));
+    Ok(SideAnalysis {
+        features: ViewFeatures { targets },
+        points,
+        rows,
+        top,
+        right,
+    })
+}
+
+/// Picks s1..s8 and the chin bottom among LMCT's corners (path indices): s2 is the profile's
+/// extreme point; s1 the deepest concave point above it; s3..s8 the alternating
+/// concave/convex sequence below it that is strongest (eq. 2.3's |C|) and nearest the generic
+/// model's proportions; the chin bottom is the sharpest bend (largest |C_n|) under s8.
+fn select_profile(r: &Lmct, s2_row: usize, dd: f32) -> [usize; 9] {
+    let path = &r.path;
+    let first_row = |row: f32| -> usize {
+        path.iter()
+            .position(|p| p.1 as f32 >= row)
+            .unwrap_or(path.len() - 1)
+    };
+    let pidx = |c: &super::profile::Corner| -> usize {
+        let (a, b) = (r.node_path[c.node], c.pos);
+        // The corner's position may be a run's middle: the nearest path pixel to it.
+        let lo = a.saturating_sub(40);
+        let hi = (a + 40).min(path.len() - 1);
+        (lo..=hi)
+            .min_by(|&i, &j| {
+                let di = (path[i].0 as f32 - b[0]).hypot(path[i].1 as f32 - b[1]);
+                let dj = (path[j].0 as f32 - b[0]).hypot(path[j].1 as f32 - b[1]);
+                di.total_cmp(&dj)
+            })
+            .unwrap_or(a)
+    };
+    let row = |i: usize| path[i].1 as f32;
+    let colx = |i: usize| path[i].0 as f32;
+    let tip_guess = (0..path.len())
+        .filter(|&i| (row(i) - s2_row as f32).abs() <= 0.1 * dd)
+        .max_by(|&i, &j| colx(i).total_cmp(&colx(j)))
+        .unwrap_or_else(|| first_row(s2_row as f32));
+    let s2 = r
+        .corners
+        .iter()
+        .filter(|c| c.kind == Kind::Convex)
+        .map(|c| pidx(c))
+        .filter(|&i| (row(i) - row(tip_guess)).abs() <= 0.06 * dd && colx(i) >= colx(tip_guess) - 2.0)
+        .min_by(|&i, &j| (row(i) - row(tip_guess)).abs().total_cmp(&(row(j) - row(tip_guess)).abs()))
+        .unwrap_or(tip_guess);
+    let s1_lo = row(s2) - 0.6 * dd;
+    let s1_hi = row(s2) - 0.12 * dd;
+    let s1 = r
+        .corners
+        .iter()
+        .filter(|c| c.kind == Kind::Concave)
+        .map(|c| pidx(c))
+        .filter(|&i| i < s2 && row(i) >= s1_lo && row(i) <= s1_hi)
+        .min_by(|&i, &j| colx(i).total_cmp(&colx(j)))
+        .unwrap_or_else(|| {
+            (0..s2)
+                .filter(|&i| row(i) >= s1_lo && row(i) <= s1_hi)
+                .min_by(|&i, &j| colx(i).total_cmp(&colx(j)))
+                .unwrap_or_else(|| first_row(s1_hi))
+        });
+    // Expected rows of s3..s8 and the chin bottom from the generic model's proportions,
+    // scaled by the s1..s2 height.
+    let g = FaceMesh::generic();
+    let gy = |v: u32| g.positions[v as usize].y;
+    let unit = (row(s2) - row(s1)).max(4.0) / (gy(PROFILE_VERTS[0]) - gy(PROFILE_VERTS[1]));
+    let expect = |k: usize| row(s2) + (gy(PROFILE_VERTS[1]) - gy(PROFILE_VERTS[k])) * unit;
+    let sigma = 0.8 * (row(s2) - row(s1)).max(4.0);
+    let cands: Vec<(usize, Kind, f32)> = r
+        .corners
+        .iter()
+        .map(|c| (pidx(c), c.kind, c.strength))
+        .filter(|&(i, _, _)| i > s2 && row(i) <= row(s2) + 1.2 * dd)
+        .collect();
+    // DP over candidates in path order for the 6 kinds of s3..s8.
+    let n = cands.len();
+    let score = |ci: usize, k: usize| -> f32 {
+        let (i, _, s) = cands[ci];
+        let z = (row(i) - expect(k + 2)) / sigma;
+        (s + 0.05).ln() - 0.5 * z * z
+    };
+    let mut best = vec![[f32::NEG_INFINITY; 6]; n];
+    let mut from = vec![[usize::MAX; 6]; n];
+    for ci in 0..n {
+        for k in 0..6 {
+            if cands[ci].1 != BELOW_NOSE[k] {
+                continue;
+            }
+            if k == 0 {
+                best[ci][0] = score(ci, 0);
+                continue;
+            }
+            for cj in 0..ci {
+                if cands[cj].0 < cands[ci].0 && best[cj][k - 1] > f32::NEG_INFINITY {
+                    let v = best[cj][k - 1] + score(ci, k);
+                    if v > best[ci][k] {
+                        best[ci][k] = v;
+                        from[ci][k] = cj;
+                    }
+                }
+            }
+        }
+    }
+    let mut out = [0usize; 9];
+    out[0] = s1;
+    out[1] = s2;
+    let end = (0..n).max_by(|&a, &b| best[a][5].total_cmp(&best[b][5]));
+    match end.filter(|&e| best[e][5] > f32::NEG_INFINITY) {
+        Some(mut ci) => {
+            for k in (0..6).rev() {
+                out[k + 2] = cands[ci].0;
+                if k > 0 {
+                    ci = from[ci][k];
+                }
+            }
+        }
+        None => {
+            for k in 2..8 {
+                out[k] = first_row(expect(k)).max(out[k - 1] + 1).min(path.len() - 1);
+            }
+        }
+    }
+    // The chin bottom: the sharpest bend below s8 before the profile has run a chin's height
+    // further.
+    let s8 = out[7];
+    let lim = row(s8) + 0.5 * (row(s8) - row(out[4])).max(4.0);
+    let bottom = r
+        .node_path
+        .iter()
+        .enumerate()
+        .filter(|&(_, &p)| p > s8 && row(p) <= lim)
+        .max_by(|a, b| r.curvature[a.0].abs().total_cmp(&r.curvature[b.0].abs()))
+        .map(|(_, &p)| p)
+        .unwrap_or_else(|| first_row(expect(8)).max(s8 + 1).min(path.len() - 1));
+    out[8] = bottom;
+    out
+}
+
+pub(super) struct FrontAnalysis {
+    pub features: ViewFeatures,
+    pub points: Vec<(String, [f32; 2])>,
+}
+
+/// Luma and its Sobel gradient magnitude over a window.
+struct Sobel {
+    x0: i32,
+    y0: i32,
+    w: usize,
+    h: usize,
+    mag: Vec<f32>,
+}
+
+fn sobel(img: &RgbaImage, x0: i32, y0: i32, x1: i32, y1: i32) -> Option<Sobel> {
+    let (iw, ih) = (img.width() as i32, img.height() as i32);
+    let (x0, y0) = (x0.max(1), y0.max(1));
+    let (x1, y1) = (x1.min(iw - 2), y1.min(ih - 2));
+    if x1 <= x0 + 2 || y1 <= y0 + 2 {
+        return None;
+    }
+    let luma = |x: i32, y: i32| {
+        let p = img.get_pixel(x as u32, y as u32).0;
+        0.299 * p[0] as f32 + 0.587 * p[1] as f32 + 0.114 * p[2] as f32
+    };
+    let (w, h) = ((x1 - x0 + 1) as usize, (y1 - y0 + 1) as usize);
+    let mut mag = vec![0f32; w * h];
+    for y in y0..=y1 {
+        for x in x0..=x1 {
+            let l = |dx: i32, dy: i32| luma(x + dx, y + dy);
+            let gx = l(1, -1) + 2.0 * l(1, 0) + l(1, 1) - l(-1, -1) - 2.0 * l(-1, 0) - l(-1, 1);
+            let gy = l(-1, 1) + 2.0 * l(0, 1) + l(1, 1) - l(-1, -1) - 2.0 * l(0, -1) - l(1, -1);
+            mag[(y - y0) as usize * w + (x - x0) as usize] = gx.hypot(gy);
+        }
+    }
+    Some(Sobel { x0, y0, w, h, mag })
+}
+
+/// The strong edge segments of a search window (|∇| over a fraction of the window's
+/// strongest, a predefined threshold relative to the window's contrast) and the extreme
+/// points (leftmost, rightmost, upmost, downmost) of the largest one, 8-connected, among
+/// those of at least `min_px` pixels. Only pixels `keep` accepts count.
+fn window_extremes(
+    s: &Sobel,
+    frac: f32,
+    min_px: usize,
+    keep: impl Fn(i32, i32) -> bool,
+) -> Option<[[f32; 2]; 4]> {
+    let max = s.mag.iter().copied().fold(0f32, f32::max);
+    if max < 20.0 {
+        return None;
+    }
+    let strong: Vec<bool> = (0..s.w * s.h)
+        .map(|i| {
+            let (x, y) = (s.x0 + (i % s.w) as i32, s.y0 + (i / s.w) as i32);
+            s.mag[i] >= frac * max && keep(x, y)
+        })
+        .collect();
+    // Union of all segments of a useful size: an organ's edge often breaks into pieces.
+    let mut label = vec![false; s.w * s.h];
+    let mut pts: Vec<(i32, i32)> = Vec::new();
+    for st in 0..s.w * s.h {
+        if !strong[st] || label[st] {
+            continue;
+        }
+        let mut comp = vec![st];
+        label[st] = true;
+        let mut k = 0;
+        while k < comp.len() {
+            let i = comp[k];
+            k += 1;
+            let (x, y) = ((i % s.w) as i32, (i / s.w) as i32);
+            for dy in -1..=1 {
+                for dx in -1..=1 {
+                    let (nx, ny) = (x + dx, y + dy);
+                    if nx < 0 || ny < 0 || nx >= s.w as i32 || ny >= s.h as i32 {
+                        continue;
+                    }
+                    let j = ny as usize * s.w + nx as usize;
+                    if strong[j] && !label[j] {
+                        label[j] = true;
+                        comp.push(j);
+                    }
+                }
+            }
+        }
+        if comp.len() >= min_px {
+            pts.extend(
+                comp.iter()
+                    .map(|&i| (s.x0 + (i % s.w) as i32, s.y0 + (i / s.w) as i32)),
+            );
+        }
+    }
+    if pts.is_empty() {
+        return None;
+    }
+    let f = |p: &(i32, i32)| [p.0 as f32, p.1 as f32];
+    let l = pts.iter().min_by_key(|p| (p.0, p.1))?;
+    let r = pts.iter().max_by_key(|p| (p.0, -p.1))?;
+    let u = pts.iter().min_by_key(|p| p.1)?;
+    let d = pts.iter().max_by_key(|p| p.1)?;
+    Some([f(l), f(r), f(u), f(d)])
+}
+
+fn analyse_front(
+    img: &RgbaImage,
+    mask: &Mask,
+    side: &SideAnalysis,
+    mesh: &FaceMesh,
+) -> Result<FrontAnalysis> {
+    let ext = mask.extents();
+    let Some(top) = ext.iter().position(|e| e.is_some()) else {
+        bail!("no head found");
+    };
+    // Same scale, roughly the same placement: the top of the head is the same point of it in
+    // both views, so it registers the side view's rows to the front's.
+    let dy = top as f32 - side.top as f32;
+    let rows: Vec<f32> = side.rows.iter().map(|r| r + dy).collect();
+    let gy = |v: u32| mesh.positions[v as usize].y;
+    // Generic y -> front row: piecewise linear through the profile features.
+    let pairs: Vec<(f32, f32)> = PROFILE_VERTS.iter().zip(&rows).map(|(&v, &r)| (gy(v), r)).collect();
+    let (g0, r0) = pairs[0];
+    let (g8, r8) = pairs[8];
+    let k = (r8 - r0) / (g0 - g8); // rows per generic unit
+    if !(k.is_finite() && k > 0.5) {
+        bail!("the profile features are out of order (s1 below the chin)");
+    }
+    let row_of = |g: f32| -> f32 {
+        if g >= g0 {
+            return r0 - (g - g0) * k;
+        }
+        if g <= g8 {
+            return r8 + (g8 - g) * k;
+        }
+        for w in pairs.windows(2) {
+            let ((ga, ra), (gb, rb)) = (w[0], w[1]);
+            if g <= ga && g >= gb {
+                let t = if ga > gb { (ga - g) / (ga - gb) } else { 0.0 };
+                return ra + t * (rb - ra);
+            }
+        }
+        r0 - (g - g0) * k
+    };
+    let rowi = |r: f32| (r.round().max(0.0) as usize).min(mask.h - 1);
+    // The vertical fiducial line: the outline's midpoint over the eye-to-mouth rows.
+    let mut mids: Vec<f32> = (rowi(rows[0])..=rowi(rows[4]))
+        .filter_map(|y| ext[y].map(|(l, r)| (l + r) as f32 * 0.5))
+        .collect();
+    if mids.is_empty() {
+        bail!("no head found at the profile's eye-to-mouth height");
+    }
+    let mid = mids.len() / 2;
+    let xc = *mids.select_nth_unstable_by(mid, |a, b| a.total_cmp(b)).1;
+    let gx = |v: u32| mesh.positions[v as usize].x;
+    let to_img = |v: u32| Vec2::new(xc + gx(v) * k, row_of(gy(v)));
+    let mut targets: Vec<(u32, Vec2)> = Vec::new();
+    let mut points: Vec<(String, [f32; 2])> = Vec::new();
+    let mut put = |name: &str, v: u32, p: Vec2, t: &mut Vec<(u32, Vec2)>| {
+        t.push((v, p));
+        points.push((name.to_string(), p.to_array()));
+    };
+    // The midline: on the fiducial line at the profile's heights (the front nose tip is the
+    // line's intersection with s2's height).
+    for &(v, p) in &side.features.targets {
+        let name = PROFILE_VERTS
+            .iter()
+            .position(|&u| u == v)
+            .map(|i| format!("midline {}", PROFILE_NAMES[i]))
+            .unwrap_or_default();
+        let q = Vec2::new(xc, p.y + dy);
+        if name.is_empty() {
+            targets.push((v, q));
+        } else {
+            put(&name, v, q, &mut targets);
+        }
+    }
+    // The outline, each side by LMCT in a frame where that side faces +x.
+    let unit = (rows[1] - rows[0]).max(4.0);
+    let y0 = rowi(rows[0] - 1.0 * unit);
+    let y1 = rowi(rows[8] + 0.6 * unit);
+    for (side_name, mirrored) in [("L", true), ("R", false)] {
+        let m = if mirrored { mask.mirrored() } else { mask.mirrored().mirrored() };
+        let ux = |x: f32| if mirrored { (mask.w - 1) as f32 - x } else { x };
+        let (edge, e) = front_facing_edge(&m, y0, y1);
+        let r = lmct(&edge, m.w, m.h, (e[y0], y0 as i32), 2, [0.0, 1.0], [1.0, 0.0]);
+        let corner_rows = |kind: Kind, lo: f32, hi: f32| {
+            r.corners
+                .iter()
+                .filter(move |c| c.kind == kind && c.pos[1] >= lo && c.pos[1] <= hi)
+        };
+        let strongest = |kind: Kind, lo: f32, hi: f32| {
+            corner_rows(kind, lo, hi)
+                .max_by(|a, b| a.strength.total_cmp(&b.strength))
+                .map(|c| c.pos)
+        };
+        // f3: where the jaw line meets the neck (concave); below it the silhouette is the
+        // neck and the jaw is inside it.
+        let f3 = strongest(Kind::Concave, rows[4], rows[8] + 0.6 * unit)
+            .unwrap_or([e[rowi(rows[6])] as f32, rows[6]]);
+        // f1, f2: where an ear joins the head above and below (concave), if an ear sticks out
+        // (a convex bump between them); else the outline at the eye and under-nose heights.
+        let ear = strongest(Kind::Convex, rows[0] - unit, rows[2] + 0.3 * unit);
+        let mut f1 = [e[rowi(rows[0])] as f32, rows[0]];
+        let mut f2 = [e[rowi(rows[2])] as f32, rows[2]];
+        if let Some(ear) = ear {
+            let above = corner_rows(Kind::Concave, ear[1] - 1.5 * unit, ear[1] - 2.0)
+                .max_by(|a, b| a.strength.total_cmp(&b.strength));
+            let below = corner_rows(Kind::Concave, ear[1] + 2.0, ear[1] + 1.5 * unit)
+                .max_by(|a, b| a.strength.total_cmp(&b.strength));
+            if let (Some(a), Some(b)) = (above, below) {
+                let t = (ear[1] - a.pos[1]) / (b.pos[1] - a.pos[1]);
+                let chord = a.pos[0] + t * (b.pos[0] - a.pos[0]);
+                if ear[0] - chord > 0.15 * unit {
+                    f1 = a.pos;
+                    f2 = b.pos;
+                }
+            }
+        }
+        for (i, f) in [f1, f2, f3].iter().enumerate() {
+            points.push((format!("{side_name}f{}", i + 1), [ux(f[0]), f[1]]));
+        }
+        // The face line: the silhouette from f2 to f3, the chord f1-f2 over an ear, straight
+        // up from f1 to the eye line.
+        let face_x = |row: f32| -> Option<f32> {
+            if row < rows[0] - 0.5 * unit || row > f3[1] {
+                return None;
+            }
+            if row <= f1[1] {
+                return Some(f1[0]);
+            }
+            if row <= f2[1] {
+                let t = (row - f1[1]) / (f2[1] - f1[1]).max(1.0);
+                return Some(f1[0] + t * (f2[0] - f1[0]));
+            }
+            Some(e[rowi(row)] as f32)
+        };
+        for &v in &mesh.oval {
+            let x = gx(v);
+            if (mirrored && x >= -0.5) || (!mirrored && x <= 0.5) {
+                continue;
+            }
+            let row = row_of(gy(v));
+            if let Some(fx) = face_x(row) {
+                targets.push((v, Vec2::new(ux(fx), row)));
+            }
+        }
+    }
+    // Interior points V_f2 in windows sized from the generic model at the profile's scale.
+    let ew = (to_img(133).x - to_img(33).x).abs().max(4.0);
+    for (name, outer, inner, up, down) in [
+        ("eye l", 33u32, 133u32, 159u32, 145u32),
+        ("eye r", 263, 362, 386, 374),
+    ] {
+        let (po, pi) = (to_img(outer), to_img(inner));
+        let cy = (po.y + pi.y) * 0.5;
+        let (xl, xr) = (po.x.min(pi.x) - 0.3 * ew, po.x.max(pi.x) + 0.3 * ew);
+        let Some(s) = sobel(img, xl as i32, (cy - 0.4 * ew) as i32, xr as i32, (cy + 0.4 * ew) as i32)
+        else {
+            continue;
+        };
+        if let Some([l, r, u, d]) = window_extremes(&s, 0.3, 4, |_, _| true) {
+            let (lv, rv) = if po.x < pi.x { (outer, inner) } else { (inner, outer) };
+            put(&format!("{name} corner"), lv, Vec2::from(l), &mut targets);
+            put(&format!("{name} corner"), rv, Vec2::from(r), &mut targets);
+            put(&format!("{name} top"), up, Vec2::from(u), &mut targets);
+            put(&format!("{name} bottom"), down, Vec2::from(d), &mut targets);
+        }
+    }
+    for (name, outer, inner, mid) in [("brow l", 70u32, 107u32, 105u32), ("brow r", 300, 336, 334)] {
+        let (po, pi, pm) = (to_img(outer), to_img(inner), to_img(mid));
+        let (xl, xr) = (po.x.min(pi.x) - 0.3 * ew, po.x.max(pi.x) + 0.3 * ew);
+        let eye_top = row_of(gy(159)) - 0.15 * ew;
+        let Some(s) = sobel(img, xl as i32, (pm.y - 0.6 * ew) as i32, xr as i32, eye_top as i32) else {
+            continue;
+        };
+        if let Some([l, r, u, _]) = window_extremes(&s, 0.35, 6, |_, _| true) {
+            let (lv, rv) = if po.x < pi.x { (outer, inner) } else { (inner, outer) };
+            put(&format!("{name} end"), lv, Vec2::from(l), &mut targets);
+            put(&format!("{name} end"), rv, Vec2::from(r), &mut targets);
+            put(&format!("{name} top"), mid, Vec2::new(pm.x, u[1]), &mut targets);
+        }
+    }
+    // Nostrils: the strong edges around the under-nose height, their leftmost and rightmost.
+    {
+        let half = (to_img(327).x - to_img(98).x).abs() * 0.5 * 1.6;
+        let (lo, hi) = (rows[1] + 0.2 * (rows[2] - rows[1]), rows[2] + 0.1 * unit);
+        if let Some(s) = sobel(img, (xc - half) as i32, lo as i32, (xc + half) as i32, hi as i32) {
+            if let Some([l, r, _, _]) = window_extremes(&s, 0.35, 4, |_, _| true) {
+                put("nostril l", 98, Vec2::from(l), &mut targets);
+                put("nostril r", 327, Vec2::from(r), &mut targets);
+            }
+        }
+    }
+    // Mouth corners: the ends of the lip line's strong edges around s5's height.
+    {
+        let half = (to_img(291).x - to_img(61).x).abs() * 0.5 * 1.5;
+        let band = 0.5 * (rows[5] - rows[3]).max(4.0);
+        let (lo, hi) = (rows[4] - band, rows[4] + band);
+        if let Some(s) = sobel(img, (xc - half) as i32, lo as i32, (xc + half) as i32, hi as i32) {
+            if let Some([l, r, _, _]) = window_extremes(&s, 0.4, 6, |_, _| true) {
+                put("mouth l", 61, Vec2::from(l), &mut targets);
+                put("mouth r", 291, Vec2::from(r), &mut targets);
+                // The inner lip corners coincide with the outer ones when the mouth is shut.
+                targets.push((78, Vec2::from(l)));
+                targets.push((308, Vec2::from(r)));
+            }
+        }
+    }
+    Ok(FrontAnalysis {
+        features: ViewFeatures { targets },
+        points,
+    })
+}

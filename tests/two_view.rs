@@ -1,0 +1,383 @@
+//! Thesis ch. 2 two-view individualization: a known textured head (menpo3d's `james`, BSD)
+//! rendered in front and side view, enrolled, and the built model compared with the head's
+//! own 3-D landmarks and surface; plus LMCT on synthetic curves and bad inputs.
+
+use std::path::Path;
+use std::time::Instant;
+
+use facecall::model::enroll::profile::{lmct, Kind};
+use facecall::model::enroll::two_view::enroll_two_view;
+use facecall::model::obj;
+use facecall::render::{rasterize, MeshDraw};
+use glam::{Mat3, Vec2, Vec3};
+use image::{Rgba, RgbaImage};
+
+const DATA: &str = "../shared/data/meshes/menpo3d";
+const BACKGROUND: [u8; 4] = [196, 206, 222, 255];
+
+/// menpo's LJSON for james lists the 68 points by label group (chin, leye, reye, leyebrow,
+/// nose, reyebrow, mouth); this is the iBUG-68 index of each of them in file order.
+fn ljson_to_ibug() -> Vec<usize> {
+    let mut m: Vec<usize> = (0..17).collect();
+    m.extend(36..48); // leye, reye
+    m.extend(17..22); // leyebrow
+    m.extend(27..36); // nose
+    m.extend(22..27); // reyebrow
+    m.extend(48..68); // mouth
+    m
+}
+
+struct Head {
+    /// Vertices split per (position, texcoord) pair so every vertex has one uv.
+    positions: Vec<Vec3>,
+    uvs: Vec<Vec2>,
+    triangles: Vec<[u32; 3]>,
+    texture: RgbaImage,
+    /// iBUG-68 order.
+    landmarks: Vec<Vec3>,
+    /// The original (unsplit) surface vertices.
+    surface: Vec<Vec3>,
+}
+
+fn load_james() -> Option<Head> {
+    let dir = Path::new(DATA);
+    if !dir.join("james.obj").exists() {
+        println!("SKIP: {DATA} is absent (the shared test data is not checked out)");
+        return None;
+    }
+    let text = std::fs::read_to_string(dir.join("james.obj")).expect("james.obj reads");
+    let o = obj::parse(&text).expect("james.obj parses");
+    // james's texcoords differ between corners of one vertex (seams), so one uv a vertex would
+    // smear the texture across them: split vertices per (position, uv) pair.
+    let mut map = std::collections::HashMap::new();
+    let (mut positions, mut uvs) = (Vec::new(), Vec::new());
+    let mut idx = Vec::with_capacity(o.corners.len());
+    for &(v, t) in &o.corners {
+        let k = (v, t.unwrap_or(u32::MAX));
+        let i = *map.entry(k).or_insert_with(|| {
+            positions.push(o.positions[v as usize]);
+            uvs.push(t.and_then(|t| o.texcoords.get(t as usize)).copied().unwrap_or(Vec2::ZERO));
+            positions.len() as u32 - 1
+        });
+        idx.push(i);
+    }
+    let triangles = idx.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+    let texture = image::open(dir.join("james.jpg")).expect("james.jpg").to_rgba8();
+    let lj: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("james.ljson")).unwrap()).unwrap();
+    let pts = lj["groups"]["LJSON"]["landmarks"]["points"].as_array().unwrap();
+    let mut landmarks = vec![Vec3::ZERO; 68];
+    for (k, &ib) in ljson_to_ibug().iter().enumerate() {
+        let p = pts[k].as_array().unwrap();
+        let f = |i: usize| p[i].as_f64().unwrap() as f32;
+        landmarks[ib] = Vec3::new(f(0), f(1), f(2));
+    }
+    Some(Head {
+        positions,
+        uvs,
+        triangles,
+        texture,
+        landmarks,
+        surface: o.positions,
+    })
+}
+
+/// The head's frontal frame from its landmarks (the pose a person takes for the front photo):
+/// x from the left to the right eye, y up from the mouth to the eyes, z towards the camera.
+fn frontal_frame(lm: &[Vec3]) -> (Mat3, Vec3) {
+    let mean = |r: std::ops::Range<usize>| r.clone().map(|i| lm[i]).sum::<Vec3>() / r.len() as f32;
+    let (el, er) = (mean(36..42), mean(42..48));
+    let mouth = mean(48..60);
+    let x = (er - el).normalize();
+    let up = (el + er) * 0.5 - mouth;
+    let y = (up - x * up.dot(x)).normalize();
+    let z = x.cross(y);
+    (Mat3::from_cols(x, y, z).transpose(), (el + er) * 0.5)
+}
+
+/// Orthographic render of the head posed by `rot` (model -> camera, y up) at `scale` px/unit.
+fn render(head: &Head, rot: Mat3, centre: Vec3, scale: f32, w: u32, h: u32) -> RgbaImage {
+    let (cx, cy) = (w as f32 * 0.5, h as f32 * 0.5);
+    let pos: Vec<Vec3> = head
+        .positions
+        .iter()
+        .map(|&p| {
+            let q = rot * (p - centre);
+            Vec3::new(cx + q.x * scale, cy - q.y * scale, q.z * scale)
+        })
+        .collect();
+    let bg = RgbaImage::from_pixel(w, h, Rgba(BACKGROUND));
+    let draw = MeshDraw {
+        positions: &pos,
+        uvs: &head.uvs,
+        triangles: &head.triangles,
+    };
+    rasterize(&draw, &head.texture, &bg).image
+}
+
+/// Least-squares similarity taking `a` onto `b` (Horn's quaternion rotation, then scale).
+fn similarity_fit(a: &[Vec3], b: &[Vec3]) -> impl Fn(Vec3) -> Vec3 {
+    let n = a.len() as f32;
+    let ca = a.iter().copied().sum::<Vec3>() / n;
+    let cb = b.iter().copied().sum::<Vec3>() / n;
+    let mut m = [[0f64; 3]; 3];
+    for (p, q) in a.iter().zip(b) {
+        let (pa, qa) = ((*p - ca).to_array(), (*q - cb).to_array());
+        for i in 0..3 {
+            for j in 0..3 {
+                m[i][j] += (pa[i] * qa[j]) as f64;
+            }
+        }
+    }
+    let (sxx, sxy, sxz) = (m[0][0], m[0][1], m[0][2]);
+    let (syx, syy, syz) = (m[1][0], m[1][1], m[1][2]);
+    let (szx, szy, szz) = (m[2][0], m[2][1], m[2][2]);
+    let nm = [
+        [sxx + syy + szz, syz - szy, szx - sxz, sxy - syx],
+        [syz - szy, sxx - syy - szz, sxy + syx, szx + sxz],
+        [szx - sxz, sxy + syx, -sxx + syy - szz, syz + szy],
+        [sxy - syx, szx + sxz, syz + szy, -sxx - syy + szz],
+    ];
+    // Power iteration on N + cI finds N's largest eigenvector, the rotation quaternion.
+    let c: f64 = nm.iter().flatten().map(|v| v.abs()).sum::<f64>() + 1.0;
+    let mut q = [1.0f64, 0.1, 0.1, 0.1];
+    for _ in 0..2000 {
+        let mut r = [0f64; 4];
+        for i in 0..4 {
+            for j in 0..4 {
+                r[i] += (nm[i][j] + if i == j { c } else { 0.0 }) * q[j];
+            }
+        }
+        let l = r.iter().map(|v| v * v).sum::<f64>().sqrt();
+        q = r.map(|v| v / l);
+    }
+    let rot = glam::Quat::from_xyzw(q[1] as f32, q[2] as f32, q[3] as f32, q[0] as f32).normalize();
+    let num: f32 = a.iter().zip(b).map(|(p, q)| (rot * (*p - ca)).dot(*q - cb)).sum();
+    let den: f32 = a.iter().map(|p| (*p - ca).length_squared()).sum();
+    let s = num / den;
+    move |p: Vec3| rot * (p - ca) * s + cb
+}
+
+fn similarity_align(a: &[Vec3], b: &[Vec3]) -> Vec<Vec3> {
+    let f = similarity_fit(a, b);
+    a.iter().map(|&p| f(p)).collect()
+}
+
+#[test]
+fn james_two_view_enrollment_error() {
+    let Some(head) = load_james() else { return };
+    let (rot, centre) = frontal_frame(&head.landmarks);
+    // The scan (hair to collar) fills ~80 % of the image height, centred.
+    let surface: Vec<Vec3> = head.surface.iter().map(|&p| rot * (p - centre)).collect();
+    let (lo, hi) = surface.iter().fold((Vec3::MAX, Vec3::MIN), |(a, b), &p| (a.min(p), b.max(p)));
+    let (w, h) = (560, 600);
+    let scale = 0.8 * h as f32 / (hi.y - lo.y);
+    let centre = centre + rot.transpose() * Vec3::new(0.0, (lo.y + hi.y) * 0.5, 0.0);
+    let posed: Vec<Vec3> = head.landmarks.iter().map(|&p| rot * (p - centre)).collect();
+    let surface: Vec<Vec3> = head.surface.iter().map(|&p| rot * (p - centre)).collect();
+    let front = render(&head, rot, centre, scale, w, h);
+    // Side views: the head turned 90 degrees about the vertical, facing right, then left.
+    let turn = |a: f32| Mat3::from_rotation_y(a) * rot;
+    let side_r = render(&head, turn(std::f32::consts::FRAC_PI_2), centre, scale, w, h);
+    let side_l = render(&head, turn(-std::f32::consts::FRAC_PI_2), centre, scale, w, h);
+    let out = Path::new("/tmp/two_view");
+    let _ = std::fs::create_dir_all(out);
+    let _ = front.save(out.join("front.png"));
+    let _ = side_r.save(out.join("side_right.png"));
+    let _ = side_l.save(out.join("side_left.png"));
+
+    // Ground truth in the posed frame; face width: the jaw's ends at the eye line (0, 16).
+    let face_width = posed[0].distance(posed[16]);
+    for (name, side) in [("facing right", &side_r), ("facing left", &side_l)] {
+        let t0 = Instant::now();
+        let res = match enroll_two_view(&front, side) {
+            Ok(r) => r,
+            Err(e) => panic!("enroll_two_view ({name}) failed: {e:#}"),
+        };
+        let dt = t0.elapsed();
+        let model = &res.model;
+        let _ = model.texture.save(out.join(format!("texture_{}.png", &name[7..])));
+        dump_points(&front, &res.front_points, &out.join("front_points.png"));
+        dump_points(side, &res.side_points, &out.join(format!("side_points_{}.png", &name[7..])));
+        // (a) Landmarks: the model's iBUG vertices, similarity-aligned onto james's.
+        let built: Vec<Vec3> =
+            (0..68).map(|i| model.positions[model.mesh.landmarks[i] as usize]).collect();
+        let aligned = similarity_align(&built, &posed);
+        let errs: Vec<f32> = aligned.iter().zip(&posed).map(|(a, b)| a.distance(*b)).collect();
+        let lm_err = errs.iter().sum::<f32>() / 68.0 / face_width * 100.0;
+        let group = |r: std::ops::Range<usize>| {
+            r.clone().map(|i| errs[i]).sum::<f32>() / r.len() as f32 / face_width * 100.0
+        };
+        // The generic model before enrollment, aligned the same way: the baseline.
+        let g = facecall::model::FaceMesh::generic();
+        let gen: Vec<Vec3> = (0..68).map(|i| g.positions[g.landmarks[i] as usize]).collect();
+        let gen_al = similarity_align(&gen, &posed);
+        let gen_err = gen_al.iter().zip(&posed).map(|(a, b)| a.distance(*b)).sum::<f32>()
+            / 68.0
+            / face_width
+            * 100.0;
+        // (b) Surface: every built vertex inside the face outline, by the same similarity,
+        // to james's nearest surface vertex.
+        let sim = similarity_fit(&built, &posed);
+        let outline: std::collections::HashSet<u32> = model.mesh.oval.iter().copied().collect();
+        let mut sum = 0.0;
+        let mut n = 0;
+        for (i, &p) in model.positions.iter().enumerate() {
+            if outline.contains(&(i as u32)) {
+                continue;
+            }
+            let q = sim(p);
+            let d = surface
+                .iter()
+                .map(|s| s.distance_squared(q))
+                .fold(f32::MAX, f32::min)
+                .sqrt();
+            sum += d;
+            n += 1;
+        }
+        let surf_err = sum / n as f32 / face_width * 100.0;
+        println!(
+            "two-view ({name}): landmark error {lm_err:.2} % of face width (generic model {gen_err:.2} %), \
+             surface error {surf_err:.2} %, enroll_two_view {:.0} ms",
+            dt.as_secs_f64() * 1e3
+        );
+        println!(
+            "  per group: jaw {:.2} brows {:.2} nose {:.2} eyes {:.2} mouth {:.2} (%)",
+            group(0..17),
+            group(17..27),
+            group(27..36),
+            group(36..48),
+            group(48..68)
+        );
+        assert!(lm_err <= 2.0 * 2.0, "landmark error {lm_err:.2} %");
+        assert!(lm_err < gen_err, "enrollment must beat the generic model");
+        assert!(surf_err <= 3.0, "surface error {surf_err:.2} %");
+    }
+}
+
+fn dump_points(img: &RgbaImage, pts: &[(String, [f32; 2])], path: &Path) {
+    let mut im = img.clone();
+    for (_, p) in pts {
+        for dy in -2i32..=2 {
+            for dx in -2i32..=2 {
+                let (x, y) = (p[0].round() as i32 + dx, p[1].round() as i32 + dy);
+                if x >= 0 && y >= 0 && (x as u32) < im.width() && (y as u32) < im.height() {
+                    im.put_pixel(x as u32, y as u32, Rgba([255, 0, 0, 255]));
+                }
+            }
+        }
+    }
+    let _ = im.save(path);
+}
+
+/// Bresenham's 8-connected line, without its last pixel.
+fn line(a: (i32, i32), b: (i32, i32), out: &mut Vec<(i32, i32)>) {
+    let (dx, dy) = ((b.0 - a.0).abs(), -(b.1 - a.1).abs());
+    let (sx, sy) = (if a.0 < b.0 { 1 } else { -1 }, if a.1 < b.1 { 1 } else { -1 });
+    let (mut x, mut y, mut err) = (a.0, a.1, dx + dy);
+    while (x, y) != b {
+        out.push((x, y));
+        let e2 = 2 * err;
+        if e2 >= dy {
+            err += dy;
+            x += sx;
+        }
+        if e2 <= dx {
+            err += dx;
+            y += sy;
+        }
+    }
+}
+
+#[test]
+fn lmct_finds_the_corners_of_a_rasterized_polyline() {
+    // A profile-like zig-zag running down the image; v (protrusion) is +x.
+    let verts = [(100, 10), (140, 70), (112, 110), (150, 160), (118, 215), (128, 260)];
+    let mut px = Vec::new();
+    for w in verts.windows(2) {
+        line(w[0], w[1], &mut px);
+    }
+    px.push(*verts.last().unwrap());
+    let (w, h) = (200usize, 280usize);
+    let mut edge = vec![false; w * h];
+    for &(x, y) in &px {
+        edge[y as usize * w + x as usize] = true;
+    }
+    let r = lmct(&edge, w, h, verts[0], 2, [0.0, 1.0], [1.0, 0.0]);
+    println!("nodes {} corners {:?}", r.nodes.len(), r.corners);
+    let expect = [(verts[1], Kind::Convex), (verts[2], Kind::Concave), (verts[3], Kind::Convex), (verts[4], Kind::Concave)];
+    for (v, kind) in expect {
+        let best = r
+            .corners
+            .iter()
+            .filter(|c| c.kind == kind)
+            .map(|c| ((c.pos[0] - v.0 as f32).hypot(c.pos[1] - v.1 as f32), c))
+            .min_by(|a, b| a.0.total_cmp(&b.0));
+        let Some((d, c)) = best else { panic!("no {kind:?} corner near {v:?}") };
+        assert!(d <= 2.0, "{kind:?} corner {v:?} found at {:?} ({d:.1} px)", c.pos);
+        // The corner is among the strongest: no spurious corner of similar strength nearby.
+        assert!(c.strength > 0.0);
+    }
+    // The four true corners are the four strongest.
+    let mut s: Vec<_> = r.corners.iter().collect();
+    s.sort_by(|a, b| b.strength.total_cmp(&a.strength));
+    for c in s.iter().take(4) {
+        let near = expect.iter().any(|(v, _)| (c.pos[0] - v.0 as f32).hypot(c.pos[1] - v.1 as f32) <= 2.0);
+        assert!(near, "strong corner {:?} is not a polyline vertex", c.pos);
+    }
+}
+
+#[test]
+fn no_head_and_degenerate_images_are_errors_not_panics() {
+    let uniform = RgbaImage::from_pixel(300, 400, Rgba(BACKGROUND));
+    let e = enroll_two_view(&uniform, &uniform).err().expect("uniform image must fail");
+    println!("uniform: {e:#}");
+    for (w, h) in [(0, 0), (1, 1), (3, 200), (200, 3), (12, 12)] {
+        let im = RgbaImage::new(w, h);
+        assert!(enroll_two_view(&im, &im).is_err());
+    }
+    // Noise without a head: no single large blob against a plain border.
+    let mut noise = RgbaImage::from_pixel(200, 200, Rgba(BACKGROUND));
+    let mut s = 12345u32;
+    for p in noise.pixels_mut() {
+        s = s.wrapping_mul(1103515245).wrapping_add(12345);
+        if (s >> 16) % 7 == 0 {
+            *p = Rgba([(s >> 8) as u8, (s >> 12) as u8, (s >> 4) as u8, 255]);
+        }
+    }
+    assert!(enroll_two_view(&noise, &noise).is_err());
+    // A disc (a "head" with no profile features) must not panic either way.
+    let mut disc = RgbaImage::from_pixel(240, 240, Rgba(BACKGROUND));
+    for (x, y, p) in disc.enumerate_pixels_mut() {
+        let (dx, dy) = (x as f32 - 120.0, y as f32 - 110.0);
+        if dx * dx + dy * dy < 80.0 * 80.0 {
+            *p = Rgba([200, 150, 120, 255]);
+        }
+    }
+    let _ = enroll_two_view(&disc, &disc);
+}
+
+#[test]
+fn a_v_shape_has_one_convex_corner() {
+    // Down-right 20 px then down-left 20 px: a bump towards +x at (20, 20).
+    let (w, h) = (40usize, 50usize);
+    let mut e = vec![false; w * h];
+    for i in 0..=20 {
+        e[i * w + i] = true;
+        e[(20 + i) * w + (20 - i)] = true;
+    }
+    let r = lmct(&e, w, h, (0, 0), 1, [0.0, 1.0], [1.0, 0.0]);
+    assert_eq!(r.path.len(), 41);
+    let c: Vec<_> = r.corners.iter().filter(|c| c.strength > 0.5).collect();
+    assert_eq!(c.len(), 1, "{:?}", r.corners);
+    assert_eq!(c[0].kind, Kind::Convex);
+    assert!((c[0].pos[0] - 20.0).abs() <= 2.0 && (c[0].pos[1] - 20.0).abs() <= 2.0);
+}
+
+#[test]
+fn off_curve_start_is_empty() {
+    let e = vec![false; 100];
+    assert!(lmct(&e, 10, 10, (3, 3), 2, [0.0, 1.0], [1.0, 0.0]).path.is_empty());
+    assert!(lmct(&e, 10, 10, (-3, 30), 2, [0.0, 1.0], [1.0, 0.0]).path.is_empty());
+    assert!(lmct(&[], 0, 0, (0, 0), 2, [0.0, 1.0], [1.0, 0.0]).path.is_empty());
+}
