@@ -67,6 +67,10 @@ enum Command {
         /// Report the templates' points as fitted, without the temporal smoothing.
         #[arg(long)]
         raw_points: bool,
+        /// Adapt this face model (.fcm from `enroll`, or "generic") to every face frame and
+        /// add "mesh" and "mesh_points" to the JSON.
+        #[arg(long)]
+        model: Option<String>,
         #[command(flatten)]
         backend: Backend,
     },
@@ -267,9 +271,15 @@ fn run() -> anyhow::Result<()> {
             camera,
             no_prior,
             raw_points,
+            model,
             backend,
         } => {
             let k = kernels(backend)?;
+            let model = model.as_deref().map(load_model).transpose()?;
+            let renderer = match (&model, debug_dir.is_some()) {
+                (Some(_), true) => renderer(backend),
+                _ => None,
+            };
             let input = match input {
                 Some(i) => i,
                 None => {
@@ -301,6 +311,8 @@ fn run() -> anyhow::Result<()> {
                 no_prior,
                 raw_points,
                 progress: true,
+                model,
+                renderer,
             };
             let s = analyze_source(k.as_ref(), src.as_mut(), &opts)?;
             if let Some(d) = dropped {
@@ -462,6 +474,29 @@ fn print_landmarks(rows: &[(String, eval::LandmarkScore)]) {
     );
 }
 
+fn load_model(spec: &str) -> anyhow::Result<facecall::model::FaceModel> {
+    if spec == "generic" {
+        return Ok(facecall::model::FaceModel::generic());
+    }
+    facecall::model::FaceModel::load(std::path::Path::new(spec))
+}
+
+/// The wgpu mesh renderer for the chosen backend; None (the CPU rasterizer) with --cpu or when
+/// no adapter opens.
+fn renderer(b: Backend) -> Option<std::sync::Arc<facecall::render::MeshRenderer>> {
+    if b.cpu {
+        return None;
+    }
+    let ctx = facecall::gpu::context::GpuContext::new(b.software_adapter).ok()?;
+    match facecall::render::MeshRenderer::new(std::sync::Arc::new(ctx)) {
+        Ok(r) => Some(std::sync::Arc::new(r)),
+        Err(e) => {
+            eprintln!("render: {e}; drawing on the CPU");
+            None
+        }
+    }
+}
+
 fn open_clip(video: Option<String>) -> anyhow::Result<Box<dyn capture::FrameSource>> {
     let input = match video {
         Some(v) => v,
@@ -558,12 +593,7 @@ fn synth(
     let order = eom_order(eom.as_deref(), k.as_ref())?;
     let mut src = open_clip(video)?;
     let e = facecall::model::enroll::video::enroll_video(k.as_ref(), src.as_mut(), 10)?;
-    let renderer = if backend.cpu {
-        None
-    } else {
-        let ctx = facecall::gpu::context::GpuContext::new(backend.software_adapter)?;
-        Some(facecall::render::MeshRenderer::new(std::sync::Arc::new(ctx))?)
-    };
+    let renderer = renderer(backend);
     if !(1..=4).contains(&scale) {
         anyhow::bail!("--scale: 1 to 4");
     }
@@ -597,7 +627,7 @@ fn synth(
         base,
         background,
         frames,
-        renderer: renderer.as_ref(),
+        renderer: renderer.as_deref(),
     };
     let mut adapter = Adapter::new(e.model.clone(), order);
     if let Some(t) = dm_threshold {

@@ -41,6 +41,13 @@ pub struct FrameRecord {
     /// The 27 fiducial points of §5.2 in `templates::FIDUCIALS` order (null where missing).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub fiducials: Option<serde_json::Value>,
+    /// The adapted face mesh (with `--model`): `{"pose": {...}, "vertices": [[x, y, z], ...],
+    /// "stats": {...}}`, image coordinates, z towards the camera in pixels.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub mesh: Option<serde_json::Value>,
+    /// The mesh's landmark vertices, iBUG-68 indices (with `--model`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub mesh_points: Option<serde_json::Value>,
 }
 
 #[derive(Clone, Debug, serde::Serialize)]
@@ -75,6 +82,8 @@ pub struct StageTimes {
     pub locate: f32,
     /// Deformable templates, fiducial points (§3.4, §5.2).
     pub templates: f32,
+    /// Model adaptation, global + DM + EOM (ch. 4), with `--model`.
+    pub adapt: f32,
 }
 
 impl StageTimes {
@@ -85,6 +94,7 @@ impl StageTimes {
         self.detect += o.detect;
         self.locate += o.locate;
         self.templates += o.templates;
+        self.adapt += o.adapt;
     }
 
     pub fn scaled(&self, f: f32) -> StageTimes {
@@ -95,6 +105,7 @@ impl StageTimes {
             detect: self.detect * f,
             locate: self.locate * f,
             templates: self.templates * f,
+            adapt: self.adapt * f,
         }
     }
 }
@@ -103,8 +114,8 @@ impl std::fmt::Display for StageTimes {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(
             f,
-            "planes {:.1} ms, motion {:.1} ms, skin {:.1} ms, detector {:.1} ms, localization {:.1} ms, templates {:.1} ms",
-            self.planes, self.motion, self.skin, self.detect, self.locate, self.templates
+            "planes {:.1} ms, motion {:.1} ms, skin {:.1} ms, detector {:.1} ms, localization {:.1} ms, templates {:.1} ms, adaptation {:.1} ms",
+            self.planes, self.motion, self.skin, self.detect, self.locate, self.templates, self.adapt
         )
     }
 }
@@ -295,6 +306,8 @@ impl Analyzer {
             points: features.as_ref().map(templates::json::points),
             iris: features.as_ref().map(templates::json::iris),
             fiducials: features.as_ref().map(templates::json::fiducials),
+            mesh: None,
+            mesh_points: None,
         };
         let times = StageTimes {
             planes: planes_ms,
@@ -303,6 +316,7 @@ impl Analyzer {
             detect: obs.times_ms[2],
             locate: (t2 - t1).as_secs_f32() * 1e3,
             templates: templates_ms,
+            adapt: 0.0,
         };
         FrameAnalysis {
             times,

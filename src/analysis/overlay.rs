@@ -195,6 +195,44 @@ pub fn write(dir: &Path, rgba: &[u8], a: &FrameAnalysis) -> anyhow::Result<()> {
         .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
 }
 
+/// `mesh_NNNNN.png`: the adapted wireframe over the frame (thesis Fig. 4.14–4.16), the feature
+/// vertices in red, beside the person's texture mapped on the adapted mesh.
+pub fn write_mesh(
+    dir: &Path,
+    frame: &RgbaImage,
+    index: u64,
+    model: &crate::model::FaceModel,
+    m: &crate::model::adapt::AdaptedMesh,
+    renderer: Option<&crate::render::MeshRenderer>,
+) -> anyhow::Result<()> {
+    let (w, h) = frame.dimensions();
+    let mut wire = frame.clone();
+    crate::render::overlay::wireframe(&mut wire, &m.fine, &model.mesh.edges, [60, 230, 60, 255]);
+    for c in &model.mesh.contours {
+        for &v in &c.vertices {
+            if let Some(p) = m.fine.get(v as usize) {
+                dot(&mut wire, p.x, p.y, 0, [255, 40, 40]);
+            }
+        }
+    }
+    let draw = crate::render::MeshDraw {
+        positions: &m.vertices,
+        uvs: &model.uvs,
+        triangles: &model.mesh.triangles,
+    };
+    let black = RgbaImage::from_pixel(w, h, Rgba([0, 0, 0, 255]));
+    let textured = renderer
+        .and_then(|r| r.render(&draw, &model.texture, &black).ok())
+        .unwrap_or_else(|| crate::render::rasterize(&draw, &model.texture, &black))
+        .image;
+    let mut out = RgbaImage::new(w * 2, h);
+    image::imageops::replace(&mut out, &wire, 0, 0);
+    image::imageops::replace(&mut out, &textured, w as i64, 0);
+    let path = dir.join(format!("mesh_{index:05}.png"));
+    out.save(&path)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
+}
+
 fn dot(img: &mut RgbaImage, x: f32, y: f32, r: i32, c: [u8; 3]) {
     let (w, h) = (img.width() as i32, img.height() as i32);
     let (xi, yi) = (x.round() as i32, y.round() as i32);

@@ -1,6 +1,7 @@
 //! Running the analysis over a whole source: JSON lines out, debug overlays, progress.
 
 use super::head::CameraMode;
+use crate::model::adapt::{AdaptedMesh, Adapter, EomOrder, Targets};
 use super::{overlay, Analyzer, FrameRecord};
 use crate::capture::{spawn_capture, CaptureError, CaptureHandle, Frame, FrameSource, SourceInfo};
 use crate::gpu::Kernels;
@@ -22,6 +23,10 @@ pub struct AnalyzeOptions {
     pub raw_points: bool,
     /// Print progress lines on stderr.
     pub progress: bool,
+    /// Adapt this face model to every face frame (thesis ch. 4).
+    pub model: Option<crate::model::FaceModel>,
+    /// Draws the texture-mapped mesh of the debug overlays (the CPU rasterizer without one).
+    pub renderer: Option<std::sync::Arc<crate::render::MeshRenderer>>,
 }
 
 pub struct AnalyzeSummary {
@@ -80,6 +85,15 @@ pub fn analyze_source(
     if let Some(d) = &opts.debug_dir {
         std::fs::create_dir_all(d).map_err(|e| anyhow::anyhow!("{}: {e}", d.display()))?;
     }
+    let adapter = opts.model.clone().map(|m| {
+        let order = if k.name() == "cpu" {
+            EomOrder::Sequential
+        } else {
+            EomOrder::Coloured
+        };
+        Adapter::new(m, order)
+    });
+    let mut prev_mesh: Option<AdaptedMesh> = None;
     let start = Instant::now();
     let mut last_report = Instant::now();
     let mut records = Vec::new();
@@ -100,13 +114,30 @@ pub fn analyze_source(
                 info.height
             );
         }
-        let a = analyzer.process(k, &frame.rgba, records.len() as u64);
+        let mut a = analyzer.process(k, &frame.rgba, records.len() as u64);
+        let adapted = match (&adapter, &a.features) {
+            (Some(ad), Some(f)) => {
+                ad.track(k, &a.planes.y, Targets::Points(&f.points), prev_mesh.as_ref())
+            }
+            _ => None,
+        };
+        prev_mesh = adapted.clone();
+        if let (Some(ad), Some(m)) = (&adapter, &adapted) {
+            a.record.mesh = Some(mesh_json(m));
+            a.record.mesh_points = Some(super::templates::json::point_map(&m.mesh_points(&ad.model)));
+            total_times.adapt += m.stats.global_ms + m.stats.dm_ms + m.stats.eom_ms;
+        }
         if let Some(j) = json.as_mut() {
             serde_json::to_writer(&mut *j, &a.record)?;
             j.write_all(b"\n")?;
         }
         if let Some(d) = &opts.debug_dir {
             overlay::write(d, &frame.rgba, &a)?;
+            if let (Some(ad), Some(m)) = (&adapter, &adapted) {
+                let frame_img = image::RgbaImage::from_raw(frame.width, frame.height, frame.rgba.clone())
+                    .ok_or_else(|| anyhow::anyhow!("frame buffer has the wrong size"))?;
+                overlay::write_mesh(d, &frame_img, a.record.frame, &ad.model, m, opts.renderer.as_deref())?;
+            }
         }
         total_times.add(&a.times);
         records.push(a.record);
@@ -166,4 +197,15 @@ impl FrameSource for LiveSource {
     fn is_live(&self) -> bool {
         true
     }
+}
+
+/// The `mesh` field of a frame record.
+fn mesh_json(m: &AdaptedMesh) -> serde_json::Value {
+    let round = |v: f32| (v * 100.0).round() / 100.0;
+    let v: Vec<[f32; 3]> = m
+        .vertices
+        .iter()
+        .map(|p| [round(p.x), round(p.y), round(p.z)])
+        .collect();
+    serde_json::json!({"pose": m.pose, "vertices": v, "stats": m.stats})
 }

@@ -287,10 +287,12 @@ pub fn evaluate(
     let mut errors = RegionErrors::new();
     let mut stats = Vec::new();
     let free: Vec<bool> = adapter.fixed().iter().map(|f| !f).collect();
+    let mut prev = None;
     for t in 0..synth.frames {
         let f = synth.frame(t);
         let truth2: Vec<Vec2> = f.truth.iter().map(|p| p.truncate()).collect();
-        let adapted = adapter.adapt(k, &luma(&f.image), Targets::Known(&truth2));
+        let adapted = adapter.track(k, &luma(&f.image), Targets::Known(&truth2), prev.as_ref());
+        prev = adapted.clone();
         if let Some(a) = &adapted {
             errors.add(&adapter.model.mesh.regions, &free, &f.truth, &a.coarse, &a.fine);
             stats.push(a.stats.clone());

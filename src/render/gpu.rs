@@ -21,6 +21,14 @@ pub struct MeshRenderer {
     sampler: wgpu::Sampler,
 }
 
+impl std::fmt::Debug for MeshRenderer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("MeshRenderer")
+            .field("adapter", &self.ctx.adapter_info.name)
+            .finish_non_exhaustive()
+    }
+}
+
 impl MeshRenderer {
     pub fn new(ctx: Arc<GpuContext>) -> Result<Self, GpuError> {
         let (built, error) = crate::gpu::dispatch::capture_errors(&ctx.device, || {

@@ -89,8 +89,13 @@ pub fn shapes(s: &FeatureSet) -> Value {
 }
 
 pub fn points(s: &FeatureSet) -> Value {
+    point_map(&s.points)
+}
+
+/// `{"36": [x, y], ...}`.
+pub fn point_map(points: &std::collections::BTreeMap<u32, (f32, f32)>) -> Value {
     let mut m = Map::new();
-    for (&i, &p) in &s.points {
+    for (&i, &p) in points {
         m.insert(i.to_string(), pt(p));
     }
     Value::Object(m)

@@ -17,18 +17,21 @@ use crate::gpu::cpu::relax;
 use crate::gpu::{ColourSets, DmParams, EomParams, Kernels, Plane, Rect, SpringMesh};
 pub use global::Pose;
 
-/// Thesis Fig. 4.5's constants: m = gamma = 1.2, k1 = 1, k2 = 9, the DM stopped when v and a
-/// fall under 60 (the coarse pass only brings the large movement near; the EOM finishes), the
-/// EOM when the largest force is under 0.05. The Euler step is ours (the thesis gives none):
-/// 0.1 is well inside explicit Euler's stability limit for these stiffnesses.
+/// Thesis Fig. 4.5's constants: m = gamma = 1.2, k1 = 1, k2 = 9, the EOM stopped when the
+/// largest force is under 0.05. The Euler step is ours (the thesis gives none): 0.1 is well
+/// inside explicit Euler's stability limit for these stiffnesses. The DM's stop is ours too: the
+/// thesis's "v and a under 60" is in units it does not state, and at this step it stops after
+/// the first step (the coarse pass would do nothing); under 1 px per unit time the coarse pass
+/// brings the large movement near and the EOM finishes (`facecall synth --dm-threshold` to
+/// compare).
 pub const DM: DmParams = DmParams {
     mass: 1.2,
     damping: 1.2,
     k1: 1.0,
     k2: 9.0,
     dt: 0.1,
-    v_threshold: 60.0,
-    a_threshold: 60.0,
+    v_threshold: 1.0,
+    a_threshold: 1.0,
     max_steps: 3000,
 };
 
@@ -177,6 +180,19 @@ impl Adapter {
     /// Adapts the model to a frame whose luminance is `luma`. None when the targets lack the
     /// global pose's six points.
     pub fn adapt(&self, k: &dyn Kernels, luma: &Plane, targets: Targets) -> Option<AdaptedMesh> {
+        self.track(k, luma, targets, None)
+    }
+
+    /// `adapt` starting the free nodes from the previous frame's local deformation (its fine
+    /// positions relative to its pose, carried into this frame's pose), so a tracked face needs
+    /// only the frame-to-frame change relaxed.
+    pub fn track(
+        &self,
+        k: &dyn Kernels,
+        luma: &Plane,
+        targets: Targets,
+        prev: Option<&AdaptedMesh>,
+    ) -> Option<AdaptedMesh> {
         let t0 = Instant::now();
         let lm = &self.model.mesh.landmarks;
         let image_anchor: [Vec2; 6] = match &targets {
@@ -212,7 +228,21 @@ impl Adapter {
             .collect();
         let n = global.len();
         // The fixed nodes' targets: the outline from the pose, the contours from the targets.
-        let mut start = global.clone();
+        let mut start = match prev.filter(|p| p.fine.len() == n) {
+            Some(p) => {
+                let (ds, dc) = (pose.angle - p.pose.angle).sin_cos();
+                let ratio = Vec2::new(pose.sx / p.pose.sx, pose.sy / p.pose.sy);
+                global
+                    .iter()
+                    .zip(p.fine.iter().zip(&p.global))
+                    .map(|(g, (f, pg))| {
+                        let d = (*f - *pg) * ratio;
+                        *g + Vec2::new(dc * d.x - ds * d.y, ds * d.x + dc * d.y)
+                    })
+                    .collect()
+            }
+            None => global.clone(),
+        };
         let mut fixed = self.fixed.clone();
         match &targets {
             Targets::Known(v) => {

@@ -5,3 +5,4 @@ pub mod profile;
 pub mod two_view;
 
 pub mod video;
+pub mod two_view_fit;

@@ -75,14 +75,6 @@ pub(super) struct Mask {
 }
 
 impl Mask {
-    pub fn get(&self, x: i32, y: i32) -> bool {
-        x >= 0
-            && y >= 0
-            && (x as usize) < self.w
-            && (y as usize) < self.h
-            && self.on[y as usize * self.w + x as usize]
-    }
-
     /// Per row, the leftmost and rightmost head pixel.
     fn extents(&self) -> Vec<Option<(i32, i32)>> {
         (0..self.h)
@@ -374,6 +366,7 @@ fn analyse_side(mask: &Mask) -> Result<SideAnalysis> {
         bail!("the profile outline could not be traced");
     }
     let idx = select_profile(&r, s2_row, dd);
+    eprintln!("DBG side right={right} top={top} bottom={bottom} yb={yb} prom={prom} s2_row={s2_row} path={} start={start:?} end={:?} corners={} idx={idx:?}", r.path.len(), r.path.last(), r.corners.len());
     let arc = arc_lengths(&r.path);
     let mut rows = [0f32; 9];
     let mut points = Vec::new();
@@ -670,6 +663,17 @@ fn window_extremes(
     Some([f(l), f(r), f(u), f(d)])
 }
 
+fn put(
+    points: &mut Vec<(String, [f32; 2])>,
+    targets: &mut Vec<(u32, Vec2)>,
+    name: &str,
+    v: u32,
+    p: Vec2,
+) {
+    targets.push((v, p));
+    points.push((name.to_string(), p.to_array()));
+}
+
 fn analyse_front(
     img: &RgbaImage,
     mask: &Mask,
@@ -723,10 +727,6 @@ fn analyse_front(
     let to_img = |v: u32| Vec2::new(xc + gx(v) * k, row_of(gy(v)));
     let mut targets: Vec<(u32, Vec2)> = Vec::new();
     let mut points: Vec<(String, [f32; 2])> = Vec::new();
-    let mut put = |name: &str, v: u32, p: Vec2, t: &mut Vec<(u32, Vec2)>| {
-        t.push((v, p));
-        points.push((name.to_string(), p.to_array()));
-    };
     // The midline: on the fiducial line at the profile's heights (the front nose tip is the
     // line's intersection with s2's height).
     for &(v, p) in &side.features.targets {
@@ -739,7 +739,7 @@ fn analyse_front(
         if name.is_empty() {
             targets.push((v, q));
         } else {
-            put(&name, v, q, &mut targets);
+            put(&mut points, &mut targets, &name, v, q);
         }
     }
     // The outline, each side by LMCT in a frame where that side faces +x.
@@ -828,10 +828,10 @@ fn analyse_front(
         };
         if let Some([l, r, u, d]) = window_extremes(&s, 0.3, 4, |_, _| true) {
             let (lv, rv) = if po.x < pi.x { (outer, inner) } else { (inner, outer) };
-            put(&format!("{name} corner"), lv, Vec2::from(l), &mut targets);
-            put(&format!("{name} corner"), rv, Vec2::from(r), &mut targets);
-            put(&format!("{name} top"), up, Vec2::from(u), &mut targets);
-            put(&format!("{name} bottom"), down, Vec2::from(d), &mut targets);
+            put(&mut points, &mut targets, &format!("{name} corner"), lv, Vec2::from(l));
+            put(&mut points, &mut targets, &format!("{name} corner"), rv, Vec2::from(r));
+            put(&mut points, &mut targets, &format!("{name} top"), up, Vec2::from(u));
+            put(&mut points, &mut targets, &format!("{name} bottom"), down, Vec2::from(d));
         }
     }
     for (name, outer, inner, mid) in [("brow l", 70u32, 107u32, 105u32), ("brow r", 300, 336, 334)] {
@@ -843,9 +843,9 @@ fn analyse_front(
         };
         if let Some([l, r, u, _]) = window_extremes(&s, 0.35, 6, |_, _| true) {
             let (lv, rv) = if po.x < pi.x { (outer, inner) } else { (inner, outer) };
-            put(&format!("{name} end"), lv, Vec2::from(l), &mut targets);
-            put(&format!("{name} end"), rv, Vec2::from(r), &mut targets);
-            put(&format!("{name} top"), mid, Vec2::new(pm.x, u[1]), &mut targets);
+            put(&mut points, &mut targets, &format!("{name} end"), lv, Vec2::from(l));
+            put(&mut points, &mut targets, &format!("{name} end"), rv, Vec2::from(r));
+            put(&mut points, &mut targets, &format!("{name} top"), mid, Vec2::new(pm.x, u[1]));
         }
     }
     // Nostrils: the strong edges around the under-nose height, their leftmost and rightmost.
@@ -854,8 +854,8 @@ fn analyse_front(
         let (lo, hi) = (rows[1] + 0.2 * (rows[2] - rows[1]), rows[2] + 0.1 * unit);
         if let Some(s) = sobel(img, (xc - half) as i32, lo as i32, (xc + half) as i32, hi as i32) {
             if let Some([l, r, _, _]) = window_extremes(&s, 0.35, 4, |_, _| true) {
-                put("nostril l", 98, Vec2::from(l), &mut targets);
-                put("nostril r", 327, Vec2::from(r), &mut targets);
+                put(&mut points, &mut targets, "nostril l", 98, Vec2::from(l));
+                put(&mut points, &mut targets, "nostril r", 327, Vec2::from(r));
             }
         }
     }
@@ -866,8 +866,8 @@ fn analyse_front(
         let (lo, hi) = (rows[4] - band, rows[4] + band);
         if let Some(s) = sobel(img, (xc - half) as i32, lo as i32, (xc + half) as i32, hi as i32) {
             if let Some([l, r, _, _]) = window_extremes(&s, 0.4, 6, |_, _| true) {
-                put("mouth l", 61, Vec2::from(l), &mut targets);
-                put("mouth r", 291, Vec2::from(r), &mut targets);
+                put(&mut points, &mut targets, "mouth l", 61, Vec2::from(l));
+                put(&mut points, &mut targets, "mouth r", 291, Vec2::from(r));
                 // The inner lip corners coincide with the outer ones when the mouth is shut.
                 targets.push((78, Vec2::from(l)));
                 targets.push((308, Vec2::from(r)));

@@ -1,0 +1,311 @@
+//! Two-view enrollment, stage 2 (thesis §2.2.2): the generic model modified per view by
+//! displacement vectors (eqs. 2.4–2.7), the views combined (eq. 2.8), and the texture blended
+//! from both photos (eqs. 2.9–2.12).
+
+use anyhow::{bail, Result};
+use glam::{Vec2, Vec3};
+use image::{Rgba, RgbaImage};
+
+use crate::model::{FaceMesh, FaceModel};
+use crate::render::raster::sample_bilinear;
+
+/// One view's feature points: generic vertex -> where it is in that view's image plane
+/// (pixels; for the side view the columns are those of a face looking towards +x).
+#[derive(Clone, Debug, Default)]
+pub struct ViewFeatures {
+    pub targets: Vec<(u32, Vec2)>,
+}
+
+pub(super) struct Views<'a> {
+    pub front: &'a RgbaImage,
+    pub side: &'a RgbaImage,
+    pub front_features: &'a ViewFeatures,
+    pub side_features: &'a ViewFeatures,
+    pub side_facing_right: bool,
+    /// Added to a side-image row gives the front-image row of the same height.
+    pub side_row_offset: f32,
+}
+
+/// Thesis eq. 2.5's N.
+const NEAREST: usize = 4;
+const TEXTURE_SIZE: u32 = 512;
+
+/// The generic model placed in a view by the least-squares scale and shift of its feature
+/// vertices onto their targets (no rotation: the photos are upright), so the displacement
+/// vectors are what differs between the person and the generic face, not the framing.
+fn place(generic: &[Vec2], targets: &[(u32, Vec2)]) -> Vec<Vec2> {
+    let n = targets.len() as f32;
+    let gm = targets.iter().map(|&(v, _)| generic[v as usize]).sum::<Vec2>() / n;
+    let pm = targets.iter().map(|&(_, p)| p).sum::<Vec2>() / n;
+    let (mut num, mut den) = (0f32, 0f32);
+    for &(v, p) in targets {
+        let g = generic[v as usize] - gm;
+        num += g.dot(p - pm);
+        den += g.length_squared();
+    }
+    let s = if den > 1e-9 { num / den } else { 1.0 };
+    generic.iter().map(|&g| (g - gm) * s + pm).collect()
+}
+
+/// eqs. 2.4–2.7 in one view plane. Feature points move by their displacement vector
+/// DV_f = P_f − V_f (eq. 2.4); every other vertex, nearest to the features first, takes
+/// DV^m = Σ w(d_{m,n}) DV^n over the N = 4 nearest vertices already known (features and the
+/// vertices derived before it, eq. 2.5), with w(d_{m,n}) = d_{m,n'} / Σ d_{m,n},
+/// n' = N + 1 − n (eqs. 2.6–2.7): the nearest takes the largest distance's share.
+pub(super) fn deform(placed: &[Vec2], targets: &[(u32, Vec2)]) -> Vec<Vec2> {
+    let n = placed.len();
+    let mut dv: Vec<Option<Vec2>> = vec![None; n];
+    for &(v, p) in targets {
+        if let Some(d) = dv.get_mut(v as usize) {
+            *d = Some(p - placed[v as usize]);
+        }
+    }
+    let mut known: Vec<usize> = (0..n).filter(|&i| dv[i].is_some()).collect();
+    if known.is_empty() {
+        return placed.to_vec();
+    }
+    let mut order: Vec<(f32, usize)> = (0..n)
+        .filter(|&i| dv[i].is_none())
+        .map(|i| {
+            let d = known
+                .iter()
+                .map(|&j| placed[i].distance_squared(placed[j]))
+                .fold(f32::MAX, f32::min);
+            (d, i)
+        })
+        .collect();
+    order.sort_by(|a, b| a.0.total_cmp(&b.0));
+    for &(_, m) in &order {
+        let mut near: Vec<(f32, usize)> = Vec::with_capacity(NEAREST + 1);
+        for &j in &known {
+            let d = placed[m].distance(placed[j]);
+            if near.len() < NEAREST || d < near[near.len() - 1].0 {
+                let at = near.partition_point(|x| x.0 <= d);
+                near.insert(at, (d, j));
+                near.truncate(NEAREST);
+            }
+        }
+        let total: f32 = near.iter().map(|x| x.0).sum();
+        let k = near.len();
+        let mut acc = Vec2::ZERO;
+        for (i, &(_, j)) in near.iter().enumerate() {
+            let w = if total > 1e-9 {
+                near[k - 1 - i].0 / total
+            } else {
+                1.0 / k as f32
+            };
+            acc += dv[j].unwrap_or(Vec2::ZERO) * w;
+        }
+        dv[m] = Some(acc);
+        known.push(m);
+    }
+    placed
+        .iter()
+        .zip(&dv)
+        .map(|(&p, d)| p + d.unwrap_or(Vec2::ZERO))
+        .collect()
+}
+
+pub(super) fn build_model(mesh: FaceMesh, v: &Views) -> Result<FaceModel> {
+    if v.front_features.targets.len() < 4 || v.side_features.targets.len() < 4 {
+        bail!("too few feature points to fit the generic model");
+    }
+    // Front plane (x, y) and side plane (z, y), both in image axes (rows down).
+    let gf: Vec<Vec2> = mesh.positions.iter().map(|p| Vec2::new(p.x, -p.y)).collect();
+    let gs: Vec<Vec2> = mesh.positions.iter().map(|p| Vec2::new(p.z, -p.y)).collect();
+    let front = deform(&place(&gf, &v.front_features.targets), &v.front_features.targets);
+    let side = deform(&place(&gs, &v.side_features.targets), &v.side_features.targets);
+    // eq. 2.8: (x, y, z) = (x_f, (y_f + y_s) / 2, z_s), in pixels (both photos share a scale).
+    let positions: Vec<Vec3> = front
+        .iter()
+        .zip(&side)
+        .map(|(f, s)| Vec3::new(f.x, -(f.y + s.y + v.side_row_offset) * 0.5, s.x))
+        .collect();
+    if positions.iter().any(|p| !p.is_finite()) {
+        bail!("the fitted model has non-finite coordinates");
+    }
+    let side_px: Vec<Vec2> = side
+        .iter()
+        .zip(&positions)
+        .map(|(s, p)| {
+            let x = if v.side_facing_right {
+                s.x
+            } else {
+                (v.side.width() - 1) as f32 - s.x
+            };
+            Vec2::new(x, -p.y - v.side_row_offset)
+        })
+        .collect();
+    let front_px: Vec<Vec2> = positions.iter().map(|p| Vec2::new(p.x, -p.y)).collect();
+    let (texture, uvs) = blend_texture(&mesh, &positions, &front_px, &side_px, v);
+    let mut model = FaceModel {
+        mesh,
+        positions,
+        texture,
+        uvs,
+        source: "two-view".into(),
+    };
+    model.normalise();
+    Ok(model)
+}
+
+fn vertex_normals(mesh: &FaceMesh, p: &[Vec3]) -> Vec<Vec3> {
+    let mut n = vec![Vec3::ZERO; p.len()];
+    for t in &mesh.triangles {
+        let [a, b, c] = t.map(|i| i as usize);
+        let f = (p[b] - p[a]).cross(p[c] - p[a]);
+        for i in [a, b, c] {
+            n[i] += f;
+        }
+    }
+    // The winding's sense is the mesh's; the face looks towards +z on the whole.
+    let sense = if n.iter().map(|v| v.z).sum::<f32>() < 0.0 {
+        -1.0
+    } else {
+        1.0
+    };
+    n.iter().map(|v| (*v * sense).normalize_or_zero()).collect()
+}
+
+/// eqs. 2.9–2.12 on a cylindrical unwrap: texel (u, v) is azimuth and height about a
+/// vertical axis behind the face; each texel's surface point is looked up in the front photo
+/// (I_0) and the side photo (I_90, by symmetry also for the far cheek) and blended
+/// I_t = sin²t · I_90 + cos²t · I_0, t the surface normal's azimuth from the front camera:
+/// each photo counts most where it sees the surface head-on.
+fn blend_texture(
+    mesh: &FaceMesh,
+    pos: &[Vec3],
+    front_px: &[Vec2],
+    side_px: &[Vec2],
+    v: &Views,
+) -> (RgbaImage, Vec<Vec2>) {
+    let normals = vertex_normals(mesh, pos);
+    let (lo, hi) = pos
+        .iter()
+        .fold((Vec3::MAX, Vec3::MIN), |(a, b), &p| (a.min(p), b.max(p)));
+    let axis_z = lo.z - 0.3 * (hi.x - lo.x);
+    let axis_x = (lo.x + hi.x) * 0.5;
+    let theta: Vec<f32> = pos.iter().map(|p| (p.x - axis_x).atan2(p.z - axis_z)).collect();
+    let (t0, t1) = theta
+        .iter()
+        .fold((f32::MAX, f32::MIN), |(a, b), &t| (a.min(t), b.max(t)));
+    let span_t = (t1 - t0).max(1e-6);
+    let span_y = (hi.y - lo.y).max(1e-6);
+    let uvs: Vec<Vec2> = pos
+        .iter()
+        .zip(&theta)
+        .map(|(p, &t)| {
+            Vec2::new(
+                0.02 + 0.96 * (t - t0) / span_t,
+                0.02 + 0.96 * (hi.y - p.y) / span_y,
+            )
+        })
+        .collect();
+    let size = TEXTURE_SIZE;
+    let mut tex = RgbaImage::from_pixel(size, size, Rgba([0, 0, 0, 0]));
+    let inside = |img: &RgbaImage, p: Vec2| {
+        p.x >= 0.0 && p.y >= 0.0 && p.x <= (img.width() - 1) as f32 && p.y <= (img.height() - 1) as f32
+    };
+    let sample = |img: &RgbaImage, p: Vec2| {
+        let uv = Vec2::new(
+            (p.x + 0.5) / img.width() as f32,
+            (p.y + 0.5) / img.height() as f32,
+        );
+        sample_bilinear(img, uv)
+    };
+    for t in &mesh.triangles {
+        let [a, b, c] = t.map(|i| i as usize);
+        let q = [a, b, c].map(|i| uvs[i] * size as f32 - Vec2::splat(0.5));
+        let area = (q[1] - q[0]).perp_dot(q[2] - q[0]);
+        if area.abs() < 1e-9 {
+            continue;
+        }
+        let min = q[0].min(q[1]).min(q[2]).ceil().max(Vec2::ZERO);
+        let max = q[0].max(q[1]).max(q[2]).floor().min(Vec2::splat((size - 1) as f32));
+        if min.x > max.x || min.y > max.y {
+            continue;
+        }
+        for y in min.y as u32..=max.y as u32 {
+            for x in min.x as u32..=max.x as u32 {
+                let p = Vec2::new(x as f32, y as f32);
+                let b0 = (q[1] - p).perp_dot(q[2] - p) / area;
+                let b1 = (q[2] - p).perp_dot(q[0] - p) / area;
+                let b2 = 1.0 - b0 - b1;
+                if b0 < -1e-4 || b1 < -1e-4 || b2 < -1e-4 {
+                    continue;
+                }
+                let mix = |f: &dyn Fn(usize) -> Vec2| f(a) * b0 + f(b) * b1 + f(c) * b2;
+                let fp = mix(&|i| front_px[i]);
+                let sp = mix(&|i| side_px[i]);
+                let n = normals[a] * b0 + normals[b] * b1 + normals[c] * b2;
+                // t: the normal's azimuth from the front camera (eqs. 2.10-2.11).
+                let horiz = n.x.hypot(n.z).max(1e-6);
+                let cos_t = (n.z / horiz).clamp(-1.0, 1.0);
+                let mut w2 = cos_t * cos_t;
+                if cos_t < 0.0 {
+                    w2 = 0.0;
+                }
+                let mut w1 = 1.0 - w2; // eq. 2.12
+                let (fin, sin) = (inside(v.front, fp), inside(v.side, sp));
+                if !sin {
+                    w1 = 0.0;
+                }
+                if !fin {
+                    w2 = 0.0;
+                }
+                let tot = w1 + w2;
+                if tot <= 0.0 {
+                    continue;
+                }
+                let f = if fin { sample(v.front, fp) } else { [0; 4] };
+                let s = if sin { sample(v.side, sp) } else { [0; 4] };
+                let mut out = [0u8; 4];
+                for ch in 0..3 {
+                    out[ch] = ((w1 * s[ch] as f32 + w2 * f[ch] as f32) / tot).round() as u8;
+                }
+                out[3] = 255;
+                tex.put_pixel(x, y, Rgba(out));
+            }
+        }
+    }
+    fill_gaps(&mut tex);
+    (tex, uvs)
+}
+
+/// Texels no triangle covers take their nearest covered neighbour's colour (a few dilation
+/// passes), so bilinear sampling at a triangle's edge does not bleed black in.
+fn fill_gaps(tex: &mut RgbaImage) {
+    let (w, h) = tex.dimensions();
+    for _ in 0..4 {
+        let src = tex.clone();
+        for y in 0..h {
+            for x in 0..w {
+                if src.get_pixel(x, y).0[3] != 0 {
+                    continue;
+                }
+                let mut acc = [0u32; 3];
+                let mut n = 0;
+                for (dx, dy) in [(-1i32, 0i32), (1, 0), (0, -1), (0, 1)] {
+                    let (nx, ny) = (x as i32 + dx, y as i32 + dy);
+                    if nx < 0 || ny < 0 || nx >= w as i32 || ny >= h as i32 {
+                        continue;
+                    }
+                    let p = src.get_pixel(nx as u32, ny as u32).0;
+                    if p[3] != 0 {
+                        for c in 0..3 {
+                            acc[c] += p[c] as u32;
+                        }
+                        n += 1;
+                    }
+                }
+                if n > 0 {
+                    let c = acc.map(|a| (a / n) as u8);
+                    tex.put_pixel(x, y, Rgba([c[0], c[1], c[2], 255]));
+                }
+            }
+        }
+    }
+    for p in tex.pixels_mut() {
+        p.0[3] = 255;
+    }
+}
