@@ -118,6 +118,9 @@ enum Command {
         /// The DM's stopping |v| and |a| (the thesis: 60).
         #[arg(long)]
         dm_threshold: Option<f32>,
+        /// Stiffness of the nodes' ties to the rigid head (0: the thesis's mesh).
+        #[arg(long)]
+        anchor: Option<f32>,
         #[command(flatten)]
         backend: Backend,
     },
@@ -154,6 +157,10 @@ enum Command {
         /// See `analyze --raw-points`.
         #[arg(long)]
         raw_points: bool,
+        /// Also enroll each clip's person from its first frames, adapt the model to every
+        /// frame and score the mesh's landmark vertices ("mesh_points") the same way.
+        #[arg(long)]
+        mesh: bool,
         #[command(flatten)]
         backend: Backend,
     },
@@ -255,8 +262,18 @@ fn run() -> anyhow::Result<()> {
             eom,
             scale,
             dm_threshold,
+            anchor,
             backend,
-        } => synth(video, frames, out, eom, scale, dm_threshold, backend)?,
+        } => synth(
+            video,
+            frames,
+            out,
+            eom,
+            scale,
+            dm_threshold,
+            anchor,
+            backend,
+        )?,
         Command::Info { software_adapter } => {
             let ctx = facecall::gpu::context::GpuContext::new(software_adapter)?;
             println!("{}", ctx.describe());
@@ -357,6 +374,7 @@ fn run() -> anyhow::Result<()> {
             out,
             no_prior,
             raw_points,
+            mesh,
             backend,
         } => {
             let k = kernels(backend)?;
@@ -379,6 +397,7 @@ fn run() -> anyhow::Result<()> {
             println!("backend: {}", k.name());
             print_score_header();
             let mut landmarks = Vec::new();
+            let mut mesh_landmarks = Vec::new();
             for n in names {
                 let reference = data.join("landmarks").join(format!("{n}.ref.jsonl"));
                 if !reference.exists() {
@@ -392,12 +411,29 @@ fn run() -> anyhow::Result<()> {
                         std::env::temp_dir()
                             .join(format!("facecall-eval-{n}-{}.jsonl", std::process::id()))
                     });
-                let mut src =
-                    capture::open_source(&clips.join(format!("{n}.y4m")).to_string_lossy())?;
+                let clip = clips
+                    .join(format!("{n}.y4m"))
+                    .to_string_lossy()
+                    .into_owned();
+                let model = if mesh {
+                    let mut src = capture::open_source(&clip)?;
+                    match facecall::model::enroll::video::enroll_video(k.as_ref(), src.as_mut(), 10)
+                    {
+                        Ok(e) => Some(e.model),
+                        Err(e) => {
+                            eprintln!("  {n}: no model ({e:#}); the generic one adapts instead");
+                            Some(facecall::model::FaceModel::generic())
+                        }
+                    }
+                } else {
+                    None
+                };
+                let mut src = capture::open_source(&clip)?;
                 let opts = AnalyzeOptions {
                     json: Some(json.clone()),
                     no_prior,
                     raw_points,
+                    model,
                     ..Default::default()
                 };
                 let s = analyze_source(k.as_ref(), src.as_mut(), &opts)?;
@@ -405,6 +441,10 @@ fn run() -> anyhow::Result<()> {
                 let score = eval::score(&ours, &refs);
                 print_score(&n, &score);
                 landmarks.push((n.clone(), eval::score_landmarks(&ours, &refs)));
+                if mesh {
+                    let as_points = eval::with_points_from(&ours, "mesh_points");
+                    mesh_landmarks.push((n.clone(), eval::score_landmarks(&as_points, &refs)));
+                }
                 eprintln!(
                     "  {n}: {:.1} fps",
                     s.records.len() as f64 / s.seconds.max(1e-9)
@@ -413,7 +453,10 @@ fn run() -> anyhow::Result<()> {
                     let _ = std::fs::remove_file(&json);
                 }
             }
-            print_landmarks(&landmarks);
+            print_landmarks("landmarks (NME)", &landmarks);
+            if mesh {
+                print_landmarks("mesh_points (NME)", &mesh_landmarks);
+            }
         }
     }
     Ok(())
@@ -421,8 +464,8 @@ fn run() -> anyhow::Result<()> {
 
 /// The landmark table: NME per group, over all group points, jitter against the reference's,
 /// and the mean over the single-face clips (the bars of the templates issue).
-fn print_landmarks(rows: &[(String, eval::LandmarkScore)]) {
-    print!("\n{:<22} {:>7}", "landmarks (NME)", "frames");
+fn print_landmarks(title: &str, rows: &[(String, eval::LandmarkScore)]) {
+    print!("\n{:<22} {:>7}", title, "frames");
     for (g, _) in eval::LANDMARK_GROUPS.iter() {
         print!(" {:>10}", g);
     }
@@ -561,7 +604,8 @@ fn enroll(
                     &e.model.mesh.edges,
                     [0, 255, 0, 255],
                 );
-                img.save(o).with_context(|| format!("writing {}", o.display()))?;
+                img.save(o)
+                    .with_context(|| format!("writing {}", o.display()))?;
             }
             e.model
         }
@@ -577,6 +621,7 @@ fn enroll(
     Ok(())
 }
 
+#[allow(clippy::too_many_arguments)]
 fn synth(
     video: Option<String>,
     frames: usize,
@@ -584,6 +629,7 @@ fn synth(
     eom: Option<String>,
     scale: u32,
     dm_threshold: Option<f32>,
+    anchor: Option<f32>,
     backend: Backend,
 ) -> anyhow::Result<()> {
     use facecall::model::adapt::Adapter;
@@ -634,6 +680,9 @@ fn synth(
         adapter.dm.v_threshold = t;
         adapter.dm.a_threshold = t;
     }
+    if let Some(a) = anchor {
+        adapter.anchor = a;
+    }
     let mut writers = match &out {
         Some(dir) => {
             std::fs::create_dir_all(dir)?;
@@ -683,7 +732,10 @@ fn synth(
         },
         k.name()
     );
-    println!("{:<14} {:>10} {:>10} {:>10}", "region", "coarse px", "fine px", "vertex-frames");
+    println!(
+        "{:<14} {:>10} {:>10} {:>10}",
+        "region", "coarse px", "fine px", "vertex-frames"
+    );
     for (label, c, f, n) in errors.table() {
         println!("{label:<14} {c:>10.3} {f:>10.3} {n:>10}");
     }

@@ -43,6 +43,23 @@ fn run_clip_scores(
     clip: &str,
     frames: u64,
 ) -> (facecall::analysis::eval::ClipScore, LandmarkScore) {
+    let (s, lm, _) = run_clip(d, clip, frames, None);
+    (s, lm)
+}
+
+/// The analysis of a clip's first frames (with `model`, the mesh adapted too): the window
+/// scores, the template points' landmark score and the mesh points' (with a model).
+fn run_clip(
+    d: &std::path::Path,
+    clip: &str,
+    frames: u64,
+    model: Option<facecall::model::FaceModel>,
+) -> (
+    facecall::analysis::eval::ClipScore,
+    LandmarkScore,
+    Option<LandmarkScore>,
+) {
+    let meshed = model.is_some();
     // Tests of this file run in parallel and may analyse the same clip: one file each.
     static RUN: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
     let n = RUN.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
@@ -55,6 +72,7 @@ fn run_clip_scores(
     let opts = AnalyzeOptions {
         json: Some(json.clone()),
         max_frames: Some(frames),
+        model,
         ..Default::default()
     };
     analyze_source(&CpuKernels, src.as_mut(), &opts).expect("analysis runs");
@@ -63,7 +81,41 @@ fn run_clip_scores(
     let mut reference =
         read_jsonl(&d.join(format!("landmarks/{clip}.ref.jsonl"))).expect("reference reads");
     reference.retain(|f, _| *f < frames);
-    (score(&ours, &reference), score_landmarks(&ours, &reference))
+    let mesh = meshed.then(|| {
+        let pts = facecall::analysis::eval::with_points_from(&ours, "mesh_points");
+        score_landmarks(&pts, &reference)
+    });
+    (
+        score(&ours, &reference),
+        score_landmarks(&ours, &reference),
+        mesh,
+    )
+}
+
+#[test]
+fn adapted_mesh_keeps_the_template_accuracy_on_real_clips() {
+    let Some(d) = data() else { return };
+    // Issue 4's bar: the mesh's landmark vertices no more than 0.005 NME above the template
+    // points they were adapted to, with the person's model enrolled from the clip's first frames.
+    for (clip, frames) in [("cap12_400x300", 40), ("d9_512x480", 30)] {
+        let mut src = open_source(&d.join(format!("clips/{clip}.y4m")).to_string_lossy())
+            .expect("clip opens");
+        let e = facecall::model::enroll::video::enroll_video(&CpuKernels, src.as_mut(), 10)
+            .expect("the person enrolls from the first frames");
+        let (_, templates, mesh) = run_clip(&d, clip, frames, Some(e.model));
+        let mesh = mesh.expect("mesh scored");
+        eprintln!(
+            "{clip}: templates NME {:.4}, mesh points {:.4} ({} of {} frames)",
+            templates.nme_all, mesh.nme_all, mesh.scored_frames, mesh.ref_frames
+        );
+        assert!(mesh.scored_frames as f64 >= 0.95 * mesh.ref_frames as f64);
+        assert!(
+            mesh.nme_all <= templates.nme_all + 0.005,
+            "{clip}: mesh NME {:.4} vs templates {:.4}",
+            mesh.nme_all,
+            templates.nme_all
+        );
+    }
 }
 
 #[test]

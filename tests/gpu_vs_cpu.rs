@@ -1059,7 +1059,12 @@ fn relax_eom_matches_and_both_orders_lower_the_energy() {
     assert_no_fallback(g);
     let seq = eom::sequential(&mesh, &start, &EOM);
     let e = |p: &[[f32; 2]]| total_energy(&mesh, p, EOM.k1, EOM.k2);
-    let (e0, ec, eg, es) = (e(&start), e(&cpu.positions), e(&gpu.positions), e(&seq.positions));
+    let (e0, ec, eg, es) = (
+        e(&start),
+        e(&cpu.positions),
+        e(&gpu.positions),
+        e(&seq.positions),
+    );
     let close = cpu
         .positions
         .iter()
@@ -1073,9 +1078,18 @@ fn relax_eom_matches_and_both_orders_lower_the_energy() {
         seq.moves,
         mesh.len()
     );
-    assert!(ec < e0 && eg < e0 && es < e0, "every order lowers the energy");
+    assert!(
+        ec < e0 && eg < e0 && es < e0,
+        "every order lowers the energy"
+    );
     // The parallel order converges to the sequential order's energy (or lower), within 2 %.
     assert!(eg <= es * 1.02, "coloured GPU {eg} vs sequential {es}");
-    assert!((eg - ec).abs() <= 0.01 * ec, "GPU {eg} vs its CPU twin {ec}");
-    assert!(close * 100 >= mesh.len() * 99, "GPU and CPU twin positions differ");
+    assert!(
+        (eg - ec).abs() <= 0.01 * ec,
+        "GPU {eg} vs its CPU twin {ec}"
+    );
+    assert!(
+        close * 100 >= mesh.len() * 99,
+        "GPU and CPU twin positions differ"
+    );
 }

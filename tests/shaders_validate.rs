@@ -7,14 +7,20 @@ use std::path::Path;
 
 #[test]
 fn all_shaders_parse_and_validate() {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("src/gpu/shaders");
-    let mut paths: Vec<_> = std::fs::read_dir(&dir)
-        .unwrap_or_else(|e| panic!("reading {}: {e}", dir.display()))
-        .filter_map(|e| e.ok().map(|e| e.path()))
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    // The compute kernels, and the renderer's vertex/fragment shader.
+    let mut paths: Vec<_> = ["src/gpu/shaders", "src/render"]
+        .iter()
+        .flat_map(|d| {
+            let dir = root.join(d);
+            std::fs::read_dir(&dir)
+                .unwrap_or_else(|e| panic!("reading {}: {e}", dir.display()))
+                .filter_map(|e| e.ok().map(|e| e.path()))
+        })
         .filter(|p| p.extension().is_some_and(|x| x == "wgsl"))
         .collect();
     paths.sort();
-    assert!(!paths.is_empty(), "no .wgsl files in {}", dir.display());
+    assert!(!paths.is_empty(), "no .wgsl files");
 
     let mut failures = Vec::new();
     for path in &paths {

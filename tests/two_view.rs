@@ -56,16 +56,24 @@ fn load_james() -> Option<Head> {
         let k = (v, t.unwrap_or(u32::MAX));
         let i = *map.entry(k).or_insert_with(|| {
             positions.push(o.positions[v as usize]);
-            uvs.push(t.and_then(|t| o.texcoords.get(t as usize)).copied().unwrap_or(Vec2::ZERO));
+            uvs.push(
+                t.and_then(|t| o.texcoords.get(t as usize))
+                    .copied()
+                    .unwrap_or(Vec2::ZERO),
+            );
             positions.len() as u32 - 1
         });
         idx.push(i);
     }
     let triangles = idx.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
-    let texture = image::open(dir.join("james.jpg")).expect("james.jpg").to_rgba8();
+    let texture = image::open(dir.join("james.jpg"))
+        .expect("james.jpg")
+        .to_rgba8();
     let lj: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("james.ljson")).unwrap()).unwrap();
-    let pts = lj["groups"]["LJSON"]["landmarks"]["points"].as_array().unwrap();
+    let pts = lj["groups"]["LJSON"]["landmarks"]["points"]
+        .as_array()
+        .unwrap();
     let mut landmarks = vec![Vec3::ZERO; 68];
     for (k, &ib) in ljson_to_ibug().iter().enumerate() {
         let p = pts[k].as_array().unwrap();
@@ -82,14 +90,14 @@ fn load_james() -> Option<Head> {
     })
 }
 
-/// The head's frontal frame from its landmarks (the pose a person takes for the front photo):
-/// x from the left to the right eye, y up from the mouth to the eyes, z towards the camera.
+/// The head's frontal frame from its landmarks (the upright pose a person takes for the
+/// front photo): x from the left to the right eye, y up from the chin (8) to the nasion (27),
+/// z towards the camera.
 fn frontal_frame(lm: &[Vec3]) -> (Mat3, Vec3) {
     let mean = |r: std::ops::Range<usize>| r.clone().map(|i| lm[i]).sum::<Vec3>() / r.len() as f32;
     let (el, er) = (mean(36..42), mean(42..48));
-    let mouth = mean(48..60);
     let x = (er - el).normalize();
-    let up = (el + er) * 0.5 - mouth;
+    let up = lm[27] - lm[8];
     let y = (up - x * up.dot(x)).normalize();
     let z = x.cross(y);
     (Mat3::from_cols(x, y, z).transpose(), (el + er) * 0.5)
@@ -152,7 +160,11 @@ fn similarity_fit(a: &[Vec3], b: &[Vec3]) -> impl Fn(Vec3) -> Vec3 {
         q = r.map(|v| v / l);
     }
     let rot = glam::Quat::from_xyzw(q[1] as f32, q[2] as f32, q[3] as f32, q[0] as f32).normalize();
-    let num: f32 = a.iter().zip(b).map(|(p, q)| (rot * (*p - ca)).dot(*q - cb)).sum();
+    let num: f32 = a
+        .iter()
+        .zip(b)
+        .map(|(p, q)| (rot * (*p - ca)).dot(*q - cb))
+        .sum();
     let den: f32 = a.iter().map(|p| (*p - ca).length_squared()).sum();
     let s = num / den;
     move |p: Vec3| rot * (p - ca) * s + cb
@@ -169,7 +181,9 @@ fn james_two_view_enrollment_error() {
     let (rot, centre) = frontal_frame(&head.landmarks);
     // The scan (hair to collar) fills ~80 % of the image height, centred.
     let surface: Vec<Vec3> = head.surface.iter().map(|&p| rot * (p - centre)).collect();
-    let (lo, hi) = surface.iter().fold((Vec3::MAX, Vec3::MIN), |(a, b), &p| (a.min(p), b.max(p)));
+    let (lo, hi) = surface
+        .iter()
+        .fold((Vec3::MAX, Vec3::MIN), |(a, b), &p| (a.min(p), b.max(p)));
     let (w, h) = (560, 600);
     let scale = 0.8 * h as f32 / (hi.y - lo.y);
     let centre = centre + rot.transpose() * Vec3::new(0.0, (lo.y + hi.y) * 0.5, 0.0);
@@ -178,8 +192,22 @@ fn james_two_view_enrollment_error() {
     let front = render(&head, rot, centre, scale, w, h);
     // Side views: the head turned 90 degrees about the vertical, facing right, then left.
     let turn = |a: f32| Mat3::from_rotation_y(a) * rot;
-    let side_r = render(&head, turn(std::f32::consts::FRAC_PI_2), centre, scale, w, h);
-    let side_l = render(&head, turn(-std::f32::consts::FRAC_PI_2), centre, scale, w, h);
+    let side_r = render(
+        &head,
+        turn(std::f32::consts::FRAC_PI_2),
+        centre,
+        scale,
+        w,
+        h,
+    );
+    let side_l = render(
+        &head,
+        turn(-std::f32::consts::FRAC_PI_2),
+        centre,
+        scale,
+        w,
+        h,
+    );
     let out = Path::new("/tmp/two_view");
     let _ = std::fs::create_dir_all(out);
     let _ = front.save(out.join("front.png"));
@@ -195,24 +223,49 @@ fn james_two_view_enrollment_error() {
             Err(e) => panic!("enroll_two_view ({name}) failed: {e:#}"),
         };
         let dt = t0.elapsed();
+        let fmt = |v: &[(String, [f32; 2])]| {
+            v.iter()
+                .map(|(n, p)| format!("{n}=({:.0},{:.0})", p[0], p[1]))
+                .collect::<Vec<_>>()
+                .join(" ")
+        };
+        println!("side points ({name}): {}", fmt(&res.side_points));
+        println!("front points: {}", fmt(&res.front_points));
         let model = &res.model;
-        let _ = model.texture.save(out.join(format!("texture_{}.png", &name[7..])));
+        let _ = model
+            .texture
+            .save(out.join(format!("texture_{}.png", &name[7..])));
         dump_points(&front, &res.front_points, &out.join("front_points.png"));
-        dump_points(side, &res.side_points, &out.join(format!("side_points_{}.png", &name[7..])));
+        dump_points(
+            side,
+            &res.side_points,
+            &out.join(format!("side_points_{}.png", &name[7..])),
+        );
         // (a) Landmarks: the model's iBUG vertices, similarity-aligned onto james's.
-        let built: Vec<Vec3> =
-            (0..68).map(|i| model.positions[model.mesh.landmarks[i] as usize]).collect();
+        let built: Vec<Vec3> = (0..68)
+            .map(|i| model.positions[model.mesh.landmarks[i] as usize])
+            .collect();
         let aligned = similarity_align(&built, &posed);
-        let errs: Vec<f32> = aligned.iter().zip(&posed).map(|(a, b)| a.distance(*b)).collect();
+        let errs: Vec<f32> = aligned
+            .iter()
+            .zip(&posed)
+            .map(|(a, b)| a.distance(*b))
+            .collect();
         let lm_err = errs.iter().sum::<f32>() / 68.0 / face_width * 100.0;
         let group = |r: std::ops::Range<usize>| {
             r.clone().map(|i| errs[i]).sum::<f32>() / r.len() as f32 / face_width * 100.0
         };
         // The generic model before enrollment, aligned the same way: the baseline.
         let g = facecall::model::FaceMesh::generic();
-        let gen: Vec<Vec3> = (0..68).map(|i| g.positions[g.landmarks[i] as usize]).collect();
+        let gen: Vec<Vec3> = (0..68)
+            .map(|i| g.positions[g.landmarks[i] as usize])
+            .collect();
         let gen_al = similarity_align(&gen, &posed);
-        let gen_err = gen_al.iter().zip(&posed).map(|(a, b)| a.distance(*b)).sum::<f32>()
+        let gen_err = gen_al
+            .iter()
+            .zip(&posed)
+            .map(|(a, b)| a.distance(*b))
+            .sum::<f32>()
             / 68.0
             / face_width
             * 100.0;
@@ -273,7 +326,10 @@ fn dump_points(img: &RgbaImage, pts: &[(String, [f32; 2])], path: &Path) {
 /// Bresenham's 8-connected line, without its last pixel.
 fn line(a: (i32, i32), b: (i32, i32), out: &mut Vec<(i32, i32)>) {
     let (dx, dy) = ((b.0 - a.0).abs(), -(b.1 - a.1).abs());
-    let (sx, sy) = (if a.0 < b.0 { 1 } else { -1 }, if a.1 < b.1 { 1 } else { -1 });
+    let (sx, sy) = (
+        if a.0 < b.0 { 1 } else { -1 },
+        if a.1 < b.1 { 1 } else { -1 },
+    );
     let (mut x, mut y, mut err) = (a.0, a.1, dx + dy);
     while (x, y) != b {
         out.push((x, y));
@@ -292,7 +348,14 @@ fn line(a: (i32, i32), b: (i32, i32), out: &mut Vec<(i32, i32)>) {
 #[test]
 fn lmct_finds_the_corners_of_a_rasterized_polyline() {
     // A profile-like zig-zag running down the image; v (protrusion) is +x.
-    let verts = [(100, 10), (140, 70), (112, 110), (150, 160), (118, 215), (128, 260)];
+    let verts = [
+        (100, 10),
+        (140, 70),
+        (112, 110),
+        (150, 160),
+        (118, 215),
+        (128, 260),
+    ];
     let mut px = Vec::new();
     for w in verts.windows(2) {
         line(w[0], w[1], &mut px);
@@ -305,7 +368,12 @@ fn lmct_finds_the_corners_of_a_rasterized_polyline() {
     }
     let r = lmct(&edge, w, h, verts[0], 2, [0.0, 1.0], [1.0, 0.0]);
     println!("nodes {} corners {:?}", r.nodes.len(), r.corners);
-    let expect = [(verts[1], Kind::Convex), (verts[2], Kind::Concave), (verts[3], Kind::Convex), (verts[4], Kind::Concave)];
+    let expect = [
+        (verts[1], Kind::Convex),
+        (verts[2], Kind::Concave),
+        (verts[3], Kind::Convex),
+        (verts[4], Kind::Concave),
+    ];
     for (v, kind) in expect {
         let best = r
             .corners
@@ -313,8 +381,14 @@ fn lmct_finds_the_corners_of_a_rasterized_polyline() {
             .filter(|c| c.kind == kind)
             .map(|c| ((c.pos[0] - v.0 as f32).hypot(c.pos[1] - v.1 as f32), c))
             .min_by(|a, b| a.0.total_cmp(&b.0));
-        let Some((d, c)) = best else { panic!("no {kind:?} corner near {v:?}") };
-        assert!(d <= 2.0, "{kind:?} corner {v:?} found at {:?} ({d:.1} px)", c.pos);
+        let Some((d, c)) = best else {
+            panic!("no {kind:?} corner near {v:?}")
+        };
+        assert!(
+            d <= 2.0,
+            "{kind:?} corner {v:?} found at {:?} ({d:.1} px)",
+            c.pos
+        );
         // The corner is among the strongest: no spurious corner of similar strength nearby.
         assert!(c.strength > 0.0);
     }
@@ -322,7 +396,9 @@ fn lmct_finds_the_corners_of_a_rasterized_polyline() {
     let mut s: Vec<_> = r.corners.iter().collect();
     s.sort_by(|a, b| b.strength.total_cmp(&a.strength));
     for c in s.iter().take(4) {
-        let near = expect.iter().any(|(v, _)| (c.pos[0] - v.0 as f32).hypot(c.pos[1] - v.1 as f32) <= 2.0);
+        let near = expect
+            .iter()
+            .any(|(v, _)| (c.pos[0] - v.0 as f32).hypot(c.pos[1] - v.1 as f32) <= 2.0);
         assert!(near, "strong corner {:?} is not a polyline vertex", c.pos);
     }
 }
@@ -330,7 +406,9 @@ fn lmct_finds_the_corners_of_a_rasterized_polyline() {
 #[test]
 fn no_head_and_degenerate_images_are_errors_not_panics() {
     let uniform = RgbaImage::from_pixel(300, 400, Rgba(BACKGROUND));
-    let e = enroll_two_view(&uniform, &uniform).err().expect("uniform image must fail");
+    let e = enroll_two_view(&uniform, &uniform)
+        .err()
+        .expect("uniform image must fail");
     println!("uniform: {e:#}");
     for (w, h) in [(0, 0), (1, 1), (3, 200), (200, 3), (12, 12)] {
         let im = RgbaImage::new(w, h);
@@ -377,7 +455,13 @@ fn a_v_shape_has_one_convex_corner() {
 #[test]
 fn off_curve_start_is_empty() {
     let e = vec![false; 100];
-    assert!(lmct(&e, 10, 10, (3, 3), 2, [0.0, 1.0], [1.0, 0.0]).path.is_empty());
-    assert!(lmct(&e, 10, 10, (-3, 30), 2, [0.0, 1.0], [1.0, 0.0]).path.is_empty());
-    assert!(lmct(&[], 0, 0, (0, 0), 2, [0.0, 1.0], [1.0, 0.0]).path.is_empty());
+    assert!(lmct(&e, 10, 10, (3, 3), 2, [0.0, 1.0], [1.0, 0.0])
+        .path
+        .is_empty());
+    assert!(lmct(&e, 10, 10, (-3, 30), 2, [0.0, 1.0], [1.0, 0.0])
+        .path
+        .is_empty());
+    assert!(lmct(&[], 0, 0, (0, 0), 2, [0.0, 1.0], [1.0, 0.0])
+        .path
+        .is_empty());
 }

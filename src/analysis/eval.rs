@@ -320,3 +320,21 @@ pub fn score_landmarks(
     }
     s
 }
+
+/// The records with `points` replaced by another field's points (e.g. "mesh_points"), so the
+/// same scoring applies; records without that field lose their points.
+pub fn with_points_from(records: &BTreeMap<u64, Value>, field: &str) -> BTreeMap<u64, Value> {
+    records
+        .iter()
+        .map(|(&f, v)| {
+            let mut v = v.clone();
+            if let Some(obj) = v.as_object_mut() {
+                match obj.get(field).cloned() {
+                    Some(p) => obj.insert("points".into(), p),
+                    None => obj.remove("points"),
+                };
+            }
+            (f, v)
+        })
+        .collect()
+}

@@ -1,10 +1,10 @@
 //! Running the analysis over a whole source: JSON lines out, debug overlays, progress.
 
 use super::head::CameraMode;
-use crate::model::adapt::{AdaptedMesh, Adapter, EomOrder, Targets};
 use super::{overlay, Analyzer, FrameRecord};
 use crate::capture::{spawn_capture, CaptureError, CaptureHandle, Frame, FrameSource, SourceInfo};
 use crate::gpu::Kernels;
+use crate::model::adapt::{AdaptedMesh, Adapter, EomOrder, Targets};
 use std::io::Write;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -116,15 +116,19 @@ pub fn analyze_source(
         }
         let mut a = analyzer.process(k, &frame.rgba, records.len() as u64);
         let adapted = match (&adapter, &a.features) {
-            (Some(ad), Some(f)) => {
-                ad.track(k, &a.planes.y, Targets::Points(&f.points), prev_mesh.as_ref())
-            }
+            (Some(ad), Some(f)) => ad.track(
+                k,
+                &a.planes.y,
+                Targets::Points(&f.points),
+                prev_mesh.as_ref(),
+            ),
             _ => None,
         };
         prev_mesh = adapted.clone();
         if let (Some(ad), Some(m)) = (&adapter, &adapted) {
             a.record.mesh = Some(mesh_json(m));
-            a.record.mesh_points = Some(super::templates::json::point_map(&m.mesh_points(&ad.model)));
+            a.record.mesh_points =
+                Some(super::templates::json::point_map(&m.mesh_points(&ad.model)));
             total_times.adapt += m.stats.global_ms + m.stats.dm_ms + m.stats.eom_ms;
         }
         if let Some(j) = json.as_mut() {
@@ -134,9 +138,17 @@ pub fn analyze_source(
         if let Some(d) = &opts.debug_dir {
             overlay::write(d, &frame.rgba, &a)?;
             if let (Some(ad), Some(m)) = (&adapter, &adapted) {
-                let frame_img = image::RgbaImage::from_raw(frame.width, frame.height, frame.rgba.clone())
-                    .ok_or_else(|| anyhow::anyhow!("frame buffer has the wrong size"))?;
-                overlay::write_mesh(d, &frame_img, a.record.frame, &ad.model, m, opts.renderer.as_deref())?;
+                let frame_img =
+                    image::RgbaImage::from_raw(frame.width, frame.height, frame.rgba.clone())
+                        .ok_or_else(|| anyhow::anyhow!("frame buffer has the wrong size"))?;
+                overlay::write_mesh(
+                    d,
+                    &frame_img,
+                    a.record.frame,
+                    &ad.model,
+                    m,
+                    opts.renderer.as_deref(),
+                )?;
             }
         }
         total_times.add(&a.times);

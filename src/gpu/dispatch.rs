@@ -202,7 +202,7 @@ impl Programs {
             relax: p(
                 "relax.wgsl",
                 include_str!("shaders/relax.wgsl"),
-                &[U, W, W, W, R, R, R, R, R, R, R, W],
+                &[U, W, W, W, R, R, R, R, R, R, R, W, R],
                 &["dm_main", "eom_main"],
             ),
             ccl: p(
@@ -356,7 +356,10 @@ enum MorphOp {
 
 /// Runs `f` with every wgpu error class captured in scopes instead of reaching the
 /// uncaptured-error handler, and returns the first error it raised.
-pub(crate) fn capture_errors<T>(device: &wgpu::Device, f: impl FnOnce() -> T) -> (T, Option<wgpu::Error>) {
+pub(crate) fn capture_errors<T>(
+    device: &wgpu::Device,
+    f: impl FnOnce() -> T,
+) -> (T, Option<wgpu::Error>) {
     let scopes = [
         wgpu::ErrorFilter::OutOfMemory,
         wgpu::ErrorFilter::Internal,
@@ -1082,7 +1085,7 @@ impl Kernels for GpuKernels {
 
 /// The 16 words of `relax.wgsl`'s Params, DM/EOM-specific ones zero.
 fn relax_uniform(mesh: &SpringMesh, k1: f32, k2: f32, rounds: u32, colours: u32) -> Vec<u32> {
-    let mut u = vec![0u32; 16];
+    let mut u = vec![0u32; 20];
     u[0] = mesh.len() as u32;
     u[1] = mesh.field.width;
     u[2] = mesh.field.height;
@@ -1092,6 +1095,7 @@ fn relax_uniform(mesh: &SpringMesh, k1: f32, k2: f32, rounds: u32, colours: u32)
     u[6] = k1.to_bits();
     u[7] = k2.to_bits();
     u[15] = colours;
+    u[16] = mesh.anchor_stiffness.to_bits();
     u
 }
 
@@ -1124,11 +1128,12 @@ impl GpuKernels {
         let field = job.upload_f32("relax_field", &[&mesh.field.data])?;
         let colour = job.upload_u32("relax_colours", list)?;
         let st = job.upload_u32("relax_stats", stats)?;
+        let anchors = job.upload("relax_anchors", &[bytemuck::cast_slice(&mesh.anchors)])?;
         let bind = job.bind(
             prog,
             &[
                 &u, &pos, &scratch, &vel, &fixed, &offsets, &nbr, &rest, &dist, &field, &colour,
-                &st,
+                &st, &anchors,
             ],
         );
         job.dispatch(prog.pipeline(entry)?, &bind, (1, 1));

@@ -326,6 +326,10 @@ pub struct SpringMesh {
     pub field: Plane,
     /// Image position of the field's pixel (0, 0) (the field is a crop around the face).
     pub field_origin: [f32; 2],
+    /// Where each node's skin sits on the rigid head (the global pose's position), and the
+    /// stiffness of the spring tying it there (0: the thesis's mesh, springs between nodes only).
+    pub anchors: Vec<[f32; 2]>,
+    pub anchor_stiffness: f32,
 }
 
 impl SpringMesh {
@@ -342,8 +346,14 @@ impl SpringMesh {
             && self.feature_distance.len() == n
             && self.offsets.len() == n + 1
             && self.offsets.windows(2).all(|w| w[0] <= w[1])
-            && self.offsets.last().is_some_and(|&e| e as usize == self.neighbours.len())
+            && self
+                .offsets
+                .last()
+                .is_some_and(|&e| e as usize == self.neighbours.len())
             && self.rest.len() == self.neighbours.len()
+            && self.anchors.len() == n
+            && self.anchor_stiffness.is_finite()
+            && self.anchor_stiffness >= 0.0
             && self.neighbours.iter().all(|&j| (j as usize) < n)
             && self.field.width > 0
             && self.field.height > 0

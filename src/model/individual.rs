@@ -154,7 +154,11 @@ impl FaceModel {
         let texture = image::load_from_memory_with_format(png, image::ImageFormat::Png)
             .context("model texture")?;
         if texture.width() > MAX_TEXTURE_SIDE || texture.height() > MAX_TEXTURE_SIDE {
-            bail!("model texture {}x{} is too large", texture.width(), texture.height());
+            bail!(
+                "model texture {}x{} is too large",
+                texture.width(),
+                texture.height()
+            );
         }
         Ok(Self {
             mesh,

@@ -110,7 +110,11 @@ fn generic_contours() -> Vec<Contour> {
             &[45, 46, 47, 42],
         ),
         c("brow (l)", &[70, 63, 105, 66, 107], &[17, 18, 19, 20, 21]),
-        c("brow (r)", &[336, 296, 334, 293, 300], &[22, 23, 24, 25, 26]),
+        c(
+            "brow (r)",
+            &[336, 296, 334, 293, 300],
+            &[22, 23, 24, 25, 26],
+        ),
         c("nose base", &[98, 97, 2, 326, 327], &[31, 32, 33, 34, 35]),
         c(
             "outer upper lip",
@@ -134,7 +138,9 @@ fn generic_contours() -> Vec<Contour> {
         ),
         c(
             "chin",
-            &[172, 136, 150, 149, 176, 148, 152, 377, 400, 378, 379, 365, 397],
+            &[
+                172, 136, 150, 149, 176, 148, 152, 377, 400, 378, 379, 365, 397,
+            ],
             &[4, 5, 6, 7, 8, 9, 10, 11, 12],
         ),
     ]
@@ -241,10 +247,10 @@ impl FaceMesh {
         let mut oval = vec![start];
         let (mut prev, mut cur) = (u32::MAX, start);
         loop {
-            let Some(&nx) = next
-                .get(&cur)
-                .and_then(|v| v.iter().find(|&&x| x != prev && (x != start || oval.len() > 2)))
-            else {
+            let Some(&nx) = next.get(&cur).and_then(|v| {
+                v.iter()
+                    .find(|&&x| x != prev && (x != start || oval.len() > 2))
+            }) else {
                 break;
             };
             if nx == start {
@@ -329,10 +335,34 @@ impl FaceMesh {
     pub fn refined(&self) -> Self {
         let dense = |r: Region| matches!(r, Region::EyeLeft | Region::EyeRight | Region::Mouth);
         let mut out = self.clone();
+        // The triangles spanning an eye or the mouth opening (all corners on its rim) stay
+        // whole: a vertex inside an opening would be neither skin nor feature (it has no true
+        // position once the eye closes or the mouth opens).
+        let rims: Vec<std::collections::HashSet<u32>> = [
+            ["upper lid (l)", "lower lid (l)"],
+            ["upper lid (r)", "lower lid (r)"],
+            ["inner upper lip", "inner lower lip"],
+        ]
+        .iter()
+        .map(|names| {
+            self.contours
+                .iter()
+                .filter(|c| names.contains(&c.name))
+                .flat_map(|c| c.vertices.iter().copied())
+                .collect()
+        })
+        .collect();
+        let in_opening = |t: &[u32; 3]| rims.iter().any(|r| t.iter().all(|v| r.contains(v)));
         let mut mark: Vec<bool> = self
             .triangles
             .iter()
-            .map(|t| t.iter().filter(|&&v| dense(self.regions[v as usize])).count() >= 2)
+            .map(|t| {
+                !in_opening(t)
+                    && t.iter()
+                        .filter(|&&v| dense(self.regions[v as usize]))
+                        .count()
+                        >= 2
+            })
             .collect();
         // Green triangles with all three edges split become red; repeat to closure.
         let key = |a: u32, b: u32| (a.min(b), a.max(b));
@@ -347,7 +377,10 @@ impl FaceMesh {
             }
             let mut changed = false;
             for (t, m) in self.triangles.iter().zip(mark.iter_mut()) {
-                if !*m && (0..3).all(|k| split.contains(&key(t[k], t[(k + 1) % 3]))) {
+                if !*m
+                    && !in_opening(t)
+                    && (0..3).all(|k| split.contains(&key(t[k], t[(k + 1) % 3])))
+                {
                     *m = true;
                     changed = true;
                 }
@@ -364,7 +397,8 @@ impl FaceMesh {
             let m = out.positions.len() as u32;
             out.positions
                 .push((out.positions[a as usize] + out.positions[b as usize]) * 0.5);
-            out.uvs.push((out.uvs[a as usize] + out.uvs[b as usize]) * 0.5);
+            out.uvs
+                .push((out.uvs[a as usize] + out.uvs[b as usize]) * 0.5);
             out.splits.insert(k, m);
             m
         };

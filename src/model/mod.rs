@@ -2,6 +2,7 @@
 //! and its global + local adaptation to each frame.
 
 pub mod adapt;
+pub mod displacement;
 pub mod enroll;
 pub mod individual;
 pub mod mesh;

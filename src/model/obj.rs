@@ -63,9 +63,8 @@ pub fn parse(text: &str) -> Result<Obj> {
                 let mut poly = Vec::new();
                 for r in it {
                     let mut parts = r.split('/');
-                    let idx = |s: Option<&str>| {
-                        s.and_then(|s| s.parse::<u32>().ok()).filter(|&i| i > 0)
-                    };
+                    let idx =
+                        |s: Option<&str>| s.and_then(|s| s.parse::<u32>().ok()).filter(|&i| i > 0);
                     let v = idx(parts.next()).ok_or_else(bad)? - 1;
                     poly.push((v, idx(parts.next()).map(|t| t - 1)));
                 }

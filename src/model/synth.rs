@@ -70,22 +70,23 @@ pub fn deform(model: &FaceModel, e: &Expression) -> Vec<Vec3> {
     };
     // Spreads the displacement `moved(v)` of the control vertices over the vertices `mask`
     // admits, by a Gaussian of the distance to the nearest control.
-    let spread = |d: &mut [Vec3], controls: &[(u32, Vec3)], sigma: f32, mask: &dyn Fn(Vec3) -> bool| {
-        for (i, q) in p.iter().enumerate() {
-            if on_outline[i] || !mask(*q) {
-                continue;
-            }
-            let mut best = (f32::INFINITY, Vec3::ZERO);
-            for &(c, dc) in controls {
-                let dist = p[c as usize].truncate().distance(q.truncate());
-                if dist < best.0 {
-                    best = (dist, dc);
+    let spread =
+        |d: &mut [Vec3], controls: &[(u32, Vec3)], sigma: f32, mask: &dyn Fn(Vec3) -> bool| {
+            for (i, q) in p.iter().enumerate() {
+                if on_outline[i] || !mask(*q) {
+                    continue;
                 }
+                let mut best = (f32::INFINITY, Vec3::ZERO);
+                for &(c, dc) in controls {
+                    let dist = p[c as usize].truncate().distance(q.truncate());
+                    if dist < best.0 {
+                        best = (dist, dc);
+                    }
+                }
+                let w = (-best.0 * best.0 / (2.0 * sigma * sigma)).exp();
+                d[i] += best.1 * w;
             }
-            let w = (-best.0 * best.0 / (2.0 * sigma * sigma)).exp();
-            d[i] += best.1 * w;
-        }
-    };
+        };
     // Eyes closing: the upper lid comes down 85 % of the way to the lower lid.
     for (upper, lower, corner_a, corner_b) in [
         ("upper lid (l)", "lower lid (l)", 36, 39),
@@ -137,8 +138,14 @@ pub fn deform(model: &FaceModel, e: &Expression) -> Vec<Vec3> {
                 mesh.landmarks[54],
                 Vec3::new(0.12 * mouth_w, 0.08 * mouth_w, 0.0) * e.smile,
             ),
-            (mesh.landmarks[60], Vec3::new(-0.1 * mouth_w, 0.07 * mouth_w, 0.0) * e.smile),
-            (mesh.landmarks[64], Vec3::new(0.1 * mouth_w, 0.07 * mouth_w, 0.0) * e.smile),
+            (
+                mesh.landmarks[60],
+                Vec3::new(-0.1 * mouth_w, 0.07 * mouth_w, 0.0) * e.smile,
+            ),
+            (
+                mesh.landmarks[64],
+                Vec3::new(0.1 * mouth_w, 0.07 * mouth_w, 0.0) * e.smile,
+            ),
         ];
         spread(&mut d, &controls, 0.3 * mouth_w, &|_| true);
     }
@@ -242,7 +249,14 @@ impl RegionErrors {
         }
     }
 
-    pub fn add(&mut self, regions: &[Region], free: &[bool], truth: &[Vec3], coarse: &[Vec2], fine: &[Vec2]) {
+    pub fn add(
+        &mut self,
+        regions: &[Region],
+        free: &[bool],
+        truth: &[Vec3],
+        coarse: &[Vec2],
+        fine: &[Vec2],
+    ) {
         for i in 0..truth.len() {
             if !free[i] {
                 continue;
@@ -294,7 +308,13 @@ pub fn evaluate(
         let adapted = adapter.track(k, &luma(&f.image), Targets::Known(&truth2), prev.as_ref());
         prev = adapted.clone();
         if let Some(a) = &adapted {
-            errors.add(&adapter.model.mesh.regions, &free, &f.truth, &a.coarse, &a.fine);
+            errors.add(
+                &adapter.model.mesh.regions,
+                &free,
+                &f.truth,
+                &a.coarse,
+                &a.fine,
+            );
             stats.push(a.stats.clone());
         }
         each(t, &f, adapted.as_ref())?;

@@ -31,9 +31,8 @@ impl std::fmt::Debug for MeshRenderer {
 
 impl MeshRenderer {
     pub fn new(ctx: Arc<GpuContext>) -> Result<Self, GpuError> {
-        let (built, error) = crate::gpu::dispatch::capture_errors(&ctx.device, || {
-            Self::build(&ctx.device)
-        });
+        let (built, error) =
+            crate::gpu::dispatch::capture_errors(&ctx.device, || Self::build(&ctx.device));
         if let Some(e) = error {
             return Err(e.into());
         }

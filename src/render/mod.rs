@@ -26,7 +26,9 @@ impl MeshDraw<'_> {
     /// Triangles whose indices are all in range (a draw never reads past its vertices).
     pub fn valid_triangles(&self) -> impl Iterator<Item = &[u32; 3]> {
         let n = self.positions.len().min(self.uvs.len()) as u32;
-        self.triangles.iter().filter(move |t| t.iter().all(|&i| i < n))
+        self.triangles
+            .iter()
+            .filter(move |t| t.iter().all(|&i| i < n))
     }
 
     /// Depth scale mapping z to the depth buffer's 0..1 with room on both sides.

@@ -23,10 +23,28 @@ pub fn rasterize(mesh: &MeshDraw, texture: &RgbaImage, background: &RgbaImage) -
         if !area.is_finite() || area.abs() < 1e-9 {
             continue;
         }
-        let min_x = p.iter().map(|q| q.x).fold(f32::INFINITY, f32::min).ceil().max(0.0);
-        let max_x = p.iter().map(|q| q.x).fold(f32::NEG_INFINITY, f32::max).floor();
-        let min_y = p.iter().map(|q| q.y).fold(f32::INFINITY, f32::min).ceil().max(0.0);
-        let max_y = p.iter().map(|q| q.y).fold(f32::NEG_INFINITY, f32::max).floor();
+        let min_x = p
+            .iter()
+            .map(|q| q.x)
+            .fold(f32::INFINITY, f32::min)
+            .ceil()
+            .max(0.0);
+        let max_x = p
+            .iter()
+            .map(|q| q.x)
+            .fold(f32::NEG_INFINITY, f32::max)
+            .floor();
+        let min_y = p
+            .iter()
+            .map(|q| q.y)
+            .fold(f32::INFINITY, f32::min)
+            .ceil()
+            .max(0.0);
+        let max_y = p
+            .iter()
+            .map(|q| q.y)
+            .fold(f32::NEG_INFINITY, f32::max)
+            .floor();
         let max_x = max_x.min(w as f32 - 1.0);
         let max_y = max_y.min(h as f32 - 1.0);
         if min_x > max_x || min_y > max_y {

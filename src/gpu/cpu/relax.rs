@@ -80,6 +80,14 @@ pub fn force_energy(
             fy += k * stretch * ry / len;
         }
     }
+    // The tie to the head (zero-length spring to the anchor), where the mesh has one.
+    let ka = mesh.anchor_stiffness;
+    if ka > 0.0 {
+        let (ax, ay) = (mesh.anchors[i][0] - p[0], mesh.anchors[i][1] - p[1]);
+        fx += ka * ax;
+        fy += ka * ay;
+        e += ka * (ax * ax + ay * ay);
+    }
     ([fx, fy], e)
 }
 
@@ -138,7 +146,9 @@ pub fn eom_move(
         return (None, fl);
     }
     let k_sum = stiffness_sum(mesh, positions, i, p);
-    let step = p.max_step.min(if k_sum > 0.0 { fl / k_sum } else { p.max_step });
+    let step = p
+        .max_step
+        .min(if k_sum > 0.0 { fl / k_sum } else { p.max_step });
     let dir = [f[0] / fl, f[1] / fl];
     let at = |t: f32| [x[0] + dir[0] * step * t, x[1] + dir[1] * step * t];
     let (mid, end) = (at(0.5), at(1.0));
@@ -158,19 +168,20 @@ pub fn eom_move(
 
 fn stiffness_sum(mesh: &SpringMesh, positions: &[[f32; 2]], i: usize, p: &EomParams) -> f32 {
     let s_i = node_value(mesh, positions[i]);
-    (mesh.offsets[i] as usize..mesh.offsets[i + 1] as usize)
-        .map(|s| {
-            let j = mesh.neighbours[s] as usize;
-            stiffness(
-                p.k1,
-                p.k2,
-                s_i,
-                node_value(mesh, positions[j]),
-                mesh.feature_distance[i],
-                mesh.feature_distance[j],
-            )
-        })
-        .sum()
+    mesh.anchor_stiffness
+        + (mesh.offsets[i] as usize..mesh.offsets[i + 1] as usize)
+            .map(|s| {
+                let j = mesh.neighbours[s] as usize;
+                stiffness(
+                    p.k1,
+                    p.k2,
+                    s_i,
+                    node_value(mesh, positions[j]),
+                    mesh.feature_distance[i],
+                    mesh.feature_distance[j],
+                )
+            })
+            .sum::<f32>()
 }
 
 /// The GPU's EOM: sweeps over the colours (`colour_order[colour_offsets[c]..[c + 1]]` are the

@@ -19,6 +19,10 @@ struct Params {
     force_threshold: f32,
     max_step: f32,
     colours: u32,
+    anchor_k: f32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
 }
 
 @group(0) @binding(0) var<uniform> P: Params;
@@ -35,6 +39,7 @@ struct Params {
 @group(0) @binding(10) var<storage, read> colour_list: array<u32>;
 // [iterations, moves]
 @group(0) @binding(11) var<storage, read_write> stats: array<u32>;
+@group(0) @binding(12) var<storage, read> anchors: array<vec2<f32>>;
 
 const WG: u32 = 256u;
 
@@ -104,6 +109,12 @@ fn force_energy(i: u32, p: vec2<f32>) -> FE {
         if (len > 1e-6) {
             out.f += k * stretch * r / len;
         }
+    }
+    if (P.anchor_k > 0.0) {
+        let a = anchors[i] - p;
+        out.f += P.anchor_k * a;
+        out.e += P.anchor_k * (a.x * a.x + a.y * a.y);
+        out.k += P.anchor_k;
     }
     return out;
 }

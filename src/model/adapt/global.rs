@@ -37,7 +37,8 @@ impl Pose {
         let (s, co) = self.angle.sin_cos();
         let (dx, dy) = (p.x - self.tx, p.y - self.ty);
         let (x, y) = (co * dx + s * dy, -s * dx + co * dy);
-        Vec3::from_array(self.centre) + Vec3::new(x / self.sx, -y / self.sy, 0.0)
+        Vec3::from_array(self.centre)
+            + Vec3::new(x / self.sx, -y / self.sy, 0.0)
             + Vec3::new(0.0, 0.0, z - self.centre[2])
     }
 }

@@ -12,6 +12,7 @@ use std::time::Instant;
 
 use glam::{Vec2, Vec3};
 
+use super::displacement;
 use super::individual::FaceModel;
 use crate::gpu::cpu::relax;
 use crate::gpu::{ColourSets, DmParams, EomParams, Kernels, Plane, Rect, SpringMesh};
@@ -42,6 +43,13 @@ pub const EOM: EomParams = EomParams {
     max_step: 1.0,
     max_rounds: 400,
 };
+
+/// Our addition to the thesis's mesh: every node tied to where the rigid head (the global pose)
+/// puts it by a zero-length spring, as skin is to the skull in Terzopoulos & Waters' layered
+/// face (the thesis's [70]). Without it the springs spread a feature's motion over the whole
+/// face (a mouth opening drags the nose); with it the motion dies out over a few springs.
+/// 0 gives the thesis's mesh (`facecall synth --anchor 0`).
+pub const ANCHOR: f32 = 0.0;
 
 /// How the fine pass orders its moves.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -106,11 +114,15 @@ pub struct Adapter {
     pub dm: DmParams,
     pub eom: EomParams,
     pub order: EomOrder,
+    /// Stiffness of each node's tie to the rigid head (`SpringMesh::anchor_stiffness`).
+    pub anchor: f32,
     fixed: Vec<bool>,
     colours: Vec<u32>,
     fractions: Vec<Vec<(usize, usize, f32)>>,
     /// d_i of eq. 4.7 in model units (scaled by the pose each frame).
     feature_distance: Vec<f32>,
+    /// Eqs. 2.5–2.7 from the fixed vertices to the free ones, on the neutral shape.
+    spread: displacement::Plan,
 }
 
 impl Adapter {
@@ -147,11 +159,15 @@ impl Adapter {
                 }
             })
             .collect();
+        let flat: Vec<Vec2> = model.positions.iter().map(|p| p.truncate()).collect();
+        let spread = displacement::Plan::new(&flat, &fixed);
         Self {
+            spread,
             model,
             dm: DM,
             eom: EOM,
             order,
+            anchor: ANCHOR,
             fixed,
             colours,
             fractions,
@@ -244,11 +260,12 @@ impl Adapter {
             None => global.clone(),
         };
         let mut fixed = self.fixed.clone();
+        let mut target = global.clone();
         match &targets {
             Targets::Known(v) => {
                 for i in 0..n {
                     if fixed[i] {
-                        start[i] = *v.get(i)?;
+                        target[i] = *v.get(i)?;
                     }
                 }
             }
@@ -262,7 +279,7 @@ impl Adapter {
                     match curve {
                         Some(curve) => {
                             for (&v, &(lo, hi, t)) in c.vertices.iter().zip(fr) {
-                                start[v as usize] = on_curve(&c.ibug, &curve, lo, hi, t);
+                                target[v as usize] = on_curve(&c.ibug, &curve, lo, hi, t);
                             }
                         }
                         // A template the frame lacks leaves its vertices to the springs.
@@ -275,6 +292,30 @@ impl Adapter {
                 }
                 for &v in &self.model.mesh.oval {
                     fixed[v as usize] = true;
+                }
+            }
+        }
+        // The free nodes start where the fixed ones' change (since the pose, or since the
+        // previous frame) carries them by eqs. 2.5–2.7, so the springs refine instead of
+        // dragging nodes across the image's edges (the EOM will not cross them).
+        if fixed == self.fixed {
+            let mut dv = vec![Vec2::ZERO; n];
+            for i in 0..n {
+                if fixed[i] {
+                    dv[i] = target[i] - start[i];
+                    start[i] = target[i];
+                }
+            }
+            self.spread.apply(&mut dv);
+            for i in 0..n {
+                if !fixed[i] {
+                    start[i] += dv[i];
+                }
+            }
+        } else {
+            for i in 0..n {
+                if fixed[i] {
+                    start[i] = target[i];
                 }
             }
         }
@@ -371,6 +412,8 @@ impl Adapter {
             feature_distance: self.feature_distance.iter().map(|d| d * scale).collect(),
             field,
             field_origin: [x0 as f32, y0 as f32],
+            anchors: global.iter().map(|p| [p.x, p.y]).collect(),
+            anchor_stiffness: self.anchor,
         })
     }
 }

@@ -4,5 +4,5 @@
 pub mod profile;
 pub mod two_view;
 
-pub mod video;
 pub mod two_view_fit;
+pub mod video;

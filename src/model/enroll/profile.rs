@@ -120,10 +120,11 @@ pub fn lmct_with_gap(
 }
 
 /// Phase 1 (Fig. 2.7, left): the tracing with the proceeding modes of Fig. 2.5. The five
-/// potential paths are the neighbours not behind the current heading, p1..p5 clockwise from
-/// the left perpendicular to the right one; PMc tries them p1 first, PMa p5 first. PMc turns
-/// into PMa when it had to take p4 or p5 (the curve bends clockwise, so keep hugging that
-/// way), PMa back into PMc on p1 or p2. Returns the path and its node indices.
+/// potential paths are the neighbours not behind the tracing direction (`heading`, down the
+/// image for a profile), p1..p5 clockwise from its left perpendicular to its right one, so the
+/// trace never turns back on a curve that is a function `v = f(u)`. PMc tries them p1 first,
+/// PMa p5 first; PMc turns into PMa when it had to take p4 or p5 (the curve runs towards that
+/// side, keep to it), PMa back into PMc on p1 or p2. Returns the path and its node indices.
 fn trace(
     edge: &[bool],
     w: usize,
@@ -145,19 +146,19 @@ fn trace(
     let mut path = vec![start];
     let mut nodes = vec![0usize];
     let mut mode = Mode::Clockwise;
-    let mut dir = (heading % 8) as usize;
+    let dir = (heading % 8) as usize;
     let mut cur = start;
     for _ in 0..w * h {
         let pick = |k: usize| {
             let d = (dir + 6 + k) % 8;
             let (x, y) = (cur.0 + DIRS[d].0, cur.1 + DIRS[d].1);
-            (at(x, y) && edge[idx(x, y)] && !visited[idx(x, y)]).then_some((k, d, (x, y)))
+            (at(x, y) && edge[idx(x, y)] && !visited[idx(x, y)]).then_some((k, (x, y)))
         };
         let found = match mode {
             Mode::Clockwise => (0..5).find_map(pick),
             Mode::Anticlockwise => (0..5).rev().find_map(pick),
         };
-        let Some((k, d, next)) = found else { break };
+        let Some((k, next)) = found else { break };
         let p = k + 1;
         mode = match (mode, p) {
             (Mode::Clockwise, 4 | 5) => Mode::Anticlockwise,
@@ -166,7 +167,6 @@ fn trace(
         };
         visited[idx(next.0, next.1)] = true;
         path.push(next);
-        dir = d;
         cur = next;
         // The weak paths p2, p4 (a 45° turn) mark where the curve bends: those pixels are the
         // smoothed curve's nodes. p1, p5 (90°) bend it more; without a node there a sharp

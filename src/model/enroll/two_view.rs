@@ -27,7 +27,17 @@ pub struct TwoViewResult {
 /// convex/concave rule would find there (s1–s8 alternate concave/convex), so the generic and
 /// the image features mean the same thing.
 pub(super) const PROFILE_VERTS: [u32; 9] = [168, 4, 164, 0, 13, 16, 18, 199, 152];
-const PROFILE_NAMES: [&str; 9] = ["s1", "s2", "s3", "s4", "s5", "s6", "s7", "s8", "chin bottom"];
+const PROFILE_NAMES: [&str; 9] = [
+    "s1",
+    "s2",
+    "s3",
+    "s4",
+    "s5",
+    "s6",
+    "s7",
+    "s8",
+    "chin bottom",
+];
 /// The concave/convex kind of s3..s8 (s1 concave, s2 convex are found on their own).
 const BELOW_NOSE: [Kind; 6] = [
     Kind::Concave,
@@ -132,7 +142,10 @@ pub(super) fn segment(img: &RgbaImage) -> Result<Mask> {
     let dist: Vec<u8> = (0..w * h)
         .map(|i| {
             let p = px(i % w, i / w);
-            let d: f32 = (0..3).map(|c| (p[c] as f32 - bg[c]).powi(2)).sum::<f32>().sqrt();
+            let d: f32 = (0..3)
+                .map(|c| (p[c] as f32 - bg[c]).powi(2))
+                .sum::<f32>()
+                .sqrt();
             d.min(255.0) as u8
         })
         .collect();
@@ -148,7 +161,9 @@ pub(super) fn segment(img: &RgbaImage) -> Result<Mask> {
     let fg: Vec<bool> = dist.iter().map(|&d| d > t).collect();
     let (comp, area) = largest_component(&fg, w, h);
     if area < (w * h / 100).max(400) {
-        bail!("no head found: the largest region that differs from the background is only {area} px");
+        bail!(
+            "no head found: the largest region that differs from the background is only {area} px"
+        );
     }
     // Holes: what the border cannot reach through non-head pixels.
     let outside = {
@@ -162,7 +177,11 @@ pub(super) fn segment(img: &RgbaImage) -> Result<Mask> {
 /// Otsu's threshold: the level maximising the between-class variance.
 fn otsu(hist: &[u64; 256]) -> u8 {
     let total: u64 = hist.iter().sum();
-    let sum: f64 = hist.iter().enumerate().map(|(i, &c)| i as f64 * c as f64).sum();
+    let sum: f64 = hist
+        .iter()
+        .enumerate()
+        .map(|(i, &c)| i as f64 * c as f64)
+        .sum();
     let (mut w0, mut s0, mut best, mut best_t) = (0f64, 0f64, -1f64, 0u8);
     for (t, &c) in hist.iter().enumerate() {
         w0 += c as f64;
@@ -220,7 +239,10 @@ fn largest_component(on: &[bool], w: usize, h: usize) -> (Vec<bool>, usize) {
         }
         next += 1;
     }
-    (label.iter().map(|&l| l == best && best != 0).collect(), best_area)
+    (
+        label.iter().map(|&l| l == best && best != 0).collect(),
+        best_area,
+    )
 }
 
 fn flood_from_border(open: &[bool], w: usize, h: usize) -> Vec<bool> {
@@ -259,28 +281,25 @@ fn flood_from_border(open: &[bool], w: usize, h: usize) -> Vec<bool> {
     seen
 }
 
-/// The outline facing +x of rows `y0..=y1` of `mask` as an edge image: the edge operator is
-/// the inner boundary (a head pixel with a non-head 4-neighbour) of the region behind the
-/// outline, so interior holes and the far side of the head give no edges. Returns the edge
-/// image and the per-row outline column.
+/// The outline facing +x of rows `y0..=y1` of `mask` as an edge image. The edge operator is
+/// the boundary of the region behind the outline, so interior holes and the far side of the
+/// head give no edges; each row's edge runs from next to the row above's outline column to
+/// its own, so the curve is simple, 8-connected and monotone in the rows. Returns the edge image and the outline columns.
 fn front_facing_edge(mask: &Mask, y0: usize, y1: usize) -> (Vec<bool>, Vec<i32>) {
     let ext = mask.extents();
     let mut e = vec![0i32; mask.h];
     let mut last = None;
-    for y in y0..=y1 {
+    for y in y0..=y1.min(mask.h - 1) {
         let v = ext[y].map(|(_, r)| r).or(last).unwrap_or(0);
         e[y] = v;
         last = Some(v);
     }
-    let xb = (y0..=y1).map(|y| e[y]).min().unwrap_or(0) - 2;
     let mut edge = vec![false; mask.w * mask.h];
-    for y in y0..=y1 {
-        for x in (xb + 1).max(0)..=e[y] {
-            let above = y > y0 && x > e[y - 1];
-            let below = y < y1 && x > e[y + 1];
-            if x == e[y] || above || below {
-                edge[y * mask.w + x as usize] = true;
-            }
+    for y in y0..=y1.min(mask.h - 1) {
+        let prev = if y > y0 { e[y - 1] } else { e[y] };
+        let from = prev + (e[y] - prev).signum();
+        for x in from.min(e[y])..=from.max(e[y]) {
+            edge[y * mask.w + x as usize] = true;
         }
     }
     (edge, e)
@@ -330,7 +349,7 @@ fn analyse_side(mask: &Mask) -> Result<SideAnalysis> {
             ext[y].map(|(l, r)| if right { r as f32 } else { -(l as f32) })
         };
         let mut best = (f32::MIN, top);
-        for y in top + d..(top + hh * 8 / 10).min(bottom - d) {
+        for y in (top + hh / 5).max(top + d)..(top + hh * 6 / 10).min(bottom - d) {
             if let (Some(a), Some(b), Some(c)) = (v(y - d), v(y), v(y + d)) {
                 let s = b - 0.5 * (a + c);
                 if s > best.0 {
@@ -347,7 +366,11 @@ fn analyse_side(mask: &Mask) -> Result<SideAnalysis> {
         bail!("no profile found: neither side of the head has a nose-like protrusion");
     }
     // Work in coordinates where the face looks towards +x.
-    let m = if right { mask.mirrored().mirrored() } else { mask.mirrored() };
+    let m = if right {
+        mask.mirrored().mirrored()
+    } else {
+        mask.mirrored()
+    };
     let unmirror = |x: f32| if right { x } else { (mask.w - 1) as f32 - x };
     let mext = m.extents();
     let col = |y: usize| mext[y].map(|(_, r)| r).unwrap_or(i32::MIN);
@@ -365,8 +388,7 @@ fn analyse_side(mask: &Mask) -> Result<SideAnalysis> {
     if r.path.len() < 16 {
         bail!("the profile outline could not be traced");
     }
-    let idx = select_profile(&r, s2_row, dd);
-    eprintln!("DBG side right={right} top={top} bottom={bottom} yb={yb} prom={prom} s2_row={s2_row} path={} start={start:?} end={:?} corners={} idx={idx:?}", r.path.len(), r.path.last(), r.corners.len());
+    let idx = select_profile(&r, &edge, &m, s2_row, dd);
     let arc = arc_lengths(&r.path);
     let mut rows = [0f32; 9];
     let mut points = Vec::new();
@@ -433,7 +455,8 @@ fn analyse_side(mask: &Mask) -> Result<SideAnalysis> {
 /// extreme point; s1 the deepest concave point above it; s3..s8 the alternating
 /// concave/convex sequence below it that is strongest (eq. 2.3's |C|) and nearest the generic
 /// model's proportions; the chin bottom is the sharpest bend (largest |C_n|) under s8.
-fn select_profile(r: &Lmct, s2_row: usize, dd: f32) -> [usize; 9] {
+fn select_profile(r0: &Lmct, edge: &[bool], m: &Mask, s2_row: usize, dd: f32) -> [usize; 9] {
+    let r = r0;
     let path = &r.path;
     let first_row = |row: f32| -> usize {
         path.iter()
@@ -464,24 +487,79 @@ fn select_profile(r: &Lmct, s2_row: usize, dd: f32) -> [usize; 9] {
         .iter()
         .filter(|c| c.kind == Kind::Convex)
         .map(|c| pidx(c))
-        .filter(|&i| (row(i) - row(tip_guess)).abs() <= 0.06 * dd && colx(i) >= colx(tip_guess) - 2.0)
-        .min_by(|&i, &j| (row(i) - row(tip_guess)).abs().total_cmp(&(row(j) - row(tip_guess)).abs()))
+        .filter(|&i| {
+            (row(i) - row(tip_guess)).abs() <= 0.06 * dd && colx(i) >= colx(tip_guess) - 2.0
+        })
+        .min_by(|&i, &j| {
+            (row(i) - row(tip_guess))
+                .abs()
+                .total_cmp(&(row(j) - row(tip_guess)).abs())
+        })
         .unwrap_or(tip_guess);
+    // s1: the deepest point of the concavity between the forehead's front (its most
+    // protruding point above the nose) and the nose tip, below their chord; an LMCT concave
+    // corner within a few pixels of it is preferred (its node is the curvature's maximum).
     let s1_lo = row(s2) - 0.6 * dd;
-    let s1_hi = row(s2) - 0.12 * dd;
+    let s1_hi = row(s2) - 0.1 * dd;
+    let brow = (0..s2)
+        .filter(|&i| row(i) >= s1_lo && row(i) <= row(s2) - 0.2 * dd)
+        .max_by(|&i, &j| colx(i).total_cmp(&colx(j)).then(j.cmp(&i)))
+        .unwrap_or_else(|| first_row(s1_lo));
+    let depth = |i: usize| -> f32 {
+        let (a, b) = (
+            Vec2::new(colx(brow), row(brow)),
+            Vec2::new(colx(s2), row(s2)),
+        );
+        let d = (b - a).normalize_or_zero();
+        let p = Vec2::new(colx(i), row(i)) - a;
+        -(d.perp_dot(p))
+    };
+    let deepest = (brow..s2)
+        .filter(|&i| row(i) <= s1_hi)
+        .max_by(|&i, &j| depth(i).total_cmp(&depth(j)))
+        .unwrap_or(brow);
     let s1 = r
         .corners
         .iter()
         .filter(|c| c.kind == Kind::Concave)
         .map(|c| pidx(c))
-        .filter(|&i| i < s2 && row(i) >= s1_lo && row(i) <= s1_hi)
-        .min_by(|&i, &j| colx(i).total_cmp(&colx(j)))
-        .unwrap_or_else(|| {
-            (0..s2)
-                .filter(|&i| row(i) >= s1_lo && row(i) <= s1_hi)
-                .min_by(|&i, &j| colx(i).total_cmp(&colx(j)))
-                .unwrap_or_else(|| first_row(s1_hi))
+        .filter(|&i| i > brow && i < s2 && (row(i) - row(deepest)).abs() <= 0.03 * dd + 2.0)
+        .max_by(|&i, &j| depth(i).total_cmp(&depth(j)))
+        .unwrap_or(deepest);
+    // The thesis reads the profile along the image vertical, which assumes an upright head;
+    // pitched, the lips and chin stop bulging along it. Their slopes are read instead along
+    // the face's own vertical: the line from s1 that touches the lower profile in front.
+    let (ax, ay) = (colx(s1), row(s1));
+    let lower = (s2..path.len()).filter(|&i| row(i) >= row(s2) + 0.3 * (row(s2) - ay).max(2.0));
+    let touch = lower
+        .filter(|&i| row(i) <= row(s2) + 1.2 * dd)
+        .max_by(|&i, &j| {
+            let a = (colx(i) - ax).atan2(row(i) - ay);
+            let b = (colx(j) - ax).atan2(row(j) - ay);
+            a.total_cmp(&b)
         });
+    let rot;
+    let r = match touch {
+        Some(t) => {
+            let u = Vec2::new(colx(t) - ax, row(t) - ay).normalize_or_zero();
+            if u.y > 0.5 {
+                rot = lmct(edge, m.w, m.h, path[0], 2, [u.x, u.y], [u.y, -u.x]);
+                if rot.path.len() == path.len() {
+                    &rot
+                } else {
+                    r
+                }
+            } else {
+                r
+            }
+        }
+        None => r,
+    };
+    for c in &r.corners {
+        if c.pos[1] > 270.0 && c.pos[1] < 480.0 {
+            eprintln!("DBG corner {:?} {:?} {:.2}", c.kind, c.pos, c.strength);
+        }
+    }
     // Expected rows of s3..s8 and the chin bottom from the generic model's proportions,
     // scaled by the s1..s2 height.
     let g = FaceMesh::generic();
@@ -690,7 +768,11 @@ fn analyse_front(
     let rows: Vec<f32> = side.rows.iter().map(|r| r + dy).collect();
     let gy = |v: u32| mesh.positions[v as usize].y;
     // Generic y -> front row: piecewise linear through the profile features.
-    let pairs: Vec<(f32, f32)> = PROFILE_VERTS.iter().zip(&rows).map(|(&v, &r)| (gy(v), r)).collect();
+    let pairs: Vec<(f32, f32)> = PROFILE_VERTS
+        .iter()
+        .zip(&rows)
+        .map(|(&v, &r)| (gy(v), r))
+        .collect();
     let (g0, r0) = pairs[0];
     let (g8, r8) = pairs[8];
     let k = (r8 - r0) / (g0 - g8); // rows per generic unit
@@ -747,10 +829,22 @@ fn analyse_front(
     let y0 = rowi(rows[0] - 1.0 * unit);
     let y1 = rowi(rows[8] + 0.6 * unit);
     for (side_name, mirrored) in [("L", true), ("R", false)] {
-        let m = if mirrored { mask.mirrored() } else { mask.mirrored().mirrored() };
+        let m = if mirrored {
+            mask.mirrored()
+        } else {
+            mask.mirrored().mirrored()
+        };
         let ux = |x: f32| if mirrored { (mask.w - 1) as f32 - x } else { x };
         let (edge, e) = front_facing_edge(&m, y0, y1);
-        let r = lmct(&edge, m.w, m.h, (e[y0], y0 as i32), 2, [0.0, 1.0], [1.0, 0.0]);
+        let r = lmct(
+            &edge,
+            m.w,
+            m.h,
+            (e[y0], y0 as i32),
+            2,
+            [0.0, 1.0],
+            [1.0, 0.0],
+        );
         let corner_rows = |kind: Kind, lo: f32, hi: f32| {
             r.corners
                 .iter()
@@ -822,37 +916,105 @@ fn analyse_front(
         let (po, pi) = (to_img(outer), to_img(inner));
         let cy = (po.y + pi.y) * 0.5;
         let (xl, xr) = (po.x.min(pi.x) - 0.3 * ew, po.x.max(pi.x) + 0.3 * ew);
-        let Some(s) = sobel(img, xl as i32, (cy - 0.4 * ew) as i32, xr as i32, (cy + 0.4 * ew) as i32)
-        else {
+        let Some(s) = sobel(
+            img,
+            xl as i32,
+            (cy - 0.4 * ew) as i32,
+            xr as i32,
+            (cy + 0.4 * ew) as i32,
+        ) else {
             continue;
         };
         if let Some([l, r, u, d]) = window_extremes(&s, 0.3, 4, |_, _| true) {
-            let (lv, rv) = if po.x < pi.x { (outer, inner) } else { (inner, outer) };
-            put(&mut points, &mut targets, &format!("{name} corner"), lv, Vec2::from(l));
-            put(&mut points, &mut targets, &format!("{name} corner"), rv, Vec2::from(r));
-            put(&mut points, &mut targets, &format!("{name} top"), up, Vec2::from(u));
-            put(&mut points, &mut targets, &format!("{name} bottom"), down, Vec2::from(d));
+            let (lv, rv) = if po.x < pi.x {
+                (outer, inner)
+            } else {
+                (inner, outer)
+            };
+            put(
+                &mut points,
+                &mut targets,
+                &format!("{name} corner"),
+                lv,
+                Vec2::from(l),
+            );
+            put(
+                &mut points,
+                &mut targets,
+                &format!("{name} corner"),
+                rv,
+                Vec2::from(r),
+            );
+            put(
+                &mut points,
+                &mut targets,
+                &format!("{name} top"),
+                up,
+                Vec2::from(u),
+            );
+            put(
+                &mut points,
+                &mut targets,
+                &format!("{name} bottom"),
+                down,
+                Vec2::from(d),
+            );
         }
     }
-    for (name, outer, inner, mid) in [("brow l", 70u32, 107u32, 105u32), ("brow r", 300, 336, 334)] {
+    for (name, outer, inner, mid) in [("brow l", 70u32, 107u32, 105u32), ("brow r", 300, 336, 334)]
+    {
         let (po, pi, pm) = (to_img(outer), to_img(inner), to_img(mid));
         let (xl, xr) = (po.x.min(pi.x) - 0.3 * ew, po.x.max(pi.x) + 0.3 * ew);
         let eye_top = row_of(gy(159)) - 0.15 * ew;
-        let Some(s) = sobel(img, xl as i32, (pm.y - 0.6 * ew) as i32, xr as i32, eye_top as i32) else {
+        let Some(s) = sobel(
+            img,
+            xl as i32,
+            (pm.y - 0.6 * ew) as i32,
+            xr as i32,
+            eye_top as i32,
+        ) else {
             continue;
         };
         if let Some([l, r, u, _]) = window_extremes(&s, 0.35, 6, |_, _| true) {
-            let (lv, rv) = if po.x < pi.x { (outer, inner) } else { (inner, outer) };
-            put(&mut points, &mut targets, &format!("{name} end"), lv, Vec2::from(l));
-            put(&mut points, &mut targets, &format!("{name} end"), rv, Vec2::from(r));
-            put(&mut points, &mut targets, &format!("{name} top"), mid, Vec2::new(pm.x, u[1]));
+            let (lv, rv) = if po.x < pi.x {
+                (outer, inner)
+            } else {
+                (inner, outer)
+            };
+            put(
+                &mut points,
+                &mut targets,
+                &format!("{name} end"),
+                lv,
+                Vec2::from(l),
+            );
+            put(
+                &mut points,
+                &mut targets,
+                &format!("{name} end"),
+                rv,
+                Vec2::from(r),
+            );
+            put(
+                &mut points,
+                &mut targets,
+                &format!("{name} top"),
+                mid,
+                Vec2::new(pm.x, u[1]),
+            );
         }
     }
     // Nostrils: the strong edges around the under-nose height, their leftmost and rightmost.
     {
         let half = (to_img(327).x - to_img(98).x).abs() * 0.5 * 1.6;
         let (lo, hi) = (rows[1] + 0.2 * (rows[2] - rows[1]), rows[2] + 0.1 * unit);
-        if let Some(s) = sobel(img, (xc - half) as i32, lo as i32, (xc + half) as i32, hi as i32) {
+        if let Some(s) = sobel(
+            img,
+            (xc - half) as i32,
+            lo as i32,
+            (xc + half) as i32,
+            hi as i32,
+        ) {
             if let Some([l, r, _, _]) = window_extremes(&s, 0.35, 4, |_, _| true) {
                 put(&mut points, &mut targets, "nostril l", 98, Vec2::from(l));
                 put(&mut points, &mut targets, "nostril r", 327, Vec2::from(r));
@@ -864,7 +1026,13 @@ fn analyse_front(
         let half = (to_img(291).x - to_img(61).x).abs() * 0.5 * 1.5;
         let band = 0.5 * (rows[5] - rows[3]).max(4.0);
         let (lo, hi) = (rows[4] - band, rows[4] + band);
-        if let Some(s) = sobel(img, (xc - half) as i32, lo as i32, (xc + half) as i32, hi as i32) {
+        if let Some(s) = sobel(
+            img,
+            (xc - half) as i32,
+            lo as i32,
+            (xc + half) as i32,
+            hi as i32,
+        ) {
             if let Some([l, r, _, _]) = window_extremes(&s, 0.4, 6, |_, _| true) {
                 put(&mut points, &mut targets, "mouth l", 61, Vec2::from(l));
                 put(&mut points, &mut targets, "mouth r", 291, Vec2::from(r));

@@ -35,7 +35,11 @@ const TEXTURE_SIZE: u32 = 512;
 /// vectors are what differs between the person and the generic face, not the framing.
 fn place(generic: &[Vec2], targets: &[(u32, Vec2)]) -> Vec<Vec2> {
     let n = targets.len() as f32;
-    let gm = targets.iter().map(|&(v, _)| generic[v as usize]).sum::<Vec2>() / n;
+    let gm = targets
+        .iter()
+        .map(|&(v, _)| generic[v as usize])
+        .sum::<Vec2>()
+        / n;
     let pm = targets.iter().map(|&(_, p)| p).sum::<Vec2>() / n;
     let (mut num, mut den) = (0f32, 0f32);
     for &(v, p) in targets {
@@ -111,10 +115,24 @@ pub(super) fn build_model(mesh: FaceMesh, v: &Views) -> Result<FaceModel> {
         bail!("too few feature points to fit the generic model");
     }
     // Front plane (x, y) and side plane (z, y), both in image axes (rows down).
-    let gf: Vec<Vec2> = mesh.positions.iter().map(|p| Vec2::new(p.x, -p.y)).collect();
-    let gs: Vec<Vec2> = mesh.positions.iter().map(|p| Vec2::new(p.z, -p.y)).collect();
-    let front = deform(&place(&gf, &v.front_features.targets), &v.front_features.targets);
-    let side = deform(&place(&gs, &v.side_features.targets), &v.side_features.targets);
+    let gf: Vec<Vec2> = mesh
+        .positions
+        .iter()
+        .map(|p| Vec2::new(p.x, -p.y))
+        .collect();
+    let gs: Vec<Vec2> = mesh
+        .positions
+        .iter()
+        .map(|p| Vec2::new(p.z, -p.y))
+        .collect();
+    let front = deform(
+        &place(&gf, &v.front_features.targets),
+        &v.front_features.targets,
+    );
+    let side = deform(
+        &place(&gs, &v.side_features.targets),
+        &v.side_features.targets,
+    );
     // eq. 2.8: (x, y, z) = (x_f, (y_f + y_s) / 2, z_s), in pixels (both photos share a scale).
     let positions: Vec<Vec3> = front
         .iter()
@@ -185,7 +203,10 @@ fn blend_texture(
         .fold((Vec3::MAX, Vec3::MIN), |(a, b), &p| (a.min(p), b.max(p)));
     let axis_z = lo.z - 0.3 * (hi.x - lo.x);
     let axis_x = (lo.x + hi.x) * 0.5;
-    let theta: Vec<f32> = pos.iter().map(|p| (p.x - axis_x).atan2(p.z - axis_z)).collect();
+    let theta: Vec<f32> = pos
+        .iter()
+        .map(|p| (p.x - axis_x).atan2(p.z - axis_z))
+        .collect();
     let (t0, t1) = theta
         .iter()
         .fold((f32::MAX, f32::MIN), |(a, b), &t| (a.min(t), b.max(t)));
@@ -204,7 +225,10 @@ fn blend_texture(
     let size = TEXTURE_SIZE;
     let mut tex = RgbaImage::from_pixel(size, size, Rgba([0, 0, 0, 0]));
     let inside = |img: &RgbaImage, p: Vec2| {
-        p.x >= 0.0 && p.y >= 0.0 && p.x <= (img.width() - 1) as f32 && p.y <= (img.height() - 1) as f32
+        p.x >= 0.0
+            && p.y >= 0.0
+            && p.x <= (img.width() - 1) as f32
+            && p.y <= (img.height() - 1) as f32
     };
     let sample = |img: &RgbaImage, p: Vec2| {
         let uv = Vec2::new(
@@ -221,7 +245,11 @@ fn blend_texture(
             continue;
         }
         let min = q[0].min(q[1]).min(q[2]).ceil().max(Vec2::ZERO);
-        let max = q[0].max(q[1]).max(q[2]).floor().min(Vec2::splat((size - 1) as f32));
+        let max = q[0]
+            .max(q[1])
+            .max(q[2])
+            .floor()
+            .min(Vec2::splat((size - 1) as f32));
         if min.x > max.x || min.y > max.y {
             continue;
         }

@@ -49,7 +49,10 @@ pub fn enroll_video(
         }
         let a = analyzer.process(k, &frame.rgba, i);
         if let Some(f) = &a.features {
-            if NEEDED.iter().all(|r| r.clone().all(|j| f.points.contains_key(&j))) {
+            if NEEDED
+                .iter()
+                .all(|r| r.clone().all(|j| f.points.contains_key(&j)))
+            {
                 best = Some((i, frame.rgba, f.points.clone(), a.planes.y.clone()));
             }
         }
@@ -84,10 +87,18 @@ pub fn from_frame(
         |(lo, hi), p| (lo.min(*p), hi.max(*p)),
     );
     let margin = 0.1 * (hi - lo).max_element();
-    let x0 = (lo.x - margin).floor().clamp(0.0, frame.width() as f32 - 1.0) as u32;
-    let y0 = (lo.y - margin).floor().clamp(0.0, frame.height() as f32 - 1.0) as u32;
-    let x1 = (hi.x + margin).ceil().clamp(0.0, frame.width() as f32 - 1.0) as u32;
-    let y1 = (hi.y + margin).ceil().clamp(0.0, frame.height() as f32 - 1.0) as u32;
+    let x0 = (lo.x - margin)
+        .floor()
+        .clamp(0.0, frame.width() as f32 - 1.0) as u32;
+    let y0 = (lo.y - margin)
+        .floor()
+        .clamp(0.0, frame.height() as f32 - 1.0) as u32;
+    let x1 = (hi.x + margin)
+        .ceil()
+        .clamp(0.0, frame.width() as f32 - 1.0) as u32;
+    let y1 = (hi.y + margin)
+        .ceil()
+        .clamp(0.0, frame.height() as f32 - 1.0) as u32;
     if x1 <= x0 || y1 <= y0 {
         bail!("the adapted face lies outside the frame");
     }
