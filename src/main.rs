@@ -67,8 +67,9 @@ enum Command {
         /// Report the templates' points as fitted, without the temporal smoothing.
         #[arg(long)]
         raw_points: bool,
-        /// Adapt this face model (.fcm from `enroll`, or "generic") to every face frame and
-        /// add "mesh" and "mesh_points" to the JSON.
+        /// Adapt this face model to every face frame and add "mesh" and "mesh_points" to the
+        /// JSON: a .fcm from `enroll`, "generic", or "auto" (enroll from the input's first
+        /// frames).
         #[arg(long)]
         model: Option<String>,
         #[command(flatten)]
@@ -292,11 +293,6 @@ fn run() -> anyhow::Result<()> {
             backend,
         } => {
             let k = kernels(backend)?;
-            let model = model.as_deref().map(load_model).transpose()?;
-            let renderer = match (&model, debug_dir.is_some()) {
-                (Some(_), true) => renderer(backend),
-                _ => None,
-            };
             let input = match input {
                 Some(i) => i,
                 None => {
@@ -307,6 +303,24 @@ fn run() -> anyhow::Result<()> {
                     );
                     sample.to_string_lossy().into_owned()
                 }
+            };
+            let model = match model.as_deref() {
+                Some("auto") => {
+                    let mut src = capture::open_source(&input)?;
+                    let e =
+                        facecall::model::enroll::video::enroll_video(k.as_ref(), src.as_mut(), 10)?;
+                    eprintln!(
+                        "analyze: enrolled the face from frame {} (as `facecall enroll` would)",
+                        e.frame_index
+                    );
+                    Some(e.model)
+                }
+                Some(m) => Some(load_model(m)?),
+                None => None,
+            };
+            let renderer = match (&model, debug_dir.is_some()) {
+                (Some(_), true) => renderer(backend),
+                _ => None,
             };
             let src = capture::open_source(&input)?;
             // Files: every frame is analysed. Cameras: through the drop-oldest capture thread.

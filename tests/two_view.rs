@@ -235,7 +235,26 @@ fn james_two_view_enrollment_error() {
         let _ = model
             .texture
             .save(out.join(format!("texture_{}.png", &name[7..])));
+        // Overlay: detected (red) and james's landmarks projected (green).
+        let proj_f: Vec<(String, [f32; 2])> = posed
+            .iter()
+            .map(|p| {
+                (
+                    String::new(),
+                    [w as f32 * 0.5 + p.x * scale, h as f32 * 0.5 - p.y * scale],
+                )
+            })
+            .collect();
         dump_points(&front, &res.front_points, &out.join("front_points.png"));
+        let fp = image::open(out.join("front_points.png"))
+            .map(|i| i.to_rgba8())
+            .unwrap_or(front.clone());
+        dump_points_c(
+            &fp,
+            &proj_f,
+            &out.join("front_points.png"),
+            [0, 255, 0, 255],
+        );
         dump_points(
             side,
             &res.side_points,
@@ -252,6 +271,20 @@ fn james_two_view_enrollment_error() {
             .map(|(a, b)| a.distance(*b))
             .collect();
         let lm_err = errs.iter().sum::<f32>() / 68.0 / face_width * 100.0;
+        let mut worst: Vec<usize> = (0..68).collect();
+        worst.sort_by(|&a, &b| errs[b].total_cmp(&errs[a]));
+        let fw = face_width / 100.0;
+        println!(
+            "  worst: {}",
+            worst[..12]
+                .iter()
+                .map(|&i| {
+                    let d = (aligned[i] - posed[i]) / fw;
+                    format!("{i}:({:.1},{:.1},{:.1})", d.x, d.y, d.z)
+                })
+                .collect::<Vec<_>>()
+                .join(" ")
+        );
         let group = |r: std::ops::Range<usize>| {
             r.clone().map(|i| errs[i]).sum::<f32>() / r.len() as f32 / face_width * 100.0
         };
@@ -309,13 +342,17 @@ fn james_two_view_enrollment_error() {
 }
 
 fn dump_points(img: &RgbaImage, pts: &[(String, [f32; 2])], path: &Path) {
+    dump_points_c(img, pts, path, [255, 0, 0, 255]);
+}
+
+fn dump_points_c(img: &RgbaImage, pts: &[(String, [f32; 2])], path: &Path, c: [u8; 4]) {
     let mut im = img.clone();
     for (_, p) in pts {
-        for dy in -2i32..=2 {
-            for dx in -2i32..=2 {
+        for dy in -1i32..=1 {
+            for dx in -1i32..=1 {
                 let (x, y) = (p[0].round() as i32 + dx, p[1].round() as i32 + dy);
                 if x >= 0 && y >= 0 && (x as u32) < im.width() && (y as u32) < im.height() {
-                    im.put_pixel(x as u32, y as u32, Rgba([255, 0, 0, 255]));
+                    im.put_pixel(x as u32, y as u32, Rgba(c));
                 }
             }
         }

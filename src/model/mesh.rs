@@ -246,13 +246,10 @@ impl FaceMesh {
         };
         let mut oval = vec![start];
         let (mut prev, mut cur) = (u32::MAX, start);
-        loop {
-            let Some(&nx) = next.get(&cur).and_then(|v| {
-                v.iter()
-                    .find(|&&x| x != prev && (x != start || oval.len() > 2))
-            }) else {
-                break;
-            };
+        while let Some(&nx) = next.get(&cur).and_then(|v| {
+            v.iter()
+                .find(|&&x| x != prev && (x != start || oval.len() > 2))
+        }) {
             if nx == start {
                 break;
             }

@@ -81,6 +81,13 @@ pub struct AdaptStats {
     pub eom_ms: f32,
 }
 
+/// See `Adapter::prepare`.
+pub struct Prepared {
+    pub pose: Pose,
+    pub global: Vec<Vec2>,
+    pub mesh: SpringMesh,
+}
+
 /// One frame's adaptation: the pose and every stage's vertex positions in the image.
 #[derive(Clone, Debug)]
 pub struct AdaptedMesh {
@@ -210,6 +217,62 @@ impl Adapter {
         prev: Option<&AdaptedMesh>,
     ) -> Option<AdaptedMesh> {
         let t0 = Instant::now();
+        let Prepared {
+            pose,
+            global,
+            mut mesh,
+        } = self.prepare(k, luma, targets, prev)?;
+        let global_ms = t0.elapsed().as_secs_f32() * 1e3;
+        let e0 = relax::total_energy(&mesh, &mesh.positions, self.dm.k1, self.dm.k2);
+        let t1 = Instant::now();
+        let coarse = k.relax_dm(&mesh, &self.dm);
+        let t2 = Instant::now();
+        let e1 = relax::total_energy(&mesh, &coarse.positions, self.dm.k1, self.dm.k2);
+        let fine = match self.order {
+            EomOrder::Sequential => eom::sequential(&mesh, &coarse.positions, &self.eom),
+            EomOrder::Coloured => {
+                let sets = colour_sets(&self.colours, &mesh.fixed);
+                k.relax_eom(&mesh, &coarse.positions, &sets, &self.eom)
+            }
+        };
+        let t3 = Instant::now();
+        let e2 = relax::total_energy(&mesh, &fine.positions, self.eom.k1, self.eom.k2);
+        mesh.positions = fine.positions.clone();
+        let to_vec = |v: &[[f32; 2]]| v.iter().map(|p| Vec2::new(p[0], p[1])).collect::<Vec<_>>();
+        let fine_v = to_vec(&fine.positions);
+        let vertices = fine_v
+            .iter()
+            .zip(&self.model.positions)
+            .map(|(p, m)| Vec3::new(p.x, p.y, pose.project(*m).z))
+            .collect();
+        Some(AdaptedMesh {
+            pose,
+            global,
+            coarse: to_vec(&coarse.positions),
+            fine: fine_v,
+            vertices,
+            stats: AdaptStats {
+                dm_steps: coarse.iterations,
+                eom_rounds: fine.iterations,
+                eom_moves: fine.moves,
+                energy: [e0, e1, e2],
+                global_ms,
+                dm_ms: (t2 - t1).as_secs_f32() * 1e3,
+                eom_ms: (t3 - t2).as_secs_f32() * 1e3,
+            },
+        })
+    }
+
+    /// The global pose, each node's rigid position and the spring system ready to relax (the
+    /// fixed nodes at their targets, the free ones carried by eqs. 2.5–2.7): what `track`
+    /// relaxes, and what the benches time the relaxations on.
+    pub fn prepare(
+        &self,
+        k: &dyn Kernels,
+        luma: &Plane,
+        targets: Targets,
+        prev: Option<&AdaptedMesh>,
+    ) -> Option<Prepared> {
         let lm = &self.model.mesh.landmarks;
         let image_anchor: [Vec2; 6] = match &targets {
             Targets::Points(pts) => {
@@ -319,46 +382,8 @@ impl Adapter {
                 }
             }
         }
-        let global_ms = t0.elapsed().as_secs_f32() * 1e3;
-        let mut mesh = self.spring_mesh(k, luma, &pose, &global, &start, &fixed)?;
-        let e0 = relax::total_energy(&mesh, &mesh.positions, self.dm.k1, self.dm.k2);
-        let t1 = Instant::now();
-        let coarse = k.relax_dm(&mesh, &self.dm);
-        let t2 = Instant::now();
-        let e1 = relax::total_energy(&mesh, &coarse.positions, self.dm.k1, self.dm.k2);
-        let fine = match self.order {
-            EomOrder::Sequential => eom::sequential(&mesh, &coarse.positions, &self.eom),
-            EomOrder::Coloured => {
-                let sets = colour_sets(&self.colours, &mesh.fixed);
-                k.relax_eom(&mesh, &coarse.positions, &sets, &self.eom)
-            }
-        };
-        let t3 = Instant::now();
-        let e2 = relax::total_energy(&mesh, &fine.positions, self.eom.k1, self.eom.k2);
-        mesh.positions = fine.positions.clone();
-        let to_vec = |v: &[[f32; 2]]| v.iter().map(|p| Vec2::new(p[0], p[1])).collect::<Vec<_>>();
-        let fine_v = to_vec(&fine.positions);
-        let vertices = fine_v
-            .iter()
-            .zip(&self.model.positions)
-            .map(|(p, m)| Vec3::new(p.x, p.y, pose.project(*m).z))
-            .collect();
-        Some(AdaptedMesh {
-            pose,
-            global,
-            coarse: to_vec(&coarse.positions),
-            fine: fine_v,
-            vertices,
-            stats: AdaptStats {
-                dm_steps: coarse.iterations,
-                eom_rounds: fine.iterations,
-                eom_moves: fine.moves,
-                energy: [e0, e1, e2],
-                global_ms,
-                dm_ms: (t2 - t1).as_secs_f32() * 1e3,
-                eom_ms: (t3 - t2).as_secs_f32() * 1e3,
-            },
-        })
+        let mesh = self.spring_mesh(k, luma, &pose, &global, &start, &fixed)?;
+        Some(Prepared { pose, global, mesh })
     }
 
     /// The spring system of this frame: natural lengths from the person's neutral shape under

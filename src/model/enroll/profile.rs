@@ -33,14 +33,15 @@ pub enum Kind {
 
 #[derive(Clone, Copy, Debug)]
 pub struct Corner {
-    /// The node (index into `Lmct::nodes`) where the sign change happens.
+    /// The node (index into `Lmct::nodes`) of the curvature's extreme.
     pub node: usize,
-    /// Pixel position (x, y); the middle of the flat run when the slope passes through zero
-    /// over several segments.
+    /// Pixel position (x, y); the middle of a plateau of equal curvature.
     pub pos: [f32; 2],
-    /// `|C_n|` of eq. 2.3, the largest over the sign change's nodes.
+    /// `|C_n|` of eq. 2.3.
     pub strength: f32,
     pub kind: Kind,
+    /// The slope's sign changes across it (thesis 3(a)/(b)).
+    pub sign_change: bool,
 }
 
 #[derive(Clone, Debug, Default)]
@@ -226,44 +227,68 @@ fn slopes_and_curvature(nodes: &[[f32; 2]], au: [f32; 2], av: [f32; 2]) -> (Vec<
     (slopes, curvature)
 }
 
-/// Phase 2 (Fig. 2.7, right): convex where the slope sign goes "+ to −" between S_{n-1} and
-/// S_n, concave where it goes "− to +". A slope of exactly zero (a flat run at the extreme)
-/// belongs to neither side: the change is read from the last non-zero slope before to the
-/// first after, and placed at the middle of the run. Its strength is the local maximum of
-/// |C_n| over the run's nodes and one node either side.
+/// Phase 2 (Fig. 2.7, right): the feature points are the local maxima of |C_n| (eq. 2.3), a
+/// convex point where C_n > 0 (the slope falls, "+ to −" where the curve crosses its extreme)
+/// and a concave one where C_n < 0 ("− to +"). `sign_change` marks those where the slope's
+/// sign does change between the segments around it (thesis 3(a)/(b)); a feature on a tilted
+/// stretch of curve has the curvature peak without the sign change. A plateau of equal |C_n|
+/// is placed at its middle.
 fn corners(nodes: &[[f32; 2]], slopes: &[f32], curvature: &[f32]) -> Vec<Corner> {
+    const WINDOW: usize = 2;
+    const MIN_CURVATURE: f32 = 0.05;
+    let n = curvature.len();
     let mut out = Vec::new();
-    let mut prev: Option<(usize, f32)> = None; // (segment index, slope) of the last non-zero
-    for (i, &s) in slopes.iter().enumerate() {
-        if s == 0.0 {
+    let mut i = 1;
+    while i + 1 < n {
+        let c = curvature[i];
+        if c.abs() < MIN_CURVATURE {
+            i += 1;
             continue;
         }
-        if let Some((j, ps)) = prev {
-            if ps.signum() != s.signum() {
-                // Segments j+1..i-1 are flat; the change spans nodes j+1..=i.
-                let (a, b) = (j + 1, i);
-                let kind = if ps > 0.0 {
-                    Kind::Convex
-                } else {
-                    Kind::Concave
-                };
-                let lo = a.saturating_sub(1);
-                let hi = (b + 1).min(nodes.len() - 1);
-                let strength = (lo..=hi).map(|k| curvature[k].abs()).fold(0f32, f32::max);
-                let node = (a + b) / 2;
-                let pos = [
-                    (nodes[a][0] + nodes[b][0]) * 0.5,
-                    (nodes[a][1] + nodes[b][1]) * 0.5,
-                ];
-                out.push(Corner {
-                    node,
-                    pos,
-                    strength,
-                    kind,
-                });
-            }
+        // The plateau of equal curvature starting here.
+        let mut j = i;
+        while j + 1 < n && curvature[j + 1] == c {
+            j += 1;
         }
-        prev = Some((i, s));
+        let lo = i.saturating_sub(WINDOW);
+        let hi = (j + WINDOW).min(n - 1);
+        let peak = (lo..=hi).all(|k| {
+            (k >= i && k <= j)
+                || (curvature[k].signum() != c.signum())
+                || curvature[k].abs() < c.abs()
+        });
+        if peak {
+            let kind = if c > 0.0 { Kind::Convex } else { Kind::Concave };
+            let node = (i + j) / 2;
+            let pos = [
+                (nodes[i][0] + nodes[j][0]) * 0.5,
+                (nodes[i][1] + nodes[j][1]) * 0.5,
+            ];
+            // The slope's sign before the plateau and after it, skipping zero slopes.
+            let before = slopes[..i]
+                .iter()
+                .rev()
+                .find(|s| **s != 0.0)
+                .copied()
+                .unwrap_or(0.0);
+            let after = slopes[j.min(slopes.len())..]
+                .iter()
+                .find(|s| **s != 0.0)
+                .copied()
+                .unwrap_or(0.0);
+            let sign_change = match kind {
+                Kind::Convex => before > 0.0 && after < 0.0,
+                Kind::Concave => before < 0.0 && after > 0.0,
+            };
+            out.push(Corner {
+                node,
+                pos,
+                strength: c.abs(),
+                kind,
+                sign_change,
+            });
+        }
+        i = j + 1;
     }
     out
 }

@@ -488,13 +488,10 @@ fn select_profile(r0: &Lmct, edge: &[bool], m: &Mask, s2_row: usize, dd: f32) ->
         .filter(|c| c.kind == Kind::Convex)
         .map(|c| pidx(c))
         .filter(|&i| {
-            (row(i) - row(tip_guess)).abs() <= 0.06 * dd && colx(i) >= colx(tip_guess) - 2.0
+            let d = (colx(i) - colx(tip_guess)).hypot(row(i) - row(tip_guess));
+            d <= (0.015 * dd).max(2.0)
         })
-        .min_by(|&i, &j| {
-            (row(i) - row(tip_guess))
-                .abs()
-                .total_cmp(&(row(j) - row(tip_guess)).abs())
-        })
+        .min_by_key(|&i| i.abs_diff(tip_guess))
         .unwrap_or(tip_guess);
     // s1: the deepest point of the concavity between the forehead's front (its most
     // protruding point above the nose) and the nose tip, below their chord; an LMCT concave
@@ -566,19 +563,34 @@ fn select_profile(r0: &Lmct, edge: &[bool], m: &Mask, s2_row: usize, dd: f32) ->
     let gy = |v: u32| g.positions[v as usize].y;
     let unit = (row(s2) - row(s1)).max(4.0) / (gy(PROFILE_VERTS[0]) - gy(PROFILE_VERTS[1]));
     let expect = |k: usize| row(s2) + (gy(PROFILE_VERTS[1]) - gy(PROFILE_VERTS[k])) * unit;
-    let sigma = 0.8 * (row(s2) - row(s1)).max(4.0);
     let cands: Vec<(usize, Kind, f32)> = r
         .corners
         .iter()
-        .map(|c| (pidx(c), c.kind, c.strength))
-        .filter(|&(i, _, _)| i > s2 && row(i) <= row(s2) + 1.2 * dd)
+        .map(|c| {
+            (
+                pidx(c),
+                c.kind,
+                c.strength + if c.sign_change { 1.0 } else { 0.0 },
+            )
+        })
+        // The columella under the tip is no feature: s3 is a nose-tip height or more below.
+        .filter(|&(i, _, _)| i > s2 && row(i) >= row(s2) + 0.3 * (row(s2) - row(s1)))
+        .filter(|&(i, _, _)| row(i) <= row(s2) + 1.2 * dd)
         .collect();
-    // DP over candidates in path order for the 6 kinds of s3..s8.
+    // DP over candidates in path order for the 6 kinds of s3..s8: each feature scores its
+    // strength and how well its height gap from the one before matches the generic model's
+    // gap (scaled by s1..s2), so a face longer or shorter than the generic one still fits.
     let n = cands.len();
-    let score = |ci: usize, k: usize| -> f32 {
+    let gap = |k: usize| (gy(PROFILE_VERTS[k + 1]) - gy(PROFILE_VERTS[k + 2])) * unit;
+    let score = |ci: usize, k: usize, prev_row: f32| -> f32 {
         let (i, _, s) = cands[ci];
-        let z = (row(i) - expect(k + 2)) / sigma;
-        (s + 0.05).ln() - 0.5 * z * z
+        let g = gap(k);
+        let d = row(i) - prev_row;
+        if d < 2.0 {
+            return f32::NEG_INFINITY;
+        }
+        let z = (d - g) / (g + 3.0);
+        0.5 * (s + 0.05).ln() - 0.5 * z * z
     };
     let mut best = vec![[f32::NEG_INFINITY; 6]; n];
     let mut from = vec![[usize::MAX; 6]; n];
@@ -588,12 +600,16 @@ fn select_profile(r0: &Lmct, edge: &[bool], m: &Mask, s2_row: usize, dd: f32) ->
                 continue;
             }
             if k == 0 {
-                best[ci][0] = score(ci, 0);
+                best[ci][0] = score(ci, 0, row(s2));
                 continue;
             }
             for cj in 0..ci {
                 if cands[cj].0 < cands[ci].0 && best[cj][k - 1] > f32::NEG_INFINITY {
-                    let v = best[cj][k - 1] + score(ci, k);
+                    let sc = score(ci, k, row(cands[cj].0));
+                    if sc == f32::NEG_INFINITY {
+                        continue;
+                    }
+                    let v = best[cj][k - 1] + sc;
                     if v > best[ci][k] {
                         best[ci][k] = v;
                         from[ci][k] = cj;
@@ -621,16 +637,16 @@ fn select_profile(r0: &Lmct, edge: &[bool], m: &Mask, s2_row: usize, dd: f32) ->
             }
         }
     }
-    // The chin bottom: the sharpest bend below s8 before the profile has run a chin's height
-    // further.
+    // The chin bottom: the sharpest convex bend (largest C_n > 0) below s8 before the
+    // profile has run a chin's height further.
     let s8 = out[7];
     let lim = row(s8) + 0.5 * (row(s8) - row(out[4])).max(4.0);
     let bottom = r
         .node_path
         .iter()
         .enumerate()
-        .filter(|&(_, &p)| p > s8 && row(p) <= lim)
-        .max_by(|a, b| r.curvature[a.0].abs().total_cmp(&r.curvature[b.0].abs()))
+        .filter(|&(n, &p)| p > s8 && row(p) <= lim && r.curvature[n] > 0.0)
+        .max_by(|a, b| r.curvature[a.0].total_cmp(&r.curvature[b.0]))
         .map(|(_, &p)| p)
         .unwrap_or_else(|| first_row(expect(8)).max(s8 + 1).min(path.len() - 1));
     out[8] = bottom;
@@ -677,12 +693,13 @@ fn sobel(img: &RgbaImage, x0: i32, y0: i32, x1: i32, y1: i32) -> Option<Sobel> {
 
 /// The strong edge segments of a search window (|∇| over a fraction of the window's
 /// strongest, a predefined threshold relative to the window's contrast) and the extreme
-/// points (leftmost, rightmost, upmost, downmost) of the largest one, 8-connected, among
-/// those of at least `min_px` pixels. Only pixels `keep` accepts count.
+/// points (leftmost, rightmost, upmost, downmost) of the segments (8-connected) of at least
+/// `min_px` pixels together, or of the largest one alone. Only pixels `keep` accepts count.
 fn window_extremes(
     s: &Sobel,
     frac: f32,
     min_px: usize,
+    largest_only: bool,
     keep: impl Fn(i32, i32) -> bool,
 ) -> Option<[[f32; 2]; 4]> {
     let max = s.mag.iter().copied().fold(0f32, f32::max);
@@ -695,7 +712,7 @@ fn window_extremes(
             s.mag[i] >= frac * max && keep(x, y)
         })
         .collect();
-    // Union of all segments of a useful size: an organ's edge often breaks into pieces.
+    // An organ's edge often breaks into pieces, so by default all of a useful size count.
     let mut label = vec![false; s.w * s.h];
     let mut pts: Vec<(i32, i32)> = Vec::new();
     for st in 0..s.w * s.h {
@@ -723,7 +740,14 @@ fn window_extremes(
                 }
             }
         }
-        if comp.len() >= min_px {
+        if largest_only {
+            if comp.len() >= min_px && comp.len() > pts.len() {
+                pts = comp
+                    .iter()
+                    .map(|&i| (s.x0 + (i % s.w) as i32, s.y0 + (i / s.w) as i32))
+                    .collect();
+            }
+        } else if comp.len() >= min_px {
             pts.extend(
                 comp.iter()
                     .map(|&i| (s.x0 + (i % s.w) as i32, s.y0 + (i / s.w) as i32)),
@@ -857,7 +881,7 @@ fn analyse_front(
         };
         // f3: where the jaw line meets the neck (concave); below it the silhouette is the
         // neck and the jaw is inside it.
-        let f3 = strongest(Kind::Concave, rows[4], rows[8] + 0.6 * unit)
+        let f3 = strongest(Kind::Concave, rows[4], rows[8])
             .unwrap_or([e[rowi(rows[6])] as f32, rows[6]]);
         // f1, f2: where an ear joins the head above and below (concave), if an ear sticks out
         // (a convex bump between them); else the outline at the eye and under-nose heights.
@@ -881,24 +905,19 @@ fn analyse_front(
         for (i, f) in [f1, f2, f3].iter().enumerate() {
             points.push((format!("{side_name}f{}", i + 1), [ux(f[0]), f[1]]));
         }
-        // The face line: the silhouette from f2 to f3, the chord f1-f2 over an ear, straight
-        // up from f1 to the eye line.
+        // The face line is the silhouette only from f2 to f3: above f2 the silhouette is the
+        // ear and the hair over the temple, wider than the face, so the outline there follows
+        // the interior points by eq. 2.5 instead.
         let face_x = |row: f32| -> Option<f32> {
-            if row < rows[0] - 0.5 * unit || row > f3[1] {
-                return None;
-            }
-            if row <= f1[1] {
-                return Some(f1[0]);
-            }
-            if row <= f2[1] {
-                let t = (row - f1[1]) / (f2[1] - f1[1]).max(1.0);
-                return Some(f1[0] + t * (f2[0] - f1[0]));
-            }
-            Some(e[rowi(row)] as f32)
+            (std::env::var("TV_NOSIL").is_err() && row >= f2[1] && row <= f3[1]).then(|| e[rowi(row)] as f32)
         };
+        let _ = f1;
+        // Only where the outline runs steeply (the face's sides): towards the chin it turns
+        // horizontal and a height no longer says where along it a vertex is.
+        let half = mesh.oval.iter().map(|&v| gx(v).abs()).fold(0f32, f32::max);
         for &v in &mesh.oval {
             let x = gx(v);
-            if (mirrored && x >= -0.5) || (!mirrored && x <= 0.5) {
+            if (mirrored && x >= -0.65 * half) || (!mirrored && x <= 0.65 * half) {
                 continue;
             }
             let row = row_of(gy(v));
@@ -925,7 +944,7 @@ fn analyse_front(
         ) else {
             continue;
         };
-        if let Some([l, r, u, d]) = window_extremes(&s, 0.3, 4, |_, _| true) {
+        if let Some([l, r, u, d]) = window_extremes(&s, 0.3, 4, false, |_, _| true) {
             let (lv, rv) = if po.x < pi.x {
                 (outer, inner)
             } else {
@@ -975,7 +994,7 @@ fn analyse_front(
         ) else {
             continue;
         };
-        if let Some([l, r, u, _]) = window_extremes(&s, 0.35, 6, |_, _| true) {
+        if let Some([l, r, u, _]) = window_extremes(&s, 0.35, 6, false, |_, _| true) {
             let (lv, rv) = if po.x < pi.x {
                 (outer, inner)
             } else {
@@ -1015,7 +1034,7 @@ fn analyse_front(
             (xc + half) as i32,
             hi as i32,
         ) {
-            if let Some([l, r, _, _]) = window_extremes(&s, 0.35, 4, |_, _| true) {
+            if let Some([l, r, _, _]) = window_extremes(&s, 0.35, 4, false, |_, _| true) {
                 put(&mut points, &mut targets, "nostril l", 98, Vec2::from(l));
                 put(&mut points, &mut targets, "nostril r", 327, Vec2::from(r));
             }
@@ -1033,7 +1052,7 @@ fn analyse_front(
             (xc + half) as i32,
             hi as i32,
         ) {
-            if let Some([l, r, _, _]) = window_extremes(&s, 0.4, 6, |_, _| true) {
+            if let Some([l, r, _, _]) = window_extremes(&s, 0.4, 6, true, |_, _| true) {
                 put(&mut points, &mut targets, "mouth l", 61, Vec2::from(l));
                 put(&mut points, &mut targets, "mouth r", 291, Vec2::from(r));
                 // The inner lip corners coincide with the outer ones when the mouth is shut.

@@ -39,7 +39,9 @@ pub fn enroll_video(
     if info.fps_num > 0 && info.fps_den > 0 {
         analyzer.set_frame_rate(info.fps_num as f32 / info.fps_den as f32);
     }
-    let mut best: Option<(u64, Vec<u8>, BTreeMap<u32, (f32, f32)>, crate::gpu::Plane)> = None;
+    // (frame index, pixels, template points, luminance) of the latest complete frame.
+    type Candidate = (u64, Vec<u8>, BTreeMap<u32, (f32, f32)>, crate::gpu::Plane);
+    let mut best: Option<Candidate> = None;
     for i in 0..max_frames as u64 {
         let Some(frame) = src.next_frame()? else {
             break;
