@@ -85,6 +85,10 @@ enum Command {
         front: Option<PathBuf>,
         #[arg(long, requires = "front")]
         side: Option<PathBuf>,
+        /// Two-view: take the front photo's interior points from the deformable templates
+        /// (ch. 3) instead of the thesis's edge extremes.
+        #[arg(long, requires = "front")]
+        template_points: bool,
         /// Frames of the clip to look at.
         #[arg(long, default_value_t = 10)]
         frames: usize,
@@ -122,6 +126,10 @@ enum Command {
         /// Stiffness of the nodes' ties to the rigid head (0: the thesis's mesh).
         #[arg(long)]
         anchor: Option<f32>,
+        /// Also run the whole pipeline on the rendered frames (templates find the features,
+        /// nothing known) and print its errors over every vertex.
+        #[arg(long)]
+        templates: bool,
         #[command(flatten)]
         backend: Backend,
     },
@@ -251,11 +259,19 @@ fn run() -> anyhow::Result<()> {
             video,
             front,
             side,
+            template_points,
             frames,
             output,
             overlay,
             backend,
-        } => enroll(video, front, side, frames, &output, overlay, backend)?,
+        } => enroll(
+            video,
+            (front, side, template_points),
+            frames,
+            &output,
+            overlay,
+            backend,
+        )?,
         Command::Synth {
             video,
             frames,
@@ -264,6 +280,7 @@ fn run() -> anyhow::Result<()> {
             scale,
             dm_threshold,
             anchor,
+            templates,
             backend,
         } => synth(
             video,
@@ -273,6 +290,7 @@ fn run() -> anyhow::Result<()> {
             scale,
             dm_threshold,
             anchor,
+            templates,
             backend,
         )?,
         Command::Info { software_adapter } => {
@@ -574,8 +592,7 @@ fn eom_order(eom: Option<&str>, k: &dyn Kernels) -> anyhow::Result<EomOrder> {
 
 fn enroll(
     video: Option<String>,
-    front: Option<PathBuf>,
-    side: Option<PathBuf>,
+    (front, side, template_points): (Option<PathBuf>, Option<PathBuf>, bool),
     frames: usize,
     output: &std::path::Path,
     overlay: Option<PathBuf>,
@@ -589,7 +606,12 @@ fn enroll(
                     .with_context(|| format!("reading {}", p.display()))?
                     .to_rgba8())
             };
-            let r = facecall::model::enroll::two_view::enroll_two_view(&load(&f)?, &load(&s)?)?;
+            let (fi, si) = (load(&f)?, load(&s)?);
+            let r = if template_points {
+                facecall::model::enroll::two_view::enroll_two_view_templates(k.as_ref(), &fi, &si)?
+            } else {
+                facecall::model::enroll::two_view::enroll_two_view(&fi, &si)?
+            };
             eprintln!(
                 "enroll: two-view model from {} and {}",
                 f.display(),
@@ -644,6 +666,7 @@ fn synth(
     scale: u32,
     dm_threshold: Option<f32>,
     anchor: Option<f32>,
+    templates: bool,
     backend: Backend,
 ) -> anyhow::Result<()> {
     use facecall::model::adapt::Adapter;
@@ -768,6 +791,20 @@ fn synth(
         mean(&|s| s.energy[1]),
         mean(&|s| s.energy[2]),
     );
+    if templates {
+        let (errors, found) =
+            facecall::model::synth::evaluate_with_templates(k.as_ref(), &synth, &adapter);
+        println!(
+            "\nwhole pipeline (templates on the rendered frames, nothing known): {found} of {frames} frames adapted; error over every vertex"
+        );
+        println!(
+            "{:<14} {:>10} {:>10} {:>10}",
+            "region", "coarse px", "fine px", "vertex-frames"
+        );
+        for (label, c, f, n) in errors.table() {
+            println!("{label:<14} {c:>10.3} {f:>10.3} {n:>10}");
+        }
+    }
     Ok(())
 }
 

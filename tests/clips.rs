@@ -43,13 +43,13 @@ fn run_clip_scores(
     clip: &str,
     frames: u64,
 ) -> (facecall::analysis::eval::ClipScore, LandmarkScore) {
-    let (s, lm, _) = run_clip(d, clip, frames, None);
+    let (s, lm, _) = run_clip_with(d, clip, frames, None);
     (s, lm)
 }
 
 /// The analysis of a clip's first frames (with `model`, the mesh adapted too): the window
 /// scores, the template points' landmark score and the mesh points' (with a model).
-fn run_clip(
+fn run_clip_with(
     d: &std::path::Path,
     clip: &str,
     frames: u64,
@@ -102,7 +102,7 @@ fn adapted_mesh_keeps_the_template_accuracy_on_real_clips() {
             .expect("clip opens");
         let e = facecall::model::enroll::video::enroll_video(&CpuKernels, src.as_mut(), 10)
             .expect("the person enrolls from the first frames");
-        let (_, templates, mesh) = run_clip(&d, clip, frames, Some(e.model));
+        let (_, templates, mesh) = run_clip_with(&d, clip, frames, Some(e.model));
         let mesh = mesh.expect("mesh scored");
         eprintln!(
             "{clip}: templates NME {:.4}, mesh points {:.4} ({} of {} frames)",

@@ -321,3 +321,38 @@ pub fn evaluate(
     }
     Ok((errors, stats))
 }
+
+/// The whole pipeline on the synthetic sequence: the templates find the features on the
+/// rendered frames (no known vertices), the model adapts to them; errors over every vertex
+/// (feature ones included), with the count of frames the analysis found a face in.
+pub fn evaluate_with_templates(
+    k: &dyn Kernels,
+    synth: &Synthesizer,
+    adapter: &Adapter,
+) -> (RegionErrors, usize) {
+    let (w, h) = synth.background.dimensions();
+    let mut analyzer = crate::analysis::Analyzer::new(w, h);
+    let mut errors = RegionErrors::new();
+    let all = vec![true; adapter.model.positions.len()];
+    let mut prev = None;
+    let mut adapted_frames = 0;
+    for t in 0..synth.frames {
+        let f = synth.frame(t);
+        let a = analyzer.process(k, f.image.as_raw(), t as u64);
+        let adapted = a.features.as_ref().and_then(|fs| {
+            adapter.track(k, &a.planes.y, Targets::Points(&fs.points), prev.as_ref())
+        });
+        if let Some(m) = &adapted {
+            adapted_frames += 1;
+            errors.add(
+                &adapter.model.mesh.regions,
+                &all,
+                &f.truth,
+                &m.coarse,
+                &m.fine,
+            );
+        }
+        prev = adapted;
+    }
+    (errors, adapted_frames)
+}

@@ -120,6 +120,9 @@ pub fn lmct_with_gap(
     }
 }
 
+/// A traced path and its node indices into it.
+type Traced = (Vec<(i32, i32)>, Vec<usize>);
+
 /// Phase 1 (Fig. 2.7, left): the tracing with the proceeding modes of Fig. 2.5. The five
 /// potential paths are the neighbours not behind the tracing direction (`heading`, down the
 /// image for a profile), p1..p5 clockwise from its left perpendicular to its right one, so the
@@ -133,7 +136,7 @@ fn trace(
     start: (i32, i32),
     heading: u8,
     gap: usize,
-) -> Option<(Vec<(i32, i32)>, Vec<usize>)> {
+) -> Option<Traced> {
     if w == 0 || h == 0 || edge.len() < w * h {
         return None;
     }
@@ -169,9 +172,10 @@ fn trace(
         visited[idx(next.0, next.1)] = true;
         path.push(next);
         cur = next;
-        // The weak paths p2, p4 (a 45° turn) mark where the curve bends: those pixels are the
-        // smoothed curve's nodes. p1, p5 (90°) bend it more; without a node there a sharp
-        // corner would have none, and one too close to the last node replaces it.
+        // The weak paths p2, p4 (45° off the tracing direction) are the smoothed curve's
+        // nodes. A p1/p5 move (90° off, a run across the tracing direction) bends the curve
+        // more: it makes a node, or, too close to the last one, moves it along, so a run
+        // across ends in one node where it bends back.
         let here = path.len() - 1;
         let last = nodes[nodes.len() - 1];
         if p != 3 {

@@ -56,11 +56,57 @@ pub(super) const MIDLINE: [u32; 28] = [
 /// Builds an individual model from a frontal and a profile photo (see the module doc).
 /// Errors, one line each, when either image shows no head or no usable profile.
 pub fn enroll_two_view(front: &RgbaImage, side: &RgbaImage) -> Result<TwoViewResult> {
+    enroll(front, side, None)
+}
+
+/// `enroll_two_view` with the front view's interior feature points taken from the deformable
+/// templates of ch. 3 (the analysis run on the photo) instead of the thesis's Sobel-edge
+/// extremes in search windows: the profile (LMCT, s1–s8), the outline and the side view are
+/// the thesis's. The edge extremes pick up shading and stubble (see tests/two_view.rs).
+pub fn enroll_two_view_templates(
+    k: &dyn crate::gpu::Kernels,
+    front: &RgbaImage,
+    side: &RgbaImage,
+) -> Result<TwoViewResult> {
+    let (w, h) = front.dimensions();
+    let mut analyzer = crate::analysis::Analyzer::new(w, h);
+    // A still photo: the tracker sees the same frame a few times, the fits settle on it.
+    let mut points = None;
+    for i in 0..3 {
+        if let Some(f) = analyzer.process(k, front.as_raw(), i).features {
+            points = Some(f.points);
+        }
+    }
+    let points = points.context("front view: the templates found no face")?;
+    enroll(front, side, Some(&points))
+}
+
+fn enroll(
+    front: &RgbaImage,
+    side: &RgbaImage,
+    templates: Option<&std::collections::BTreeMap<u32, (f32, f32)>>,
+) -> Result<TwoViewResult> {
     let fmask = segment(front).context("front view")?;
     let smask = segment(side).context("side view")?;
     let side_a = analyse_side(&smask).context("side view")?;
     let mesh = FaceMesh::generic();
-    let front_a = analyse_front(front, &fmask, &side_a, &mesh).context("front view")?;
+    let mut front_a = analyse_front(front, &fmask, &side_a, &mesh).context("front view")?;
+    if let Some(points) = templates {
+        // Every front target comes from the templates: the head silhouette's sides are ears and
+        // hair, not the face outline (the chin template, iBUG 4–12, gives the lower outline;
+        // the rest follows by eqs. 2.5–2.7).
+        front_a.features.targets.clear();
+        for (&i, &(x, y)) in points {
+            front_a
+                .features
+                .targets
+                .push((mesh.landmarks[i as usize], Vec2::new(x, y)));
+        }
+        front_a.points = points
+            .iter()
+            .map(|(i, &(x, y))| (format!("ibug{i}"), [x, y]))
+            .collect();
+    }
     let views = Views {
         front,
         side,
@@ -486,7 +532,7 @@ fn select_profile(r0: &Lmct, edge: &[bool], m: &Mask, s2_row: usize, dd: f32) ->
         .corners
         .iter()
         .filter(|c| c.kind == Kind::Convex)
-        .map(|c| pidx(c))
+        .map(&pidx)
         .filter(|&i| {
             let d = (colx(i) - colx(tip_guess)).hypot(row(i) - row(tip_guess));
             d <= (0.015 * dd).max(2.0)
@@ -519,7 +565,7 @@ fn select_profile(r0: &Lmct, edge: &[bool], m: &Mask, s2_row: usize, dd: f32) ->
         .corners
         .iter()
         .filter(|c| c.kind == Kind::Concave)
-        .map(|c| pidx(c))
+        .map(&pidx)
         .filter(|&i| i > brow && i < s2 && (row(i) - row(deepest)).abs() <= 0.03 * dd + 2.0)
         .max_by(|&i, &j| depth(i).total_cmp(&depth(j)))
         .unwrap_or(deepest);
@@ -552,11 +598,6 @@ fn select_profile(r0: &Lmct, edge: &[bool], m: &Mask, s2_row: usize, dd: f32) ->
         }
         None => r,
     };
-    for c in &r.corners {
-        if c.pos[1] > 270.0 && c.pos[1] < 480.0 {
-            eprintln!("DBG corner {:?} {:?} {:.2}", c.kind, c.pos, c.strength);
-        }
-    }
     // Expected rows of s3..s8 and the chin bottom from the generic model's proportions,
     // scaled by the s1..s2 height.
     let g = FaceMesh::generic();
@@ -905,26 +946,33 @@ fn analyse_front(
         for (i, f) in [f1, f2, f3].iter().enumerate() {
             points.push((format!("{side_name}f{}", i + 1), [ux(f[0]), f[1]]));
         }
-        // The face line is the silhouette only from f2 to f3: above f2 the silhouette is the
-        // ear and the hair over the temple, wider than the face, so the outline there follows
-        // the interior points by eq. 2.5 instead.
-        let face_x = |row: f32| -> Option<f32> {
-            (std::env::var("TV_NOSIL").is_err() && row >= f2[1] && row <= f3[1]).then(|| e[rowi(row)] as f32)
-        };
-        let _ = f1;
-        // Only where the outline runs steeply (the face's sides): towards the chin it turns
-        // horizontal and a height no longer says where along it a vertex is.
+        // The fiducials f2 and f3 (below the ear, where the silhouette is the face's own
+        // side) move the oval vertex at their height; the rest of the outline follows by
+        // eq. 2.5. Above f2 the silhouette is the ear and the hair over the temple, wider
+        // than the face; only where the outline runs steeply (the face's sides) does a height
+        // say where along it a vertex is.
         let half = mesh.oval.iter().map(|&v| gx(v).abs()).fold(0f32, f32::max);
-        for &v in &mesh.oval {
-            let x = gx(v);
-            if (mirrored && x >= -0.65 * half) || (!mirrored && x <= 0.65 * half) {
-                continue;
-            }
-            let row = row_of(gy(v));
-            if let Some(fx) = face_x(row) {
-                targets.push((v, Vec2::new(ux(fx), row)));
+        for f in [f2, f3] {
+            let near = mesh
+                .oval
+                .iter()
+                .copied()
+                .filter(|&v| {
+                    let x = gx(v);
+                    (mirrored && x < -0.65 * half) || (!mirrored && x > 0.65 * half)
+                })
+                .min_by(|&a, &b| {
+                    (row_of(gy(a)) - f[1])
+                        .abs()
+                        .total_cmp(&(row_of(gy(b)) - f[1]).abs())
+                });
+            if let Some(v) = near {
+                if (row_of(gy(v)) - f[1]).abs() <= 0.3 * unit {
+                    targets.push((v, Vec2::new(ux(f[0]), row_of(gy(v)))));
+                }
             }
         }
+        let _ = f1;
     }
     // Interior points V_f2 in windows sized from the generic model at the profile's scale.
     let ew = (to_img(133).x - to_img(33).x).abs().max(4.0);
