@@ -26,8 +26,6 @@ pub(super) struct Views<'a> {
     pub side_row_offset: f32,
 }
 
-/// Thesis eq. 2.5's N.
-const NEAREST: usize = 4;
 const TEXTURE_SIZE: u32 = 512;
 
 /// The generic model placed in a view by the least-squares scale and shift of its feature
@@ -51,63 +49,10 @@ fn place(generic: &[Vec2], targets: &[(u32, Vec2)]) -> Vec<Vec2> {
     generic.iter().map(|&g| (g - gm) * s + pm).collect()
 }
 
-/// eqs. 2.4–2.7 in one view plane. Feature points move by their displacement vector
-/// DV_f = P_f − V_f (eq. 2.4); every other vertex, nearest to the features first, takes
-/// DV^m = Σ w(d_{m,n}) DV^n over the N = 4 nearest vertices already known (features and the
-/// vertices derived before it, eq. 2.5), with w(d_{m,n}) = d_{m,n'} / Σ d_{m,n},
-/// n' = N + 1 − n (eqs. 2.6–2.7): the nearest takes the largest distance's share.
+/// eqs. 2.4–2.7 in one view plane: feature points move by their displacement vector
+/// DV_f = P_f − V_f, every other vertex by the interpolation of `model::displacement`.
 pub(super) fn deform(placed: &[Vec2], targets: &[(u32, Vec2)]) -> Vec<Vec2> {
-    let n = placed.len();
-    let mut dv: Vec<Option<Vec2>> = vec![None; n];
-    for &(v, p) in targets {
-        if let Some(d) = dv.get_mut(v as usize) {
-            *d = Some(p - placed[v as usize]);
-        }
-    }
-    let mut known: Vec<usize> = (0..n).filter(|&i| dv[i].is_some()).collect();
-    if known.is_empty() {
-        return placed.to_vec();
-    }
-    let mut order: Vec<(f32, usize)> = (0..n)
-        .filter(|&i| dv[i].is_none())
-        .map(|i| {
-            let d = known
-                .iter()
-                .map(|&j| placed[i].distance_squared(placed[j]))
-                .fold(f32::MAX, f32::min);
-            (d, i)
-        })
-        .collect();
-    order.sort_by(|a, b| a.0.total_cmp(&b.0));
-    for &(_, m) in &order {
-        let mut near: Vec<(f32, usize)> = Vec::with_capacity(NEAREST + 1);
-        for &j in &known {
-            let d = placed[m].distance(placed[j]);
-            if near.len() < NEAREST || d < near[near.len() - 1].0 {
-                let at = near.partition_point(|x| x.0 <= d);
-                near.insert(at, (d, j));
-                near.truncate(NEAREST);
-            }
-        }
-        let total: f32 = near.iter().map(|x| x.0).sum();
-        let k = near.len();
-        let mut acc = Vec2::ZERO;
-        for (i, &(_, j)) in near.iter().enumerate() {
-            let w = if total > 1e-9 {
-                near[k - 1 - i].0 / total
-            } else {
-                1.0 / k as f32
-            };
-            acc += dv[j].unwrap_or(Vec2::ZERO) * w;
-        }
-        dv[m] = Some(acc);
-        known.push(m);
-    }
-    placed
-        .iter()
-        .zip(&dv)
-        .map(|(&p, d)| p + d.unwrap_or(Vec2::ZERO))
-        .collect()
+    crate::model::displacement::interpolate(placed, targets)
 }
 
 pub(super) fn build_model(mesh: FaceMesh, v: &Views) -> Result<FaceModel> {
