@@ -186,18 +186,47 @@ impl Adapter {
         &self.fixed
     }
 
-    /// The model's points for the global pose (eye corners 36, 39, 42, 45; nostril centres as
-    /// the midpoints of iBUG 31–32 and 34–35, which bracket each nostril).
-    fn model_anchor(&self) -> [Vec2; 6] {
-        let p = |i: usize| self.model.positions[self.model.mesh.landmarks[i] as usize].truncate();
-        [
-            p(36),
-            p(39),
-            p(42),
-            p(45),
-            (p(31) + p(32)) * 0.5,
-            (p(34) + p(35)) * 0.5,
-        ]
+    /// The global pose's six points (eye corners 36, 39, 42, 45; the nostril centres as the
+    /// midpoints of iBUG 31–32 and 34–35, which bracket each nostril), on the model and through
+    /// `image`. Where the frame lacks some nose-base points, the centre of those it has (or 33)
+    /// stands for both, on the model and in the image alike. None without the eye corners.
+    fn anchors(&self, image: &dyn Fn(usize) -> Option<Vec2>) -> Option<([Vec2; 6], [Vec2; 6])> {
+        let model =
+            |i: usize| self.model.positions[self.model.mesh.landmarks[i] as usize].truncate();
+        let eyes = [36, 39, 42, 45];
+        let mut m = [Vec2::ZERO; 6];
+        let mut im = [Vec2::ZERO; 6];
+        for (k, &i) in eyes.iter().enumerate() {
+            m[k] = model(i);
+            im[k] = image(i)?;
+        }
+        let nose = [31, 32, 34, 35];
+        if let (Some(a), Some(b), Some(c), Some(d)) = (image(31), image(32), image(34), image(35)) {
+            m[4] = (model(31) + model(32)) * 0.5;
+            m[5] = (model(34) + model(35)) * 0.5;
+            im[4] = (a + b) * 0.5;
+            im[5] = (c + d) * 0.5;
+            return Some((m, im));
+        }
+        let have: Vec<usize> = nose
+            .iter()
+            .copied()
+            .filter(|&i| image(i).is_some())
+            .collect();
+        let have = if have.is_empty() { vec![33] } else { have };
+        let mean = |f: &dyn Fn(usize) -> Option<Vec2>| -> Option<Vec2> {
+            let mut sum = Vec2::ZERO;
+            for &i in &have {
+                sum += f(i)?;
+            }
+            Some(sum / have.len() as f32)
+        };
+        let (mc, ic) = (mean(&|i| Some(model(i)))?, mean(image)?);
+        m[4] = mc;
+        m[5] = mc;
+        im[4] = ic;
+        im[5] = ic;
+        Some((m, im))
     }
 
     /// Adapts the model to a frame whose luminance is `luma`. None when the targets lack the
@@ -274,31 +303,13 @@ impl Adapter {
         prev: Option<&AdaptedMesh>,
     ) -> Option<Prepared> {
         let lm = &self.model.mesh.landmarks;
-        let image_anchor: [Vec2; 6] = match &targets {
+        let (model_anchor, image_anchor) = match &targets {
             Targets::Points(pts) => {
-                let p = |i: u32| pts.get(&i).map(|&(x, y)| Vec2::new(x, y));
-                [
-                    p(36)?,
-                    p(39)?,
-                    p(42)?,
-                    p(45)?,
-                    (p(31)? + p(32)?) * 0.5,
-                    (p(34)? + p(35)?) * 0.5,
-                ]
+                self.anchors(&|i| pts.get(&(i as u32)).map(|&(x, y)| Vec2::new(x, y)))?
             }
-            Targets::Known(v) => {
-                let p = |i: usize| v.get(lm[i] as usize).copied();
-                [
-                    p(36)?,
-                    p(39)?,
-                    p(42)?,
-                    p(45)?,
-                    (p(31)? + p(32)?) * 0.5,
-                    (p(34)? + p(35)?) * 0.5,
-                ]
-            }
+            Targets::Known(v) => self.anchors(&|i| v.get(lm[i] as usize).copied())?,
         };
-        let pose = global::estimate(&self.model_anchor(), &image_anchor)?;
+        let pose = global::estimate(&model_anchor, &image_anchor)?;
         let global: Vec<Vec2> = self
             .model
             .positions
