@@ -75,6 +75,33 @@ fn feature_map_follows_the_ibug_layout() {
         assert_eq!(at[0], 0, "{}", c.name);
         assert_eq!(*at.last().unwrap(), c.vertices.len() - 1, "{}", c.name);
     }
+    // The fiducial map: mirror pairs symmetric, left before right, brows above eyes above the
+    // nose wings above the mouth, the hair line on top.
+    use facecall::model::mesh::FIDUCIAL_TO_MEDIAPIPE as F;
+    assert_eq!(F.len(), facecall::analysis::templates::FIDUCIALS.len());
+    let f = |i: usize| m.positions[F[i] as usize];
+    for (a, b) in [
+        (0, 5),
+        (1, 4),
+        (2, 3),
+        (6, 9),
+        (7, 8),
+        (10, 12),
+        (11, 13),
+        (14, 17),
+        (15, 16),
+        (18, 19),
+        (22, 26),
+        (23, 25),
+    ] {
+        assert!(
+            (f(a).x + f(b).x).abs() < 1e-4 && (f(a).y - f(b).y).abs() < 1e-4,
+            "{a}/{b} mirror"
+        );
+        assert!(f(a).x < f(b).x, "{a} left of {b}");
+    }
+    assert!(f(1).y > f(10).y && f(10).y > f(11).y && f(11).y > f(15).y && f(15).y > f(20).y);
+    assert!(f(20).y > f(21).y && (22..27).all(|i| f(i).y > f(1).y));
     // No two neighbours share a colour.
     let colours = m.colouring();
     for &[a, b] in &m.edges {

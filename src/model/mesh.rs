@@ -81,6 +81,20 @@ pub const IBUG_TO_MEDIAPIPE: [u32; 68] = [
     78, 82, 13, 312, 308, 317, 14, 87, // inner lips
 ];
 
+/// MediaPipe vertex of each of the 27 fiducial points of §5.2, in the order of
+/// `analysis::templates::FIDUCIALS`: brows (ends and top), eye corners, lid apexes, nose sides
+/// (top by the bridge, wing), mouth corners, lip midpoints, and the hair line as the mesh's top
+/// outline (the canonical mesh ends at the upper forehead, where a hair line starts on most
+/// faces). Chosen by position on the canonical model; mirror pairs are symmetric.
+pub const FIDUCIAL_TO_MEDIAPIPE: [u32; 27] = [
+    70, 105, 107, 336, 334, 300, // brows
+    33, 133, 362, 263, // eye corners
+    159, 145, 386, 374, // lid apexes
+    188, 129, 358, 412, // nose sides
+    61, 291, 0, 17, // mouth corners, lips
+    103, 67, 10, 297, 332, // hair line
+];
+
 /// The template curves in MediaPipe vertices (before refinement inserts midpoints).
 fn generic_contours() -> Vec<Contour> {
     let c = |name, v: &[u32], ibug: &[usize]| Contour {
