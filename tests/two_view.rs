@@ -309,14 +309,23 @@ fn james_two_view_enrollment_error() {
             .map(|i| g.positions[g.landmarks[i] as usize])
             .collect();
         let gen_al = similarity_align(&gen, &posed);
-        let gen_err = gen_al
+        let gen_errs: Vec<f32> = gen_al
             .iter()
             .zip(&posed)
             .map(|(a, b)| a.distance(*b))
-            .sum::<f32>()
-            / 68.0
-            / face_width
-            * 100.0;
+            .collect();
+        let gen_err = gen_errs.iter().sum::<f32>() / 68.0 / face_width * 100.0;
+        let ggroup = |r: std::ops::Range<usize>| {
+            r.clone().map(|i| gen_errs[i]).sum::<f32>() / r.len() as f32 / face_width * 100.0
+        };
+        println!(
+            "  generic per group: jaw {:.2} brows {:.2} nose {:.2} eyes {:.2} mouth {:.2} (%)",
+            ggroup(0..17),
+            ggroup(17..27),
+            ggroup(27..36),
+            ggroup(36..48),
+            ggroup(48..68)
+        );
         // (b) Surface: every built vertex inside the face outline, by the same similarity,
         // to james's nearest surface vertex.
         let sim = similarity_fit(&built, &posed);
