@@ -325,13 +325,20 @@ fn run() -> anyhow::Result<()> {
             let model = match model.as_deref() {
                 Some("auto") => {
                     let mut src = capture::open_source(&input)?;
-                    let e =
-                        facecall::model::enroll::video::enroll_video(k.as_ref(), src.as_mut(), 10)?;
-                    eprintln!(
-                        "analyze: enrolled the face from frame {} (as `facecall enroll` would)",
-                        e.frame_index
-                    );
-                    Some(e.model)
+                    match facecall::model::enroll::video::enroll_video(k.as_ref(), src.as_mut(), 10)
+                    {
+                        Ok(e) => {
+                            eprintln!(
+                                "analyze: enrolled the face from frame {} (as `facecall enroll` would)",
+                                e.frame_index
+                            );
+                            Some(e.model)
+                        }
+                        Err(e) => {
+                            eprintln!("analyze: {e:#}; adapting the generic model instead");
+                            Some(facecall::model::FaceModel::generic())
+                        }
+                    }
                 }
                 Some(m) => Some(load_model(m)?),
                 None => None,
