@@ -133,6 +133,9 @@ pub const IBUG_MAP: [(u32, Src); 56] = [
 
 /// The 27 fiducial points (§5.2: brows, eye corners, nose sides, mouth corners, hair
 /// contour), in this fixed order; "l"/"r" are the image's.
+/// A brow narrower than this fraction of the other is refitted to the other's mirrored width.
+const BROW_SYMMETRY: f32 = 0.7;
+
 pub const FIDUCIALS: [&str; 27] = [
     "brow_l_outer",
     "brow_l_top",
@@ -425,12 +428,8 @@ impl FeatureFitter {
             eye::fit_lids(kc, &f, &ir, angle, start(1, &ir)),
         ];
         let t_brows = std::time::Instant::now();
-        let brows = [0usize, 1].map(|e| {
+        let fit_brow = |e: usize, prev_w: Option<(f32, f32)>| {
             let l = &eyes[e].lids;
-            let prev_w = prev
-                .as_ref()
-                .and_then(|p| p.brows[e].as_ref())
-                .map(|b| (b.u0, b.u1));
             brow::fit_brow(
                 &f,
                 (l.cx, l.cy, l.h1),
@@ -439,7 +438,29 @@ impl FeatureFitter {
                 if e == 0 { -1.0 } else { 1.0 },
                 prev_w,
             )
+        };
+        let mut brows = [0usize, 1].map(|e| {
+            let prev_w = prev
+                .as_ref()
+                .and_then(|p| p.brows[e].as_ref())
+                .map(|b| (b.u0, b.u1));
+            fit_brow(e, prev_w)
         });
+        // Bilateral check beside the thesis's temporal one: a brow under 70 % of the other's
+        // width lost an end (one half of a brow in shadow or light has no edge); it is refitted
+        // with the other's mirrored ends as its width reference.
+        let widths = [0, 1].map(|e| brows[e].as_ref().map(|b| b.u1 - b.u0));
+        for e in 0..2 {
+            if let (Some(we), Some(wo), Some(other)) =
+                (widths[e], widths[1 - e], brows[1 - e].clone())
+            {
+                if we < BROW_SYMMETRY * wo {
+                    if let Some(b) = fit_brow(e, Some((-other.u1, -other.u0))) {
+                        brows[e] = Some(b);
+                    }
+                }
+            }
+        }
         let mid = (0.5 * (il.x + ir.x), 0.5 * (il.y + ir.y));
         // The previous mouth moves with the eyes.
         let prev_mid = prev.as_ref().map(|p| {
