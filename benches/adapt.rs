@@ -4,32 +4,21 @@
 //! ~200 px face with every expression of the synthetic sequence at half strength:
 //! `cargo bench --bench adapt`. Compare columns of one run; absolute times drift here.
 
+#[path = "../tests/common/mod.rs"]
+mod common;
+
 use criterion::{criterion_group, criterion_main, Criterion};
 use facecall::gpu::cpu::CpuKernels;
 use facecall::gpu::dispatch::GpuKernels;
 use facecall::gpu::Kernels;
 use facecall::model::adapt::{colour_sets, eom, Adapter, EomOrder, Prepared, Targets};
 use facecall::model::synth::{deform, luma, Expression};
-use facecall::model::FaceModel;
 use facecall::render::{rasterize, MeshDraw};
 use glam::{Vec2, Vec3};
 use std::sync::Arc;
 
 fn adapt(c: &mut Criterion) {
-    let mut model = FaceModel::generic();
-    model.texture = image::RgbaImage::from_fn(256, 256, |x, y| {
-        let v = 128.0 + 60.0 * (x as f32 * 0.09).sin() * (y as f32 * 0.07).cos();
-        image::Rgba([v as u8, (v * 0.8) as u8, 200 - (v * 0.5) as u8, 255])
-    });
-    let pose = facecall::model::adapt::Pose {
-        angle: 0.02,
-        sx: 13.0,
-        sy: 13.0,
-        sz: 13.0,
-        tx: 200.0,
-        ty: 150.0,
-        centre: [0.0, 2.62, 0.0],
-    };
+    let (model, pose, background) = common::textured_generic();
     let e = Expression {
         eyes_closed: 0.5,
         brows_up: 0.5,
@@ -40,7 +29,6 @@ fn adapt(c: &mut Criterion) {
         .into_iter()
         .map(|p| pose.project(p))
         .collect();
-    let background = image::RgbaImage::from_pixel(400, 320, image::Rgba([90, 100, 110, 255]));
     let img = rasterize(
         &MeshDraw {
             positions: &truth,

@@ -2,7 +2,11 @@
 //! global pose, the local adaptation on a rendered face with known deformation (Experiment
 //! II), enrollment from video, and the renderer against its CPU twin.
 
+mod common;
+
 use std::collections::BTreeMap;
+
+use common::textured_generic;
 
 use facecall::gpu::cpu::CpuKernels;
 use facecall::model::adapt::{global, Adapter, EomOrder, Pose, Targets};
@@ -175,29 +179,6 @@ fn global_pose_is_recovered_from_six_landmarks() {
     }
     // Degenerate input: coincident points.
     assert!(global::estimate(&m, &[Vec2::ZERO; 6]).is_none());
-}
-
-/// A textured generic face rendered at ~200 px across: a smooth colour pattern with features.
-fn textured_generic() -> (FaceModel, Pose, RgbaImage) {
-    let mut model = FaceModel::generic();
-    model.texture = RgbaImage::from_fn(256, 256, |x, y| {
-        let (fx, fy) = (x as f32 / 256.0, y as f32 / 256.0);
-        let v = 128.0
-            + 60.0 * (fx * 23.0).sin() * (fy * 17.0).cos()
-            + 40.0 * (fx * 5.0 + fy * 9.0).sin();
-        Rgba([v as u8, (v * 0.8) as u8, (255.0 - v) as u8, 255])
-    });
-    let pose = Pose {
-        angle: 0.02,
-        sx: 13.0,
-        sy: 13.0,
-        sz: 13.0,
-        tx: 200.0,
-        ty: 150.0,
-        centre: [0.0, 2.62, 0.0],
-    };
-    let background = RgbaImage::from_pixel(400, 320, Rgba([90, 100, 110, 255]));
-    (model, pose, background)
 }
 
 #[test]

@@ -1049,7 +1049,7 @@ impl Kernels for GpuKernels {
         u[12] = params.a_threshold.to_bits();
         self.run(
             "relax_dm",
-            |job| self.relax(job, mesh, &mesh.positions, &[], &[0, 0], &u, "dm_main"),
+            |job| self.relax(job, mesh, &mesh.positions, &[], &u, "dm_main"),
             fallback,
         )
     }
@@ -1077,7 +1077,7 @@ impl Kernels for GpuKernels {
         let list = [&colours.offsets[..], &colours.order[..]].concat();
         self.run(
             "relax_eom",
-            |job| self.relax(job, mesh, start, &list, &[0, 0], &u, "eom_main"),
+            |job| self.relax(job, mesh, start, &list, &u, "eom_main"),
             fallback,
         )
     }
@@ -1108,7 +1108,6 @@ impl GpuKernels {
         mesh: &SpringMesh,
         start: &[[f32; 2]],
         list: &[u32],
-        stats: &[u32],
         uniform: &[u32],
         entry: &str,
     ) -> Result<Relaxed, GpuError> {
@@ -1127,7 +1126,7 @@ impl GpuKernels {
         let dist = job.upload_f32("relax_dist", &[&mesh.feature_distance])?;
         let field = job.upload_f32("relax_field", &[&mesh.field.data])?;
         let colour = job.upload_u32("relax_colours", list)?;
-        let st = job.upload_u32("relax_stats", stats)?;
+        let st = job.upload_u32("relax_stats", &[0, 0])?;
         let anchors = job.upload("relax_anchors", &[bytemuck::cast_slice(&mesh.anchors)])?;
         let bind = job.bind(
             prog,

@@ -517,9 +517,10 @@ impl FaceMesh {
     }
 
     /// Per contour vertex, its arc-length fraction between the two iBUG points around it
-    /// (`(lo, hi, t)`: iBUG indices and 0..1), on this mesh's neutral positions.
-    pub fn contour_fractions(&self, c: &Contour) -> Vec<(usize, usize, f32)> {
-        let p = |v: u32| self.positions[v as usize].truncate();
+    /// (`(lo, hi, t)`: iBUG indices and 0..1), measured on `shape` (this topology's vertices:
+    /// the generic positions or a person's).
+    pub fn contour_fractions(&self, c: &Contour, shape: &[Vec3]) -> Vec<(usize, usize, f32)> {
+        let p = |v: u32| shape[v as usize].truncate();
         let anchors: Vec<usize> = c
             .ibug
             .iter()

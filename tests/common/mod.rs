@@ -90,3 +90,30 @@ pub fn draw_face(w: u32, h: u32, f: &FaceSpec, seed: u32) -> (Vec<u8>, Truth) {
     }
     (out, t)
 }
+
+/// A textured generic face rendered at ~200 px across: a smooth colour pattern with features.
+pub fn textured_generic() -> (
+    facecall::model::FaceModel,
+    facecall::model::adapt::Pose,
+    image::RgbaImage,
+) {
+    let mut model = facecall::model::FaceModel::generic();
+    model.texture = image::RgbaImage::from_fn(256, 256, |x, y| {
+        let (fx, fy) = (x as f32 / 256.0, y as f32 / 256.0);
+        let v = 128.0
+            + 60.0 * (fx * 23.0).sin() * (fy * 17.0).cos()
+            + 40.0 * (fx * 5.0 + fy * 9.0).sin();
+        image::Rgba([v as u8, (v * 0.8) as u8, (255.0 - v) as u8, 255])
+    });
+    let pose = facecall::model::adapt::Pose {
+        angle: 0.02,
+        sx: 13.0,
+        sy: 13.0,
+        sz: 13.0,
+        tx: 200.0,
+        ty: 150.0,
+        centre: [0.0, 2.62, 0.0],
+    };
+    let background = image::RgbaImage::from_pixel(400, 320, image::Rgba([90, 100, 110, 255]));
+    (model, pose, background)
+}

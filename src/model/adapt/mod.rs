@@ -130,6 +130,12 @@ pub struct Adapter {
     feature_distance: Vec<f32>,
     /// Eqs. 2.5–2.7 from the fixed vertices to the free ones, on the neutral shape.
     spread: displacement::Plan,
+    /// The springs in CSR order (`SpringMesh::offsets`, `neighbours`): the topology's, the same
+    /// every frame.
+    offsets: Vec<u32>,
+    springs: Vec<u32>,
+    /// The free nodes by colour for the usual fixed set (a frame missing a template regroups).
+    sets: ColourSets,
 }
 
 impl Adapter {
@@ -140,12 +146,8 @@ impl Adapter {
         let fractions = mesh
             .contours
             .iter()
-            .map(|c| {
-                // Arc fractions on the person's neutral shape.
-                let mut m = mesh.clone();
-                m.positions = model.positions.clone();
-                m.contour_fractions(c)
-            })
+            // Arc fractions on the person's neutral shape.
+            .map(|c| mesh.contour_fractions(c, &model.positions))
             .collect();
         let features: Vec<Vec2> = (0..mesh.len())
             .filter(|&i| fixed[i])
@@ -168,8 +170,20 @@ impl Adapter {
             .collect();
         let flat: Vec<Vec2> = model.positions.iter().map(|p| p.truncate()).collect();
         let spread = displacement::Plan::new(&flat, &fixed);
+        let mut offsets = Vec::with_capacity(mesh.len() + 1);
+        offsets.push(0);
+        let mut springs = Vec::new();
+        for nb in &mesh.neighbours {
+            springs.extend_from_slice(nb);
+            offsets.push(springs.len() as u32);
+        }
+        let fixed_u32: Vec<u32> = fixed.iter().map(|&f| f as u32).collect();
+        let sets = colour_sets(&colours, &fixed_u32);
         Self {
             spread,
+            offsets,
+            springs,
+            sets,
             model,
             dm: DM,
             eom: EOM,
@@ -246,11 +260,7 @@ impl Adapter {
         prev: Option<&AdaptedMesh>,
     ) -> Option<AdaptedMesh> {
         let t0 = Instant::now();
-        let Prepared {
-            pose,
-            global,
-            mut mesh,
-        } = self.prepare(k, luma, targets, prev)?;
+        let Prepared { pose, global, mesh } = self.prepare(k, luma, targets, prev)?;
         let global_ms = t0.elapsed().as_secs_f32() * 1e3;
         let e0 = relax::total_energy(&mesh, &mesh.positions, self.dm.k1, self.dm.k2);
         let t1 = Instant::now();
@@ -260,13 +270,23 @@ impl Adapter {
         let fine = match self.order {
             EomOrder::Sequential => eom::sequential(&mesh, &coarse.positions, &self.eom),
             EomOrder::Coloured => {
-                let sets = colour_sets(&self.colours, &mesh.fixed);
-                k.relax_eom(&mesh, &coarse.positions, &sets, &self.eom)
+                let regrouped;
+                let sets = if mesh
+                    .fixed
+                    .iter()
+                    .zip(&self.fixed)
+                    .all(|(&a, &b)| (a != 0) == b)
+                {
+                    &self.sets
+                } else {
+                    regrouped = colour_sets(&self.colours, &mesh.fixed);
+                    &regrouped
+                };
+                k.relax_eom(&mesh, &coarse.positions, sets, &self.eom)
             }
         };
         let t3 = Instant::now();
         let e2 = relax::total_energy(&mesh, &fine.positions, self.eom.k1, self.eom.k2);
-        mesh.positions = fine.positions.clone();
         let to_vec = |v: &[[f32; 2]]| v.iter().map(|p| Vec2::new(p[0], p[1])).collect::<Vec<_>>();
         let fine_v = to_vec(&fine.positions);
         let vertices = fine_v
@@ -409,7 +429,6 @@ impl Adapter {
         start: &[Vec2],
         fixed: &[bool],
     ) -> Option<SpringMesh> {
-        let mesh = &self.model.mesh;
         let (lo, hi) = start.iter().chain(global).fold(
             (Vec2::splat(f32::INFINITY), Vec2::splat(f32::NEG_INFINITY)),
             |(lo, hi), p| (lo.min(*p), hi.max(*p)),
@@ -427,23 +446,19 @@ impl Adapter {
             &Rect::new(x0 as i32, y0 as i32, x1 as i32, y1 as i32),
         );
         let field = k.for_crops().sobel_magnitude(&crop);
-        let mut offsets = Vec::with_capacity(mesh.len() + 1);
-        let mut neighbours = Vec::new();
-        let mut rest = Vec::new();
-        offsets.push(0);
-        for (i, nb) in mesh.neighbours.iter().enumerate() {
-            for &j in nb {
-                neighbours.push(j);
-                rest.push(global[i].distance(global[j as usize]));
-            }
-            offsets.push(neighbours.len() as u32);
-        }
+        let rest = (0..self.offsets.len() - 1)
+            .flat_map(|i| {
+                let nb = &self.springs[self.offsets[i] as usize..self.offsets[i + 1] as usize];
+                nb.iter()
+                    .map(move |&j| global[i].distance(global[j as usize]))
+            })
+            .collect();
         let scale = 0.5 * (pose.sx + pose.sy);
         Some(SpringMesh {
             positions: start.iter().map(|p| [p.x, p.y]).collect(),
             fixed: fixed.iter().map(|&f| f as u32).collect(),
-            offsets,
-            neighbours,
+            offsets: self.offsets.clone(),
+            neighbours: self.springs.clone(),
             rest,
             feature_distance: self.feature_distance.iter().map(|d| d * scale).collect(),
             field,
