@@ -3,6 +3,7 @@
 
 pub mod analysis;
 pub mod capture;
+pub mod codec;
 pub mod gpu;
 pub mod model;
 pub mod render;

@@ -133,6 +133,83 @@ enum Command {
         #[command(flatten)]
         backend: Backend,
     },
+    /// Code a clip as facecall packets (.fcv): the setup (reference frame, face model,
+    /// bases) and one packet a frame. Prints a final JSON line with the sizes and rates.
+    Encode {
+        /// A .y4m file (or image folder); default: the sample clip in assets/.
+        input: Option<String>,
+        #[arg(short, long)]
+        output: PathBuf,
+        /// Target rate of the frame packets, kbit/s.
+        #[arg(long, default_value_t = 8.0)]
+        kbps: f32,
+        /// The face model to adapt: a .fcm from `enroll`, "generic", or "auto" (the default:
+        /// enroll from the clip's first frames).
+        #[arg(long)]
+        model: Option<String>,
+        /// Texture update: "blend" (the thesis, default), "hard" (no blending), "off".
+        #[arg(long, default_value = "blend")]
+        textures: String,
+        /// Train the eigen textures and the motion basis on the first N frames only.
+        #[arg(long)]
+        train_frames: Option<usize>,
+        /// Most eigen textures per area.
+        #[arg(long)]
+        bases: Option<usize>,
+        /// Code only the first N frames.
+        #[arg(long)]
+        frames: Option<usize>,
+        /// Deformation coefficients of the motion coder, and their quantizer step.
+        #[arg(long)]
+        motion_coeffs: Option<usize>,
+        #[arg(long)]
+        motion_step: Option<f32>,
+        #[command(flatten)]
+        backend: Backend,
+    },
+    /// Decode an .fcv stream to a .y4m of the original's size and frame count.
+    Decode {
+        input: PathBuf,
+        #[arg(short, long)]
+        output: PathBuf,
+        /// Drop this share of the frame packets first (a loss test; fixed seed).
+        #[arg(long)]
+        drop: Option<f64>,
+        #[command(flatten)]
+        backend: Backend,
+    },
+    /// facecall against H.264 and AV1 (ffmpeg) at the same total bytes: PSNR-Y, SSIM-Y and
+    /// the thesis's SNR over the face and the whole frame.
+    BenchCodec {
+        /// A .y4m clip.
+        input: PathBuf,
+        #[arg(long, value_delimiter = ',', default_value = "4,8,16")]
+        kbps: Vec<f32>,
+        /// Face mask from these reference landmarks (JSON lines) instead of the adapted mesh.
+        #[arg(long)]
+        landmarks: Option<PathBuf>,
+        /// Skip the H.264 / AV1 runs.
+        #[arg(long)]
+        no_baselines: bool,
+        /// Also decode with this share of frame packets dropped.
+        #[arg(long)]
+        loss: Option<f64>,
+        /// Also run the thesis's Table 5.2 ablation at each rate.
+        #[arg(long)]
+        ablation: bool,
+        #[arg(long)]
+        frames: Option<usize>,
+        #[arg(long)]
+        train_frames: Option<usize>,
+        /// Where the streams and decoded clips go.
+        #[arg(long, default_value = "target/bench-codec")]
+        workdir: PathBuf,
+        /// Also write the table as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+        #[command(flatten)]
+        backend: Backend,
+    },
     /// Print the GPU adapter in use, its backend and limits.
     Info {
         #[arg(long)]
@@ -293,6 +370,184 @@ fn run() -> anyhow::Result<()> {
             templates,
             backend,
         )?,
+        Command::Encode {
+            input,
+            output,
+            kbps,
+            model,
+            textures,
+            train_frames,
+            bases,
+            frames,
+            motion_coeffs,
+            motion_step,
+            backend,
+        } => {
+            let k = kernels(backend)?;
+            let input = match input {
+                Some(i) => i,
+                None => default_clip()?.to_string_lossy().into_owned(),
+            };
+            if !(kbps.is_finite() && kbps > 0.0) {
+                anyhow::bail!("--kbps must be a positive number");
+            }
+            let mode = match textures.as_str() {
+                "blend" => facecall::codec::encoder::TextureMode::Blend,
+                "hard" => facecall::codec::encoder::TextureMode::Hard,
+                "off" => facecall::codec::encoder::TextureMode::Off,
+                t => anyhow::bail!("--textures {t}: expected blend, hard or off"),
+            };
+            let model = match model.as_deref().unwrap_or("auto") {
+                "auto" => {
+                    let mut src = capture::open_source(&input)?;
+                    match facecall::model::enroll::video::enroll_video(k.as_ref(), src.as_mut(), 10)
+                    {
+                        Ok(e) => e.model,
+                        Err(e) => {
+                            eprintln!("encode: {e:#}; adapting the generic model instead");
+                            facecall::model::FaceModel::generic()
+                        }
+                    }
+                }
+                m => load_model(m)?,
+            };
+            let mut src = capture::open_source(&input)?;
+            let an =
+                facecall::codec::encoder::analyse(k.as_ref(), src.as_mut(), model, frames, true)?;
+            let mut cfg = facecall::codec::encoder::EncoderConfig::new(kbps);
+            cfg.textures = mode;
+            cfg.train_frames = train_frames;
+            cfg.bases = bases;
+            cfg.motion_coeffs = motion_coeffs;
+            cfg.motion_step = motion_step;
+            let enc = facecall::codec::encoder::encode(k.as_ref(), &an, &cfg)?;
+            let mut file = Vec::new();
+            facecall::codec::fcv::write(&mut file, &enc.setup, &enc.frames)?;
+            std::fs::write(&output, &file).with_context(|| format!("{}", output.display()))?;
+            let fps = an.info.fps_num.max(1) as f64 / an.info.fps_den.max(1) as f64;
+            let seconds = an.frames as f64 / fps;
+            let bytes_setup = facecall::codec::fcv::record_len(&enc.setup) + 4;
+            let bytes_frames = file.len() - bytes_setup;
+            let r = &enc.report;
+            eprintln!(
+                "encode: {} frames ({} with a face) in {:.1} s; setup {bytes_setup} B (reference {} B, eigen textures {} B); motion {:.1} bit/frame, adds {:.2} px rms ({:.2} of it the basis); textures {:.1} bit/frame; peak {:.2} kbit/s over 1 s",
+                an.frames, r.face_frames, an.seconds, r.setup_reference_bytes, r.setup_bases_bytes,
+                r.motion_bits, r.motion_rms_px, r.motion_basis_rms_px, r.texture_bits, r.peak_kbps_1s
+            );
+            for (i, a) in facecall::codec::toi::AREAS.iter().enumerate() {
+                eprintln!(
+                    "encode:   {:<13} active in {:>4} frames, updated in {:>4}",
+                    a.name(),
+                    r.active[i],
+                    r.sent[i]
+                );
+            }
+            println!(
+                "{}",
+                serde_json::json!({
+                    "frames": an.frames,
+                    "bytes_setup": bytes_setup,
+                    "bytes_frames": bytes_frames,
+                    "kbps": bytes_frames as f64 * 8.0 / seconds / 1000.0,
+                    "kbps_total": file.len() as f64 * 8.0 / seconds / 1000.0,
+                })
+            );
+        }
+        Command::Decode {
+            input,
+            output,
+            drop,
+            backend,
+        } => {
+            let k = kernels(backend)?;
+            let mut stream = facecall::codec::fcv::read_file(&input)?;
+            if stream.truncated {
+                eprintln!(
+                    "decode: {}: the stream is cut short; its last frames are held",
+                    input.display()
+                );
+            }
+            if let Some(p) = drop {
+                if !(0.0..=1.0).contains(&p) {
+                    anyhow::bail!("--drop must be in 0..1");
+                }
+                stream.frames = facecall::codec::stream::drop_packets(&stream.frames, p, 1);
+            }
+            let setup = facecall::codec::setup::Setup::from_bytes(
+                &facecall::codec::packet::open_setup(&stream.setup)?,
+            )?;
+            let (w, h, num, den) = (setup.width, setup.height, setup.fps_num, setup.fps_den);
+            let mut out = capture::Y4mWriter::create(&output, w, h, num, den)?;
+            let mut pts = 0u64;
+            let stats = facecall::codec::stream::decode_stream(
+                k.as_ref(),
+                renderer(backend),
+                &stream,
+                &mut |img| {
+                    let frame = capture::Frame {
+                        width: w,
+                        height: h,
+                        pts,
+                        rgba: img.into_raw(),
+                    };
+                    pts += 1;
+                    out.write_frame(&frame)?;
+                    Ok(())
+                },
+            )?;
+            out.finish()?;
+            eprintln!(
+                "decode: {} frames ({} concealed, {} damaged packets) in {:.1} s ({:.1} fps) -> {}",
+                stats.frames,
+                stats.concealed,
+                stats.damaged,
+                stats.seconds,
+                stats.frames as f64 / stats.seconds.max(1e-9),
+                output.display()
+            );
+        }
+        Command::BenchCodec {
+            input,
+            kbps,
+            landmarks,
+            no_baselines,
+            loss,
+            ablation,
+            frames,
+            train_frames,
+            workdir,
+            json,
+            backend,
+        } => {
+            let k = kernels(backend)?;
+            let opts = facecall::codec::bench::BenchOptions {
+                rates: kbps,
+                landmarks,
+                baselines: !no_baselines,
+                loss,
+                ablation,
+                frames,
+                workdir,
+                train_frames,
+            };
+            let rows = facecall::codec::bench::run(
+                k.as_ref(),
+                renderer(backend),
+                &input,
+                &opts,
+                &mut |r| {
+                    eprintln!(
+                        "bench-codec: {} @ {} kbit/s: face SSIM {:.4}",
+                        r.codec, r.target_kbps, r.quality.face.ssim
+                    );
+                },
+            )?;
+            facecall::codec::bench::print_table(&rows);
+            if let Some(j) = json {
+                std::fs::write(&j, serde_json::to_string_pretty(&rows)?)
+                    .with_context(|| format!("{}", j.display()))?;
+            }
+        }
         Command::Info { software_adapter } => {
             let ctx = facecall::gpu::context::GpuContext::new(software_adapter)?;
             println!("{}", ctx.describe());

@@ -1093,3 +1093,158 @@ fn relax_eom_matches_and_both_orders_lower_the_energy() {
         "GPU and CPU twin positions differ"
     );
 }
+
+// ---------------------------------------------------------------------------------------------
+// Textures (thesis §5.3, §5.5): warp.wgsl and blend.wgsl against gpu/cpu/texture.rs
+
+/// A gradient plus noise in every channel, random alpha.
+fn textured_rgba(rng: &mut Rng, w: u32, h: u32) -> Vec<u8> {
+    let mut out = Vec::with_capacity((w * h * 4) as usize);
+    for y in 0..h {
+        for x in 0..w {
+            let (fx, fy) = (x as f32 / w as f32, y as f32 / h as f32);
+            for base in [200.0 * fx + 20.0, 230.0 * fy, 120.0 * (fx + fy)] {
+                out.push((base + 35.0 * rng.unit()).clamp(0.0, 255.0) as u8);
+            }
+            out.push(rng.byte());
+        }
+    }
+    out
+}
+
+#[test]
+fn warp_texture_matches() {
+    use facecall::gpu::kernels::WarpSample;
+    let Some(k) = gpu() else { return };
+    let mut rng = Rng(0x7e47);
+    let (w, h) = (97u32, 61u32);
+    let frame = textured_rgba(&mut rng, w, h);
+    // Vertices partly outside the frame (clamp-to-edge), samples naming out-of-range vertices
+    // (blank) and weights outside [0, 1] (the extended affine map).
+    let vertices: Vec<[f32; 2]> = (0..40)
+        .map(|_| [rng.unit() * 117.0 - 10.0, rng.unit() * 81.0 - 10.0])
+        .collect();
+    let samples: Vec<WarpSample> = (0..5000)
+        .map(|_| {
+            let v = [0; 3].map(|_: u32| (rng.unit() * 43.0) as u32);
+            let w0 = rng.unit() * 2.0 - 0.5;
+            let w1 = rng.unit() * 2.0 - 0.5;
+            WarpSample {
+                v,
+                w: [w0, w1, 1.0 - w0 - w1 + (rng.unit() - 0.5) * 0.2],
+            }
+        })
+        .collect();
+    let blanks = samples
+        .iter()
+        .filter(|s| s.v.iter().any(|&v| v >= 40))
+        .count();
+    assert!(
+        blanks > 100 && blanks < 2000,
+        "{blanks} out-of-range samples"
+    );
+    let mut worst = 0.0f32;
+    for (what, verts, table) in [
+        ("random", &vertices[..], &samples[..]),
+        ("one sample", &vertices[..], &samples[..1]),
+        ("no vertices", &[][..], &samples[..100]),
+    ] {
+        let g = k.warp_texture(&frame, w, h, verts, table);
+        let c = CpuKernels.warp_texture(&frame, w, h, verts, table);
+        assert_eq!(g.len(), table.len(), "{what}");
+        let (gf, cf) = (g.concat(), c.concat());
+        let bad = mismatches(what, 3, &gf, &cf, |a, b| (a - b).abs() <= 1e-2);
+        assert_eq!(bad, 0, "warp {what}: {bad} values off by more than 1e-2");
+        worst = worst.max(max_abs_diff(&gf, &cf));
+    }
+    assert_no_fallback(k);
+    println!("warp_texture: max abs diff {worst:.2e}");
+}
+
+#[test]
+fn blend_patches_matches() {
+    use facecall::gpu::kernels::{BlendParams, Patch};
+    let Some(k) = gpu() else { return };
+    let mut rng = Rng(0xb1e4d);
+    let (w, h) = (97u32, 61u32);
+    let base = textured_rgba(&mut rng, w, h);
+    let mut patch = |rect: [f32; 4], size: [u32; 2], texels: usize| Patch {
+        rect,
+        size,
+        // Some texels beyond 0..255, so the clamp is exercised.
+        rgb: (0..texels)
+            .map(|i| {
+                let t = i as f32 / texels as f32;
+                [
+                    280.0 * t - 10.0 + 20.0 * rng.unit(),
+                    255.0 * (1.0 - t) + 10.0 * rng.unit(),
+                    128.0 + 60.0 * rng.unit(),
+                ]
+            })
+            .collect(),
+    };
+    let patches = vec![
+        patch([10.3, 5.7, 60.2, 40.1], [30, 20], 600),
+        // Overlaps the first; skipped for its texel count.
+        patch([20.0, 10.0, 50.0, 50.0], [12, 12], 143),
+        patch([40.5, 20.5, 90.5, 58.5], [25, 19], 475),
+        // Crosses the image's corner.
+        patch([-6.2, -4.9, 18.4, 14.6], [16, 12], 192),
+    ];
+    let modes = [
+        ("gaussian+smooth", BlendParams::default()),
+        (
+            "gaussian",
+            BlendParams {
+                smooth_border: false,
+                ..Default::default()
+            },
+        ),
+        (
+            "wide gaussian+smooth",
+            BlendParams {
+                sigma: 2.0,
+                c: 0.1,
+                band: 5.0,
+                ..Default::default()
+            },
+        ),
+        (
+            "hard",
+            BlendParams {
+                gaussian: false,
+                ..Default::default()
+            },
+        ),
+    ];
+    let mut worst = 0u8;
+    for (what, params) in &modes {
+        let g = k.blend_patches(&base, w, h, &patches, params);
+        let c = CpuKernels.blend_patches(&base, w, h, &patches, params);
+        assert_eq!(g.len(), c.len(), "{what}");
+        let alpha_same = g.iter().zip(&c).step_by(4).all(|(a, b)| a == b);
+        assert!(alpha_same, "{what}: alpha changed");
+        let off = mismatches(what, w * 4, &g, &c, |a, b| a == b);
+        let far = mismatches(what, w * 4, &g, &c, |a, b| a.abs_diff(b) <= 1);
+        let m = g
+            .iter()
+            .zip(&c)
+            .map(|(a, b)| a.abs_diff(*b))
+            .max()
+            .unwrap_or(0);
+        worst = worst.max(m);
+        println!("blend {what}: {off} of {} bytes differ, max {m}", g.len());
+        assert_eq!(far, 0, "{what}: values off by more than one level");
+        assert!(off * 1000 <= g.len(), "{what}: {off} bytes differ");
+        // The patches did change the image.
+        assert!(g != base, "{what}: nothing blended");
+    }
+    // The bad patch alone: nothing to blend, the base comes back.
+    let only_bad = &patches[1..2];
+    assert_eq!(
+        k.blend_patches(&base, w, h, only_bad, &BlendParams::default()),
+        base
+    );
+    assert_no_fallback(k);
+    println!("blend_patches: max diff {worst} level(s)");
+}

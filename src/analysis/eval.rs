@@ -44,7 +44,7 @@ fn inside(r: &[f64; 4], p: (f64, f64)) -> bool {
     p.0 >= r[0] - 0.5 && p.0 <= r[2] + 0.5 && p.1 >= r[1] - 0.5 && p.1 <= r[3] + 0.5
 }
 
-fn points(v: &Value) -> BTreeMap<u32, (f64, f64)> {
+pub fn points(v: &Value) -> BTreeMap<u32, (f64, f64)> {
     let mut out = BTreeMap::new();
     if let Some(obj) = v.get("points").and_then(Value::as_object) {
         for (k, p) in obj {

@@ -17,7 +17,7 @@ use std::time::Duration;
 use super::context::{GpuContext, GpuError};
 use super::cpu;
 use super::kernels::HoughRadii;
-use super::kernels::{ColourSets, GrowParams, Kernels};
+use super::kernels::{BlendParams, ColourSets, GrowParams, Kernels, Patch, WarpSample};
 use super::types::{
     Blob, CameraMotion, ColorPlanes, Components, DmParams, EomParams, FieldStack, Mask, Plane,
     ProbeBatch, Rect, Relaxed, SlotSum, SpringMesh,
@@ -130,6 +130,8 @@ struct Programs {
     hough: Program,
     probes: Program,
     relax: Program,
+    warp: Program,
+    blend: Program,
 }
 
 impl Programs {
@@ -204,6 +206,18 @@ impl Programs {
                 include_str!("shaders/relax.wgsl"),
                 &[U, W, W, W, R, R, R, R, R, R, R, W, R],
                 &["dm_main", "eom_main"],
+            ),
+            warp: p(
+                "warp.wgsl",
+                include_str!("shaders/warp.wgsl"),
+                &[U, R, R, R, W],
+                &["main"],
+            ),
+            blend: p(
+                "blend.wgsl",
+                include_str!("shaders/blend.wgsl"),
+                &[U, R, R, R, W, W, W],
+                &["blend_main", "smooth_band"],
             ),
             ccl: p(
                 "ccl.wgsl",
@@ -1078,6 +1092,129 @@ impl Kernels for GpuKernels {
         self.run(
             "relax_eom",
             |job| self.relax(job, mesh, start, &list, &u, "eom_main"),
+            fallback,
+        )
+    }
+
+    fn warp_texture(
+        &self,
+        rgba: &[u8],
+        width: u32,
+        height: u32,
+        vertices: &[[f32; 2]],
+        samples: &[WarpSample],
+    ) -> Vec<[f32; 3]> {
+        let fallback = || cpu::texture::warp_texture(rgba, width, height, vertices, samples);
+        let n = width as u64 * height as u64;
+        let words = samples.len() as u64 * 3;
+        // An empty or short frame blanks every sample: the twin's answer, no dispatch needed.
+        if samples.is_empty()
+            || n == 0
+            || n >= u32::MAX as u64
+            || (rgba.len() as u64) < n * 4
+            || words >= u32::MAX as u64
+            || vertices.len() as u64 >= u32::MAX as u64
+        {
+            return fallback();
+        }
+        self.run(
+            "warp_texture",
+            |job| {
+                let frame = job.upload("warp_rgba", &[&rgba[..n as usize * 4]])?;
+                let verts = job.upload("warp_vertices", &[bytemuck::cast_slice(vertices)])?;
+                let table = job.upload("warp_samples", &[bytemuck::cast_slice(samples)])?;
+                let out = job.storage("warp_out", words * 4)?;
+                let u =
+                    job.uniform(&[width, height, samples.len() as u32, vertices.len() as u32])?;
+                // 1-D workgroups on a 2-D grid (see `warp.wgsl`).
+                let groups = (samples.len() as u64).div_ceil(WG_1D as u64);
+                let gx = groups.min(job.max_groups() as u64);
+                let gy = groups.div_ceil(gx);
+                job.check_groups(gy.min(u32::MAX as u64) as u32)?;
+                let prog = &self.programs.warp;
+                let bind = job.bind(prog, &[&u, &frame, &verts, &table, &out]);
+                job.dispatch(prog.pipeline("main")?, &bind, (gx as u32, gy as u32));
+                let out = job.read(&[(&out, words)])?.swap_remove(0);
+                Ok(out
+                    .chunks_exact(3)
+                    .map(|t| [t[0], t[1], t[2]].map(f32::from_bits))
+                    .collect())
+            },
+            fallback,
+        )
+    }
+
+    fn blend_patches(
+        &self,
+        base: &[u8],
+        width: u32,
+        height: u32,
+        patches: &[Patch],
+        params: &BlendParams,
+    ) -> Vec<u8> {
+        let fallback = || cpu::texture::blend_patches(base, width, height, patches, params);
+        let valid: Vec<&Patch> = patches
+            .iter()
+            .filter(|p| cpu::texture::patch_is_valid(p))
+            .collect();
+        let texel_count: u64 = valid.iter().map(|p| p.rgb.len() as u64).sum();
+        // A mismatched base comes back as is, and without a valid patch nothing is touched:
+        // the twin answers those without a dispatch.
+        let Some(n) = pixels(width, height, base.len() / 4) else {
+            return fallback();
+        };
+        if !base.len().is_multiple_of(4) || valid.is_empty() || texel_count * 3 >= u32::MAX as u64 {
+            return fallback();
+        }
+        let mut headers = Vec::with_capacity(valid.len() * 8);
+        let mut offset = 0u32;
+        for p in &valid {
+            let [x0, y0, x1, y1] = p.rect.map(f32::to_bits);
+            headers.extend_from_slice(&[x0, y0, x1, y1, p.size[0], p.size[1], offset, 0]);
+            offset += p.rgb.len() as u32;
+        }
+        let smooth = params.gaussian && params.smooth_border;
+        self.run(
+            "blend_patches",
+            |job| {
+                let src = job.upload("blend_base", &[base])?;
+                let head = job.upload_u32("blend_headers", &headers)?;
+                let parts: Vec<&[u8]> = valid
+                    .iter()
+                    .map(|p| bytemuck::cast_slice(&p.rgb[..]))
+                    .collect();
+                let tex = job.upload("blend_texels", &parts)?;
+                let mid = job.storage("blend_mid", n * 4)?;
+                let band = job.storage("blend_band", n * 4)?;
+                // Written only by the smoothing pass; a placeholder binding without it.
+                let out = if smooth {
+                    job.storage("blend_out", n * 4)?
+                } else {
+                    job.storage("blend_out_none", 4)?
+                };
+                let u = job.uniform(&[
+                    width,
+                    height,
+                    valid.len() as u32,
+                    params.gaussian as u32,
+                    params.sigma.to_bits(),
+                    params.c.to_bits(),
+                    params.band.to_bits(),
+                    0,
+                ])?;
+                let prog = &self.programs.blend;
+                let bind = job.bind(prog, &[&u, &src, &head, &tex, &mid, &band, &out]);
+                let groups = job.groups_2d(width, height)?;
+                job.dispatch(prog.pipeline("blend_main")?, &bind, groups);
+                let result = if smooth {
+                    job.dispatch(prog.pipeline("smooth_band")?, &bind, groups);
+                    &out
+                } else {
+                    &mid
+                };
+                let words = job.read(&[(result, n)])?.swap_remove(0);
+                Ok(bytemuck::cast_slice::<u32, u8>(&words).to_vec())
+            },
             fallback,
         )
     }

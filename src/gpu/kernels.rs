@@ -4,6 +4,7 @@
 //! `tests/gpu_vs_cpu.rs` run both on lavapipe and compare.
 
 pub use super::cpu::hough::HoughRadii;
+pub use super::cpu::texture::{BlendParams, Patch, WarpSample};
 use super::types::{
     CameraMotion, ColorPlanes, Components, DmParams, EomParams, FieldStack, Mask, Plane,
     ProbeBatch, Rect, Relaxed, SlotSum, SpringMesh,
@@ -121,6 +122,32 @@ pub trait Kernels: Send + Sync {
         colours: &ColourSets,
         params: &EomParams,
     ) -> Relaxed;
+
+    /// Texture normalization (eqs. 5.1–5.4): Y, U, V of frame k (RGBA8) bilinearly at
+    /// Σ wᵢ·vertices[vᵢ] for every sample (see `cpu::texture::warp_texture`).
+    fn warp_texture(
+        &self,
+        rgba: &[u8],
+        width: u32,
+        height: u32,
+        vertices: &[[f32; 2]],
+        samples: &[WarpSample],
+    ) -> Vec<[f32; 3]> {
+        super::cpu::texture::warp_texture(rgba, width, height, vertices, samples)
+    }
+
+    /// Active textures put back on the first-frame texture (eqs. 5.10–5.11, the 3×3 low-pass
+    /// on the transition band; see `cpu::texture::blend_patches`).
+    fn blend_patches(
+        &self,
+        base: &[u8],
+        width: u32,
+        height: u32,
+        patches: &[Patch],
+        params: &BlendParams,
+    ) -> Vec<u8> {
+        super::cpu::texture::blend_patches(base, width, height, patches, params)
+    }
 }
 
 /// Free nodes grouped by graph colour: `order[offsets[c]..offsets[c + 1]]` is colour c.

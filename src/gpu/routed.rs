@@ -9,7 +9,7 @@
 use super::cpu::CpuKernels;
 use super::dispatch::GpuKernels;
 use super::kernels::HoughRadii;
-use super::kernels::{ColourSets, GrowParams, Kernels};
+use super::kernels::{BlendParams, ColourSets, GrowParams, Kernels, Patch, WarpSample};
 use super::types::{
     CameraMotion, ColorPlanes, Components, DmParams, EomParams, FieldStack, Mask, Plane,
     ProbeBatch, Rect, Relaxed, SlotSum, SpringMesh,
@@ -103,5 +103,29 @@ impl Kernels for RoutedKernels {
         params: &EomParams,
     ) -> Relaxed {
         self.gpu.relax_eom(mesh, start, colours, params)
+    }
+
+    /// Whole-frame work: on the GPU.
+    fn warp_texture(
+        &self,
+        rgba: &[u8],
+        width: u32,
+        height: u32,
+        vertices: &[[f32; 2]],
+        samples: &[WarpSample],
+    ) -> Vec<[f32; 3]> {
+        self.gpu
+            .warp_texture(rgba, width, height, vertices, samples)
+    }
+
+    fn blend_patches(
+        &self,
+        base: &[u8],
+        width: u32,
+        height: u32,
+        patches: &[Patch],
+        params: &BlendParams,
+    ) -> Vec<u8> {
+        self.gpu.blend_patches(base, width, height, patches, params)
     }
 }

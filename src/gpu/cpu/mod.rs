@@ -17,6 +17,7 @@ pub mod probes;
 pub mod projections;
 pub mod relax;
 pub mod sobel;
+pub mod texture;
 
 use super::kernels::{ColourSets, GrowParams, Kernels};
 use super::types::{

@@ -1,0 +1,582 @@
+//! The sender: analysis (templates, model adaptation) of every frame, the textures of interest
+//! through each frame's mesh, the motion and texture bases, then one self-contained packet a
+//! frame under the rate control.
+//!
+//! Bases: the thesis trains each area's eigen textures on that person's active textures (200
+//! of them) and so do we, on the clip's own frames by default (`train_frames` limits that to the
+//! first frames, what a call has at its start); they travel in the setup, quantized, and the
+//! encoder codes with the quantized copies, so both ends hold the same numbers.
+
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use glam::Vec2;
+
+use super::motion::MotionCoder;
+use super::packet::{seal_setup, FaceParams, FrameParams, FRAME_OVERHEAD};
+use super::pca::{dequantize, quantize, Basis, COEFF_BITS};
+use super::setup::{quantize_vertex, AreaCoder, Setup};
+use super::toi::{self, Placement, AREAS};
+use crate::analysis::Analyzer;
+use crate::capture::{FrameSource, SourceInfo};
+use crate::gpu::kernels::{BlendParams, Kernels, WarpSample};
+use crate::model::adapt::{AdaptedMesh, Adapter, EomOrder, Targets};
+use crate::model::FaceModel;
+
+/// What the texture coder does (the thesis's Table 5.2 ablation).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum TextureMode {
+    /// The reference texture only.
+    Off,
+    /// Active textures pasted without blending.
+    Hard,
+    /// Active textures with the Gaussian transition and the border low-pass (the thesis).
+    Blend,
+}
+
+#[derive(Clone, Debug)]
+pub struct EncoderConfig {
+    /// Target rate of the frame packets, kbit/s.
+    pub kbps: f32,
+    pub textures: TextureMode,
+    /// Eigen textures per area at most (default: the thesis's 25 / 12, scaled down below
+    /// 16 kbit/s, where fewer coefficients a frame can go anyway).
+    pub bases: Option<usize>,
+    /// Deformation coefficients of the motion coder, and their step.
+    pub motion_coeffs: Option<usize>,
+    pub motion_step: Option<f32>,
+    pub jpeg_quality: u8,
+    /// Train the bases on the first frames only (default: every frame, the thesis).
+    pub train_frames: Option<usize>,
+    /// Correlation thresholds per area (default: the thesis's).
+    pub thresholds: [f32; 9],
+}
+
+impl EncoderConfig {
+    pub fn new(kbps: f32) -> Self {
+        Self {
+            kbps,
+            textures: TextureMode::Blend,
+            bases: None,
+            motion_coeffs: None,
+            motion_step: None,
+            jpeg_quality: 85,
+            train_frames: None,
+            thresholds: AREAS.map(|a| a.threshold()),
+        }
+    }
+
+    fn rate_factor(&self) -> f32 {
+        (self.kbps / 16.0).clamp(1.0 / 3.0, 1.0)
+    }
+}
+
+/// One pass of analysis over a clip: every frame's adapted mesh and textures of interest.
+pub struct Analysis {
+    pub info: SourceInfo,
+    pub frames: usize,
+    pub reference_index: usize,
+    pub reference_rgba: Vec<u8>,
+    /// Depth of the reference mesh.
+    pub reference_depth: Vec<f32>,
+    /// Per frame: the adapted mesh's image positions (None: no face).
+    pub meshes: Vec<Option<Vec<Vec2>>>,
+    pub placements: Vec<Placement>,
+    pub table: Vec<WarpSample>,
+    /// Per frame with a mesh: each area's eq. 5.6 vector.
+    pub textures: Vec<Option<Vec<Vec<f32>>>>,
+    pub seconds: f64,
+}
+
+/// Reads `src` once: analysis, adaptation of `model` (tracked frame to frame), and from the
+/// first frame with a face on, the textures of interest through each frame's mesh.
+pub fn analyse(
+    k: &dyn Kernels,
+    src: &mut dyn FrameSource,
+    model: FaceModel,
+    max_frames: Option<usize>,
+    progress: bool,
+) -> Result<Analysis> {
+    let info = src.info().clone();
+    if info.width == 0 || info.height == 0 {
+        bail!("{}: zero-size frames", info.description);
+    }
+    let mut analyzer = Analyzer::new(info.width, info.height);
+    if info.fps_num > 0 && info.fps_den > 0 {
+        analyzer.set_frame_rate(info.fps_num as f32 / info.fps_den as f32);
+    }
+    let order = if k.name() == "cpu" {
+        EomOrder::Sequential
+    } else {
+        EomOrder::Coloured
+    };
+    let adapter = Adapter::new(model, order);
+    let triangles = adapter.model.mesh.triangles.clone();
+    let mut prev: Option<AdaptedMesh> = None;
+    let mut meshes = Vec::new();
+    let mut textures = Vec::new();
+    // (frame index, pixels, depth, placements, warp table) of the reference frame.
+    type Reference = (usize, Vec<u8>, Vec<f32>, Vec<Placement>, Vec<WarpSample>);
+    let mut reference: Option<Reference> = None;
+    let start = Instant::now();
+    let mut last = Instant::now();
+    while max_frames.is_none_or(|m| meshes.len() < m) {
+        let Some(frame) = src.next_frame()? else {
+            break;
+        };
+        if frame.width != info.width || frame.height != info.height {
+            bail!(
+                "{}: frame {} is {}x{}, the stream {}x{}",
+                info.description,
+                meshes.len(),
+                frame.width,
+                frame.height,
+                info.width,
+                info.height
+            );
+        }
+        let i = meshes.len();
+        let a = analyzer.process(k, &frame.rgba, i as u64);
+        let adapted = a
+            .features
+            .as_ref()
+            .and_then(|f| adapter.track(k, &a.planes.y, Targets::Points(&f.points), prev.as_ref()));
+        prev = adapted.clone();
+        let mesh = adapted.as_ref().map(|m| m.fine.clone());
+        if reference.is_none() {
+            if let Some(m) = &adapted {
+                let top = m.fine.iter().map(|p| p.y).fold(f32::INFINITY, f32::min);
+                let lm = &adapter.model.mesh.landmarks;
+                let p = |j: usize| m.fine[lm[j] as usize];
+                if let Some(pl) = toi::place(&p, top) {
+                    let table = toi::warp_table(&pl, &m.fine, &triangles);
+                    let depth = m.vertices.iter().map(|v| v.z).collect();
+                    reference = Some((i, frame.rgba.clone(), depth, pl, table));
+                }
+            }
+        }
+        let tex = match (&reference, &mesh) {
+            (Some((_, _, _, pl, table)), Some(m)) => {
+                let v: Vec<[f32; 2]> = m.iter().map(|p| [p.x, p.y]).collect();
+                Some(toi::extract(
+                    k,
+                    pl,
+                    table,
+                    &frame.rgba,
+                    info.width,
+                    info.height,
+                    &v,
+                ))
+            }
+            _ => None,
+        };
+        meshes.push(if reference.is_some() { mesh } else { None });
+        textures.push(tex);
+        if progress && last.elapsed() > Duration::from_secs(1) {
+            last = Instant::now();
+            let fps = meshes.len() as f64 / start.elapsed().as_secs_f64();
+            match info.frames {
+                Some(t) => eprintln!("encode: analysed {}/{t} frames, {fps:.1} fps", meshes.len()),
+                None => eprintln!("encode: analysed {} frames, {fps:.1} fps", meshes.len()),
+            }
+        }
+    }
+    let Some((reference_index, reference_rgba, reference_depth, placements, table)) = reference
+    else {
+        bail!(
+            "{}: no face found in {} frames: nothing to code a face model from",
+            info.description,
+            meshes.len()
+        );
+    };
+    Ok(Analysis {
+        frames: meshes.len(),
+        info,
+        reference_index,
+        reference_rgba,
+        reference_depth,
+        meshes,
+        placements,
+        table,
+        textures,
+        seconds: start.elapsed().as_secs_f64(),
+    })
+}
+
+/// The encoded stream and what it cost.
+pub struct Encoded {
+    pub setup: Vec<u8>,
+    pub frames: Vec<Vec<u8>>,
+    pub report: Report,
+}
+
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct Report {
+    pub frames: usize,
+    pub face_frames: usize,
+    /// Mean bits a frame of the pose and deformation (face frames).
+    pub motion_bits: f64,
+    /// Mean bits a frame of the textures.
+    pub texture_bits: f64,
+    /// RMS over vertices and face frames of the decoded mesh's offset from the adapted one, px.
+    pub motion_rms_px: f64,
+    /// The same with unquantized pose and coefficients: what the basis cannot represent.
+    pub motion_basis_rms_px: f64,
+    /// Per area: frames detected active, and frames it was sent.
+    pub active: Vec<usize>,
+    pub sent: Vec<usize>,
+    /// Highest frame-packet rate over any one-second window, kbit/s.
+    pub peak_kbps_1s: f64,
+    pub setup_reference_bytes: usize,
+    pub setup_bases_bytes: usize,
+}
+
+fn jpeg(rgba: &[u8], w: u32, h: u32, quality: u8) -> Result<Vec<u8>> {
+    let rgb: Vec<u8> = rgba
+        .chunks_exact(4)
+        .flat_map(|p| [p[0], p[1], p[2]])
+        .collect();
+    let mut out = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, quality)
+        .encode(&rgb, w, h, image::ExtendedColorType::Rgb8)
+        .context("reference frame: JPEG encoding")?;
+    Ok(out)
+}
+
+fn even_pick<T: Clone>(v: &[T], n: usize) -> Vec<T> {
+    if v.len() <= n {
+        return v.to_vec();
+    }
+    (0..n).map(|i| v[i * v.len() / n].clone()).collect()
+}
+
+/// Codes an analysed clip.
+pub fn encode(k: &dyn Kernels, an: &Analysis, cfg: &EncoderConfig) -> Result<Encoded> {
+    let (w, h) = (an.info.width, an.info.height);
+    let fps = if an.info.fps_num > 0 && an.info.fps_den > 0 {
+        an.info.fps_num as f64 / an.info.fps_den as f64
+    } else {
+        25.0
+    };
+    let train_end = cfg.train_frames.unwrap_or(an.frames).min(an.frames);
+    let reference_mesh: Vec<Vec2> = an.meshes[an.reference_index]
+        .as_ref()
+        .map(|m| {
+            m.iter()
+                .map(|p| Vec2::new(quantize_vertex(p.x), quantize_vertex(p.y)))
+                .collect()
+        })
+        .context("reference frame lost its mesh")?;
+    let f = cfg.rate_factor();
+    let motion_n = cfg
+        .motion_coeffs
+        .unwrap_or((16.0 * f).round() as usize)
+        .min(64);
+    let motion_step = cfg.motion_step.unwrap_or(2.0 / f).max(0.05);
+    let training: Vec<Vec<Vec2>> = an.meshes[..train_end].iter().flatten().cloned().collect();
+    let motion = MotionCoder::train(
+        reference_mesh.clone(),
+        &even_pick(&training, 400),
+        motion_n,
+        motion_step,
+    );
+
+    // The reference textures of interest, in the original (detection, eq. 5.5) and as decoded
+    // (what a frame without an update shows).
+    let reference_jpeg = jpeg(&an.reference_rgba, w, h, cfg.jpeg_quality)?;
+    let decoded_ref = super::decoder::decode_reference(&reference_jpeg, w, h)?;
+    let ref_v: Vec<[f32; 2]> = reference_mesh.iter().map(|p| [p.x, p.y]).collect();
+    let x_ref_orig = an.textures[an.reference_index]
+        .clone()
+        .context("reference frame lost its textures")?;
+    let x_ref_dec = toi::extract(
+        k,
+        &an.placements,
+        &an.table,
+        decoded_ref.as_raw(),
+        w,
+        h,
+        &ref_v,
+    );
+
+    let pls = &an.placements;
+    let active = |i: usize, a: usize| -> bool {
+        an.textures[i]
+            .as_ref()
+            .is_some_and(|t| toi::correlation(&pls[a], &x_ref_orig[a], &t[a]) < cfg.thresholds[a])
+    };
+    // Bases: each own-basis area on its active textures and its partner's mirrored ones.
+    let mut areas: Vec<AreaCoder> = pls
+        .iter()
+        .map(|pl| AreaCoder {
+            placement: pl.clone(),
+            basis: None,
+            coeffs: 0,
+        })
+        .collect();
+    if cfg.textures != TextureMode::Off {
+        for (a, area) in AREAS.iter().enumerate() {
+            if area.mirror_of().is_some() {
+                continue;
+            }
+            let partner = AREAS.iter().position(|b| b.mirror_of() == Some(*area));
+            let mut own = Vec::new();
+            let mut mirrored = Vec::new();
+            for i in 0..train_end {
+                if let Some(t) = &an.textures[i] {
+                    if active(i, a) {
+                        own.push(t[a].clone());
+                    }
+                    if let Some(b) = partner {
+                        if active(i, b) {
+                            mirrored.push(toi::mirror(&pls[b], &t[b]));
+                        }
+                    }
+                }
+            }
+            let mut samples = even_pick(&own, 200);
+            samples.extend(even_pick(&mirrored, 200));
+            if samples.len() < 4 {
+                continue;
+            }
+            let cap = cfg
+                .bases
+                .unwrap_or((area.bases() as f32 * f).round() as usize)
+                .clamp(1, 32);
+            let n = cap.min(samples.len() - 1);
+            if let Some(b) = Basis::train(&samples, n, true) {
+                let n = b.rows.len().min(n) as u8;
+                areas[a].basis = Some(b);
+                areas[a].coeffs = n;
+                if let Some(pb) = partner {
+                    areas[pb].coeffs = n;
+                }
+            }
+        }
+    }
+    let blend = match cfg.textures {
+        TextureMode::Hard => BlendParams {
+            gaussian: false,
+            smooth_border: false,
+            ..Default::default()
+        },
+        _ => BlendParams::default(),
+    };
+    let setup = Setup {
+        width: w,
+        height: h,
+        fps_num: if an.info.fps_num > 0 {
+            an.info.fps_num
+        } else {
+            25
+        },
+        fps_den: if an.info.fps_den > 0 {
+            an.info.fps_den
+        } else {
+            1
+        },
+        frames: an.frames as u32,
+        reference_jpeg,
+        depth: an.reference_depth.clone(),
+        motion,
+        areas,
+        blend,
+    };
+    let body = setup.to_bytes();
+    let setup_packet = seal_setup(&body);
+    // Code with exactly what the decoder will read.
+    let setup = Setup::from_bytes(&body)?;
+    let layout = setup.layout();
+
+    let budget = cfg.kbps as f64 * 1000.0 / fps;
+    let burst = 2.0 * budget;
+    let mut credit = 0.0f64;
+    let mut report = Report {
+        frames: an.frames,
+        active: vec![0; 9],
+        sent: vec![0; 9],
+        setup_reference_bytes: setup.reference_jpeg.len(),
+        ..Default::default()
+    };
+    let mut motion_err = (0.0f64, 0usize);
+    let mut basis_err = 0.0f64;
+    let mut frames = Vec::with_capacity(an.frames);
+    for i in 0..an.frames {
+        credit += budget;
+        let seq = (i % 256) as u8;
+        let (Some(mesh), Some(tex)) = (&an.meshes[i], &an.textures[i]) else {
+            let p = FrameParams { seq, face: None };
+            let bytes = p.write(&layout)?;
+            credit -= 8.0 * (bytes.len() + 1) as f64;
+            frames.push(bytes);
+            continue;
+        };
+        let (pose, coeffs) = setup.motion.encode(mesh);
+        let decoded = setup.motion.decode(&pose, &coeffs);
+        for (p, q) in decoded.iter().zip(mesh) {
+            motion_err.0 += p.distance_squared(*q) as f64;
+            motion_err.1 += 1;
+        }
+        for (p, q) in setup.motion.project_exact(mesh).iter().zip(mesh) {
+            basis_err += p.distance_squared(*q) as f64;
+        }
+        let fixed_bits = 8 * (FRAME_OVERHEAD + 1) + 1;
+        let motion_bits: u32 = pose
+            .iter()
+            .zip(&layout.pose_k)
+            .map(|(&v, &kk)| super::bits::BitWriter::se_len(v, kk as u32))
+            .chain(
+                coeffs
+                    .iter()
+                    .zip(&layout.motion_k)
+                    .map(|(&v, &kk)| super::bits::BitWriter::se_len(v, kk as u32)),
+            )
+            .sum();
+        let flags = layout.area_coeffs.iter().filter(|&&n| n > 0).count();
+        let mandatory = (fixed_bits + motion_bits as usize + flags) as f64;
+        let room = (credit + burst - mandatory).max(0.0);
+        let textures =
+            choose_textures(&setup, tex, &x_ref_dec, cfg, &x_ref_orig, room, &mut report);
+        let p = FrameParams {
+            seq,
+            face: Some(FaceParams {
+                pose,
+                motion: coeffs,
+                textures,
+            }),
+        };
+        let bytes = p.write(&layout)?;
+        // One byte of container length a packet (they are under 128 bytes at these rates).
+        let spent = 8.0 * (bytes.len() + 1) as f64;
+        credit -= spent;
+        report.face_frames += 1;
+        report.motion_bits += motion_bits as f64;
+        report.texture_bits += spent - mandatory;
+        frames.push(bytes);
+    }
+    if report.face_frames > 0 {
+        report.motion_bits /= report.face_frames as f64;
+        report.texture_bits /= report.face_frames as f64;
+    }
+    report.motion_rms_px = (motion_err.0 / motion_err.1.max(1) as f64).sqrt();
+    report.motion_basis_rms_px = (basis_err / motion_err.1.max(1) as f64).sqrt();
+    let win = fps.round().max(1.0) as usize;
+    let sizes: Vec<usize> = frames.iter().map(|f| f.len() + 1).collect();
+    report.peak_kbps_1s = sizes
+        .windows(win.min(sizes.len()).max(1))
+        .map(|s| s.iter().sum::<usize>() as f64 * 8.0 / (s.len() as f64 / fps) / 1000.0)
+        .fold(0.0, f64::max);
+    report.setup_bases_bytes = setup
+        .areas
+        .iter()
+        .filter_map(|a| a.basis.as_ref())
+        .map(|b| b.quantized_with(1.0, 31).1.len())
+        .sum();
+    Ok(Encoded {
+        setup: setup_packet,
+        frames,
+        report,
+    })
+}
+
+/// The rate control's texture choice for one frame: among the active areas, the coefficient
+/// counts that remove the most squared error (weighted by the pixels an area covers) per bit,
+/// greedily along each area's gain-per-bit hull, within `room` bits.
+fn choose_textures(
+    setup: &Setup,
+    tex: &[Vec<f32>],
+    x_ref: &[Vec<f32>],
+    cfg: &EncoderConfig,
+    x_ref_orig: &[Vec<f32>],
+    room: f64,
+    report: &mut Report,
+) -> Vec<Option<Vec<u8>>> {
+    let na = setup.areas.len();
+    // gains[a][j]: error removed by j coefficients; levels[a]: the quantized coefficients.
+    let mut gains: Vec<Vec<f64>> = vec![vec![0.0]; na];
+    let mut levels: Vec<Vec<u8>> = vec![Vec::new(); na];
+    for a in 0..na {
+        let pl = &setup.areas[a].placement;
+        if toi::correlation(pl, &x_ref_orig[a], &tex[a]) >= cfg.thresholds[a] {
+            continue;
+        }
+        report.active[a] += 1;
+        let Some((basis, mirrored)) = setup.basis_of(a) else {
+            continue;
+        };
+        let n = setup.areas[a].coeffs as usize;
+        let x = if mirrored {
+            toi::mirror(pl, &tex[a])
+        } else {
+            tex[a].clone()
+        };
+        let xr = if mirrored {
+            toi::mirror(pl, &x_ref[a])
+        } else {
+            x_ref[a].clone()
+        };
+        let weight = pl.pixels() as f64 / pl.dim() as f64;
+        let err = |v: &[f32]| -> f64 {
+            v.iter()
+                .zip(&x)
+                .map(|(p, q)| ((p - q) as f64).powi(2))
+                .sum()
+        };
+        let e_none = err(&xr);
+        let y = basis.project(&x, n);
+        let lv: Vec<u8> = y
+            .iter()
+            .zip(&basis.sigma)
+            .map(|(&v, &s)| quantize(v, s) as u8)
+            .collect();
+        let mut r = basis.mean.clone();
+        let mut g = vec![0.0];
+        for (j, &l) in lv.iter().enumerate() {
+            let c = dequantize(l as u32, basis.sigma[j]);
+            for (v, b) in r.iter_mut().zip(&basis.rows[j]) {
+                *v += c * b;
+            }
+            g.push(weight * (e_none - err(&r)));
+        }
+        gains[a] = g;
+        levels[a] = lv;
+    }
+    let cost = |j: usize| {
+        if j == 0 {
+            0.0
+        } else {
+            (5 + COEFF_BITS as usize * j) as f64
+        }
+    };
+    let mut chosen = vec![0usize; na];
+    let mut left = room;
+    loop {
+        let mut best: Option<(f64, usize, usize)> = None;
+        for a in 0..na {
+            let j0 = chosen[a];
+            for j in j0 + 1..gains[a].len() {
+                let dc = cost(j) - cost(j0);
+                if dc > left {
+                    break;
+                }
+                let ratio = (gains[a][j] - gains[a][j0]) / dc;
+                if ratio > 0.0 && best.is_none_or(|b| ratio > b.0) {
+                    best = Some((ratio, a, j));
+                }
+            }
+        }
+        let Some((_, a, j)) = best else {
+            break;
+        };
+        left -= cost(j) - cost(chosen[a]);
+        chosen[a] = j;
+    }
+    (0..na)
+        .map(|a| {
+            (chosen[a] > 0).then(|| {
+                report.sent[a] += 1;
+                levels[a][..chosen[a]].to_vec()
+            })
+        })
+        .collect()
+}

@@ -1,0 +1,250 @@
+//! Motion coding (thesis §6.1 item 6, after Tao & Huang's PCA of animation parameters): the
+//! adapted mesh of a frame as a similarity (translation, scale, roll about the reference mesh's
+//! centre) of the reference mesh plus a deformation in a person-specific PCA basis of vertex
+//! displacements, each quantized and Exp-Golomb coded. Every frame is coded on its own (no
+//! prediction from the previous one), so a lost packet costs that frame alone.
+
+use glam::Vec2;
+
+use super::pca::Basis;
+
+/// p' = c + t + s·R(θ)·(p − c).
+#[derive(Clone, Copy, Debug, PartialEq, Default)]
+pub struct Similarity {
+    pub t: Vec2,
+    pub ln_s: f32,
+    pub angle: f32,
+}
+
+impl Similarity {
+    pub fn apply(&self, c: Vec2, p: Vec2) -> Vec2 {
+        let s = self.ln_s.exp();
+        let (sn, co) = self.angle.sin_cos();
+        let d = p - c;
+        c + self.t + s * Vec2::new(co * d.x - sn * d.y, sn * d.x + co * d.y)
+    }
+
+    pub fn invert(&self, c: Vec2, p: Vec2) -> Vec2 {
+        let s = (-self.ln_s).exp();
+        let (sn, co) = self.angle.sin_cos();
+        let d = p - c - self.t;
+        c + s * Vec2::new(co * d.x + sn * d.y, -sn * d.x + co * d.y)
+    }
+
+    /// Least-squares similarity taking `from` onto `to` about `c` (Umeyama, 2-D).
+    pub fn fit(c: Vec2, from: &[Vec2], to: &[Vec2]) -> Similarity {
+        let n = from.len().min(to.len()).max(1) as f32;
+        let mf = from.iter().map(|p| *p - c).sum::<Vec2>() / n;
+        let mt = to.iter().map(|p| *p - c).sum::<Vec2>() / n;
+        let (mut a, mut b, mut var) = (0.0f32, 0.0f32, 0.0f32);
+        for (p, q) in from.iter().zip(to) {
+            let (d, e) = (*p - c - mf, *q - c - mt);
+            a += d.dot(e);
+            b += d.perp_dot(e);
+            var += d.length_squared();
+        }
+        if var <= 1e-9 {
+            return Similarity {
+                t: mt - mf,
+                ..Default::default()
+            };
+        }
+        let angle = b.atan2(a);
+        let s = (a * a + b * b).sqrt() / var;
+        let (sn, co) = angle.sin_cos();
+        let rot = Vec2::new(co * mf.x - sn * mf.y, sn * mf.x + co * mf.y);
+        Similarity {
+            t: mt - s * rot,
+            ln_s: s.max(1e-6).ln(),
+            angle,
+        }
+    }
+}
+
+/// What the decoder needs to rebuild a frame's mesh: the reference vertices (image positions),
+/// the pose quantizer steps, the deformation basis and its coefficient step.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MotionCoder {
+    pub reference: Vec<Vec2>,
+    pub centre: Vec2,
+    /// Steps of translation (px), log scale and angle (rad).
+    pub pose_step: [f32; 3],
+    pub basis: Basis,
+    /// Coefficient step (the basis rows are unit vectors over all 2V coordinates).
+    pub step: f32,
+}
+
+/// The deformation of `mesh` relative to the reference once `pose` is undone: 2V values.
+pub fn deformation(reference: &[Vec2], centre: Vec2, pose: &Similarity, mesh: &[Vec2]) -> Vec<f32> {
+    mesh.iter()
+        .zip(reference)
+        .flat_map(|(p, r)| {
+            let d = pose.invert(centre, *p) - *r;
+            [d.x, d.y]
+        })
+        .collect()
+}
+
+/// Exp-Golomb order for values of spread `sigma` in units of `step`.
+pub fn golomb_order(sigma: f32, step: f32) -> u8 {
+    let r = (sigma / step.max(1e-6)).max(1.0);
+    (r.log2() - 0.5).clamp(0.0, 12.0) as u8
+}
+
+impl MotionCoder {
+    /// Trains the deformation basis (uncentred PCA: zero is the reference shape) on the meshes
+    /// of `training`, keeping `n` components.
+    pub fn train(reference: Vec<Vec2>, training: &[Vec<Vec2>], n: usize, step: f32) -> Self {
+        let centre = reference.iter().copied().sum::<Vec2>() / reference.len().max(1) as f32;
+        let samples: Vec<Vec<f32>> = training
+            .iter()
+            .map(|m| {
+                let pose = Similarity::fit(centre, &reference, m);
+                deformation(&reference, centre, &pose, m)
+            })
+            .collect();
+        let basis = Basis::train(&samples, n, false).unwrap_or(Basis {
+            mean: vec![0.0; reference.len() * 2],
+            rows: Vec::new(),
+            sigma: Vec::new(),
+        });
+        let (basis, _) = basis.quantized();
+        MotionCoder {
+            reference,
+            centre,
+            pose_step: [0.25, 1.0 / 512.0, 1.0 / 512.0],
+            basis,
+            step,
+        }
+    }
+
+    pub fn orders(&self) -> ([u8; 4], Vec<u8>) {
+        // Head motion of a call: ~±10 px, ±5 % scale, ±3° roll.
+        let pose = [
+            golomb_order(8.0, self.pose_step[0]),
+            golomb_order(8.0, self.pose_step[0]),
+            golomb_order(0.03, self.pose_step[1]),
+            golomb_order(0.03, self.pose_step[2]),
+        ];
+        let m = self
+            .basis
+            .sigma
+            .iter()
+            .map(|&s| golomb_order(s, self.step))
+            .collect();
+        (pose, m)
+    }
+
+    /// Quantized pose and coefficients of a mesh.
+    pub fn encode(&self, mesh: &[Vec2]) -> ([i32; 4], Vec<i32>) {
+        let pose = Similarity::fit(self.centre, &self.reference, mesh);
+        let q = |v: f32, s: f32| (v / s).round().clamp(-1e6, 1e6) as i32;
+        let qp = [
+            q(pose.t.x, self.pose_step[0]),
+            q(pose.t.y, self.pose_step[0]),
+            q(pose.ln_s, self.pose_step[1]),
+            q(pose.angle, self.pose_step[2]),
+        ];
+        // Project with the quantized pose, so the coefficients absorb its rounding.
+        let pose = self.pose(&qp);
+        let d = deformation(&self.reference, self.centre, &pose, mesh);
+        let n = self.basis.rows.len();
+        let c = self
+            .basis
+            .project(&d, n)
+            .iter()
+            .map(|&v| q(v, self.step))
+            .collect();
+        (qp, c)
+    }
+
+    /// The mesh through the basis without quantization (what the basis alone loses).
+    pub fn project_exact(&self, mesh: &[Vec2]) -> Vec<Vec2> {
+        let pose = Similarity::fit(self.centre, &self.reference, mesh);
+        let d = deformation(&self.reference, self.centre, &pose, mesh);
+        let y = self.basis.project(&d, self.basis.rows.len());
+        let d = self.basis.reconstruct(&y);
+        self.reference
+            .iter()
+            .enumerate()
+            .map(|(i, r)| pose.apply(self.centre, *r + Vec2::new(d[2 * i], d[2 * i + 1])))
+            .collect()
+    }
+
+    pub fn pose(&self, q: &[i32; 4]) -> Similarity {
+        Similarity {
+            t: Vec2::new(q[0] as f32, q[1] as f32) * self.pose_step[0],
+            ln_s: (q[2] as f32 * self.pose_step[1]).clamp(-3.0, 3.0),
+            angle: q[3] as f32 * self.pose_step[2],
+        }
+    }
+
+    /// The mesh a decoder rebuilds from the quantized values.
+    pub fn decode(&self, pose: &[i32; 4], coeffs: &[i32]) -> Vec<Vec2> {
+        let pose = self.pose(pose);
+        let y: Vec<f32> = coeffs.iter().map(|&c| c as f32 * self.step).collect();
+        let d = self.basis.reconstruct(&y);
+        self.reference
+            .iter()
+            .enumerate()
+            .map(|(i, r)| pose.apply(self.centre, *r + Vec2::new(d[2 * i], d[2 * i + 1])))
+            .collect()
+    }
+
+    /// Scale of a decoded pose (the depth follows it).
+    pub fn scale(&self, pose: &[i32; 4]) -> f32 {
+        self.pose(pose).ln_s.exp()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_similarity_is_recovered_and_inverted() {
+        let c = Vec2::new(50.0, 40.0);
+        let pts: Vec<Vec2> = (0..20)
+            .map(|i| Vec2::new((i * 7 % 23) as f32 * 3.0, (i * 5 % 17) as f32 * 4.0))
+            .collect();
+        let truth = Similarity {
+            t: Vec2::new(3.5, -2.0),
+            ln_s: 0.05f32,
+            angle: 0.04,
+        };
+        let moved: Vec<Vec2> = pts.iter().map(|p| truth.apply(c, *p)).collect();
+        let fit = Similarity::fit(c, &pts, &moved);
+        assert!((fit.t - truth.t).length() < 1e-3, "{fit:?}");
+        assert!((fit.ln_s - truth.ln_s).abs() < 1e-4 && (fit.angle - truth.angle).abs() < 1e-4);
+        for (p, q) in pts.iter().zip(&moved) {
+            assert!((fit.invert(c, *q) - *p).length() < 1e-3);
+        }
+    }
+
+    #[test]
+    fn a_deformation_in_the_training_span_is_coded_to_the_step() {
+        let reference: Vec<Vec2> = (0..40)
+            .map(|i| Vec2::new((i % 8) as f32 * 10.0, (i / 8) as f32 * 10.0))
+            .collect();
+        // One mode: the bottom row moves down (a mouth opening), at varying strength.
+        let mode = |a: f32| -> Vec<Vec2> {
+            reference
+                .iter()
+                .map(|p| *p + Vec2::new(0.0, if p.y >= 40.0 { a } else { 0.0 }))
+                .collect()
+        };
+        let training: Vec<Vec<Vec2>> = (0..20).map(|k| mode(k as f32 * 0.5)).collect();
+        let coder = MotionCoder::train(reference.clone(), &training, 4, 0.5);
+        let target = mode(6.3);
+        let (pose, c) = coder.encode(&target);
+        let back = coder.decode(&pose, &c);
+        let rms = (back
+            .iter()
+            .zip(&target)
+            .map(|(a, b)| a.distance_squared(*b))
+            .sum::<f32>()
+            / target.len() as f32)
+            .sqrt();
+        assert!(rms < 0.2, "rms {rms}");
+    }
+}

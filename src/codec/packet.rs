@@ -1,0 +1,346 @@
+//! The two packets (DESIGN.md "Bitstream"): a setup, once, on the reliable path, and a frame
+//! packet per frame, a datagram. Both start with one byte, version (high nibble) and kind (low
+//! nibble), and end with a checksum; every count is checked against what is left before
+//! anything is allocated.
+//!
+//! Frame packet: kind byte, sequence number (8 bits, wraps), the fields bit-packed (see
+//! `FrameParams::write`), the low 16 bits of the CRC-32 of everything before it. A frame packet
+//! needs nothing but the setup: no field refers to another frame.
+//!
+//! Setup: kind byte, uncompressed length (u32), the zlib-deflated body, CRC-32 of everything
+//! before it.
+
+use std::io::Read;
+
+use anyhow::{anyhow, bail, Result};
+
+use super::bits::{BitReader, BitWriter};
+
+pub const VERSION: u8 = 1;
+pub const KIND_SETUP: u8 = 1;
+pub const KIND_FRAME: u8 = 2;
+/// Largest setup body a decoder inflates (a 4K reference frame and every basis fit many times).
+pub const MAX_SETUP_BODY: usize = 64 << 20;
+/// Largest frame packet (the datagram size of the link is far below).
+pub const MAX_FRAME_PACKET: usize = 4096;
+
+/// A bounded little-endian reader over a byte slice.
+pub struct Reader<'a> {
+    bytes: &'a [u8],
+    pos: usize,
+}
+
+impl<'a> Reader<'a> {
+    pub fn new(bytes: &'a [u8]) -> Self {
+        Self { bytes, pos: 0 }
+    }
+    pub fn remaining(&self) -> usize {
+        self.bytes.len() - self.pos
+    }
+    /// Errors unless `n` more bytes are there (check before allocating for them).
+    pub fn need(&self, n: usize) -> Result<()> {
+        if n > self.remaining() {
+            bail!(
+                "setup truncated: {n} bytes needed at {}, {} left",
+                self.pos,
+                self.remaining()
+            );
+        }
+        Ok(())
+    }
+    pub fn take(&mut self, n: usize) -> Result<&'a [u8]> {
+        self.need(n)?;
+        let s = &self.bytes[self.pos..self.pos + n];
+        self.pos += n;
+        Ok(s)
+    }
+    pub fn u8(&mut self) -> Result<u8> {
+        Ok(self.take(1)?[0])
+    }
+    pub fn u16(&mut self) -> Result<u16> {
+        let b = self.take(2)?;
+        Ok(u16::from_le_bytes([b[0], b[1]]))
+    }
+    pub fn i16(&mut self) -> Result<i16> {
+        Ok(self.u16()? as i16)
+    }
+    pub fn u32(&mut self) -> Result<u32> {
+        let b = self.take(4)?;
+        Ok(u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+    }
+    pub fn f32(&mut self) -> Result<f32> {
+        let v = f32::from_bits(self.u32()?);
+        if !v.is_finite() {
+            bail!("setup holds a non-finite number at {}", self.pos - 4);
+        }
+        Ok(v)
+    }
+}
+
+/// Little-endian writing helpers for the setup body.
+pub trait Put {
+    fn u8(&mut self, v: u8);
+    fn u16(&mut self, v: u16);
+    fn u32(&mut self, v: u32);
+    fn f32(&mut self, v: f32);
+}
+
+impl Put for Vec<u8> {
+    fn u8(&mut self, v: u8) {
+        self.push(v)
+    }
+    fn u16(&mut self, v: u16) {
+        self.extend_from_slice(&v.to_le_bytes())
+    }
+    fn u32(&mut self, v: u32) {
+        self.extend_from_slice(&v.to_le_bytes())
+    }
+    fn f32(&mut self, v: f32) {
+        self.extend_from_slice(&v.to_le_bytes())
+    }
+}
+
+fn kind_byte(kind: u8) -> u8 {
+    (VERSION << 4) | kind
+}
+
+/// The kind of a packet after checking its version, or an error.
+pub fn kind_of(packet: &[u8]) -> Result<u8> {
+    let &b = packet.first().ok_or_else(|| anyhow!("empty packet"))?;
+    if b >> 4 != VERSION {
+        bail!("packet of bitstream version {} (this is {VERSION})", b >> 4);
+    }
+    match b & 15 {
+        k @ (KIND_SETUP | KIND_FRAME) => Ok(k),
+        k => bail!("unknown packet kind {k}"),
+    }
+}
+
+/// Wraps a setup body: deflate, length, CRC-32.
+pub fn seal_setup(body: &[u8]) -> Vec<u8> {
+    let mut out = vec![kind_byte(KIND_SETUP)];
+    out.u32(body.len() as u32);
+    let mut z = flate2::write::ZlibEncoder::new(out, flate2::Compression::best());
+    // Writing into a Vec cannot fail.
+    let _ = std::io::Write::write_all(&mut z, body);
+    let mut out = z.finish().unwrap_or_default();
+    let crc = crc32fast::hash(&out);
+    out.u32(crc);
+    out
+}
+
+/// The body of a setup packet, checked and inflated (bounded by `MAX_SETUP_BODY`).
+pub fn open_setup(packet: &[u8]) -> Result<Vec<u8>> {
+    if kind_of(packet)? != KIND_SETUP {
+        bail!("expected a setup packet");
+    }
+    if packet.len() < 9 {
+        bail!("setup packet truncated ({} bytes)", packet.len());
+    }
+    let (data, crc) = packet.split_at(packet.len() - 4);
+    let want = u32::from_le_bytes([crc[0], crc[1], crc[2], crc[3]]);
+    if crc32fast::hash(data) != want {
+        bail!("setup packet checksum mismatch");
+    }
+    let len = u32::from_le_bytes([data[1], data[2], data[3], data[4]]) as usize;
+    if len > MAX_SETUP_BODY {
+        bail!("setup body of {len} bytes (at most {MAX_SETUP_BODY})");
+    }
+    let mut body = Vec::with_capacity(len);
+    flate2::read::ZlibDecoder::new(&data[5..])
+        .take(len as u64 + 1)
+        .read_to_end(&mut body)
+        .map_err(|e| anyhow!("setup body does not inflate: {e}"))?;
+    if body.len() != len {
+        bail!("setup body is {} bytes, its header says {len}", body.len());
+    }
+    Ok(body)
+}
+
+/// What one frame packet carries (quantized values; `codec::motion` and `codec::texture` give
+/// them meaning).
+#[derive(Clone, Debug, PartialEq, Eq, Default)]
+pub struct FrameParams {
+    pub seq: u8,
+    pub face: Option<FaceParams>,
+}
+
+#[derive(Clone, Debug, PartialEq, Eq, Default)]
+pub struct FaceParams {
+    /// Translation x, y, log scale, angle, in the setup's steps.
+    pub pose: [i32; 4],
+    /// Deformation coefficients, in the setup's step.
+    pub motion: Vec<i32>,
+    /// Per area: the 5-bit levels of its first coefficients, or None (the reference texture).
+    pub textures: Vec<Option<Vec<u8>>>,
+}
+
+/// The shape of the fields, from the setup: Exp-Golomb orders of the pose and of each motion
+/// coefficient, and how many coefficients each area may carry (0: never updated).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct FrameLayout {
+    pub pose_k: [u8; 4],
+    pub motion_k: Vec<u8>,
+    pub area_coeffs: Vec<u8>,
+}
+
+impl FrameLayout {
+    /// Bits of the texture part when `counts[a]` coefficients go for each area (0: none).
+    pub fn texture_bits(&self, counts: &[usize]) -> usize {
+        self.area_coeffs
+            .iter()
+            .zip(counts)
+            .filter(|(&n, _)| n > 0)
+            .map(|(_, &c)| 1 + if c > 0 { 5 + 5 * c } else { 0 })
+            .sum()
+    }
+}
+
+/// Bytes of a frame packet around its bits: kind, sequence, checksum.
+pub const FRAME_OVERHEAD: usize = 4;
+
+impl FrameParams {
+    pub fn write(&self, layout: &FrameLayout) -> Result<Vec<u8>> {
+        let mut w = BitWriter::new();
+        w.put_bool(self.face.is_some());
+        if let Some(f) = &self.face {
+            if f.motion.len() != layout.motion_k.len()
+                || f.textures.len() != layout.area_coeffs.len()
+            {
+                bail!("frame fields do not match the setup's layout");
+            }
+            for (v, &k) in f.pose.iter().zip(&layout.pose_k) {
+                w.put_se(*v, k as u32);
+            }
+            for (v, &k) in f.motion.iter().zip(&layout.motion_k) {
+                w.put_se(*v, k as u32);
+            }
+            for (t, &n) in f.textures.iter().zip(&layout.area_coeffs) {
+                if n == 0 {
+                    if t.is_some() {
+                        bail!("texture for an area the setup gives no basis");
+                    }
+                    continue;
+                }
+                w.put_bool(t.is_some());
+                if let Some(levels) = t {
+                    if levels.is_empty() || levels.len() > n as usize || levels.len() > 32 {
+                        bail!("{} coefficients for an area of {n}", levels.len());
+                    }
+                    w.put(levels.len() as u32 - 1, 5);
+                    for &l in levels {
+                        w.put(l as u32 & 31, 5);
+                    }
+                }
+            }
+        }
+        let mut out = vec![kind_byte(KIND_FRAME), self.seq];
+        out.extend(w.finish());
+        let crc = crc32fast::hash(&out) as u16;
+        out.u16(crc);
+        Ok(out)
+    }
+
+    pub fn read(packet: &[u8], layout: &FrameLayout) -> Result<FrameParams> {
+        if kind_of(packet)? != KIND_FRAME {
+            bail!("expected a frame packet");
+        }
+        if packet.len() < FRAME_OVERHEAD || packet.len() > MAX_FRAME_PACKET {
+            bail!("frame packet of {} bytes", packet.len());
+        }
+        let (data, crc) = packet.split_at(packet.len() - 2);
+        if crc32fast::hash(data) as u16 != u16::from_le_bytes([crc[0], crc[1]]) {
+            bail!("frame packet checksum mismatch");
+        }
+        let seq = data[1];
+        let mut r = BitReader::new(&data[2..]);
+        let face = if r.get_bool()? {
+            let mut pose = [0i32; 4];
+            for (v, &k) in pose.iter_mut().zip(&layout.pose_k) {
+                *v = r.get_se(k as u32)?;
+            }
+            let mut motion = Vec::with_capacity(layout.motion_k.len());
+            for &k in &layout.motion_k {
+                motion.push(r.get_se(k as u32)?);
+            }
+            let mut textures = Vec::with_capacity(layout.area_coeffs.len());
+            for &n in &layout.area_coeffs {
+                if n == 0 || !r.get_bool()? {
+                    textures.push(None);
+                    continue;
+                }
+                let count = r.get(5)? as usize + 1;
+                if count > n as usize {
+                    bail!("{count} coefficients for an area of {n}");
+                }
+                let mut levels = Vec::with_capacity(count);
+                for _ in 0..count {
+                    levels.push(r.get(5)? as u8);
+                }
+                textures.push(Some(levels));
+            }
+            Some(FaceParams {
+                pose,
+                motion,
+                textures,
+            })
+        } else {
+            None
+        };
+        Ok(FrameParams { seq, face })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn layout() -> FrameLayout {
+        FrameLayout {
+            pose_k: [2, 2, 1, 1],
+            motion_k: vec![3, 2, 0],
+            area_coeffs: vec![25, 0, 12],
+        }
+    }
+
+    #[test]
+    fn frame_packets_round_trip_and_reject_damage() {
+        let f = FrameParams {
+            seq: 200,
+            face: Some(FaceParams {
+                pose: [-40, 3, 0, -1],
+                motion: vec![17, -2, 0],
+                textures: vec![Some(vec![16, 31, 0]), None, None],
+            }),
+        };
+        let bytes = f.write(&layout()).unwrap();
+        assert_eq!(FrameParams::read(&bytes, &layout()).unwrap(), f);
+        for i in 0..bytes.len() {
+            let mut bad = bytes.clone();
+            bad[i] ^= 0x10;
+            assert!(
+                FrameParams::read(&bad, &layout()).is_err(),
+                "flip in byte {i}"
+            );
+        }
+        assert!(FrameParams::read(&bytes[..bytes.len() - 1], &layout()).is_err());
+        let none = FrameParams { seq: 1, face: None };
+        let b = none.write(&layout()).unwrap();
+        assert_eq!(b.len(), FRAME_OVERHEAD + 1);
+        assert_eq!(FrameParams::read(&b, &layout()).unwrap(), none);
+    }
+
+    #[test]
+    fn setup_bodies_round_trip_and_reject_damage() {
+        let body: Vec<u8> = (0..5000u32).map(|i| (i * 31 % 251) as u8).collect();
+        let p = seal_setup(&body);
+        assert_eq!(open_setup(&p).unwrap(), body);
+        let mut bad = p.clone();
+        bad[7] ^= 1;
+        assert!(open_setup(&bad).is_err());
+        assert!(open_setup(&p[..p.len() - 3]).is_err());
+        let mut v2 = p.clone();
+        v2[0] = (2 << 4) | KIND_SETUP;
+        assert!(open_setup(&v2).unwrap_err().to_string().contains("version"));
+    }
+}

@@ -1,0 +1,290 @@
+//! The setup packet's contents: the stream's size and rate, the reference frame (JPEG: the
+//! texture and the background), the reference mesh, the motion coder, and each area's placement,
+//! eigen textures and blending. The decoder has exactly the bases the encoder used: they travel
+//! here, quantized, and the encoder codes with the quantized copies.
+
+use anyhow::{bail, Result};
+use glam::{Vec2, Vec3};
+
+use super::motion::MotionCoder;
+use super::packet::{FrameLayout, Put, Reader};
+use super::pca::Basis;
+use super::toi::{Area, Placement, AREAS};
+use crate::gpu::kernels::BlendParams;
+
+/// Largest frame side the decoder accepts.
+pub const MAX_SIDE: u32 = 4096;
+const MAX_DIM: usize = 200_000;
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct AreaCoder {
+    pub placement: Placement,
+    /// Its own eigen textures; None for a mirrored area (it uses its partner's) or an area
+    /// never updated.
+    pub basis: Option<Basis>,
+    /// Most coefficients a frame may carry (0: never updated).
+    pub coeffs: u8,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct Setup {
+    pub width: u32,
+    pub height: u32,
+    pub fps_num: u32,
+    pub fps_den: u32,
+    /// Frames in the stream (0: open-ended, a call).
+    pub frames: u32,
+    pub reference_jpeg: Vec<u8>,
+    /// Reference mesh depth (the image positions are `motion.reference`).
+    pub depth: Vec<f32>,
+    pub motion: MotionCoder,
+    pub areas: Vec<AreaCoder>,
+    pub blend: BlendParams,
+}
+
+/// Reference vertices travel at 1/16 px.
+pub const VERTEX_STEP: f32 = 1.0 / 16.0;
+
+pub fn quantize_vertex(v: f32) -> f32 {
+    (v / VERTEX_STEP).round().clamp(-32768.0, 32767.0) * VERTEX_STEP
+}
+
+impl Setup {
+    pub fn fps(&self) -> f64 {
+        self.fps_num as f64 / self.fps_den.max(1) as f64
+    }
+
+    /// The basis an area codes with, and whether its textures are mirrored into it.
+    pub fn basis_of(&self, a: usize) -> Option<(&Basis, bool)> {
+        let area = self.areas.get(a)?;
+        if area.coeffs == 0 {
+            return None;
+        }
+        match area.placement.area.mirror_of() {
+            Some(left) => self
+                .areas
+                .get(left.index())?
+                .basis
+                .as_ref()
+                .map(|b| (b, true)),
+            None => area.basis.as_ref().map(|b| (b, false)),
+        }
+    }
+
+    pub fn layout(&self) -> FrameLayout {
+        let (pose_k, motion_k) = self.motion.orders();
+        FrameLayout {
+            pose_k,
+            motion_k,
+            area_coeffs: self.areas.iter().map(|a| a.coeffs).collect(),
+        }
+    }
+
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let mut b = Vec::new();
+        b.u16(self.width as u16);
+        b.u16(self.height as u16);
+        b.u32(self.fps_num);
+        b.u32(self.fps_den);
+        b.u32(self.frames);
+        b.u32(self.reference_jpeg.len() as u32);
+        b.extend_from_slice(&self.reference_jpeg);
+        b.u32(self.motion.reference.len() as u32);
+        // Planar, so deflate sees runs of similar numbers.
+        for p in &self.motion.reference {
+            b.u16((p.x / VERTEX_STEP).round() as i16 as u16);
+        }
+        for p in &self.motion.reference {
+            b.u16((p.y / VERTEX_STEP).round() as i16 as u16);
+        }
+        for z in &self.depth {
+            b.u16((z / VERTEX_STEP).round().clamp(-32768.0, 32767.0) as i16 as u16);
+        }
+        for s in self.motion.pose_step {
+            b.f32(s);
+        }
+        b.f32(self.motion.step);
+        b.extend(self.motion.basis.quantized().1);
+        b.u8(self.areas.len() as u8);
+        for a in &self.areas {
+            b.u8(a.placement.area.index() as u8);
+            for v in a.placement.rect {
+                b.f32(v);
+            }
+            b.u16(a.placement.size[0] as u16);
+            b.u16(a.placement.size[1] as u16);
+            b.u8(a.coeffs);
+            match &a.basis {
+                Some(basis) => {
+                    b.u8(1);
+                    b.extend(basis.quantized_with(1.0, 31).1);
+                }
+                None => b.u8(0),
+            }
+        }
+        b.u8(self.blend.gaussian as u8);
+        b.f32(self.blend.sigma);
+        b.f32(self.blend.c);
+        b.f32(self.blend.band);
+        b.u8(self.blend.smooth_border as u8);
+        b
+    }
+
+    pub fn from_bytes(bytes: &[u8]) -> Result<Setup> {
+        let mut r = Reader::new(bytes);
+        let width = r.u16()? as u32;
+        let height = r.u16()? as u32;
+        if width == 0 || height == 0 || width > MAX_SIDE || height > MAX_SIDE {
+            bail!("setup: frame size {width}x{height}");
+        }
+        let fps_num = r.u32()?;
+        let fps_den = r.u32()?;
+        if fps_num == 0 || fps_den == 0 {
+            bail!("setup: frame rate {fps_num}/{fps_den}");
+        }
+        let frames = r.u32()?;
+        let jl = r.u32()? as usize;
+        let reference_jpeg = r.take(jl)?.to_vec();
+        let nv = r.u32()? as usize;
+        let generic = crate::model::FaceMesh::generic().len();
+        if nv != generic {
+            bail!("setup: a mesh of {nv} vertices, the generic model has {generic}");
+        }
+        r.need(nv * 6)?;
+        let mut xs = Vec::with_capacity(nv);
+        for _ in 0..nv {
+            xs.push(r.i16()? as f32 * VERTEX_STEP);
+        }
+        let mut reference = Vec::with_capacity(nv);
+        for &x in &xs {
+            reference.push(Vec2::new(x, r.i16()? as f32 * VERTEX_STEP));
+        }
+        let mut depth = Vec::with_capacity(nv);
+        for _ in 0..nv {
+            depth.push(r.i16()? as f32 * VERTEX_STEP);
+        }
+        let pose_step = [r.f32()?, r.f32()?, r.f32()?];
+        let step = r.f32()?;
+        if pose_step.iter().chain([&step]).any(|&s| s <= 0.0) {
+            bail!("setup: a quantizer step is not positive");
+        }
+        let basis = Basis::from_bytes(&mut r, 2 * nv)?;
+        if basis.dim() != 2 * nv || basis.rows.len() > 64 {
+            bail!("setup: motion basis does not fit the mesh");
+        }
+        let centre = reference.iter().copied().sum::<Vec2>() / nv as f32;
+        let motion = MotionCoder {
+            reference,
+            centre,
+            pose_step,
+            basis,
+            step,
+        };
+        let na = r.u8()? as usize;
+        if na != AREAS.len() {
+            bail!(
+                "setup: {na} texture areas (this decoder knows {})",
+                AREAS.len()
+            );
+        }
+        let mut areas = Vec::with_capacity(na);
+        for (i, &area) in AREAS.iter().enumerate() {
+            let id = r.u8()? as usize;
+            if id != i {
+                bail!("setup: texture areas out of order");
+            }
+            let rect = [r.f32()?, r.f32()?, r.f32()?, r.f32()?];
+            let size = [r.u16()? as u32, r.u16()? as u32];
+            if size[0] == 0
+                || size[1] == 0
+                || !size[0].is_multiple_of(2)
+                || !size[1].is_multiple_of(2)
+            {
+                bail!("setup: texture grid {}x{}", size[0], size[1]);
+            }
+            if (size[0] * size[1]) as usize * 3 / 2 > MAX_DIM
+                || rect[2] <= rect[0]
+                || rect[3] <= rect[1]
+            {
+                bail!("setup: texture area {i} is degenerate or too large");
+            }
+            let placement = Placement { area, rect, size };
+            let coeffs = r.u8()?;
+            let basis = match r.u8()? {
+                0 => None,
+                1 => {
+                    let b = Basis::from_bytes(&mut r, MAX_DIM)?;
+                    if b.dim() != placement.dim() {
+                        bail!("setup: basis of area {i} does not fit its grid");
+                    }
+                    Some(b)
+                }
+                v => bail!("setup: basis flag {v}"),
+            };
+            areas.push(AreaCoder {
+                placement,
+                basis,
+                coeffs,
+            });
+        }
+        // Coefficient counts must be backed by a basis of that many rows.
+        for i in 0..na {
+            let a = &areas[i];
+            let rows = match a.placement.area.mirror_of() {
+                Some(left) => {
+                    if areas[left.index()].placement.size != a.placement.size {
+                        bail!("setup: mirrored areas of different grids");
+                    }
+                    areas[left.index()]
+                        .basis
+                        .as_ref()
+                        .map_or(0, |b| b.rows.len())
+                }
+                None => a.basis.as_ref().map_or(0, |b| b.rows.len()),
+            };
+            if a.coeffs as usize > rows || a.coeffs > 32 {
+                bail!(
+                    "setup: area {i} may carry {} coefficients of {rows}",
+                    a.coeffs
+                );
+            }
+        }
+        let blend = BlendParams {
+            gaussian: r.u8()? != 0,
+            sigma: r.f32()?,
+            c: r.f32()?,
+            band: r.f32()?,
+            smooth_border: r.u8()? != 0,
+        };
+        if r.remaining() != 0 {
+            bail!("setup: {} bytes past its end", r.remaining());
+        }
+        Ok(Setup {
+            width,
+            height,
+            fps_num,
+            fps_den,
+            frames,
+            reference_jpeg,
+            depth,
+            motion,
+            areas,
+            blend,
+        })
+    }
+
+    /// Reference vertices as the renderer takes them.
+    pub fn reference_vertices(&self) -> Vec<Vec3> {
+        self.motion
+            .reference
+            .iter()
+            .zip(&self.depth)
+            .map(|(p, z)| p.extend(*z))
+            .collect()
+    }
+}
+
+/// Area by index, for messages.
+pub fn area_name(i: usize) -> &'static str {
+    AREAS.get(i).map_or("?", |a: &Area| a.name())
+}

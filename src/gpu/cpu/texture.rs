@@ -1,0 +1,473 @@
+//! Texture normalization (thesis §5.3, eqs. 5.1–5.4) and active-texture blending (§5.5,
+//! eqs. 5.10–5.11): the CPU twins of `shaders/warp.wgsl` and `shaders/blend.wgsl`.
+//!
+//! Normalization: a texel of a normalized texture of interest is a fixed point of the
+//! first-frame mesh, given once as a triangle and barycentric weights. The per-triangle affine
+//! map T = P'·P⁻¹ of eq. 5.3 sends a point with barycentric weights w in the first-frame
+//! triangle to the point with the same weights in frame k's triangle, so the texel's source in
+//! frame k is Σ wᵢ·vᵢ(k): one table serves every frame, and only the vertices change.
+
+use bytemuck::{Pod, Zeroable};
+
+/// One texel of a normalized texture: a triangle of the mesh and the texel's barycentric
+/// weights in it (weights may be negative or sum past the triangle for texels the mesh does
+/// not cover: the nearest triangle's affine map is extended).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct WarpSample {
+    pub v: [u32; 3],
+    pub w: [f32; 3],
+}
+
+/// BT.601 full range, as `color::color_planes`.
+#[inline]
+pub fn rgb_to_yuv(r: f32, g: f32, b: f32) -> [f32; 3] {
+    [
+        0.299 * r + 0.587 * g + 0.114 * b,
+        128.0 - 0.168736 * r - 0.331264 * g + 0.5 * b,
+        128.0 + 0.5 * r - 0.418688 * g - 0.081312 * b,
+    ]
+}
+
+/// The inverse of [`rgb_to_yuv`].
+#[inline]
+pub fn yuv_to_rgb(y: f32, u: f32, v: f32) -> [f32; 3] {
+    let (u, v) = (u - 128.0, v - 128.0);
+    [
+        y + 1.402 * v,
+        y - 0.344136 * u - 0.714136 * v,
+        y + 1.772 * u,
+    ]
+}
+
+/// Bilinear RGB of an RGBA8 image at (x, y), pixel centres at integers, clamp-to-edge.
+#[inline]
+pub fn sample_rgb(rgba: &[u8], width: u32, height: u32, x: f32, y: f32) -> [f32; 3] {
+    let (w, h) = (width as i32, height as i32);
+    let x = x.clamp(0.0, (w - 1) as f32);
+    let y = y.clamp(0.0, (h - 1) as f32);
+    let (x0, y0) = (x.floor() as i32, y.floor() as i32);
+    let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
+    let (fx, fy) = (x - x0 as f32, y - y0 as f32);
+    let px = |xx: i32, yy: i32, c: usize| rgba[((yy * w + xx) * 4) as usize + c] as f32;
+    let mut out = [0.0; 3];
+    for (c, o) in out.iter_mut().enumerate() {
+        let top = px(x0, y0, c) * (1.0 - fx) + px(x1, y0, c) * fx;
+        let bottom = px(x0, y1, c) * (1.0 - fx) + px(x1, y1, c) * fx;
+        *o = top * (1.0 - fy) + bottom * fy;
+    }
+    out
+}
+
+/// Y, U, V (BT.601 full range) of every sample of the table, taken bilinearly from frame k
+/// (`rgba`, `width` x `height`) at Σ wᵢ·vertices[vᵢ]. A sample naming a vertex out of range
+/// gives (0, 128, 128); an empty frame gives that for every sample.
+pub fn warp_texture(
+    rgba: &[u8],
+    width: u32,
+    height: u32,
+    vertices: &[[f32; 2]],
+    samples: &[WarpSample],
+) -> Vec<[f32; 3]> {
+    let blank = [0.0, 128.0, 128.0];
+    if width == 0 || height == 0 || rgba.len() < (width as usize) * (height as usize) * 4 {
+        return vec![blank; samples.len()];
+    }
+    samples
+        .iter()
+        .map(|s| {
+            let mut p = [0.0f32; 2];
+            for k in 0..3 {
+                let Some(v) = vertices.get(s.v[k] as usize) else {
+                    return blank;
+                };
+                p[0] += s.w[k] * v[0];
+                p[1] += s.w[k] * v[1];
+            }
+            let [r, g, b] = sample_rgb(rgba, width, height, p[0], p[1]);
+            rgb_to_yuv(r, g, b)
+        })
+        .collect()
+}
+
+/// A decoded active texture to put back on the first-frame texture: its grid (`size` texels,
+/// RGB, row-major) spans the image rectangle `rect` = [x0, y0, x1, y1) edge to edge, texel (i, j)
+/// centred at x0 + (i + ½)·(x1 − x0)/gw.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Patch {
+    pub rect: [f32; 4],
+    pub size: [u32; 2],
+    pub rgb: Vec<[f32; 3]>,
+}
+
+/// How a patch meets the texture around it.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct BlendParams {
+    /// Eq. 5.11's transition (the thesis); false pastes the patch whole (the ablation's
+    /// "update, no blending").
+    pub gaussian: bool,
+    /// σ and c of eq. 5.11, in texels (the thesis: 1, 0).
+    pub sigma: f32,
+    pub c: f32,
+    /// Width of the transition band inside the patch's edge, texels.
+    pub band: f32,
+    /// The 3×3 low-pass over the transition band (with `gaussian`).
+    pub smooth_border: bool,
+}
+
+impl Default for BlendParams {
+    fn default() -> Self {
+        Self {
+            gaussian: true,
+            sigma: 1.0,
+            c: 0.0,
+            band: 3.0,
+            smooth_border: true,
+        }
+    }
+}
+
+/// Texel coordinates of pixel (x, y) in `p`, or None outside its rectangle.
+#[inline]
+pub fn patch_coords(p: &Patch, x: f32, y: f32) -> Option<(f32, f32)> {
+    let [x0, y0, x1, y1] = p.rect;
+    if !(x >= x0 && x < x1 && y >= y0 && y < y1) {
+        return None;
+    }
+    let u = (x - x0) / (x1 - x0) * p.size[0] as f32 - 0.5;
+    let v = (y - y0) / (y1 - y0) * p.size[1] as f32 - 0.5;
+    Some((u, v))
+}
+
+/// Eq. 5.11: 1 in the central area, a Gaussian of the distance to it in the band.
+#[inline]
+pub fn blend_weight(p: &Patch, u: f32, v: f32, params: &BlendParams) -> (f32, bool) {
+    if !params.gaussian {
+        return (1.0, false);
+    }
+    let (gw, gh) = (p.size[0] as f32, p.size[1] as f32);
+    let m = params.band - 0.5;
+    let dx = (m - u).max(u - (gw - 1.0 - m)).max(0.0);
+    let dy = (m - v).max(v - (gh - 1.0 - m)).max(0.0);
+    let d2 = dx * dx + dy * dy;
+    if d2 == 0.0 {
+        return (1.0, false);
+    }
+    let s = params.sigma.max(1e-3);
+    // r = sqrt(2πσ) cancels the Gaussian's normalisation: w = exp(-d²/2σ²) + c.
+    (
+        ((-d2 / (2.0 * s * s)).exp() + params.c).clamp(0.0, 1.0),
+        true,
+    )
+}
+
+/// Bilinear RGB of a patch at texel coordinates (u, v), clamp-to-edge.
+#[inline]
+pub fn patch_sample(p: &Patch, u: f32, v: f32) -> [f32; 3] {
+    let (gw, gh) = (p.size[0] as i32, p.size[1] as i32);
+    let u = u.clamp(0.0, (gw - 1) as f32);
+    let v = v.clamp(0.0, (gh - 1) as f32);
+    let (i0, j0) = (u.floor() as i32, v.floor() as i32);
+    let (i1, j1) = ((i0 + 1).min(gw - 1), (j0 + 1).min(gh - 1));
+    let (fu, fv) = (u - i0 as f32, v - j0 as f32);
+    let t = |i: i32, j: i32| p.rgb[(j * gw + i) as usize];
+    let mut out = [0.0; 3];
+    for (c, o) in out.iter_mut().enumerate() {
+        let top = t(i0, j0)[c] * (1.0 - fu) + t(i1, j0)[c] * fu;
+        let bottom = t(i0, j1)[c] * (1.0 - fu) + t(i1, j1)[c] * fu;
+        *o = top * (1.0 - fv) + bottom * fv;
+    }
+    out
+}
+
+/// Whether [`blend_patches`] uses `p`: a non-empty grid with exactly one texel per cell.
+#[inline]
+pub fn patch_is_valid(p: &Patch) -> bool {
+    p.size[0] > 0 && p.size[1] > 0 && p.rgb.len() as u64 == p.size[0] as u64 * p.size[1] as u64
+}
+
+/// A blended value to an 8-bit level: floor(x + ½) clamped to 0..=255, the rounding
+/// `blend.wgsl` does (WGSL's `round` is half-to-even, Rust's half-away-from-zero).
+#[inline]
+pub fn level(x: f32) -> u8 {
+    (x + 0.5).floor().clamp(0.0, 255.0) as u8
+}
+
+/// Eq. 5.10 for every pixel of `base` (RGBA8) under each patch, in order: b = (1 − w)·f₁ +
+/// w·f_k, f₁ the texture so far and f_k the patch; then, with `smooth_border`, the 3×3 mean of
+/// the blended image (clamp-to-edge) on the pixels of a transition band. Alpha is kept.
+/// Patches whose texel count does not match their size, or of zero size, are skipped.
+pub fn blend_patches(
+    base: &[u8],
+    width: u32,
+    height: u32,
+    patches: &[Patch],
+    params: &BlendParams,
+) -> Vec<u8> {
+    let n = (width as usize) * (height as usize);
+    let mut out = base.to_vec();
+    if base.len() != n * 4 {
+        return out;
+    }
+    let valid: Vec<&Patch> = patches.iter().filter(|p| patch_is_valid(p)).collect();
+    let mut band = vec![false; n];
+    for y in 0..height {
+        for x in 0..width {
+            let i = (y * width + x) as usize;
+            let mut px = [
+                base[i * 4] as f32,
+                base[i * 4 + 1] as f32,
+                base[i * 4 + 2] as f32,
+            ];
+            let mut touched = false;
+            for p in &valid {
+                let Some((u, v)) = patch_coords(p, x as f32, y as f32) else {
+                    continue;
+                };
+                let (w, in_band) = blend_weight(p, u, v, params);
+                let f = patch_sample(p, u, v);
+                for c in 0..3 {
+                    px[c] = (1.0 - w) * px[c] + w * f[c];
+                }
+                band[i] |= in_band;
+                touched = true;
+            }
+            if touched {
+                for c in 0..3 {
+                    out[i * 4 + c] = level(px[c]);
+                }
+            }
+        }
+    }
+    if !(params.gaussian && params.smooth_border) {
+        return out;
+    }
+    let blended = out.clone();
+    let (w, h) = (width as i32, height as i32);
+    for y in 0..h {
+        for x in 0..w {
+            let i = (y * w + x) as usize;
+            if !band[i] {
+                continue;
+            }
+            for c in 0..3 {
+                let mut s = 0.0f32;
+                for dy in -1..=1 {
+                    for dx in -1..=1 {
+                        let xx = (x + dx).clamp(0, w - 1);
+                        let yy = (y + dy).clamp(0, h - 1);
+                        s += blended[((yy * w + xx) * 4) as usize + c] as f32;
+                    }
+                }
+                out[i * 4 + c] = level(s / 9.0);
+            }
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn yuv_round_trips() {
+        for rgb in [[0.0, 0.0, 0.0], [255.0, 10.0, 99.0], [12.0, 200.0, 255.0]] {
+            let [y, u, v] = rgb_to_yuv(rgb[0], rgb[1], rgb[2]);
+            let back = yuv_to_rgb(y, u, v);
+            for c in 0..3 {
+                assert!((back[c] - rgb[c]).abs() < 0.05, "{rgb:?} -> {back:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn a_hard_paste_replaces_the_rectangle_exactly() {
+        let (w, h) = (8u32, 6u32);
+        let base = vec![50u8; (w * h * 4) as usize];
+        let patch = Patch {
+            rect: [2.0 - 0.5, 1.0 - 0.5, 6.0 - 0.5, 4.0 - 0.5],
+            size: [4, 3],
+            rgb: vec![[200.0, 100.0, 10.0]; 12],
+        };
+        let hard = BlendParams {
+            gaussian: false,
+            ..Default::default()
+        };
+        let out = blend_patches(&base, w, h, &[patch], &hard);
+        for y in 0..h {
+            for x in 0..w {
+                let i = ((y * w + x) * 4) as usize;
+                let inside = (2..6).contains(&x) && (1..4).contains(&y);
+                let want = if inside { [200, 100, 10] } else { [50, 50, 50] };
+                assert_eq!(&out[i..i + 3], &want, "pixel {x},{y}");
+            }
+        }
+    }
+
+    #[test]
+    fn the_gaussian_band_fades_to_the_first_frame_at_the_edge() {
+        let (w, h) = (40u32, 40u32);
+        let base = vec![0u8; (w * h * 4) as usize];
+        let patch = Patch {
+            rect: [-0.5, -0.5, 39.5, 39.5],
+            size: [40, 40],
+            rgb: vec![[255.0; 3]; 1600],
+        };
+        let p = BlendParams {
+            smooth_border: false,
+            ..Default::default()
+        };
+        let out = blend_patches(&base, w, h, &[patch], &p);
+        let at = |x: u32, y: u32| out[((y * w + x) * 4) as usize];
+        assert_eq!(at(20, 20), 255, "centre keeps the patch");
+        assert!(at(0, 20) < 20, "edge keeps the first frame");
+        assert!(at(1, 20) > 0 && at(1, 20) < at(2, 20) && at(2, 20) < 255);
+    }
+
+    /// Eqs. 5.1–5.4 on a known answer: a pattern drawn in texture space, put into the frame
+    /// by a known affine map A, is recovered by warping through a 2-triangle mesh whose
+    /// frame-k vertices are A of the first-frame ones (texels just outside the mesh too, by
+    /// the extended affine map of their triangle).
+    #[test]
+    fn the_warp_recovers_an_affinely_mapped_pattern() {
+        // Texture grid, texel (i, j) centred at (i + ½, j + ½); first-frame mesh on its corners.
+        let (tw, th) = (48.0f32, 40.0f32);
+        let first = [[0.0, 0.0], [tw, 0.0], [tw, th], [0.0, th]];
+        let triangles = [[0u32, 1, 2], [0, 2, 3]];
+        // Frame k: (x, y) = M (s, t) + o, a rotation, scale and shear.
+        let m = [[1.1f32, -0.35], [0.3, 1.25]];
+        let o = [20.0f32, 12.0];
+        let a = |s: f32, t: f32| {
+            [
+                m[0][0] * s + m[0][1] * t + o[0],
+                m[1][0] * s + m[1][1] * t + o[1],
+            ]
+        };
+        let det = m[0][0] * m[1][1] - m[0][1] * m[1][0];
+        let a_inv = |x: f32, y: f32| {
+            let (dx, dy) = (x - o[0], y - o[1]);
+            [
+                (m[1][1] * dx - m[0][1] * dy) / det,
+                (-m[1][0] * dx + m[0][0] * dy) / det,
+            ]
+        };
+        let vertices: Vec<[f32; 2]> = first.iter().map(|q| a(q[0], q[1])).collect();
+
+        // Samples: the grid plus a 2-texel rim outside the mesh, weights from P⁻¹ (eq. 5.3).
+        let cross = |p: [f32; 2], q: [f32; 2], r: [f32; 2]| {
+            (q[0] - p[0]) * (r[1] - p[1]) - (q[1] - p[1]) * (r[0] - p[0])
+        };
+        let mut samples = Vec::new();
+        let mut centres = Vec::new();
+        for j in -2..th as i32 + 2 {
+            for i in -2..tw as i32 + 2 {
+                let c = [i as f32 + 0.5, j as f32 + 0.5];
+                let tri = if c[1] * tw <= c[0] * th { 0 } else { 1 };
+                let [p0, p1, p2] = triangles[tri].map(|v| first[v as usize]);
+                let area = cross(p0, p1, p2);
+                let w = [
+                    cross(c, p1, p2) / area,
+                    cross(p0, c, p2) / area,
+                    cross(p0, p1, c) / area,
+                ];
+                // The affine map T = P'·P⁻¹ of the triangle takes c to A(c): Σ wᵢ·vᵢ(k).
+                let v = triangles[tri].map(|v| vertices[v as usize]);
+                let mapped: [f32; 2] =
+                    std::array::from_fn(|d| (0..3).map(|k| w[k] * v[k][d]).sum::<f32>());
+                let want = a(c[0], c[1]);
+                assert!(
+                    (mapped[0] - want[0]).abs() < 1e-3 && (mapped[1] - want[1]).abs() < 1e-3,
+                    "T(c) {mapped:?} vs A(c) {want:?}"
+                );
+                samples.push(WarpSample {
+                    v: triangles[tri],
+                    w,
+                });
+                centres.push(c);
+            }
+        }
+
+        let (iw, ih) = (90u32, 90u32);
+        let draw = |pattern: &dyn Fn(f32, f32) -> [f32; 3]| -> Vec<u8> {
+            let mut img = vec![255u8; (iw * ih * 4) as usize];
+            for y in 0..ih {
+                for x in 0..iw {
+                    let [s, t] = a_inv(x as f32, y as f32);
+                    let rgb = pattern(s, t);
+                    let i = ((y * iw + x) * 4) as usize;
+                    for c in 0..3 {
+                        img[i + c] = rgb[c].round().clamp(0.0, 255.0) as u8;
+                    }
+                }
+            }
+            img
+        };
+
+        // A linear pattern: bilinear sampling is exact on it, up to the 8-bit quantization
+        // (≤ ½ a level in each of r, g, b, so ≤ ½ in Y, U and V).
+        let linear = |s: f32, t: f32| {
+            [
+                30.0 + 2.5 * s + 1.5 * t,
+                200.0 - 1.2 * s + 0.8 * t,
+                100.0 + 1.0 * s - 1.5 * t,
+            ]
+        };
+        let img = draw(&linear);
+        let got = warp_texture(&img, iw, ih, &vertices, &samples);
+        assert_eq!(got.len(), samples.len());
+        let mut worst = 0.0f32;
+        for (g, c) in got.iter().zip(&centres) {
+            let [r, gg, b] = linear(c[0], c[1]);
+            let want = rgb_to_yuv(r, gg, b);
+            for k in 0..3 {
+                worst = worst.max((g[k] - want[k]).abs());
+            }
+        }
+        assert!(worst <= 0.5 + 1e-3, "linear pattern off by {worst}");
+
+        // A checkerboard of 8-texel cells: texels at least 2.5 texels inside a cell see only
+        // that cell's colour through the bilinear footprint, so they come back exactly.
+        let (ca, cb) = ([40.0, 90.0, 200.0], [210.0, 160.0, 30.0]);
+        let checker = |s: f32, t: f32| {
+            if ((s / 8.0).floor() + (t / 8.0).floor()) as i32 % 2 == 0 {
+                ca
+            } else {
+                cb
+            }
+        };
+        let img = draw(&checker);
+        let got = warp_texture(&img, iw, ih, &vertices, &samples);
+        let mut checked = 0;
+        for (g, c) in got.iter().zip(&centres) {
+            let inner = |v: f32| (2.5..=5.5).contains(&v.rem_euclid(8.0));
+            if !(inner(c[0]) && inner(c[1])) {
+                continue;
+            }
+            let [r, gg, b] = checker(c[0], c[1]);
+            let want = rgb_to_yuv(r, gg, b);
+            for k in 0..3 {
+                assert!(
+                    (g[k] - want[k]).abs() < 1e-3,
+                    "texel {c:?}: {g:?} vs {want:?}"
+                );
+            }
+            checked += 1;
+        }
+        assert!(checked > 100, "{checked} checker texels");
+
+        // A vertex id out of range gives the blank sample; an empty frame blanks them all.
+        let bad = [WarpSample {
+            v: [0, 1, 4],
+            w: [0.2, 0.3, 0.5],
+        }];
+        assert_eq!(
+            warp_texture(&img, iw, ih, &vertices, &bad),
+            vec![[0.0, 128.0, 128.0]]
+        );
+        assert_eq!(
+            warp_texture(&[], 0, 0, &vertices, &samples[..2]),
+            vec![[0.0, 128.0, 128.0]; 2]
+        );
+    }
+}

@@ -1,0 +1,151 @@
+// Active textures put back on the first-frame texture (thesis §5.5, eqs. 5.10–5.11). Twin:
+// gpu/cpu/texture.rs `blend_patches`.
+//
+// `blend_main`, one invocation per pixel: every (valid) patch in order whose rectangle holds
+// the pixel gives b = (1 − w)·f₁ + w·f_k, f_k the patch sampled bilinearly at the pixel's
+// texel coordinates and w eq. 5.11's weight (1 in the central area, a Gaussian of the distance
+// to it in the transition band). Touched pixels get the blended RGB rounded as the twin,
+// floor(x + ½) clamped to 0..255 (WGSL's `round` is half-to-even); alpha and untouched pixels
+// keep the base. The band flag marks pixels inside some patch's transition band.
+// `smooth_band`, one invocation per pixel: the 3×3 mean (clamp-to-edge) of the blended image
+// on band pixels, a copy elsewhere (dispatched only with gaussian && smooth_border).
+
+struct Params {
+    width: u32,
+    height: u32,
+    patches: u32,
+    gaussian: u32,
+    sigma: f32,
+    c: f32,
+    band: f32,
+    _pad: u32,
+}
+
+// A patch's rectangle [x0, y0, x1, y1), grid size and first texel in `texels`.
+struct Header {
+    x0: f32,
+    y0: f32,
+    x1: f32,
+    y1: f32,
+    gw: u32,
+    gh: u32,
+    offset: u32,
+    _pad: u32,
+}
+
+@group(0) @binding(0) var<uniform> prm: Params;
+// RGBA8 packed one pixel per word, r in the least significant byte.
+@group(0) @binding(1) var<storage, read> base: array<u32>;
+@group(0) @binding(2) var<storage, read> headers: array<Header>;
+// Every patch's RGB texels, row-major, concatenated: texel t at 3t, 3t + 1, 3t + 2.
+@group(0) @binding(3) var<storage, read> texels: array<f32>;
+@group(0) @binding(4) var<storage, read_write> blended: array<u32>;
+@group(0) @binding(5) var<storage, read_write> band_flag: array<u32>;
+@group(0) @binding(6) var<storage, read_write> out: array<u32>;
+
+fn unpack(px: u32) -> vec3<f32> {
+    return vec3<f32>(f32(px & 0xffu), f32((px >> 8u) & 0xffu), f32((px >> 16u) & 0xffu));
+}
+
+fn level(x: f32) -> u32 {
+    return u32(clamp(floor(x + 0.5), 0.0, 255.0));
+}
+
+fn pack(rgb: vec3<f32>, alpha_of: u32) -> u32 {
+    return level(rgb.x) | (level(rgb.y) << 8u) | (level(rgb.z) << 16u) | (alpha_of & 0xff000000u);
+}
+
+fn texel(h: Header, i: i32, j: i32) -> vec3<f32> {
+    let t = (h.offset + u32(j * i32(h.gw) + i)) * 3u;
+    return vec3<f32>(texels[t], texels[t + 1u], texels[t + 2u]);
+}
+
+// Bilinear RGB of a patch at texel coordinates (u, v), clamp-to-edge.
+fn patch_sample(h: Header, us: f32, vs: f32) -> vec3<f32> {
+    let gw = i32(h.gw);
+    let gh = i32(h.gh);
+    let u = clamp(us, 0.0, f32(gw - 1));
+    let v = clamp(vs, 0.0, f32(gh - 1));
+    let i0 = i32(floor(u));
+    let j0 = i32(floor(v));
+    let i1 = min(i0 + 1, gw - 1);
+    let j1 = min(j0 + 1, gh - 1);
+    let fu = u - f32(i0);
+    let fv = v - f32(j0);
+    let top = texel(h, i0, j0) * (1.0 - fu) + texel(h, i1, j0) * fu;
+    let bottom = texel(h, i0, j1) * (1.0 - fu) + texel(h, i1, j1) * fu;
+    return top * (1.0 - fv) + bottom * fv;
+}
+
+@compute @workgroup_size(16, 16)
+fn blend_main(@builtin(global_invocation_id) gid: vec3<u32>) {
+    if (gid.x >= prm.width || gid.y >= prm.height) {
+        return;
+    }
+    let i = gid.y * prm.width + gid.x;
+    let b = base[i];
+    var px = unpack(b);
+    let x = f32(gid.x);
+    let y = f32(gid.y);
+    var touched = false;
+    var in_band = false;
+    for (var k = 0u; k < prm.patches; k = k + 1u) {
+        let h = headers[k];
+        if (!(x >= h.x0 && x < h.x1 && y >= h.y0 && y < h.y1)) {
+            continue;
+        }
+        let gw = f32(h.gw);
+        let gh = f32(h.gh);
+        let u = (x - h.x0) / (h.x1 - h.x0) * gw - 0.5;
+        let v = (y - h.y0) / (h.y1 - h.y0) * gh - 0.5;
+        // Eq. 5.11.
+        var w = 1.0;
+        if (prm.gaussian != 0u) {
+            let m = prm.band - 0.5;
+            let dx = max(max(m - u, u - (gw - 1.0 - m)), 0.0);
+            let dy = max(max(m - v, v - (gh - 1.0 - m)), 0.0);
+            let d2 = dx * dx + dy * dy;
+            if (d2 != 0.0) {
+                let s = max(prm.sigma, 1e-3);
+                w = clamp(exp(-d2 / (2.0 * s * s)) + prm.c, 0.0, 1.0);
+                in_band = true;
+            }
+        }
+        // Eq. 5.10.
+        let f = patch_sample(h, u, v);
+        px = (1.0 - w) * px + w * f;
+        touched = true;
+    }
+    var o = b;
+    if (touched) {
+        o = pack(px, b);
+    }
+    blended[i] = o;
+    band_flag[i] = u32(in_band);
+}
+
+@compute @workgroup_size(16, 16)
+fn smooth_band(@builtin(global_invocation_id) gid: vec3<u32>) {
+    if (gid.x >= prm.width || gid.y >= prm.height) {
+        return;
+    }
+    let i = gid.y * prm.width + gid.x;
+    let b = blended[i];
+    if (band_flag[i] == 0u) {
+        out[i] = b;
+        return;
+    }
+    let w = i32(prm.width);
+    let h = i32(prm.height);
+    let x = i32(gid.x);
+    let y = i32(gid.y);
+    var s = vec3<f32>(0.0, 0.0, 0.0);
+    for (var dy = -1; dy <= 1; dy = dy + 1) {
+        for (var dx = -1; dx <= 1; dx = dx + 1) {
+            let xx = clamp(x + dx, 0, w - 1);
+            let yy = clamp(y + dy, 0, h - 1);
+            s = s + unpack(blended[u32(yy * w + xx)]);
+        }
+    }
+    out[i] = pack(s / 9.0, b);
+}
