@@ -164,6 +164,18 @@ enum Command {
         motion_coeffs: Option<usize>,
         #[arg(long)]
         motion_step: Option<f32>,
+        /// Code the tracker's mesh as it is, without the analysis-by-synthesis polish.
+        #[arg(long)]
+        no_refine: bool,
+        /// Deformation basis: "au" (four action units both ends derive; default) or "pca"
+        /// (the person's tracked deformations, sent in the setup).
+        #[arg(long, default_value = "au")]
+        motion_basis: String,
+        /// Correlation thresholds of the active-texture detection (eq. 5.5): one for every
+        /// area, or nine (forehead, glabella, crow's-feet L/R, nasolabial L/R, mouth, eye L/R);
+        /// default the thesis's 0.8, 0.85, 0.7, 0.5, 0.45, 0.35.
+        #[arg(long, value_delimiter = ',')]
+        thresholds: Vec<f32>,
         #[command(flatten)]
         backend: Backend,
     },
@@ -201,6 +213,19 @@ enum Command {
         frames: Option<usize>,
         #[arg(long)]
         train_frames: Option<usize>,
+        /// Code the tracker's meshes without the analysis-by-synthesis polish.
+        #[arg(long)]
+        no_refine: bool,
+        /// Active-texture thresholds, as for `encode`.
+        #[arg(long, value_delimiter = ',')]
+        thresholds: Vec<f32>,
+        /// Motion basis, coefficients and step, as for `encode`.
+        #[arg(long, default_value = "au")]
+        motion_basis: String,
+        #[arg(long)]
+        motion_coeffs: Option<usize>,
+        #[arg(long)]
+        motion_step: Option<f32>,
         /// Where the streams and decoded clips go.
         #[arg(long, default_value = "target/bench-codec")]
         workdir: PathBuf,
@@ -381,6 +406,9 @@ fn run() -> anyhow::Result<()> {
             frames,
             motion_coeffs,
             motion_step,
+            no_refine,
+            motion_basis,
+            thresholds,
             backend,
         } => {
             let k = kernels(backend)?;
@@ -420,7 +448,11 @@ fn run() -> anyhow::Result<()> {
             cfg.bases = bases;
             cfg.motion_coeffs = motion_coeffs;
             cfg.motion_step = motion_step;
-            let enc = facecall::codec::encoder::encode(k.as_ref(), &an, &cfg)?;
+            cfg.refine = !no_refine;
+            cfg.motion_basis = parse_motion_basis(&motion_basis)?;
+            cfg.thresholds = parse_thresholds(&thresholds)?.unwrap_or(cfg.thresholds);
+            let mut src = capture::open_source(&input)?;
+            let enc = facecall::codec::encoder::encode(k.as_ref(), &an, src.as_mut(), &cfg, true)?;
             let mut file = Vec::new();
             facecall::codec::fcv::write(&mut file, &enc.setup, &enc.frames)?;
             std::fs::write(&output, &file).with_context(|| format!("{}", output.display()))?;
@@ -430,9 +462,9 @@ fn run() -> anyhow::Result<()> {
             let bytes_frames = file.len() - bytes_setup;
             let r = &enc.report;
             eprintln!(
-                "encode: {} frames ({} with a face) in {:.1} s; setup {bytes_setup} B (reference {} B, eigen textures {} B); motion {:.1} bit/frame, adds {:.2} px rms ({:.2} of it the basis); textures {:.1} bit/frame; peak {:.2} kbit/s over 1 s",
+                "encode: {} frames ({} with a face) in {:.1} s; setup {bytes_setup} B (reference {} B, eigen textures {} B); motion {:.1} bit/frame, adds {:.2} px rms ({:.2} of it the basis), analysis by synthesis moves it {:.2} px rms; textures {:.1} bit/frame; peak {:.2} kbit/s over 1 s",
                 an.frames, r.face_frames, an.seconds, r.setup_reference_bytes, r.setup_bases_bytes,
-                r.motion_bits, r.motion_rms_px, r.motion_basis_rms_px, r.texture_bits, r.peak_kbps_1s
+                r.motion_bits, r.motion_rms_px, r.motion_basis_rms_px, r.refine_shift_px, r.texture_bits, r.peak_kbps_1s
             );
             for (i, a) in facecall::codec::toi::AREAS.iter().enumerate() {
                 eprintln!(
@@ -515,6 +547,11 @@ fn run() -> anyhow::Result<()> {
             ablation,
             frames,
             train_frames,
+            no_refine,
+            thresholds,
+            motion_basis,
+            motion_coeffs,
+            motion_step,
             workdir,
             json,
             backend,
@@ -529,6 +566,11 @@ fn run() -> anyhow::Result<()> {
                 frames,
                 workdir,
                 train_frames,
+                no_refine,
+                thresholds: parse_thresholds(&thresholds)?,
+                motion_basis: parse_motion_basis(&motion_basis)?,
+                motion_coeffs,
+                motion_step,
             };
             let rows = facecall::codec::bench::run(
                 k.as_ref(),
@@ -809,6 +851,27 @@ fn print_landmarks(title: &str, rows: &[(String, eval::LandmarkScore)]) {
         avg(&|s| s.nme_reported),
         avg(&|s| s.jitter / s.jitter_ref.max(1e-12))
     );
+}
+
+fn parse_motion_basis(s: &str) -> anyhow::Result<facecall::codec::motion::MotionBasis> {
+    match s {
+        "au" => Ok(facecall::codec::motion::MotionBasis::ActionUnits),
+        "pca" => Ok(facecall::codec::motion::MotionBasis::Pca),
+        m => anyhow::bail!("--motion-basis {m}: expected au or pca"),
+    }
+}
+
+fn parse_thresholds(t: &[f32]) -> anyhow::Result<Option<[f32; 9]>> {
+    match t.len() {
+        0 => Ok(None),
+        1 => Ok(Some([t[0]; 9])),
+        9 => {
+            let mut a = [0.0; 9];
+            a.copy_from_slice(t);
+            Ok(Some(a))
+        }
+        n => anyhow::bail!("--thresholds takes one value or nine, not {n}"),
+    }
 }
 
 fn load_model(spec: &str) -> anyhow::Result<facecall::model::FaceModel> {

@@ -167,6 +167,11 @@ pub struct BenchOptions {
     pub frames: Option<usize>,
     pub workdir: PathBuf,
     pub train_frames: Option<usize>,
+    pub no_refine: bool,
+    pub thresholds: Option<[f32; 9]>,
+    pub motion_basis: super::motion::MotionBasis,
+    pub motion_coeffs: Option<usize>,
+    pub motion_step: Option<f32>,
 }
 
 fn decode_scored(
@@ -231,7 +236,15 @@ pub fn run(
             let mut cfg = EncoderConfig::new(rate);
             cfg.textures = mode;
             cfg.train_frames = opts.train_frames;
-            let enc = encoder::encode(k, &an, &cfg)?;
+            cfg.refine = !opts.no_refine;
+            cfg.motion_coeffs = opts.motion_coeffs;
+            cfg.motion_basis = opts.motion_basis;
+            cfg.motion_step = opts.motion_step;
+            if let Some(t) = opts.thresholds {
+                cfg.thresholds = t;
+            }
+            let mut src = crate::capture::open_source(&spec)?;
+            let enc = encoder::encode(k, &an, src.as_mut(), &cfg, false)?;
             let mut file = Vec::new();
             super::fcv::write(&mut file, &enc.setup, &enc.frames)?;
             let setup_bytes = super::fcv::record_len(&enc.setup) + 4;
@@ -246,11 +259,12 @@ pub fn run(
                 quality: q,
             };
             eprintln!(
-                "bench-codec: {name} @ {rate} kbit/s: setup {setup_bytes} B (bases {} B, reference {} B), motion {:.1} bit/frame ({:.2} px rms), textures {:.1} bit/frame, peak {:.2} kbit/s over 1 s",
+                "bench-codec: {name} @ {rate} kbit/s: setup {setup_bytes} B (bases {} B, reference {} B), motion {:.1} bit/frame ({:.2} px rms, refined by {:.2}), textures {:.1} bit/frame, peak {:.2} kbit/s over 1 s",
                 enc.report.setup_bases_bytes,
                 enc.report.setup_reference_bytes,
                 enc.report.motion_bits,
                 enc.report.motion_rms_px,
+                enc.report.refine_shift_px,
                 enc.report.texture_bits,
                 enc.report.peak_kbps_1s
             );

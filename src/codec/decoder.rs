@@ -24,6 +24,9 @@ pub struct Decoder {
     triangles: Vec<[u32; 3]>,
     renderer: Option<Arc<MeshRenderer>>,
     last: RgbaImage,
+    /// The head-region grid: node texture coordinates and triangles.
+    grid: Vec<Vec2>,
+    grid_triangles: Vec<[u32; 3]>,
     /// The output before `last` (what a gap before the newest frame holds).
     before: RgbaImage,
 }
@@ -65,7 +68,25 @@ impl Decoder {
             .map(|p| (*p + Vec2::splat(0.5)) / size)
             .collect();
         let triangles = crate::model::FaceMesh::generic().triangles;
+        let (gx, gy) = (32u32, 24u32);
+        let mut grid = Vec::new();
+        for j in 0..=gy {
+            for i in 0..=gx {
+                grid.push(Vec2::new(i as f32 / gx as f32, j as f32 / gy as f32));
+            }
+        }
+        let mut grid_triangles = Vec::new();
+        for j in 0..gy {
+            for i in 0..gx {
+                let a = j * (gx + 1) + i;
+                let (b, c, d) = (a + 1, a + gx + 1, a + gx + 2);
+                grid_triangles.push([a, b, d]);
+                grid_triangles.push([a, d, c]);
+            }
+        }
         Ok(Self {
+            grid,
+            grid_triangles,
             layout: setup.layout(),
             last: reference.clone(),
             before: reference.clone(),
@@ -141,6 +162,17 @@ impl Decoder {
         out
     }
 
+    /// The reference texture with a frame's active textures blended in (§5.5).
+    pub fn texture(&self, k: &dyn Kernels, f: &FaceParams) -> Result<RgbaImage> {
+        let patches = self.patches(f);
+        if patches.is_empty() {
+            return Ok(self.reference.clone());
+        }
+        let (w, h) = self.reference.dimensions();
+        let px = k.blend_patches(self.reference.as_raw(), w, h, &patches, &self.setup.blend);
+        RgbaImage::from_raw(w, h, px).ok_or_else(|| anyhow!("blend output of a wrong size"))
+    }
+
     pub fn synthesize(&self, k: &dyn Kernels, p: &FrameParams) -> Result<RgbaImage> {
         let Some(f) = &p.face else {
             return Ok(self.reference.clone());
@@ -152,23 +184,99 @@ impl Decoder {
                 p.seq
             );
         }
-        let patches = self.patches(f);
-        let texture = if patches.is_empty() {
-            self.reference.clone()
-        } else {
-            let (w, h) = self.reference.dimensions();
-            let px = k.blend_patches(self.reference.as_raw(), w, h, &patches, &self.setup.blend);
-            RgbaImage::from_raw(w, h, px).ok_or_else(|| anyhow!("blend output of a wrong size"))?
-        };
+        let texture = self.texture(k, f)?;
+        let background = self.head_region(f)?;
         let draw = MeshDraw {
             positions: &positions,
             uvs: &self.uvs,
             triangles: &self.triangles,
         };
         let rendered = match &self.renderer {
-            Some(r) => r.render(&draw, &texture, &self.reference)?,
-            None => crate::render::raster::rasterize(&draw, &texture, &self.reference),
+            Some(r) => r.render(&draw, &texture, &background)?,
+            None => crate::render::raster::rasterize(&draw, &texture, &background),
         };
         Ok(rendered.image)
+    }
+
+    /// The reference frame with the head around the mesh (hair, ears, neck) carried by the
+    /// frame's pose, fading to the still background: a grid over the frame whose nodes move
+    /// by w·(S(p) − p), w = 1 within 1.3 face radii of the face centre and 0 beyond 2.2.
+    /// Without it the mesh's edge is a seam between a moving face and a frozen head.
+    pub fn head_region(&self, f: &FaceParams) -> Result<RgbaImage> {
+        let m = &self.setup.motion;
+        let pose = m.pose(&f.pose);
+        let (w, h) = (self.setup.width as f32, self.setup.height as f32);
+        let c = m.centre;
+        let reach = m
+            .reference
+            .iter()
+            .fold(Vec2::splat(1.0), |a, p| a.max((*p - c).abs()));
+        let positions: Vec<Vec3> = self
+            .grid
+            .iter()
+            .map(|uv| {
+                let p = *uv * Vec2::new(w, h) - Vec2::splat(0.5);
+                let r = ((p - c) / reach).length();
+                let t = ((2.2 - r) / (2.2 - 1.3)).clamp(0.0, 1.0);
+                let wgt = t * t * (3.0 - 2.0 * t);
+                (p + wgt * (pose.apply(c, p) - p)).extend(0.0)
+            })
+            .collect();
+        let draw = MeshDraw {
+            positions: &positions,
+            uvs: &self.grid,
+            triangles: &self.grid_triangles,
+        };
+        Ok(match &self.renderer {
+            Some(r) => r.render(&draw, &self.reference, &self.reference)?.image,
+            None => crate::render::raster::rasterize(&draw, &self.reference, &self.reference).image,
+        })
+    }
+}
+
+#[cfg(test)]
+mod debug_tests {
+    /// Writes the synthesized textures of a stream (set FACECALL_DEBUG_FCV to a .fcv).
+    #[test]
+    #[ignore]
+    fn dump_textures() {
+        let Ok(path) = std::env::var("FACECALL_DEBUG_FCV") else {
+            return;
+        };
+        let s = crate::codec::fcv::read_file(std::path::Path::new(&path)).unwrap();
+        let d = super::Decoder::new(&s.setup, None).unwrap();
+        let orig = std::env::var("FACECALL_DEBUG_Y4M").ok();
+        let mut reader = orig.map(|o| crate::capture::Y4mReader::open(o).unwrap());
+        let mesh = crate::model::FaceMesh::generic();
+        let mut r0 = d.reference().clone();
+        for a in &d.setup.areas {
+            let [x0, y0, x1, y1] = a.placement.rect;
+            eprintln!("{:?} rect {:?} grid {:?} coeffs {}", a.placement.area, a.placement.rect, a.placement.size, a.coeffs);
+            let c = [glam::Vec2::new(x0, y0), glam::Vec2::new(x1, y0), glam::Vec2::new(x1, y1), glam::Vec2::new(x0, y1)];
+            for k in 0..4 {
+                crate::render::overlay::line(&mut r0, c[k], c[(k + 1) % 4], [255, 255, 0, 255]);
+            }
+        }
+        r0.save("/tmp/toi_rects.png").unwrap();
+        for (i, p) in s.frames.iter().enumerate() {
+            let frame = reader.as_mut().map(|r| {
+                use crate::capture::FrameSource;
+                r.next_frame().unwrap().unwrap()
+            });
+            if i % 10 != 0 {
+                continue;
+            }
+            let f = crate::codec::packet::FrameParams::read(p, d.layout()).unwrap();
+            if let Some(face) = &f.face {
+                let t = d.texture(&crate::gpu::cpu::CpuKernels, face).unwrap();
+                t.save(format!("/tmp/tex_{i:03}.png")).unwrap();
+                if let Some(fr) = frame {
+                    let mut img = image::RgbaImage::from_raw(fr.width, fr.height, fr.rgba).unwrap();
+                    let pts: Vec<glam::Vec2> = d.mesh(face).iter().map(|v| v.truncate()).collect();
+                    crate::render::overlay::wireframe(&mut img, &pts, &mesh.edges, [0, 255, 0, 255]);
+                    img.save(format!("/tmp/wire_{i:03}.png")).unwrap();
+                }
+            }
+        }
     }
 }

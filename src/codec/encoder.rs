@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use glam::Vec2;
 
-use super::motion::MotionCoder;
+use super::motion::{MotionBasis, MotionCoder};
 use super::packet::{seal_setup, FaceParams, FrameParams, FRAME_OVERHEAD};
 use super::pca::{dequantize, quantize, Basis, COEFF_BITS};
 use super::setup::{quantize_vertex, AreaCoder, Setup};
@@ -50,6 +50,12 @@ pub struct EncoderConfig {
     pub train_frames: Option<usize>,
     /// Correlation thresholds per area (default: the thesis's).
     pub thresholds: [f32; 9],
+    /// Polish the motion by analysis by synthesis (`codec::refine`); off: code the tracker's
+    /// mesh as it is.
+    pub refine: bool,
+    /// Action units fitted by analysis by synthesis (default), or the PCA of the tracked
+    /// meshes (the person-specific basis; see the codec issue's note for both measured).
+    pub motion_basis: MotionBasis,
 }
 
 impl EncoderConfig {
@@ -63,6 +69,8 @@ impl EncoderConfig {
             jpeg_quality: 85,
             train_frames: None,
             thresholds: AREAS.map(|a| a.threshold()),
+            refine: true,
+            motion_basis: MotionBasis::ActionUnits,
         }
     }
 
@@ -222,6 +230,8 @@ pub struct Report {
     pub motion_rms_px: f64,
     /// The same with unquantized pose and coefficients: what the basis cannot represent.
     pub motion_basis_rms_px: f64,
+    /// RMS offset of the vertices the analysis by synthesis moved, px.
+    pub refine_shift_px: f64,
     /// Per area: frames detected active, and frames it was sent.
     pub active: Vec<usize>,
     pub sent: Vec<usize>,
@@ -250,8 +260,14 @@ fn even_pick<T: Clone>(v: &[T], n: usize) -> Vec<T> {
     (0..n).map(|i| v[i * v.len() / n].clone()).collect()
 }
 
-/// Codes an analysed clip.
-pub fn encode(k: &dyn Kernels, an: &Analysis, cfg: &EncoderConfig) -> Result<Encoded> {
+/// Codes an analysed clip, reading its frames a second time from `src` (from the start).
+pub fn encode(
+    k: &dyn Kernels,
+    an: &Analysis,
+    src: &mut dyn FrameSource,
+    cfg: &EncoderConfig,
+    progress: bool,
+) -> Result<Encoded> {
     let (w, h) = (an.info.width, an.info.height);
     let fps = if an.info.fps_num > 0 && an.info.fps_den > 0 {
         an.info.fps_num as f64 / an.info.fps_den as f64
@@ -276,9 +292,11 @@ pub fn encode(k: &dyn Kernels, an: &Analysis, cfg: &EncoderConfig) -> Result<Enc
     let training: Vec<Vec<Vec2>> = an.meshes[..train_end].iter().flatten().cloned().collect();
     let motion = MotionCoder::train(
         reference_mesh.clone(),
+        &an.reference_depth,
         &even_pick(&training, 400),
         motion_n,
         motion_step,
+        cfg.motion_basis,
     );
 
     // The reference textures of interest, in the original (detection, eq. 5.5) and as decoded
@@ -400,23 +418,71 @@ pub fn encode(k: &dyn Kernels, an: &Analysis, cfg: &EncoderConfig) -> Result<Enc
     };
     let mut motion_err = (0.0f64, 0usize);
     let mut basis_err = 0.0f64;
+    let mut refine_shift = 0.0f64;
     let mut frames = Vec::with_capacity(an.frames);
+    let fitter = cfg.refine.then(|| {
+        super::refine::Fitter::new(
+            &setup.motion,
+            &crate::model::FaceMesh::generic().triangles,
+            decoded_ref.as_raw(),
+            w,
+            h,
+            2,
+        )
+    });
+    let start = Instant::now();
+    let mut last = Instant::now();
     for i in 0..an.frames {
-        credit += budget;
+        // No banking past the burst: a quiet stretch must not buy a loud second.
+        credit = (credit + budget).min(burst);
         let seq = (i % 256) as u8;
-        let (Some(mesh), Some(tex)) = (&an.meshes[i], &an.textures[i]) else {
+        let frame = src
+            .next_frame()?
+            .with_context(|| format!("the clip ends at frame {i} on its second reading"))?;
+        if frame.width != w || frame.height != h {
+            bail!("frame {i} changed size between the two readings");
+        }
+        if progress && last.elapsed() > Duration::from_secs(1) {
+            last = Instant::now();
+            eprintln!(
+                "encode: coded {i}/{} frames, {:.1} fps",
+                an.frames,
+                i as f64 / start.elapsed().as_secs_f64()
+            );
+        }
+        let Some(mesh) = &an.meshes[i] else {
             let p = FrameParams { seq, face: None };
             let bytes = p.write(&layout)?;
             credit -= 8.0 * (bytes.len() + 1) as f64;
             frames.push(bytes);
             continue;
         };
-        let (pose, coeffs) = setup.motion.encode(mesh);
-        let decoded = setup.motion.decode(&pose, &coeffs);
-        for (p, q) in decoded.iter().zip(mesh) {
+        let mut theta0 = setup.motion.estimate(mesh);
+        if setup.motion.kind == MotionBasis::ActionUnits && fitter.is_some() {
+            // The image decides the expression: starting (and anchoring the prior) at the
+            // tracker's projection scored lower on franck (face SSIM .709 against .721).
+            for v in &mut theta0[4..] {
+                *v = 0.0;
+            }
+        }
+        let (pose0, coeffs0) = setup.motion.quantize(&theta0);
+        let plain = setup.motion.decode(&pose0, &coeffs0);
+        for (p, q) in plain.iter().zip(mesh) {
             motion_err.0 += p.distance_squared(*q) as f64;
             motion_err.1 += 1;
         }
+        let (pose, coeffs) = match &fitter {
+            Some(f) => setup
+                .motion
+                .quantize(&f.refine(k, &setup.motion, &frame.rgba, w, h, &theta0)),
+            None => (pose0, coeffs0),
+        };
+        let decoded = setup.motion.decode(&pose, &coeffs);
+        for (p, q) in decoded.iter().zip(&plain) {
+            refine_shift += p.distance_squared(*q) as f64;
+        }
+        let v: Vec<[f32; 2]> = decoded.iter().map(|p| [p.x, p.y]).collect();
+        let tex = &toi::extract(k, pls, &an.table, &frame.rgba, w, h, &v);
         for (p, q) in setup.motion.project_exact(mesh).iter().zip(mesh) {
             basis_err += p.distance_squared(*q) as f64;
         }
@@ -460,6 +526,7 @@ pub fn encode(k: &dyn Kernels, an: &Analysis, cfg: &EncoderConfig) -> Result<Enc
     }
     report.motion_rms_px = (motion_err.0 / motion_err.1.max(1) as f64).sqrt();
     report.motion_basis_rms_px = (basis_err / motion_err.1.max(1) as f64).sqrt();
+    report.refine_shift_px = (refine_shift / motion_err.1.max(1) as f64).sqrt();
     let win = fps.round().max(1.0) as usize;
     let sizes: Vec<usize> = frames.iter().map(|f| f.len() + 1).collect();
     report.peak_kbps_1s = sizes
@@ -470,7 +537,7 @@ pub fn encode(k: &dyn Kernels, an: &Analysis, cfg: &EncoderConfig) -> Result<Enc
         .areas
         .iter()
         .filter_map(|a| a.basis.as_ref())
-        .map(|b| b.quantized_with(1.0, 31).1.len())
+        .map(|b| b.quantized_with(1.0, super::setup::TEXTURE_LEVELS).1.len())
         .sum();
     Ok(Encoded {
         setup: setup_packet,

@@ -10,6 +10,7 @@ pub mod fcv;
 pub mod motion;
 pub mod packet;
 pub mod pca;
+pub mod refine;
 pub mod quality;
 pub mod setup;
 pub mod stream;

@@ -33,15 +33,22 @@ impl Similarity {
 
     /// Least-squares similarity taking `from` onto `to` about `c` (Umeyama, 2-D).
     pub fn fit(c: Vec2, from: &[Vec2], to: &[Vec2]) -> Similarity {
-        let n = from.len().min(to.len()).max(1) as f32;
-        let mf = from.iter().map(|p| *p - c).sum::<Vec2>() / n;
-        let mt = to.iter().map(|p| *p - c).sum::<Vec2>() / n;
+        Self::fit_weighted(c, from, to, None)
+    }
+
+    /// `fit` with a weight per point (None: all 1).
+    pub fn fit_weighted(c: Vec2, from: &[Vec2], to: &[Vec2], weights: Option<&[f32]>) -> Similarity {
+        let wt = |i: usize| weights.map_or(1.0, |w| w.get(i).copied().unwrap_or(0.0));
+        let n = (0..from.len().min(to.len())).map(wt).sum::<f32>().max(1e-6);
+        let mf = from.iter().enumerate().map(|(i, p)| (*p - c) * wt(i)).sum::<Vec2>() / n;
+        let mt = to.iter().enumerate().map(|(i, p)| (*p - c) * wt(i)).sum::<Vec2>() / n;
         let (mut a, mut b, mut var) = (0.0f32, 0.0f32, 0.0f32);
-        for (p, q) in from.iter().zip(to) {
+        for (i, (p, q)) in from.iter().zip(to).enumerate() {
             let (d, e) = (*p - c - mf, *q - c - mt);
-            a += d.dot(e);
-            b += d.perp_dot(e);
-            var += d.length_squared();
+            let w = wt(i);
+            a += w * d.dot(e);
+            b += w * d.perp_dot(e);
+            var += w * d.length_squared();
         }
         if var <= 1e-9 {
             return Similarity {
@@ -61,6 +68,15 @@ impl Similarity {
     }
 }
 
+/// Where the deformation basis comes from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum MotionBasis {
+    /// Person-specific PCA of the tracked meshes' deformations; travels in the setup.
+    Pca,
+    /// The four action units of `au_basis`, derived by both ends from the reference mesh.
+    ActionUnits,
+}
+
 /// What the decoder needs to rebuild a frame's mesh: the reference vertices (image positions),
 /// the pose quantizer steps, the deformation basis and its coefficient step.
 #[derive(Clone, Debug, PartialEq)]
@@ -72,6 +88,82 @@ pub struct MotionCoder {
     pub basis: Basis,
     /// Coefficient step (the basis rows are unit vectors over all 2V coordinates).
     pub step: f32,
+    /// Weights of the pose fit: the upper face, which talking and smiling leave rigid (the
+    /// jaw and the lips would pull the scale and the roll).
+    pub rigid: Vec<f32>,
+    pub kind: MotionBasis,
+}
+
+/// The action-unit deformation basis: the displacement fields of `model::synth::deform`'s
+/// four expressions (eyes closing, brows up, smile, mouth opening) on the reference mesh,
+/// orthonormalized in that order. Both ends derive it from the reference mesh alone, so it
+/// costs the setup nothing; `sigma` is each field's size at full strength.
+pub fn au_basis(reference: &[Vec2], depth: &[f32]) -> Basis {
+    let mut model = crate::model::FaceModel::generic();
+    let n = reference.len().min(model.positions.len()).min(depth.len());
+    // Model space is y-up: flip the image's y so "up" means up.
+    for i in 0..n {
+        model.positions[i] = glam::Vec3::new(reference[i].x, -reference[i].y, depth[i]);
+    }
+    let modes = [
+        crate::model::synth::Expression {
+            eyes_closed: 1.0,
+            ..Default::default()
+        },
+        crate::model::synth::Expression {
+            brows_up: 1.0,
+            ..Default::default()
+        },
+        crate::model::synth::Expression {
+            smile: 1.0,
+            ..Default::default()
+        },
+        crate::model::synth::Expression {
+            mouth_open: 1.0,
+            ..Default::default()
+        },
+    ];
+    let mut rows: Vec<Vec<f32>> = Vec::new();
+    let mut sigma = Vec::new();
+    for e in &modes {
+        let moved = crate::model::synth::deform(&model, e);
+        let mut f: Vec<f32> = moved
+            .iter()
+            .zip(&model.positions)
+            .take(reference.len())
+            .flat_map(|(a, b)| [a.x - b.x, -(a.y - b.y)])
+            .collect();
+        f.resize(reference.len() * 2, 0.0);
+        let size = f.iter().map(|v| v * v).sum::<f32>().sqrt();
+        for r in &rows {
+            let dot: f32 = r.iter().zip(&f).map(|(a, b)| a * b).sum();
+            for (v, a) in f.iter_mut().zip(r) {
+                *v -= dot * a;
+            }
+        }
+        let norm = f.iter().map(|v| v * v).sum::<f32>().sqrt();
+        if norm > 1e-3 * size.max(1e-6) {
+            rows.push(f.iter().map(|v| v / norm).collect());
+            sigma.push(size * 0.5);
+        }
+    }
+    Basis {
+        mean: vec![0.0; reference.len() * 2],
+        rows,
+        sigma,
+    }
+}
+
+/// 1 for the vertices above the reference's nose base (iBUG 33), else 0.
+pub fn rigid_weights(reference: &[Vec2]) -> Vec<f32> {
+    let lm = crate::model::mesh::IBUG_TO_MEDIAPIPE;
+    let Some(base) = reference.get(lm[33] as usize) else {
+        return vec![1.0; reference.len()];
+    };
+    reference
+        .iter()
+        .map(|p| if p.y < base.y { 1.0 } else { 0.0 })
+        .collect()
 }
 
 /// The deformation of `mesh` relative to the reference once `pose` is undone: 2V values.
@@ -94,27 +186,44 @@ pub fn golomb_order(sigma: f32, step: f32) -> u8 {
 impl MotionCoder {
     /// Trains the deformation basis (uncentred PCA: zero is the reference shape) on the meshes
     /// of `training`, keeping `n` components.
-    pub fn train(reference: Vec<Vec2>, training: &[Vec<Vec2>], n: usize, step: f32) -> Self {
+    /// With `MotionBasis::ActionUnits` the training meshes are not used and `depth` shapes the
+    /// fields.
+    pub fn train(
+        reference: Vec<Vec2>,
+        depth: &[f32],
+        training: &[Vec<Vec2>],
+        n: usize,
+        step: f32,
+        kind: MotionBasis,
+    ) -> Self {
         let centre = reference.iter().copied().sum::<Vec2>() / reference.len().max(1) as f32;
+        let rigid = rigid_weights(&reference);
         let samples: Vec<Vec<f32>> = training
             .iter()
             .map(|m| {
-                let pose = Similarity::fit(centre, &reference, m);
+                let pose = Similarity::fit_weighted(centre, &reference, m, Some(&rigid));
                 deformation(&reference, centre, &pose, m)
             })
             .collect();
-        let basis = Basis::train(&samples, n, false).unwrap_or(Basis {
-            mean: vec![0.0; reference.len() * 2],
-            rows: Vec::new(),
-            sigma: Vec::new(),
-        });
-        let (basis, _) = basis.quantized();
+        let basis = match kind {
+            MotionBasis::ActionUnits => au_basis(&reference, depth),
+            MotionBasis::Pca => {
+                let b = Basis::train(&samples, n, false).unwrap_or(Basis {
+                    mean: vec![0.0; reference.len() * 2],
+                    rows: Vec::new(),
+                    sigma: Vec::new(),
+                });
+                b.quantized().0
+            }
+        };
         MotionCoder {
             reference,
             centre,
             pose_step: [0.25, 1.0 / 512.0, 1.0 / 512.0],
             basis,
             step,
+            rigid,
+            kind,
         }
     }
 
@@ -137,7 +246,7 @@ impl MotionCoder {
 
     /// Quantized pose and coefficients of a mesh.
     pub fn encode(&self, mesh: &[Vec2]) -> ([i32; 4], Vec<i32>) {
-        let pose = Similarity::fit(self.centre, &self.reference, mesh);
+        let pose = Similarity::fit_weighted(self.centre, &self.reference, mesh, Some(&self.rigid));
         let q = |v: f32, s: f32| (v / s).round().clamp(-1e6, 1e6) as i32;
         let qp = [
             q(pose.t.x, self.pose_step[0]),
@@ -158,9 +267,54 @@ impl MotionCoder {
         (qp, c)
     }
 
+    /// The mesh of a real-valued pose and coefficients.
+    pub fn decode_real(&self, pose: &Similarity, coeffs: &[f32]) -> Vec<Vec2> {
+        let d = self.basis.reconstruct(coeffs);
+        self.reference
+            .iter()
+            .enumerate()
+            .map(|(i, r)| pose.apply(self.centre, *r + Vec2::new(d[2 * i], d[2 * i + 1])))
+            .collect()
+    }
+
+    /// Real-valued parameters of a mesh: tx, ty, ln s, angle, then the coefficients.
+    pub fn estimate(&self, mesh: &[Vec2]) -> Vec<f32> {
+        let pose = Similarity::fit_weighted(self.centre, &self.reference, mesh, Some(&self.rigid));
+        let d = deformation(&self.reference, self.centre, &pose, mesh);
+        let mut theta = vec![pose.t.x, pose.t.y, pose.ln_s, pose.angle];
+        theta.extend(self.basis.project(&d, self.basis.rows.len()));
+        theta
+    }
+
+    /// Quantizes real-valued parameters: the pose first; the coefficients then re-projected
+    /// under the quantized pose (so they absorb its rounding) and rounded.
+    pub fn quantize(&self, theta: &[f32]) -> ([i32; 4], Vec<i32>) {
+        let q = |v: f32, s: f32| (v / s).round().clamp(-1e6, 1e6) as i32;
+        let qp = [
+            q(theta[0], self.pose_step[0]),
+            q(theta[1], self.pose_step[0]),
+            q(theta[2], self.pose_step[1]),
+            q(theta[3], self.pose_step[2]),
+        ];
+        let exact = Similarity {
+            t: Vec2::new(theta[0], theta[1]),
+            ln_s: theta[2],
+            angle: theta[3],
+        };
+        let mesh = self.decode_real(&exact, &theta[4..]);
+        let d = deformation(&self.reference, self.centre, &self.pose(&qp), &mesh);
+        let c = self
+            .basis
+            .project(&d, self.basis.rows.len())
+            .iter()
+            .map(|&v| q(v, self.step))
+            .collect();
+        (qp, c)
+    }
+
     /// The mesh through the basis without quantization (what the basis alone loses).
     pub fn project_exact(&self, mesh: &[Vec2]) -> Vec<Vec2> {
-        let pose = Similarity::fit(self.centre, &self.reference, mesh);
+        let pose = Similarity::fit_weighted(self.centre, &self.reference, mesh, Some(&self.rigid));
         let d = deformation(&self.reference, self.centre, &pose, mesh);
         let y = self.basis.project(&d, self.basis.rows.len());
         let d = self.basis.reconstruct(&y);
@@ -234,7 +388,8 @@ mod tests {
                 .collect()
         };
         let training: Vec<Vec<Vec2>> = (0..20).map(|k| mode(k as f32 * 0.5)).collect();
-        let coder = MotionCoder::train(reference.clone(), &training, 4, 0.5);
+        let depth = vec![0.0; reference.len()];
+        let coder = MotionCoder::train(reference.clone(), &depth, &training, 4, 0.5, MotionBasis::Pca);
         let target = mode(6.3);
         let (pose, c) = coder.encode(&target);
         let back = coder.decode(&pose, &c);

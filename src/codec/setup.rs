@@ -6,7 +6,7 @@
 use anyhow::{bail, Result};
 use glam::{Vec2, Vec3};
 
-use super::motion::MotionCoder;
+use super::motion::{MotionBasis, MotionCoder};
 use super::packet::{FrameLayout, Put, Reader};
 use super::pca::Basis;
 use super::toi::{Area, Placement, AREAS};
@@ -41,6 +41,10 @@ pub struct Setup {
     pub areas: Vec<AreaCoder>,
     pub blend: BlendParams,
 }
+
+/// Eigen-texture rows travel on ±15 steps of their own scale (5 bits): their rounding moves
+/// a reconstruction by well under a grey level, and the setup is a third smaller than at 8.
+pub const TEXTURE_LEVELS: i32 = 15;
 
 /// Reference vertices travel at 1/16 px.
 pub const VERTEX_STEP: f32 = 1.0 / 16.0;
@@ -104,7 +108,13 @@ impl Setup {
             b.f32(s);
         }
         b.f32(self.motion.step);
-        b.extend(self.motion.basis.quantized().1);
+        match self.motion.kind {
+            MotionBasis::Pca => {
+                b.u8(0);
+                b.extend(self.motion.basis.quantized().1);
+            }
+            MotionBasis::ActionUnits => b.u8(1),
+        }
         b.u8(self.areas.len() as u8);
         for a in &self.areas {
             b.u8(a.placement.area.index() as u8);
@@ -117,7 +127,7 @@ impl Setup {
             match &a.basis {
                 Some(basis) => {
                     b.u8(1);
-                    b.extend(basis.quantized_with(1.0, 31).1);
+                    b.extend(basis.quantized_with(1.0, TEXTURE_LEVELS).1);
                 }
                 None => b.u8(0),
             }
@@ -168,12 +178,24 @@ impl Setup {
         if pose_step.iter().chain([&step]).any(|&s| s <= 0.0) {
             bail!("setup: a quantizer step is not positive");
         }
-        let basis = Basis::from_bytes(&mut r, 2 * nv)?;
-        if basis.dim() != 2 * nv || basis.rows.len() > 64 {
-            bail!("setup: motion basis does not fit the mesh");
-        }
+        let (kind, basis) = match r.u8()? {
+            0 => {
+                let b = Basis::from_bytes(&mut r, 2 * nv)?;
+                if b.dim() != 2 * nv || b.rows.len() > 64 {
+                    bail!("setup: motion basis does not fit the mesh");
+                }
+                (MotionBasis::Pca, b)
+            }
+            1 => (
+                MotionBasis::ActionUnits,
+                super::motion::au_basis(&reference, &depth),
+            ),
+            v => bail!("setup: motion basis kind {v}"),
+        };
         let centre = reference.iter().copied().sum::<Vec2>() / nv as f32;
         let motion = MotionCoder {
+            rigid: super::motion::rigid_weights(&reference),
+            kind,
             reference,
             centre,
             pose_step,

@@ -1,0 +1,272 @@
+//! Analysis by synthesis of the motion parameters. The tracker's mesh says where the features
+//! are; what the decoder draws is the reference texture carried by the coded mesh. So the
+//! encoder, which knows the decoder exactly, polishes the pose and the deformation coefficients
+//! so the reference face warped by them matches the frame: robust (Huber) Gauss–Newton on the
+//! luminance of the face's pixels, with the tracker's coefficients as a prior (PCA-scaled), as
+//! an active appearance model is fitted. A block codec's motion search does the same: it looks
+//! for the best prediction, not the true motion.
+
+use glam::Vec2;
+
+use super::motion::{MotionCoder, Similarity};
+use crate::gpu::kernels::{Kernels, WarpSample};
+
+pub struct Fitter {
+    /// Reference face pixels on the reference mesh, repeated once per parameter set of a
+    /// Jacobian (vertex ids offset by the set's index × vertex count).
+    batched: Vec<WarpSample>,
+    samples: usize,
+    sets: usize,
+    vertices: usize,
+    /// Decoded reference luminance at those pixels.
+    template: Vec<f32>,
+    /// Prior strength: a coefficient one σ from the tracker's costs as much as every pixel
+    /// being this many grey levels worse.
+    pub prior_levels: f32,
+    pub iterations: usize,
+}
+
+/// Huber weight for a residual of `r` grey levels.
+fn huber(r: f32) -> f32 {
+    const DELTA: f32 = 10.0;
+    if r.abs() <= DELTA {
+        1.0
+    } else {
+        DELTA / r.abs()
+    }
+}
+
+impl Fitter {
+    /// `reference`: the coded reference mesh; `rgba`: the decoded reference frame. Pixels are
+    /// taken on a grid of `stride`.
+    pub fn new(
+        coder: &MotionCoder,
+        triangles: &[[u32; 3]],
+        rgba: &[u8],
+        width: u32,
+        height: u32,
+        stride: u32,
+    ) -> Self {
+        let reference = &coder.reference;
+        let v = reference.len();
+        let mut base = Vec::new();
+        let mut template = Vec::new();
+        let stride = stride.max(1) as i32;
+        for t in triangles {
+            if t.iter().any(|&i| i as usize >= v) {
+                continue;
+            }
+            let p = t.map(|i| reference[i as usize]);
+            let area = (p[1] - p[0]).perp_dot(p[2] - p[0]);
+            if area.abs() < 1e-6 {
+                continue;
+            }
+            let lo = p[0].min(p[1]).min(p[2]).max(Vec2::ZERO);
+            let hi = p[0]
+                .max(p[1])
+                .max(p[2])
+                .min(Vec2::new(width as f32 - 1.0, height as f32 - 1.0));
+            let (y0, y1) = (lo.y.ceil() as i32, hi.y.floor() as i32);
+            let (x0, x1) = (lo.x.ceil() as i32, hi.x.floor() as i32);
+            for y in y0..=y1 {
+                if y % stride != 0 {
+                    continue;
+                }
+                for x in x0..=x1 {
+                    if x % stride != 0 {
+                        continue;
+                    }
+                    let q = Vec2::new(x as f32, y as f32);
+                    let w1 = (q - p[0]).perp_dot(p[2] - p[0]) / area;
+                    let w2 = (p[1] - p[0]).perp_dot(q - p[0]) / area;
+                    let w0 = 1.0 - w1 - w2;
+                    // Half-open edges: a pixel on a shared edge goes to one triangle.
+                    if w0 < 0.0 || w1 < 0.0 || w2 < 0.0 || (w1 == 0.0 && w2 == 0.0) {
+                        continue;
+                    }
+                    base.push(WarpSample {
+                        v: *t,
+                        w: [w0, w1, w2],
+                    });
+                    let i = ((y as u32 * width + x as u32) * 4) as usize;
+                    template.push(
+                        0.299 * rgba[i] as f32 + 0.587 * rgba[i + 1] as f32 + 0.114 * rgba[i + 2] as f32,
+                    );
+                }
+            }
+        }
+        let sets = 5 + coder.basis.rows.len();
+        let mut batched = Vec::with_capacity(base.len() * sets);
+        for s in 0..sets {
+            let off = (s * v) as u32;
+            batched.extend(base.iter().map(|b| WarpSample {
+                v: b.v.map(|i| i + off),
+                w: b.w,
+            }));
+        }
+        Self {
+            samples: base.len(),
+            batched,
+            sets,
+            vertices: v,
+            template,
+            prior_levels: 2.0,
+            iterations: 8,
+        }
+    }
+
+    fn mesh(coder: &MotionCoder, theta: &[f32]) -> Vec<Vec2> {
+        let pose = Similarity {
+            t: Vec2::new(theta[0], theta[1]),
+            ln_s: theta[2],
+            angle: theta[3],
+        };
+        coder.decode_real(&pose, &theta[4..])
+    }
+
+    /// Luminance residuals of each parameter set (`sets.len()` ≤ the Jacobian's).
+    fn residuals(
+        &self,
+        k: &dyn Kernels,
+        coder: &MotionCoder,
+        rgba: &[u8],
+        width: u32,
+        height: u32,
+        sets: &[Vec<f32>],
+    ) -> Vec<Vec<f32>> {
+        let mut verts = Vec::with_capacity(sets.len() * self.vertices);
+        for s in sets {
+            verts.extend(Self::mesh(coder, s).iter().map(|p| [p.x, p.y]));
+        }
+        let n = self.samples * sets.len();
+        let yuv = k.warp_texture(rgba, width, height, &verts, &self.batched[..n]);
+        yuv.chunks(self.samples.max(1))
+            .map(|c| {
+                c.iter()
+                    .zip(&self.template)
+                    .map(|(p, t)| p[0] - t)
+                    .collect()
+            })
+            .collect()
+    }
+
+    fn cost(&self, r: &[f32], theta: &[f32], prior: &[f32], scale: &[f32]) -> f32 {
+        let data: f32 = r
+            .iter()
+            .map(|&e| {
+                let a = e.abs();
+                if a <= 10.0 {
+                    0.5 * e * e
+                } else {
+                    10.0 * (a - 5.0)
+                }
+            })
+            .sum();
+        data + self.prior_term(theta, prior, scale)
+    }
+
+    fn prior_term(&self, theta: &[f32], prior: &[f32], scale: &[f32]) -> f32 {
+        let lam = 0.5 * self.samples as f32 * self.prior_levels * self.prior_levels;
+        theta[4..]
+            .iter()
+            .zip(&prior[4..])
+            .zip(scale)
+            .map(|((a, b), s)| lam * ((a - b) / s).powi(2))
+            .sum()
+    }
+
+    /// Polishes `theta` (tx, ty, ln s, angle, coefficients; real units) on frame `rgba`.
+    pub fn refine(
+        &self,
+        k: &dyn Kernels,
+        coder: &MotionCoder,
+        rgba: &[u8],
+        width: u32,
+        height: u32,
+        theta: &[f32],
+    ) -> Vec<f32> {
+        let np = theta.len();
+        if self.samples == 0 || np + 1 != self.sets {
+            return theta.to_vec();
+        }
+        let prior = theta.to_vec();
+        let scale: Vec<f32> = coder.basis.sigma.iter().map(|s| s.max(1e-3)).collect();
+        let lam = self.samples as f32 * self.prior_levels * self.prior_levels;
+        let steps: Vec<f32> = (0..np)
+            .map(|j| match j {
+                0 | 1 => 0.5,
+                2 | 3 => 0.004,
+                _ => (0.05 * scale[j - 4]).max(coder.step),
+            })
+            .collect();
+        let mut theta = theta.to_vec();
+        for _ in 0..self.iterations {
+            let mut sets = vec![theta.clone()];
+            for j in 0..np {
+                let mut t = theta.clone();
+                t[j] += steps[j];
+                sets.push(t);
+            }
+            let rs = self.residuals(k, coder, rgba, width, height, &sets);
+            let r0 = &rs[0];
+            let c0 = self.cost(r0, &theta, &prior, &scale);
+            // Normal equations with IRLS weights.
+            let mut jtj = nalgebra::DMatrix::<f64>::zeros(np, np);
+            let mut jtr = nalgebra::DVector::<f64>::zeros(np);
+            let cols: Vec<Vec<f32>> = (0..np)
+                .map(|j| {
+                    rs[j + 1]
+                        .iter()
+                        .zip(r0)
+                        .map(|(a, b)| (a - b) / steps[j])
+                        .collect()
+                })
+                .collect();
+            for (q, &e) in r0.iter().enumerate() {
+                let w = huber(e) as f64;
+                for a in 0..np {
+                    let ja = cols[a][q] as f64 * w;
+                    jtr[a] += ja * e as f64;
+                    for b in a..np {
+                        jtj[(a, b)] += ja * cols[b][q] as f64;
+                    }
+                }
+            }
+            for a in 0..np {
+                for b in 0..a {
+                    jtj[(a, b)] = jtj[(b, a)];
+                }
+                // Levenberg damping keeps a flat direction from running off.
+                jtj[(a, a)] = jtj[(a, a)] * 1.05 + 1e-6;
+            }
+            for j in 4..np {
+                let s2 = (scale[j - 4] as f64).powi(2);
+                jtj[(j, j)] += lam as f64 / s2;
+                jtr[j] += lam as f64 * (theta[j] - prior[j]) as f64 / s2;
+            }
+            let Some(delta) = jtj.cholesky().map(|c| c.solve(&(-jtr))) else {
+                break;
+            };
+            // Accept the step, or half of it, only where it lowers the cost.
+            let mut accepted = false;
+            for frac in [1.0f32, 0.5, 0.25] {
+                let t: Vec<f32> = theta
+                    .iter()
+                    .zip(delta.iter())
+                    .map(|(a, d)| a + frac * *d as f32)
+                    .collect();
+                let r = self.residuals(k, coder, rgba, width, height, std::slice::from_ref(&t));
+                let c = self.cost(&r[0], &t, &prior, &scale);
+                if c < c0 {
+                    theta = t;
+                    accepted = true;
+                    break;
+                }
+            }
+            if !accepted {
+                break;
+            }
+        }
+        theta
+    }
+}
