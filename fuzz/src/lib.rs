@@ -2,7 +2,7 @@
 //! (64x48, the generic mesh scaled into the frame, a 3-row motion basis, every area placed with
 //! small grids and 2-row texture bases for the image-left areas).
 
-use facecall::codec::motion::{rigid_weights, MotionBasis, MotionCoder};
+use facecall::codec::motion::{MotionBasis, MotionCoder, POSE};
 use facecall::codec::packet::{self, FaceParams, FrameParams};
 use facecall::codec::pca::Basis;
 use facecall::codec::setup::{quantize_vertex, AreaCoder, Setup};
@@ -132,20 +132,12 @@ pub fn setup_with(kind: MotionBasis) -> (Setup, bool) {
         rows: rows(3, 2 * nv, 7),
         sigma: vec![4.0, 2.0, 1.0],
     };
-    let centre = reference.iter().copied().sum::<Vec2>() / nv as f32;
-    let motion_basis = match kind {
-        MotionBasis::Pca => motion_basis.quantized().0,
-        MotionBasis::ActionUnits => facecall::codec::motion::au_basis(&reference, &depth),
-    };
-    let motion = MotionCoder {
-        rigid: rigid_weights(&reference),
-        kind,
-        reference,
-        centre,
-        pose_step: [0.25, 1.0 / 512.0, 1.0 / 512.0],
-        basis: motion_basis,
-        step: 0.5,
-    };
+    // `train` with no training meshes fills the fields the decoder derives (centre, rigid
+    // weights, depth offsets, default steps); the PCA basis is then replaced by ours.
+    let mut motion = MotionCoder::train(reference, &depth, &[], 0, 0.5, kind);
+    if kind == MotionBasis::Pca {
+        motion.basis = motion_basis.quantized().0;
+    }
     let areas = placements
         .into_iter()
         .enumerate()
@@ -197,13 +189,14 @@ pub fn frames(layout: &packet::FrameLayout) -> Vec<Vec<u8>> {
     let mut out = vec![FrameParams { seq: 0, face: None }
         .write(layout)
         .expect("empty frame")];
-    let variants: [([i32; 4], i32, usize); 4] = [
-        ([0, 0, 0, 0], 0, 0),
-        ([8, -4, 3, -2], 3, 1),
-        ([-20, 12, -10, 6], -5, 2),
-        ([1, 1, 1, 1], 1, 3),
+    let variants: [([i32; 6], i32, usize); 4] = [
+        ([0, 0, 0, 0, 0, 0], 0, 0),
+        ([8, -4, 3, -2, 5, -5], 3, 1),
+        ([-20, 12, -10, 6, -9, 9], -5, 2),
+        ([1, 1, 1, 1, 1, 1], 1, 3),
     ];
-    for (seq, (pose, m, which)) in variants.into_iter().enumerate() {
+    for (seq, (base, m, which)) in variants.into_iter().enumerate() {
+        let pose: [i32; POSE] = std::array::from_fn(|k| base[k % base.len()]);
         let textures = layout
             .area_coeffs
             .iter()

@@ -127,13 +127,7 @@ impl Decoder {
 
     /// The decoded mesh of a frame (image positions and depth).
     pub fn mesh(&self, f: &FaceParams) -> Vec<Vec3> {
-        let m = &self.setup.motion;
-        let flat = m.decode(&f.pose, &f.motion);
-        let s = m.scale(&f.pose);
-        flat.iter()
-            .zip(&self.setup.depth)
-            .map(|(p, z)| p.extend(z * s))
-            .collect()
+        self.setup.motion.decode_mesh(&f.pose, &f.motion)
     }
 
     /// The decoded active textures of a frame as patches on the reference image.
@@ -177,32 +171,40 @@ impl Decoder {
         let Some(f) = &p.face else {
             return Ok(self.reference.clone());
         };
-        let positions = self.mesh(f);
-        if positions.iter().any(|v| !v.is_finite()) {
+        let face = self.mesh(f);
+        if face.iter().any(|v| !v.is_finite()) {
             bail!(
                 "frame {}: the mesh does not decode to finite positions",
                 p.seq
             );
         }
         let texture = self.texture(k, f)?;
-        let background = self.head_region(f)?;
+        // One draw: the head-region grid behind, the face mesh in front.
+        let far = -2.0 * face.iter().map(|v| v.z.abs()).fold(1.0, f32::max);
+        let mut positions = self.head_region(f, far);
+        let base = positions.len() as u32;
+        positions.extend_from_slice(&face);
+        let mut uvs = self.grid.clone();
+        uvs.extend_from_slice(&self.uvs);
+        let mut triangles = self.grid_triangles.clone();
+        triangles.extend(self.triangles.iter().map(|t| t.map(|i| i + base)));
         let draw = MeshDraw {
             positions: &positions,
-            uvs: &self.uvs,
-            triangles: &self.triangles,
+            uvs: &uvs,
+            triangles: &triangles,
         };
         let rendered = match &self.renderer {
-            Some(r) => r.render(&draw, &texture, &background)?,
-            None => crate::render::raster::rasterize(&draw, &texture, &background),
+            Some(r) => r.render(&draw, &texture, &self.reference)?,
+            None => crate::render::raster::rasterize(&draw, &texture, &self.reference),
         };
         Ok(rendered.image)
     }
 
-    /// The reference frame with the head around the mesh (hair, ears, neck) carried by the
-    /// frame's pose, fading to the still background: a grid over the frame whose nodes move
-    /// by w·(S(p) − p), w = 1 within 1.3 face radii of the face centre and 0 beyond 2.2.
-    /// Without it the mesh's edge is a seam between a moving face and a frozen head.
-    pub fn head_region(&self, f: &FaceParams) -> Result<RgbaImage> {
+    /// The head around the mesh (hair, ears, neck) carried by the frame's pose, fading to the
+    /// still background: the nodes of a grid over the frame (at depth `z`) moved by
+    /// w·(S(p) − p), w = 1 within 1.3 face radii of the face centre and 0 beyond 2.2. Without
+    /// it the mesh's edge is a seam between a moving face and a frozen head.
+    pub fn head_region(&self, f: &FaceParams, z: f32) -> Vec<Vec3> {
         let m = &self.setup.motion;
         let pose = m.pose(&f.pose);
         let (w, h) = (self.setup.width as f32, self.setup.height as f32);
@@ -211,26 +213,16 @@ impl Decoder {
             .reference
             .iter()
             .fold(Vec2::splat(1.0), |a, p| a.max((*p - c).abs()));
-        let positions: Vec<Vec3> = self
-            .grid
+        self.grid
             .iter()
             .map(|uv| {
                 let p = *uv * Vec2::new(w, h) - Vec2::splat(0.5);
                 let r = ((p - c) / reach).length();
                 let t = ((2.2 - r) / (2.2 - 1.3)).clamp(0.0, 1.0);
                 let wgt = t * t * (3.0 - 2.0 * t);
-                (p + wgt * (pose.apply(c, p) - p)).extend(0.0)
+                (p + wgt * (pose.apply(c, p) - p)).extend(z)
             })
-            .collect();
-        let draw = MeshDraw {
-            positions: &positions,
-            uvs: &self.grid,
-            triangles: &self.grid_triangles,
-        };
-        Ok(match &self.renderer {
-            Some(r) => r.render(&draw, &self.reference, &self.reference)?.image,
-            None => crate::render::raster::rasterize(&draw, &self.reference, &self.reference).image,
-        })
+            .collect()
     }
 }
 
@@ -251,8 +243,16 @@ mod debug_tests {
         let mut r0 = d.reference().clone();
         for a in &d.setup.areas {
             let [x0, y0, x1, y1] = a.placement.rect;
-            eprintln!("{:?} rect {:?} grid {:?} coeffs {}", a.placement.area, a.placement.rect, a.placement.size, a.coeffs);
-            let c = [glam::Vec2::new(x0, y0), glam::Vec2::new(x1, y0), glam::Vec2::new(x1, y1), glam::Vec2::new(x0, y1)];
+            eprintln!(
+                "{:?} rect {:?} grid {:?} coeffs {}",
+                a.placement.area, a.placement.rect, a.placement.size, a.coeffs
+            );
+            let c = [
+                glam::Vec2::new(x0, y0),
+                glam::Vec2::new(x1, y0),
+                glam::Vec2::new(x1, y1),
+                glam::Vec2::new(x0, y1),
+            ];
             for k in 0..4 {
                 crate::render::overlay::line(&mut r0, c[k], c[(k + 1) % 4], [255, 255, 0, 255]);
             }
@@ -273,7 +273,12 @@ mod debug_tests {
                 if let Some(fr) = frame {
                     let mut img = image::RgbaImage::from_raw(fr.width, fr.height, fr.rgba).unwrap();
                     let pts: Vec<glam::Vec2> = d.mesh(face).iter().map(|v| v.truncate()).collect();
-                    crate::render::overlay::wireframe(&mut img, &pts, &mesh.edges, [0, 255, 0, 255]);
+                    crate::render::overlay::wireframe(
+                        &mut img,
+                        &pts,
+                        &mesh.edges,
+                        [0, 255, 0, 255],
+                    );
                     img.save(format!("/tmp/wire_{i:03}.png")).unwrap();
                 }
             }

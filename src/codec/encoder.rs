@@ -260,14 +260,9 @@ fn even_pick<T: Clone>(v: &[T], n: usize) -> Vec<T> {
     (0..n).map(|i| v[i * v.len() / n].clone()).collect()
 }
 
-/// Codes an analysed clip, reading its frames a second time from `src` (from the start).
-pub fn encode(
-    k: &dyn Kernels,
-    an: &Analysis,
-    src: &mut dyn FrameSource,
-    cfg: &EncoderConfig,
-    progress: bool,
-) -> Result<Encoded> {
+/// The setup of an analysed clip (reference frame, meshes, bases trained on its frames) and
+/// the coder of its frames.
+pub fn prepare(k: &dyn Kernels, an: &Analysis, cfg: &EncoderConfig) -> Result<FrameCoder> {
     let (w, h) = (an.info.width, an.info.height);
     let fps = if an.info.fps_num > 0 && an.info.fps_den > 0 {
         an.info.fps_num as f64 / an.info.fps_den as f64
@@ -407,19 +402,6 @@ pub fn encode(
     let layout = setup.layout();
 
     let budget = cfg.kbps as f64 * 1000.0 / fps;
-    let burst = 2.0 * budget;
-    let mut credit = 0.0f64;
-    let mut report = Report {
-        frames: an.frames,
-        active: vec![0; 9],
-        sent: vec![0; 9],
-        setup_reference_bytes: setup.reference_jpeg.len(),
-        ..Default::default()
-    };
-    let mut motion_err = (0.0f64, 0usize);
-    let mut basis_err = 0.0f64;
-    let mut refine_shift = 0.0f64;
-    let mut frames = Vec::with_capacity(an.frames);
     let fitter = cfg.refine.then(|| {
         super::refine::Fitter::new(
             &setup.motion,
@@ -430,12 +412,53 @@ pub fn encode(
             2,
         )
     });
+    let report = Report {
+        frames: an.frames,
+        active: vec![0; 9],
+        sent: vec![0; 9],
+        setup_reference_bytes: setup.reference_jpeg.len(),
+        setup_bases_bytes: setup
+            .areas
+            .iter()
+            .filter_map(|a| a.basis.as_ref())
+            .map(|b| b.quantized_with(1.0, super::setup::TEXTURE_LEVELS).1.len())
+            .sum(),
+        ..Default::default()
+    };
+    Ok(FrameCoder {
+        setup_packet,
+        layout,
+        setup,
+        placements: an.placements.clone(),
+        table: an.table.clone(),
+        x_ref_dec,
+        x_ref_orig,
+        fitter,
+        cfg: cfg.clone(),
+        fps,
+        budget,
+        burst: 2.0 * budget,
+        credit: 0.0,
+        report,
+        sums: [0.0; 3],
+        vertices: 0,
+    })
+}
+
+/// Codes an analysed clip, reading its frames a second time from `src` (from the start).
+pub fn encode(
+    k: &dyn Kernels,
+    an: &Analysis,
+    src: &mut dyn FrameSource,
+    cfg: &EncoderConfig,
+    progress: bool,
+) -> Result<Encoded> {
+    let mut coder = prepare(k, an, cfg)?;
+    let (w, h) = (an.info.width, an.info.height);
+    let mut frames = Vec::with_capacity(an.frames);
     let start = Instant::now();
     let mut last = Instant::now();
     for i in 0..an.frames {
-        // No banking past the burst: a quiet stretch must not buy a loud second.
-        credit = (credit + budget).min(burst);
-        let seq = (i % 256) as u8;
         let frame = src
             .next_frame()?
             .with_context(|| format!("the clip ends at frame {i} on its second reading"))?;
@@ -450,59 +473,114 @@ pub fn encode(
                 i as f64 / start.elapsed().as_secs_f64()
             );
         }
-        let Some(mesh) = &an.meshes[i] else {
-            let p = FrameParams { seq, face: None };
-            let bytes = p.write(&layout)?;
-            credit -= 8.0 * (bytes.len() + 1) as f64;
-            frames.push(bytes);
-            continue;
+        frames.push(coder.code(k, i, &frame.rgba, an.meshes[i].as_deref())?);
+    }
+    let report = coder.finish(&frames);
+    Ok(Encoded {
+        setup: coder.setup_packet,
+        frames,
+        report,
+    })
+}
+
+/// The per-frame half of the encoder: the setup it announced, the rate control's state and
+/// the running report.
+pub struct FrameCoder {
+    pub setup_packet: Vec<u8>,
+    /// The setup as the decoder reads it back (the encoder codes with these numbers).
+    pub setup: Setup,
+    layout: super::packet::FrameLayout,
+    placements: Vec<Placement>,
+    table: Vec<WarpSample>,
+    x_ref_dec: Vec<Vec<f32>>,
+    x_ref_orig: Vec<Vec<f32>>,
+    fitter: Option<super::refine::Fitter>,
+    cfg: EncoderConfig,
+    fps: f64,
+    budget: f64,
+    burst: f64,
+    credit: f64,
+    report: Report,
+    /// Squared offsets: coded vs tracked, basis vs tracked, refined vs coded.
+    sums: [f64; 3],
+    vertices: usize,
+}
+
+impl FrameCoder {
+    /// One frame packet: frame `i` (RGBA) and its tracked mesh (None: no face).
+    pub fn code(
+        &mut self,
+        k: &dyn Kernels,
+        i: usize,
+        rgba: &[u8],
+        mesh: Option<&[Vec2]>,
+    ) -> Result<Vec<u8>> {
+        let (w, h) = (self.setup.width, self.setup.height);
+        if rgba.len() != (w * h * 4) as usize {
+            bail!("frame {i}: {} bytes for a {w}x{h} stream", rgba.len());
+        }
+        // No banking past the burst: a quiet stretch must not buy a loud second.
+        self.credit = (self.credit + self.budget).min(self.burst);
+        let seq = (i % 256) as u8;
+        let layout = &self.layout;
+        let Some(mesh) = mesh else {
+            let bytes = FrameParams { seq, face: None }.write(layout)?;
+            self.credit -= 8.0 * (bytes.len() + 1) as f64;
+            return Ok(bytes);
         };
-        let mut theta0 = setup.motion.estimate(mesh);
-        if setup.motion.kind == MotionBasis::ActionUnits && fitter.is_some() {
+        let motion = &self.setup.motion;
+        let mut theta0 = motion.estimate(mesh);
+        if motion.kind == MotionBasis::ActionUnits && self.fitter.is_some() {
             // The image decides the expression: starting (and anchoring the prior) at the
             // tracker's projection scored lower on franck (face SSIM .709 against .721).
-            for v in &mut theta0[4..] {
+            for v in &mut theta0[super::motion::POSE..] {
                 *v = 0.0;
             }
         }
-        let (pose0, coeffs0) = setup.motion.quantize(&theta0);
-        let plain = setup.motion.decode(&pose0, &coeffs0);
-        for (p, q) in plain.iter().zip(mesh) {
-            motion_err.0 += p.distance_squared(*q) as f64;
-            motion_err.1 += 1;
-        }
-        let (pose, coeffs) = match &fitter {
-            Some(f) => setup
-                .motion
-                .quantize(&f.refine(k, &setup.motion, &frame.rgba, w, h, &theta0)),
+        let (pose0, coeffs0) = motion.quantize(&theta0);
+        let plain = motion.decode(&pose0, &coeffs0);
+        let (pose, coeffs) = match &self.fitter {
+            Some(f) => motion.quantize(&f.refine(k, motion, rgba, w, h, &theta0)),
             None => (pose0, coeffs0),
         };
-        let decoded = setup.motion.decode(&pose, &coeffs);
-        for (p, q) in decoded.iter().zip(&plain) {
-            refine_shift += p.distance_squared(*q) as f64;
+        let decoded = motion.decode(&pose, &coeffs);
+        for ((p, q), (r, b)) in plain
+            .iter()
+            .zip(mesh)
+            .zip(decoded.iter().zip(motion.project_exact(mesh)))
+        {
+            self.sums[0] += p.distance_squared(*q) as f64;
+            self.sums[1] += b.distance_squared(*q) as f64;
+            self.sums[2] += r.distance_squared(*p) as f64;
         }
+        self.vertices += mesh.len();
         let v: Vec<[f32; 2]> = decoded.iter().map(|p| [p.x, p.y]).collect();
-        let tex = &toi::extract(k, pls, &an.table, &frame.rgba, w, h, &v);
-        for (p, q) in setup.motion.project_exact(mesh).iter().zip(mesh) {
-            basis_err += p.distance_squared(*q) as f64;
-        }
+        let tex = toi::extract(k, &self.placements, &self.table, rgba, w, h, &v);
         let fixed_bits = 8 * (FRAME_OVERHEAD + 1) + 1;
+        let se = super::bits::BitWriter::se_len;
         let motion_bits: u32 = pose
             .iter()
             .zip(&layout.pose_k)
-            .map(|(&v, &kk)| super::bits::BitWriter::se_len(v, kk as u32))
+            .map(|(&v, &kk)| se(v, kk as u32))
             .chain(
                 coeffs
                     .iter()
                     .zip(&layout.motion_k)
-                    .map(|(&v, &kk)| super::bits::BitWriter::se_len(v, kk as u32)),
+                    .map(|(&v, &kk)| se(v, kk as u32)),
             )
             .sum();
         let flags = layout.area_coeffs.iter().filter(|&&n| n > 0).count();
         let mandatory = (fixed_bits + motion_bits as usize + flags) as f64;
-        let room = (credit + burst - mandatory).max(0.0);
-        let textures =
-            choose_textures(&setup, tex, &x_ref_dec, cfg, &x_ref_orig, room, &mut report);
+        let room = (self.credit - mandatory).max(0.0);
+        let textures = choose_textures(
+            &self.setup,
+            &tex,
+            &self.x_ref_dec,
+            &self.cfg,
+            &self.x_ref_orig,
+            room,
+            &mut self.report,
+        );
         let p = FrameParams {
             seq,
             face: Some(FaceParams {
@@ -511,39 +589,36 @@ pub fn encode(
                 textures,
             }),
         };
-        let bytes = p.write(&layout)?;
+        let bytes = p.write(layout)?;
         // One byte of container length a packet (they are under 128 bytes at these rates).
         let spent = 8.0 * (bytes.len() + 1) as f64;
-        credit -= spent;
-        report.face_frames += 1;
-        report.motion_bits += motion_bits as f64;
-        report.texture_bits += spent - mandatory;
-        frames.push(bytes);
+        self.credit -= spent;
+        self.report.face_frames += 1;
+        self.report.motion_bits += motion_bits as f64;
+        self.report.texture_bits += spent - mandatory;
+        Ok(bytes)
     }
-    if report.face_frames > 0 {
-        report.motion_bits /= report.face_frames as f64;
-        report.texture_bits /= report.face_frames as f64;
+
+    /// The report over the packets coded.
+    pub fn finish(&self, frames: &[Vec<u8>]) -> Report {
+        let mut r = self.report.clone();
+        if r.face_frames > 0 {
+            r.motion_bits /= r.face_frames as f64;
+            r.texture_bits /= r.face_frames as f64;
+        }
+        let n = self.vertices.max(1) as f64;
+        r.motion_rms_px = (self.sums[0] / n).sqrt();
+        r.motion_basis_rms_px = (self.sums[1] / n).sqrt();
+        r.refine_shift_px = (self.sums[2] / n).sqrt();
+        let fps = self.fps;
+        let win = fps.round().max(1.0) as usize;
+        let sizes: Vec<usize> = frames.iter().map(|f| f.len() + 1).collect();
+        r.peak_kbps_1s = sizes
+            .windows(win.min(sizes.len()).max(1))
+            .map(|s| s.iter().sum::<usize>() as f64 * 8.0 / (s.len() as f64 / fps) / 1000.0)
+            .fold(0.0, f64::max);
+        r
     }
-    report.motion_rms_px = (motion_err.0 / motion_err.1.max(1) as f64).sqrt();
-    report.motion_basis_rms_px = (basis_err / motion_err.1.max(1) as f64).sqrt();
-    report.refine_shift_px = (refine_shift / motion_err.1.max(1) as f64).sqrt();
-    let win = fps.round().max(1.0) as usize;
-    let sizes: Vec<usize> = frames.iter().map(|f| f.len() + 1).collect();
-    report.peak_kbps_1s = sizes
-        .windows(win.min(sizes.len()).max(1))
-        .map(|s| s.iter().sum::<usize>() as f64 * 8.0 / (s.len() as f64 / fps) / 1000.0)
-        .fold(0.0, f64::max);
-    report.setup_bases_bytes = setup
-        .areas
-        .iter()
-        .filter_map(|a| a.basis.as_ref())
-        .map(|b| b.quantized_with(1.0, super::setup::TEXTURE_LEVELS).1.len())
-        .sum();
-    Ok(Encoded {
-        setup: setup_packet,
-        frames,
-        report,
-    })
 }
 
 /// The rate control's texture choice for one frame: among the active areas, the coefficient

@@ -167,8 +167,8 @@ pub struct FrameParams {
 
 #[derive(Clone, Debug, PartialEq, Eq, Default)]
 pub struct FaceParams {
-    /// Translation x, y, log scale, angle, in the setup's steps.
-    pub pose: [i32; 4],
+    /// Translation x, y, log scale, roll, yaw, pitch, in the setup's steps.
+    pub pose: [i32; super::motion::POSE],
     /// Deformation coefficients, in the setup's step.
     pub motion: Vec<i32>,
     /// Per area: the 5-bit levels of its first coefficients, or None (the reference texture).
@@ -179,7 +179,7 @@ pub struct FaceParams {
 /// coefficient, and how many coefficients each area may carry (0: never updated).
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct FrameLayout {
-    pub pose_k: [u8; 4],
+    pub pose_k: [u8; super::motion::POSE],
     pub motion_k: Vec<u8>,
     pub area_coeffs: Vec<u8>,
 }
@@ -255,7 +255,7 @@ impl FrameParams {
         let seq = data[1];
         let mut r = BitReader::new(&data[2..]);
         let face = if r.get_bool()? {
-            let mut pose = [0i32; 4];
+            let mut pose = [0i32; super::motion::POSE];
             for (v, &k) in pose.iter_mut().zip(&layout.pose_k) {
                 *v = r.get_se(k as u32)?;
             }
@@ -297,7 +297,7 @@ mod tests {
 
     fn layout() -> FrameLayout {
         FrameLayout {
-            pose_k: [2, 2, 1, 1],
+            pose_k: [2, 2, 1, 1, 0, 3],
             motion_k: vec![3, 2, 0],
             area_coeffs: vec![25, 0, 12],
         }
@@ -308,7 +308,7 @@ mod tests {
         let f = FrameParams {
             seq: 200,
             face: Some(FaceParams {
-                pose: [-40, 3, 0, -1],
+                pose: [-40, 3, 0, -1, 7, 0],
                 motion: vec![17, -2, 0],
                 textures: vec![Some(vec![16, 31, 0]), None, None],
             }),

@@ -8,7 +8,7 @@
 
 use glam::Vec2;
 
-use super::motion::{MotionCoder, Similarity};
+use super::motion::{MotionCoder, POSE};
 use crate::gpu::kernels::{Kernels, WarpSample};
 
 pub struct Fitter {
@@ -90,12 +90,14 @@ impl Fitter {
                     });
                     let i = ((y as u32 * width + x as u32) * 4) as usize;
                     template.push(
-                        0.299 * rgba[i] as f32 + 0.587 * rgba[i + 1] as f32 + 0.114 * rgba[i + 2] as f32,
+                        0.299 * rgba[i] as f32
+                            + 0.587 * rgba[i + 1] as f32
+                            + 0.114 * rgba[i + 2] as f32,
                     );
                 }
             }
         }
-        let sets = 5 + coder.basis.rows.len();
+        let sets = POSE + 1 + coder.basis.rows.len();
         let mut batched = Vec::with_capacity(base.len() * sets);
         for s in 0..sets {
             let off = (s * v) as u32;
@@ -116,12 +118,7 @@ impl Fitter {
     }
 
     fn mesh(coder: &MotionCoder, theta: &[f32]) -> Vec<Vec2> {
-        let pose = Similarity {
-            t: Vec2::new(theta[0], theta[1]),
-            ln_s: theta[2],
-            angle: theta[3],
-        };
-        coder.decode_real(&pose, &theta[4..])
+        coder.mesh_of(theta)
     }
 
     /// Luminance residuals of each parameter set (`sets.len()` ≤ the Jacobian's).
@@ -162,20 +159,17 @@ impl Fitter {
                 }
             })
             .sum();
-        data + self.prior_term(theta, prior, scale)
-    }
-
-    fn prior_term(&self, theta: &[f32], prior: &[f32], scale: &[f32]) -> f32 {
         let lam = 0.5 * self.samples as f32 * self.prior_levels * self.prior_levels;
-        theta[4..]
+        data + theta
             .iter()
-            .zip(&prior[4..])
+            .zip(prior)
             .zip(scale)
             .map(|((a, b), s)| lam * ((a - b) / s).powi(2))
-            .sum()
+            .sum::<f32>()
     }
 
-    /// Polishes `theta` (tx, ty, ln s, angle, coefficients; real units) on frame `rgba`.
+    /// Polishes `theta` (tx, ty, ln s, roll, yaw, pitch, coefficients; real units) on frame
+    /// `rgba`.
     pub fn refine(
         &self,
         k: &dyn Kernels,
@@ -190,13 +184,22 @@ impl Fitter {
             return theta.to_vec();
         }
         let prior = theta.to_vec();
-        let scale: Vec<f32> = coder.basis.sigma.iter().map(|s| s.max(1e-3)).collect();
+        // Prior spreads: none on the in-plane pose (the image fixes it), the turns of a call
+        // (±20°), each coefficient's σ.
+        let scale: Vec<f32> = (0..np)
+            .map(|j| match j {
+                0..=3 => f32::INFINITY,
+                4 | 5 => TURNS,
+                _ => coder.basis.sigma[j - POSE].max(1e-3),
+            })
+            .collect();
         let lam = self.samples as f32 * self.prior_levels * self.prior_levels;
         let steps: Vec<f32> = (0..np)
             .map(|j| match j {
                 0 | 1 => 0.5,
                 2 | 3 => 0.004,
-                _ => (0.05 * scale[j - 4]).max(coder.step),
+                4 | 5 => 0.01,
+                _ => (0.05 * scale[j]).max(coder.step),
             })
             .collect();
         let mut theta = theta.to_vec();
@@ -238,11 +241,11 @@ impl Fitter {
                 }
                 // Levenberg damping keeps a flat direction from running off.
                 jtj[(a, a)] = jtj[(a, a)] * 1.05 + 1e-6;
-            }
-            for j in 4..np {
-                let s2 = (scale[j - 4] as f64).powi(2);
-                jtj[(j, j)] += lam as f64 / s2;
-                jtr[j] += lam as f64 * (theta[j] - prior[j]) as f64 / s2;
+                if scale[a].is_finite() {
+                    let s2 = (scale[a] as f64).powi(2);
+                    jtj[(a, a)] += lam as f64 / s2;
+                    jtr[a] += lam as f64 * (theta[a] - prior[a]) as f64 / s2;
+                }
             }
             let Some(delta) = jtj.cholesky().map(|c| c.solve(&(-jtr))) else {
                 break;
@@ -256,8 +259,7 @@ impl Fitter {
                     .map(|(a, d)| a + frac * *d as f32)
                     .collect();
                 let r = self.residuals(k, coder, rgba, width, height, std::slice::from_ref(&t));
-                let c = self.cost(&r[0], &t, &prior, &scale);
-                if c < c0 {
+                if self.cost(&r[0], &t, &prior, &scale) < c0 {
                     theta = t;
                     accepted = true;
                     break;
@@ -270,3 +272,6 @@ impl Fitter {
         theta
     }
 }
+
+/// Prior spread of the head's turns, rad.
+const TURNS: f32 = 0.35;

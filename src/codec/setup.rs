@@ -173,7 +173,7 @@ impl Setup {
         for _ in 0..nv {
             depth.push(r.i16()? as f32 * VERTEX_STEP);
         }
-        let pose_step = [r.f32()?, r.f32()?, r.f32()?];
+        let pose_step = [r.f32()?, r.f32()?, r.f32()?, r.f32()?];
         let step = r.f32()?;
         if pose_step.iter().chain([&step]).any(|&s| s <= 0.0) {
             bail!("setup: a quantizer step is not positive");
@@ -195,6 +195,7 @@ impl Setup {
         let centre = reference.iter().copied().sum::<Vec2>() / nv as f32;
         let motion = MotionCoder {
             rigid: super::motion::rigid_weights(&reference),
+            dz: super::motion::depth_offsets(&depth),
             kind,
             reference,
             centre,

@@ -1,0 +1,231 @@
+//! The codec end to end on the sample clip (assets/, so CI has it), its packets under damage,
+//! and the analysis by synthesis on a frame moved by a known amount.
+
+use std::path::PathBuf;
+use std::sync::OnceLock;
+
+use facecall::capture::{open_source, FrameSource};
+use facecall::codec::encoder::{self, Analysis, EncoderConfig, TextureMode};
+use facecall::codec::fcv;
+use facecall::codec::packet::{open_setup, FrameParams};
+use facecall::codec::setup::Setup;
+use facecall::codec::stream::{decode_stream, drop_packets};
+use facecall::gpu::cpu::CpuKernels;
+
+const FRAMES: usize = 14;
+
+fn clip() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("assets/sample_cap12.y4m")
+}
+
+fn analysis() -> &'static Analysis {
+    static A: OnceLock<Analysis> = OnceLock::new();
+    A.get_or_init(|| {
+        let spec = clip().to_string_lossy().into_owned();
+        let mut src = open_source(&spec).unwrap();
+        let model = facecall::model::enroll::video::enroll_video(&CpuKernels, src.as_mut(), 6)
+            .unwrap()
+            .model;
+        let mut src = open_source(&spec).unwrap();
+        encoder::analyse(&CpuKernels, src.as_mut(), model, Some(FRAMES), false).unwrap()
+    })
+}
+
+fn encoded(cfg: &EncoderConfig) -> (Vec<u8>, encoder::Encoded) {
+    let mut src = open_source(&clip().to_string_lossy()).unwrap();
+    let enc = encoder::encode(&CpuKernels, analysis(), src.as_mut(), cfg, false).unwrap();
+    let mut file = Vec::new();
+    fcv::write(&mut file, &enc.setup, &enc.frames).unwrap();
+    (file, enc)
+}
+
+fn stream_8k() -> &'static (Vec<u8>, encoder::Encoded) {
+    static S: OnceLock<(Vec<u8>, encoder::Encoded)> = OnceLock::new();
+    S.get_or_init(|| encoded(&EncoderConfig::new(8.0)))
+}
+
+/// Decodes and returns the frames' luma and the stats.
+fn decode(stream: &fcv::Stream) -> (Vec<Vec<u8>>, facecall::codec::stream::DecodeStats) {
+    let mut out = Vec::new();
+    let stats = decode_stream(&CpuKernels, None, stream, &mut |img| {
+        out.push(facecall::codec::bench::luma(img.as_raw()));
+        Ok(())
+    })
+    .unwrap();
+    (out, stats)
+}
+
+fn face_ssim(decoded: &[Vec<u8>]) -> f64 {
+    let an = analysis();
+    let masks = facecall::codec::bench::face_masks(an, None).unwrap();
+    let mut src = open_source(&clip().to_string_lossy()).unwrap();
+    let mut acc = facecall::codec::quality::Accumulator::new();
+    for (i, d) in decoded.iter().enumerate() {
+        let f = src.next_frame().unwrap().unwrap();
+        let y = facecall::codec::bench::luma(&f.rgba);
+        if let Some(Some(m)) = masks.get(i) {
+            if let Some(s) =
+                facecall::codec::quality::frame_scores(&y, d, f.width, f.height, Some(m))
+            {
+                acc.push(s);
+            }
+        }
+    }
+    acc.mean().unwrap().ssim
+}
+
+#[test]
+fn a_stream_decodes_to_every_frame_at_the_input_size() {
+    let (file, enc) = stream_8k();
+    let s = fcv::parse(file).unwrap();
+    assert_eq!(s.frames.len(), FRAMES);
+    let setup = Setup::from_bytes(&open_setup(&s.setup).unwrap()).unwrap();
+    assert_eq!((setup.width, setup.height), (400, 300));
+    let (frames, stats) = decode(&s);
+    assert_eq!(frames.len(), FRAMES);
+    assert_eq!(stats.concealed, 0);
+    assert!(frames.iter().all(|f| f.len() == 400 * 300));
+    // The rate control spends what it is given, not more (one frame of burst).
+    let bits: usize = enc.frames.iter().map(|f| 8 * fcv::record_len(f)).sum();
+    let kbps = bits as f64 / (FRAMES as f64 / 25.0) / 1000.0;
+    assert!(kbps <= 8.0 * 1.15, "{kbps:.2} kbit/s for 8");
+    let ssim = face_ssim(&frames);
+    assert!(ssim > 0.7, "face SSIM {ssim:.3}");
+}
+
+#[test]
+fn texture_updates_help_on_the_sample_clip() {
+    // Every area a candidate, so a few frames of a calm clip update something.
+    let mut cfg = EncoderConfig::new(16.0);
+    cfg.thresholds = [1.01; 9];
+    let (file_on, enc) = encoded(&cfg);
+    assert!(
+        enc.report.sent.iter().sum::<usize>() > 0,
+        "no texture was sent"
+    );
+    let mut off = cfg.clone();
+    off.textures = TextureMode::Off;
+    let (file_off, _) = encoded(&off);
+    let on = face_ssim(&decode(&fcv::parse(&file_on).unwrap()).0);
+    let none = face_ssim(&decode(&fcv::parse(&file_off).unwrap()).0);
+    println!("face SSIM: textures {on:.4}, none {none:.4}");
+    assert!(on > none, "textures {on:.4} <= none {none:.4}");
+}
+
+#[test]
+fn lost_and_damaged_packets_are_concealed_without_losing_frames() {
+    let (file, _) = stream_8k();
+    let s = fcv::parse(file).unwrap();
+    let full = decode(&s).0;
+    // Drop a third, damage one: every frame still comes out, the first frames equal.
+    let mut frames = drop_packets(&s.frames, 0.3, 7);
+    let dropped = s.frames.len() - frames.len();
+    assert!(dropped > 0);
+    let last = frames.len() - 1;
+    frames[last][3] ^= 0x55;
+    let lossy = fcv::Stream {
+        setup: s.setup.clone(),
+        frames,
+        truncated: false,
+    };
+    let (out, stats) = decode(&lossy);
+    assert_eq!(out.len(), FRAMES);
+    assert!(stats.concealed > dropped, "{} concealed", stats.concealed);
+    assert_eq!(stats.damaged, 1);
+    let ssim_full = face_ssim(&full);
+    let ssim_lossy = face_ssim(&out);
+    assert!(
+        ssim_lossy > ssim_full - 0.1,
+        "{ssim_lossy:.3} vs {ssim_full:.3}"
+    );
+}
+
+#[test]
+fn damaged_streams_are_errors_or_concealed_never_panics() {
+    let (file, _) = stream_8k();
+    let s = fcv::parse(file).unwrap();
+    let dec = facecall::codec::decoder::Decoder::new(&s.setup, None).unwrap();
+    // Every single-byte flip of a frame packet is caught by its checksum or its parser.
+    let p = &s.frames[FRAMES / 2];
+    for i in 0..p.len() {
+        let mut bad = p.clone();
+        bad[i] ^= 0x01;
+        assert!(
+            FrameParams::read(&bad, dec.layout()).is_err(),
+            "flip at {i}"
+        );
+    }
+    // Truncated and garbage setups are refused with a reason.
+    for cut in [0, 1, 9, s.setup.len() / 2, s.setup.len() - 1] {
+        assert!(facecall::codec::decoder::Decoder::new(&s.setup[..cut], None).is_err());
+    }
+    let mut bad = s.setup.clone();
+    let mid = bad.len() / 2;
+    bad[mid] ^= 0xff;
+    assert!(facecall::codec::decoder::Decoder::new(&bad, None).is_err());
+    // A file cut in the middle of a frame record keeps what came before.
+    let cut = fcv::parse(&file[..file.len() - 2]).unwrap();
+    assert!(cut.truncated);
+    let (out, _) = decode(&cut);
+    assert_eq!(out.len(), FRAMES, "padded to the setup's frame count");
+    assert!(fcv::parse(b"not a stream").is_err());
+}
+
+#[test]
+fn the_setup_round_trips_exactly() {
+    let (file, _) = stream_8k();
+    let s = fcv::parse(file).unwrap();
+    let body = open_setup(&s.setup).unwrap();
+    let setup = Setup::from_bytes(&body).unwrap();
+    assert_eq!(setup.to_bytes(), body);
+    let rows = setup.motion.basis.rows.len();
+    assert_eq!(rows, 4, "the four action units");
+    for a in &setup.motion.basis.rows {
+        for b in &setup.motion.basis.rows {
+            let d: f32 = a.iter().zip(b).map(|(x, y)| x * y).sum();
+            assert!((d - if std::ptr::eq(a, b) { 1.0 } else { 0.0 }).abs() < 1e-3);
+        }
+    }
+}
+
+#[test]
+fn analysis_by_synthesis_finds_a_known_shift() {
+    // The decoded reference, moved 3 px right and 2 px up: the fitter must find t = (3, -2)
+    // from a start 2 px off, with no deformation.
+    let (file, _) = stream_8k();
+    let s = fcv::parse(file).unwrap();
+    let dec = facecall::codec::decoder::Decoder::new(&s.setup, None).unwrap();
+    let reference = dec.reference();
+    let (w, h) = reference.dimensions();
+    let mut moved = vec![0u8; (w * h * 4) as usize];
+    for y in 0..h as i32 {
+        for x in 0..w as i32 {
+            let (sx, sy) = (
+                (x - 3).clamp(0, w as i32 - 1),
+                (y + 2).clamp(0, h as i32 - 1),
+            );
+            let p = reference.get_pixel(sx as u32, sy as u32).0;
+            moved[((y as u32 * w + x as u32) * 4) as usize..][..4].copy_from_slice(&p);
+        }
+    }
+    let coder = &dec.setup.motion;
+    let fitter = facecall::codec::refine::Fitter::new(
+        coder,
+        &facecall::model::FaceMesh::generic().triangles,
+        reference.as_raw(),
+        w,
+        h,
+        2,
+    );
+    let mut start = vec![1.0f32, -0.5, 0.0, 0.0, 0.0, 0.0];
+    start.extend(vec![0.0; coder.basis.rows.len()]);
+    let theta = fitter.refine(&CpuKernels, coder, &moved, w, h, &start);
+    assert!(
+        (theta[0] - 3.0).abs() < 0.3 && (theta[1] + 2.0).abs() < 0.3,
+        "found t = ({:.2}, {:.2})",
+        theta[0],
+        theta[1]
+    );
+    // No scale, roll or turn was applied.
+    assert!(theta[2..6].iter().all(|v| v.abs() < 0.02), "{theta:?}");
+}
