@@ -167,6 +167,11 @@ enum Command {
         /// Code the tracker's mesh as it is, without the analysis-by-synthesis polish.
         #[arg(long)]
         no_refine: bool,
+        /// Also decode the stream here, as the receiver would: DIR/decoded.y4m, a side-by-side
+        /// PNG of a frame (the tracked mesh over the original, and the decoded frame) and
+        /// DIR/stats.json with the face-region quality.
+        #[arg(long)]
+        loopback: Option<PathBuf>,
         /// Deformation basis: "au" (four action units both ends derive; default) or "pca"
         /// (the person's tracked deformations, sent in the setup).
         #[arg(long, default_value = "au")]
@@ -409,13 +414,11 @@ fn run() -> anyhow::Result<()> {
             no_refine,
             motion_basis,
             thresholds,
+            loopback,
             backend,
         } => {
             let k = kernels(backend)?;
-            let input = match input {
-                Some(i) => i,
-                None => default_clip()?.to_string_lossy().into_owned(),
-            };
+            let input = input_or_sample(input, "encode: no input given, coding")?;
             if !(kbps.is_finite() && kbps > 0.0) {
                 anyhow::bail!("--kbps must be a positive number");
             }
@@ -455,6 +458,9 @@ fn run() -> anyhow::Result<()> {
             let enc = facecall::codec::encoder::encode(k.as_ref(), &an, src.as_mut(), &cfg, true)?;
             let mut file = Vec::new();
             facecall::codec::fcv::write(&mut file, &enc.setup, &enc.frames)?;
+            if let Some(d) = output.parent().filter(|d| !d.as_os_str().is_empty()) {
+                std::fs::create_dir_all(d).with_context(|| format!("{}", d.display()))?;
+            }
             std::fs::write(&output, &file).with_context(|| format!("{}", output.display()))?;
             let fps = an.info.fps_num.max(1) as f64 / an.info.fps_den.max(1) as f64;
             let seconds = an.frames as f64 / fps;
@@ -472,6 +478,24 @@ fn run() -> anyhow::Result<()> {
                     a.name(),
                     r.active[i],
                     r.sent[i]
+                );
+            }
+            if let Some(dir) = &loopback {
+                let l = facecall::codec::loopback::run(
+                    k.as_ref(),
+                    renderer(backend),
+                    &input,
+                    &an,
+                    &enc,
+                    dir,
+                )?;
+                let q = &l.quality;
+                eprintln!(
+                    "encode: loopback: {} frames decoded ({} concealed) at {:.1} fps; face PSNR {:.2} dB, SSIM {:.4}, SNR {:.2} dB; frame PSNR {:.2}, SSIM {:.4}; wrote {}/decoded.y4m, side_by_side.png (frame {}), stats.json",
+                    l.decode.frames, l.decode.concealed,
+                    l.decode.frames as f64 / l.decode.seconds.max(1e-9),
+                    q.face.psnr, q.face.ssim, q.face.snr, q.frame.psnr, q.frame.ssim,
+                    dir.display(), l.frame
                 );
             }
             println!(
@@ -608,17 +632,7 @@ fn run() -> anyhow::Result<()> {
             backend,
         } => {
             let k = kernels(backend)?;
-            let input = match input {
-                Some(i) => i,
-                None => {
-                    let sample = default_clip()?;
-                    eprintln!(
-                        "analyze: no input given, running on the sample clip {}",
-                        sample.display()
-                    );
-                    sample.to_string_lossy().into_owned()
-                }
-            };
+            let input = input_or_sample(input, "analyze: no input given, running on")?;
             let model = match model.as_deref() {
                 Some("auto") => {
                     let mut src = capture::open_source(&input)?;
@@ -851,6 +865,16 @@ fn print_landmarks(title: &str, rows: &[(String, eval::LandmarkScore)]) {
         avg(&|s| s.nme_reported),
         avg(&|s| s.jitter / s.jitter_ref.max(1e-12))
     );
+}
+
+/// `input`, or the sample clip with a line saying so.
+fn input_or_sample(input: Option<String>, what: &str) -> anyhow::Result<String> {
+    if let Some(i) = input {
+        return Ok(i);
+    }
+    let sample = default_clip()?;
+    eprintln!("{what} the sample clip {}", sample.display());
+    Ok(sample.to_string_lossy().into_owned())
 }
 
 fn parse_motion_basis(s: &str) -> anyhow::Result<facecall::codec::motion::MotionBasis> {

@@ -21,32 +21,13 @@ use crate::render::MeshRenderer;
 pub fn mesh_mask(vertices: &[Vec2], triangles: &[[u32; 3]], width: u32, height: u32) -> Vec<bool> {
     let mut m = vec![false; (width * height) as usize];
     for t in triangles {
-        let Some(p) = t
-            .iter()
-            .map(|&i| vertices.get(i as usize).copied())
-            .collect::<Option<Vec<Vec2>>>()
-        else {
-            continue;
-        };
-        let area = (p[1] - p[0]).perp_dot(p[2] - p[0]);
-        if area.abs() < 1e-9 {
+        if t.iter().any(|&i| i as usize >= vertices.len()) {
             continue;
         }
-        let lo = p[0].min(p[1]).min(p[2]).max(Vec2::ZERO);
-        let hi = p[0]
-            .max(p[1])
-            .max(p[2])
-            .min(Vec2::new(width as f32 - 1.0, height as f32 - 1.0));
-        for y in lo.y.ceil() as i32..=hi.y.floor() as i32 {
-            for x in lo.x.ceil() as i32..=hi.x.floor() as i32 {
-                let q = Vec2::new(x as f32, y as f32);
-                let w1 = (q - p[0]).perp_dot(p[2] - p[0]) / area;
-                let w2 = (p[1] - p[0]).perp_dot(q - p[0]) / area;
-                if w1 >= 0.0 && w2 >= 0.0 && w1 + w2 <= 1.0 {
-                    m[(y as u32 * width + x as u32) as usize] = true;
-                }
-            }
-        }
+        let p = t.map(|i| vertices[i as usize]);
+        crate::render::raster::for_each_pixel(p, width, height, 1, |x, y, _| {
+            m[(y * width + x) as usize] = true;
+        });
     }
     m
 }
@@ -344,12 +325,19 @@ pub fn print_table(rows: &[Row]) {
     );
     for r in rows {
         let q = &r.quality;
+        let rate = |v: f64| {
+            if v.is_finite() {
+                format!("{v:.2}")
+            } else {
+                "-".into()
+            }
+        };
         println!(
-            "{:<34} {:>6} {:>8.2} {:>10.2} | {:>9.2} {:>8.4} {:>8.2} | {:>9.2} {:>8.4}",
+            "{:<34} {:>6} {:>8} {:>10} | {:>9.2} {:>8.4} {:>8.2} | {:>9.2} {:>8.4}",
             r.codec,
             r.target_kbps,
-            r.kbps,
-            r.kbps_total,
+            rate(r.kbps),
+            rate(r.kbps_total),
             q.face.psnr,
             q.face.ssim,
             q.face.snr,

@@ -7,6 +7,7 @@ pub mod bits;
 pub mod decoder;
 pub mod encoder;
 pub mod fcv;
+pub mod loopback;
 pub mod motion;
 pub mod packet;
 pub mod pca;

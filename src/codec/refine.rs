@@ -51,51 +51,31 @@ impl Fitter {
         let v = reference.len();
         let mut base = Vec::new();
         let mut template = Vec::new();
-        let stride = stride.max(1) as i32;
+        if rgba.len() != (width * height * 4) as usize {
+            return Self {
+                batched: Vec::new(),
+                samples: 0,
+                sets: 0,
+                vertices: v,
+                template: Vec::new(),
+                prior_levels: 2.0,
+                iterations: 8,
+            };
+        }
         for t in triangles {
             if t.iter().any(|&i| i as usize >= v) {
                 continue;
             }
             let p = t.map(|i| reference[i as usize]);
-            let area = (p[1] - p[0]).perp_dot(p[2] - p[0]);
-            if area.abs() < 1e-6 {
-                continue;
-            }
-            let lo = p[0].min(p[1]).min(p[2]).max(Vec2::ZERO);
-            let hi = p[0]
-                .max(p[1])
-                .max(p[2])
-                .min(Vec2::new(width as f32 - 1.0, height as f32 - 1.0));
-            let (y0, y1) = (lo.y.ceil() as i32, hi.y.floor() as i32);
-            let (x0, x1) = (lo.x.ceil() as i32, hi.x.floor() as i32);
-            for y in y0..=y1 {
-                if y % stride != 0 {
-                    continue;
-                }
-                for x in x0..=x1 {
-                    if x % stride != 0 {
-                        continue;
-                    }
-                    let q = Vec2::new(x as f32, y as f32);
-                    let w1 = (q - p[0]).perp_dot(p[2] - p[0]) / area;
-                    let w2 = (p[1] - p[0]).perp_dot(q - p[0]) / area;
-                    let w0 = 1.0 - w1 - w2;
-                    // Half-open edges: a pixel on a shared edge goes to one triangle.
-                    if w0 < 0.0 || w1 < 0.0 || w2 < 0.0 || (w1 == 0.0 && w2 == 0.0) {
-                        continue;
-                    }
-                    base.push(WarpSample {
-                        v: *t,
-                        w: [w0, w1, w2],
-                    });
-                    let i = ((y as u32 * width + x as u32) * 4) as usize;
-                    template.push(
-                        0.299 * rgba[i] as f32
-                            + 0.587 * rgba[i + 1] as f32
-                            + 0.114 * rgba[i + 2] as f32,
-                    );
-                }
-            }
+            crate::render::raster::for_each_pixel(p, width, height, stride, |x, y, w| {
+                base.push(WarpSample { v: *t, w });
+                let i = ((y * width + x) * 4) as usize;
+                template.push(
+                    0.299 * rgba[i] as f32
+                        + 0.587 * rgba[i + 1] as f32
+                        + 0.114 * rgba[i + 2] as f32,
+                );
+            });
         }
         let sets = POSE + 1 + coder.basis.rows.len();
         let mut batched = Vec::with_capacity(base.len() * sets);

@@ -184,10 +184,16 @@ pub struct FaceMesh {
 impl FaceMesh {
     /// The shipped generic model, refined once around the eyes and the mouth.
     pub fn generic() -> Self {
-        // The embedded asset is fixed at build time; tests/model.rs checks it parses, so a
-        // failure here is a build defect, not bad input.
-        let base = Self::from_obj(GENERIC_OBJ).expect("embedded generic face model parses");
-        base.refined()
+        // Built once: the decoder and the setup parser ask for it per stream.
+        static GENERIC: std::sync::OnceLock<FaceMesh> = std::sync::OnceLock::new();
+        GENERIC
+            .get_or_init(|| {
+                // The embedded asset is fixed at build time; tests/model.rs checks it parses,
+                // so a failure here is a build defect, not bad input.
+                let base = Self::from_obj(GENERIC_OBJ).expect("embedded generic face model parses");
+                base.refined()
+            })
+            .clone()
     }
 
     /// Parses a MediaPipe-indexed OBJ (see `obj::parse`).

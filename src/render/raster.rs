@@ -94,3 +94,47 @@ pub fn sample_bilinear(tex: &RgbaImage, uv: Vec2) -> [u8; 4] {
     }
     out
 }
+
+/// Calls `f(x, y, [w0, w1, w2])` for each pixel centre (x, y) of the `width` x `height` image
+/// (on a grid of `stride`) inside the triangle `p`, with its barycentric weights. A pixel on
+/// an edge two triangles share goes to at most one of them where it is a vertex; degenerate
+/// triangles give nothing.
+pub fn for_each_pixel(
+    p: [Vec2; 3],
+    width: u32,
+    height: u32,
+    stride: u32,
+    mut f: impl FnMut(u32, u32, [f32; 3]),
+) {
+    let area = (p[1] - p[0]).perp_dot(p[2] - p[0]);
+    if area.abs() < 1e-6 || width == 0 || height == 0 {
+        return;
+    }
+    let stride = stride.max(1) as i32;
+    let lo = p[0].min(p[1]).min(p[2]).max(Vec2::ZERO);
+    let hi = p[0]
+        .max(p[1])
+        .max(p[2])
+        .min(Vec2::new(width as f32 - 1.0, height as f32 - 1.0));
+    if !(lo.is_finite() && hi.is_finite()) {
+        return;
+    }
+    for y in lo.y.ceil() as i32..=hi.y.floor() as i32 {
+        if y % stride != 0 {
+            continue;
+        }
+        for x in lo.x.ceil() as i32..=hi.x.floor() as i32 {
+            if x % stride != 0 {
+                continue;
+            }
+            let q = Vec2::new(x as f32, y as f32);
+            let w1 = (q - p[0]).perp_dot(p[2] - p[0]) / area;
+            let w2 = (p[1] - p[0]).perp_dot(q - p[0]) / area;
+            let w0 = 1.0 - w1 - w2;
+            if w0 < 0.0 || w1 < 0.0 || w2 < 0.0 || (w1 == 0.0 && w2 == 0.0) {
+                continue;
+            }
+            f(x as u32, y as u32, [w0, w1, w2]);
+        }
+    }
+}
