@@ -84,8 +84,21 @@ fn codec(c: &mut Criterion) {
     let mut backends: Vec<Backend> = vec![("cpu", Box::new(CpuKernels), None)];
     let software = std::env::var("FACECALL_BENCH_HARDWARE").is_err();
     match facecall::gpu::context::GpuContext::new(software).map(Arc::new) {
-        Ok(ctx) => match (GpuKernels::new(ctx.clone()), MeshRenderer::new(ctx)) {
-            (Ok(g), Ok(r)) => backends.push(("gpu", Box::new(g), Some(Arc::new(r)))),
+        Ok(ctx) => match (
+            GpuKernels::new(ctx.clone()),
+            GpuKernels::new(ctx.clone()),
+            MeshRenderer::new(ctx),
+        ) {
+            (Ok(g), Ok(g2), Ok(r)) => {
+                let r = Arc::new(r);
+                // What the command line runs: the GPU renderer, the small kernels routed.
+                backends.push((
+                    "routed",
+                    Box::new(facecall::gpu::RoutedKernels::new(g2)),
+                    Some(r.clone()),
+                ));
+                backends.push(("gpu", Box::new(g), Some(r)));
+            }
             _ => eprintln!("no GPU kernels or renderer"),
         },
         Err(e) => eprintln!("no GPU: {e}"),

@@ -114,8 +114,10 @@ impl Kernels for RoutedKernels {
         vertices: &[[f32; 2]],
         samples: &[WarpSample],
     ) -> Vec<[f32; 3]> {
-        self.gpu
-            .warp_texture(rgba, width, height, vertices, samples)
+        // A few thousand texels a call, dozens of calls a frame (the fitter's Jacobians), each
+        // of which would upload the whole frame: the CPU twin is faster (benches/codec.rs:
+        // a 640x480 frame's encoding 42 ms on the CPU, 69 ms with these on lavapipe).
+        CpuKernels.warp_texture(rgba, width, height, vertices, samples)
     }
 
     fn blend_patches(
@@ -126,6 +128,9 @@ impl Kernels for RoutedKernels {
         patches: &[Patch],
         params: &BlendParams,
     ) -> Vec<u8> {
-        self.gpu.blend_patches(base, width, height, patches, params)
+        // The patches cover a few per cent of the frame, the dispatch the whole of it and a
+        // round trip (benches/codec.rs: a 640x480 frame's decoding 124 ms with this on
+        // lavapipe against 30 ms all on the CPU).
+        CpuKernels.blend_patches(base, width, height, patches, params)
     }
 }
