@@ -2,6 +2,7 @@
 //! in (eqs. 5.10–5.11), mapped on the decoded mesh and rendered over the reference frame.
 //! A frame that is lost or damaged is concealed by holding the last good output.
 
+use std::borrow::Cow;
 use std::io::Cursor;
 use std::sync::Arc;
 
@@ -20,13 +21,15 @@ pub struct Decoder {
     pub setup: Setup,
     layout: FrameLayout,
     reference: RgbaImage,
+    /// One draw a frame: the head-region grid's nodes (the first `grid_nodes`), then the face
+    /// mesh's; texture coordinates and triangles fixed by the setup.
     uvs: Vec<Vec2>,
     triangles: Vec<[u32; 3]>,
+    grid_nodes: usize,
+    /// Half extents of the reference mesh about its centre (the head region's unit).
+    reach: Vec2,
     renderer: Option<Arc<MeshRenderer>>,
     last: RgbaImage,
-    /// The head-region grid: node texture coordinates and triangles.
-    grid: Vec<Vec2>,
-    grid_triangles: Vec<[u32; 3]>,
     /// The output before `last` (what a gap before the newest frame holds).
     before: RgbaImage,
 }
@@ -61,32 +64,38 @@ impl Decoder {
     pub fn from_setup(setup: Setup, renderer: Option<Arc<MeshRenderer>>) -> Result<Self> {
         let reference = decode_reference(&setup.reference_jpeg, setup.width, setup.height)?;
         let size = Vec2::new(setup.width as f32, setup.height as f32);
-        let uvs = setup
-            .motion
-            .reference
-            .iter()
-            .map(|p| (*p + Vec2::splat(0.5)) / size)
-            .collect();
-        let triangles = crate::model::FaceMesh::generic().triangles;
         let (gx, gy) = (32u32, 24u32);
-        let mut grid = Vec::new();
+        let mut uvs = Vec::new();
         for j in 0..=gy {
             for i in 0..=gx {
-                grid.push(Vec2::new(i as f32 / gx as f32, j as f32 / gy as f32));
+                uvs.push(Vec2::new(i as f32 / gx as f32, j as f32 / gy as f32));
             }
         }
-        let mut grid_triangles = Vec::new();
+        let mut triangles = Vec::new();
         for j in 0..gy {
             for i in 0..gx {
                 let a = j * (gx + 1) + i;
                 let (b, c, d) = (a + 1, a + gx + 1, a + gx + 2);
-                grid_triangles.push([a, b, d]);
-                grid_triangles.push([a, d, c]);
+                triangles.push([a, b, d]);
+                triangles.push([a, d, c]);
             }
         }
+        let grid_nodes = uvs.len();
+        let m = &setup.motion;
+        uvs.extend(m.reference.iter().map(|p| (*p + Vec2::splat(0.5)) / size));
+        triangles.extend(
+            crate::model::FaceMesh::generic()
+                .triangles
+                .iter()
+                .map(|t| t.map(|i| i + grid_nodes as u32)),
+        );
+        let reach = m
+            .reference
+            .iter()
+            .fold(Vec2::splat(1.0), |a, p| a.max((*p - m.centre).abs()));
         Ok(Self {
-            grid,
-            grid_triangles,
+            grid_nodes,
+            reach,
             layout: setup.layout(),
             last: reference.clone(),
             before: reference.clone(),
@@ -157,14 +166,16 @@ impl Decoder {
     }
 
     /// The reference texture with a frame's active textures blended in (§5.5).
-    pub fn texture(&self, k: &dyn Kernels, f: &FaceParams) -> Result<RgbaImage> {
+    pub fn texture(&self, k: &dyn Kernels, f: &FaceParams) -> Result<Cow<'_, RgbaImage>> {
         let patches = self.patches(f);
         if patches.is_empty() {
-            return Ok(self.reference.clone());
+            return Ok(Cow::Borrowed(&self.reference));
         }
         let (w, h) = self.reference.dimensions();
         let px = k.blend_patches(self.reference.as_raw(), w, h, &patches, &self.setup.blend);
-        RgbaImage::from_raw(w, h, px).ok_or_else(|| anyhow!("blend output of a wrong size"))
+        RgbaImage::from_raw(w, h, px)
+            .map(Cow::Owned)
+            .ok_or_else(|| anyhow!("blend output of a wrong size"))
     }
 
     pub fn synthesize(&self, k: &dyn Kernels, p: &FrameParams) -> Result<RgbaImage> {
@@ -182,16 +193,11 @@ impl Decoder {
         // One draw: the head-region grid behind, the face mesh in front.
         let far = -2.0 * face.iter().map(|v| v.z.abs()).fold(1.0, f32::max);
         let mut positions = self.head_region(f, far);
-        let base = positions.len() as u32;
         positions.extend_from_slice(&face);
-        let mut uvs = self.grid.clone();
-        uvs.extend_from_slice(&self.uvs);
-        let mut triangles = self.grid_triangles.clone();
-        triangles.extend(self.triangles.iter().map(|t| t.map(|i| i + base)));
         let draw = MeshDraw {
             positions: &positions,
-            uvs: &uvs,
-            triangles: &triangles,
+            uvs: &self.uvs,
+            triangles: &self.triangles,
         };
         let rendered = match &self.renderer {
             Some(r) => r.render(&draw, &texture, &self.reference)?,
@@ -209,79 +215,15 @@ impl Decoder {
         let pose = m.pose(&f.pose);
         let (w, h) = (self.setup.width as f32, self.setup.height as f32);
         let c = m.centre;
-        let reach = m
-            .reference
-            .iter()
-            .fold(Vec2::splat(1.0), |a, p| a.max((*p - c).abs()));
-        self.grid
+        self.uvs[..self.grid_nodes]
             .iter()
             .map(|uv| {
                 let p = *uv * Vec2::new(w, h) - Vec2::splat(0.5);
-                let r = ((p - c) / reach).length();
+                let r = ((p - c) / self.reach).length();
                 let t = ((2.2 - r) / (2.2 - 1.3)).clamp(0.0, 1.0);
                 let wgt = t * t * (3.0 - 2.0 * t);
                 (p + wgt * (pose.apply(c, p) - p)).extend(z)
             })
             .collect()
-    }
-}
-
-#[cfg(test)]
-mod debug_tests {
-    /// Writes the synthesized textures of a stream (set FACECALL_DEBUG_FCV to a .fcv).
-    #[test]
-    #[ignore]
-    fn dump_textures() {
-        let Ok(path) = std::env::var("FACECALL_DEBUG_FCV") else {
-            return;
-        };
-        let s = crate::codec::fcv::read_file(std::path::Path::new(&path)).unwrap();
-        let d = super::Decoder::new(&s.setup, None).unwrap();
-        let orig = std::env::var("FACECALL_DEBUG_Y4M").ok();
-        let mut reader = orig.map(|o| crate::capture::Y4mReader::open(o).unwrap());
-        let mesh = crate::model::FaceMesh::generic();
-        let mut r0 = d.reference().clone();
-        for a in &d.setup.areas {
-            let [x0, y0, x1, y1] = a.placement.rect;
-            eprintln!(
-                "{:?} rect {:?} grid {:?} coeffs {}",
-                a.placement.area, a.placement.rect, a.placement.size, a.coeffs
-            );
-            let c = [
-                glam::Vec2::new(x0, y0),
-                glam::Vec2::new(x1, y0),
-                glam::Vec2::new(x1, y1),
-                glam::Vec2::new(x0, y1),
-            ];
-            for k in 0..4 {
-                crate::render::overlay::line(&mut r0, c[k], c[(k + 1) % 4], [255, 255, 0, 255]);
-            }
-        }
-        r0.save("/tmp/toi_rects.png").unwrap();
-        for (i, p) in s.frames.iter().enumerate() {
-            let frame = reader.as_mut().map(|r| {
-                use crate::capture::FrameSource;
-                r.next_frame().unwrap().unwrap()
-            });
-            if i % 10 != 0 {
-                continue;
-            }
-            let f = crate::codec::packet::FrameParams::read(p, d.layout()).unwrap();
-            if let Some(face) = &f.face {
-                let t = d.texture(&crate::gpu::cpu::CpuKernels, face).unwrap();
-                t.save(format!("/tmp/tex_{i:03}.png")).unwrap();
-                if let Some(fr) = frame {
-                    let mut img = image::RgbaImage::from_raw(fr.width, fr.height, fr.rgba).unwrap();
-                    let pts: Vec<glam::Vec2> = d.mesh(face).iter().map(|v| v.truncate()).collect();
-                    crate::render::overlay::wireframe(
-                        &mut img,
-                        &pts,
-                        &mesh.edges,
-                        [0, 255, 0, 255],
-                    );
-                    img.save(format!("/tmp/wire_{i:03}.png")).unwrap();
-                }
-            }
-        }
     }
 }

@@ -421,7 +421,7 @@ pub fn prepare(k: &dyn Kernels, an: &Analysis, cfg: &EncoderConfig) -> Result<Fr
             .areas
             .iter()
             .filter_map(|a| a.basis.as_ref())
-            .map(|b| b.quantized_with(1.0, super::setup::TEXTURE_LEVELS).1.len())
+            .map(|b| b.encoded_len())
             .sum(),
         ..Default::default()
     };
@@ -529,7 +529,10 @@ impl FrameCoder {
             return Ok(bytes);
         };
         let motion = &self.setup.motion;
-        let mut theta0 = motion.estimate(mesh);
+        let exact = motion.estimate(mesh);
+        // The tracked mesh through the basis, unquantized: what the basis alone loses.
+        let through_basis = motion.mesh_of(&exact);
+        let mut theta0 = exact;
         if motion.kind == MotionBasis::ActionUnits && self.fitter.is_some() {
             // The image decides the expression: starting (and anchoring the prior) at the
             // tracker's projection scored lower on franck (face SSIM .709 against .721).
@@ -547,7 +550,7 @@ impl FrameCoder {
         for ((p, q), (r, b)) in plain
             .iter()
             .zip(mesh)
-            .zip(decoded.iter().zip(motion.project_exact(mesh)))
+            .zip(decoded.iter().zip(&through_basis))
         {
             self.sums[0] += p.distance_squared(*q) as f64;
             self.sums[1] += b.distance_squared(*q) as f64;

@@ -1,8 +1,9 @@
-//! Motion coding (thesis §6.1 item 6, after Tao & Huang's PCA of animation parameters): the
-//! adapted mesh of a frame as a similarity (translation, scale, roll about the reference mesh's
-//! centre) of the reference mesh plus a deformation in a person-specific PCA basis of vertex
-//! displacements, each quantized and Exp-Golomb coded. Every frame is coded on its own (no
-//! prediction from the previous one), so a lost packet costs that frame alone.
+//! Motion coding (thesis §6.1 item 6): a frame's mesh as the head's pose (translation, scale,
+//! roll and the turns, about the reference mesh's centre) applied to the reference mesh plus a
+//! deformation in a small basis — four action units both ends derive, or (after Tao & Huang's
+//! PCA of animation parameters) a person-specific PCA of the tracked vertex displacements —
+//! each quantized and Exp-Golomb coded. Every frame is coded on its own (no prediction from
+//! the previous one), so a lost packet costs that frame alone.
 
 use glam::{Vec2, Vec3};
 
@@ -16,7 +17,7 @@ pub const POSE: usize = 6;
 /// orthographically. With yaw = pitch = 0 it is the similarity of thesis §4.2; the turns are
 /// the "true 3-D global motion" its §4.5 asks for.
 #[derive(Clone, Copy, Debug, PartialEq, Default)]
-pub struct Similarity {
+pub struct HeadPose {
     pub t: Vec2,
     pub ln_s: f32,
     pub angle: f32,
@@ -24,7 +25,7 @@ pub struct Similarity {
     pub pitch: f32,
 }
 
-impl Similarity {
+impl HeadPose {
     fn rotation(&self) -> glam::Mat3 {
         glam::Mat3::from_rotation_z(self.angle)
             * glam::Mat3::from_rotation_y(self.yaw)
@@ -60,17 +61,12 @@ impl Similarity {
     }
 
     /// Least-squares similarity taking `from` onto `to` about `c` (Umeyama, 2-D).
-    pub fn fit(c: Vec2, from: &[Vec2], to: &[Vec2]) -> Similarity {
+    pub fn fit(c: Vec2, from: &[Vec2], to: &[Vec2]) -> HeadPose {
         Self::fit_weighted(c, from, to, None)
     }
 
     /// `fit` with a weight per point (None: all 1).
-    pub fn fit_weighted(
-        c: Vec2,
-        from: &[Vec2],
-        to: &[Vec2],
-        weights: Option<&[f32]>,
-    ) -> Similarity {
+    pub fn fit_weighted(c: Vec2, from: &[Vec2], to: &[Vec2], weights: Option<&[f32]>) -> HeadPose {
         let wt = |i: usize| weights.map_or(1.0, |w| w.get(i).copied().unwrap_or(0.0));
         let n = (0..from.len().min(to.len())).map(wt).sum::<f32>().max(1e-6);
         let mf = from
@@ -94,7 +90,7 @@ impl Similarity {
             var += w * d.length_squared();
         }
         if var <= 1e-9 {
-            return Similarity {
+            return HeadPose {
                 t: mt - mf,
                 ..Default::default()
             };
@@ -103,7 +99,7 @@ impl Similarity {
         let s = (a * a + b * b).sqrt() / var;
         let (sn, co) = angle.sin_cos();
         let rot = Vec2::new(co * mf.x - sn * mf.y, sn * mf.x + co * mf.y);
-        Similarity {
+        HeadPose {
             t: mt - s * rot,
             ln_s: s.max(1e-6).ln(),
             angle,
@@ -218,7 +214,7 @@ pub fn deformation(
     reference: &[Vec2],
     dz: &[f32],
     centre: Vec2,
-    pose: &Similarity,
+    pose: &HeadPose,
     mesh: &[Vec2],
 ) -> Vec<f32> {
     mesh.iter()
@@ -264,7 +260,7 @@ impl MotionCoder {
                 let samples: Vec<Vec<f32>> = training
                     .iter()
                     .map(|m| {
-                        let pose = Similarity::fit_weighted(centre, &reference, m, Some(&rigid));
+                        let pose = HeadPose::fit_weighted(centre, &reference, m, Some(&rigid));
                         deformation(&reference, &dz, centre, &pose, m)
                     })
                     .collect();
@@ -307,8 +303,8 @@ impl MotionCoder {
         (pose, m)
     }
 
-    fn pose_of(theta: &[f32]) -> Similarity {
-        Similarity {
+    fn pose_of(theta: &[f32]) -> HeadPose {
+        HeadPose {
             t: Vec2::new(theta[0], theta[1]),
             ln_s: theta[2],
             angle: theta[3],
@@ -318,7 +314,7 @@ impl MotionCoder {
     }
 
     /// The mesh (image positions and depth) of a pose and real-valued coefficients.
-    pub fn decode3(&self, pose: &Similarity, coeffs: &[f32]) -> Vec<Vec3> {
+    pub fn decode3(&self, pose: &HeadPose, coeffs: &[f32]) -> Vec<Vec3> {
         let d = self.basis.reconstruct(coeffs);
         let c = self.centre.extend(0.0);
         self.reference
@@ -332,7 +328,7 @@ impl MotionCoder {
     }
 
     /// The image positions of a pose and real-valued coefficients.
-    pub fn decode_real(&self, pose: &Similarity, coeffs: &[f32]) -> Vec<Vec2> {
+    pub fn decode_real(&self, pose: &HeadPose, coeffs: &[f32]) -> Vec<Vec2> {
         self.decode3(pose, coeffs)
             .iter()
             .map(|p| p.truncate())
@@ -342,7 +338,7 @@ impl MotionCoder {
     /// Real-valued parameters of a tracked mesh: the pose (its turns 0: a flat mesh does not
     /// show them), then the coefficients.
     pub fn estimate(&self, mesh: &[Vec2]) -> Vec<f32> {
-        let pose = Similarity::fit_weighted(self.centre, &self.reference, mesh, Some(&self.rigid));
+        let pose = HeadPose::fit_weighted(self.centre, &self.reference, mesh, Some(&self.rigid));
         let d = deformation(&self.reference, &self.dz, self.centre, &pose, mesh);
         let mut theta = vec![pose.t.x, pose.t.y, pose.ln_s, pose.angle, 0.0, 0.0];
         theta.extend(self.basis.project(&d, self.basis.rows.len()));
@@ -379,20 +375,9 @@ impl MotionCoder {
         (qp, c)
     }
 
-    /// Quantized pose and coefficients of a tracked mesh.
-    pub fn encode(&self, mesh: &[Vec2]) -> ([i32; POSE], Vec<i32>) {
-        self.quantize(&self.estimate(mesh))
-    }
-
-    /// The tracked mesh through the basis without quantization (what the basis alone loses).
-    pub fn project_exact(&self, mesh: &[Vec2]) -> Vec<Vec2> {
-        let theta = self.estimate(mesh);
-        self.decode_real(&Self::pose_of(&theta), &theta[POSE..])
-    }
-
-    pub fn pose(&self, q: &[i32; POSE]) -> Similarity {
+    pub fn pose(&self, q: &[i32; POSE]) -> HeadPose {
         let st = self.pose_step;
-        Similarity {
+        HeadPose {
             t: Vec2::new(q[0] as f32, q[1] as f32) * st[0],
             ln_s: (q[2] as f32 * st[1]).clamp(-3.0, 3.0),
             angle: q[3] as f32 * st[2],
@@ -431,14 +416,14 @@ mod tests {
         let pts: Vec<Vec2> = (0..20)
             .map(|i| Vec2::new((i * 7 % 23) as f32 * 3.0, (i * 5 % 17) as f32 * 4.0))
             .collect();
-        let truth = Similarity {
+        let truth = HeadPose {
             t: Vec2::new(3.5, -2.0),
             ln_s: 0.05f32,
             angle: 0.04,
             ..Default::default()
         };
         let moved: Vec<Vec2> = pts.iter().map(|p| truth.apply(c, *p)).collect();
-        let fit = Similarity::fit(c, &pts, &moved);
+        let fit = HeadPose::fit(c, &pts, &moved);
         assert!((fit.t - truth.t).length() < 1e-3, "{fit:?}");
         assert!((fit.ln_s - truth.ln_s).abs() < 1e-4 && (fit.angle - truth.angle).abs() < 1e-4);
         for (p, q) in pts.iter().zip(&moved) {
@@ -449,7 +434,7 @@ mod tests {
     #[test]
     fn a_turned_point_is_found_again_from_its_depth() {
         let c = Vec2::new(100.0, 80.0);
-        let pose = Similarity {
+        let pose = HeadPose {
             t: Vec2::new(2.0, -3.0),
             ln_s: 0.1,
             angle: 0.05,
@@ -464,7 +449,7 @@ mod tests {
             assert!((pose.invert_with_depth(c, q, dz) - p).length() < 1e-3);
         }
         // A turn moves a point off the centre's depth sideways, not up or down.
-        let yaw = Similarity {
+        let yaw = HeadPose {
             yaw: 0.2,
             ..Default::default()
         };
@@ -495,7 +480,7 @@ mod tests {
             MotionBasis::Pca,
         );
         let target = mode(6.3);
-        let (pose, c) = coder.encode(&target);
+        let (pose, c) = coder.quantize(&coder.estimate(&target));
         let back = coder.decode(&pose, &c);
         let rms = (back
             .iter()

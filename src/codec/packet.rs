@@ -184,18 +184,6 @@ pub struct FrameLayout {
     pub area_coeffs: Vec<u8>,
 }
 
-impl FrameLayout {
-    /// Bits of the texture part when `counts[a]` coefficients go for each area (0: none).
-    pub fn texture_bits(&self, counts: &[usize]) -> usize {
-        self.area_coeffs
-            .iter()
-            .zip(counts)
-            .filter(|(&n, _)| n > 0)
-            .map(|(_, &c)| 1 + if c > 0 { 5 + 5 * c } else { 0 })
-            .sum()
-    }
-}
-
 /// Bytes of a frame packet around its bits: kind, sequence, checksum.
 pub const FRAME_OVERHEAD: usize = 4;
 

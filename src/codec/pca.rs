@@ -110,9 +110,7 @@ impl Basis {
 
     /// The basis as the decoder gets it (what the bytes returned beside it hold): the mean on
     /// a grid of `mean_step` (1 for textures: the 8-bit sample grid), every row on ±`levels`
-    /// steps of its own scale. Textures take 31 levels (6 bits): the rows' rounding then moves
-    /// a reconstruction by a fraction of a grey level, and the setup is a third smaller than
-    /// at 8 bits.
+    /// steps of its own scale (textures: `setup::TEXTURE_LEVELS`).
     pub fn quantized_with(&self, mean_step: f32, levels: i32) -> (Basis, Vec<u8>) {
         let mut bytes = Vec::new();
         let mut q = self.clone();
@@ -139,6 +137,12 @@ impl Basis {
             }
         }
         (q, bytes)
+    }
+
+    /// Bytes `quantized_with` writes for this basis.
+    pub fn encoded_len(&self) -> usize {
+        let d = self.mean.len();
+        9 + 2 * d + self.rows.len() * (8 + d)
     }
 
     /// `quantized_with` at 8-bit rows and a fine mean (the motion basis).
@@ -221,6 +225,7 @@ mod tests {
         }
         assert!(basis.sigma[0] >= basis.sigma[1]);
         let (q, bytes) = basis.quantized();
+        assert_eq!(bytes.len(), basis.encoded_len());
         let mut r = crate::codec::packet::Reader::new(&bytes);
         assert_eq!(Basis::from_bytes(&mut r, 100).unwrap(), q);
     }

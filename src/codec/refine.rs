@@ -6,8 +6,6 @@
 //! an active appearance model is fitted. A block codec's motion search does the same: it looks
 //! for the best prediction, not the true motion.
 
-use glam::Vec2;
-
 use super::motion::{MotionCoder, POSE};
 use crate::gpu::kernels::{Kernels, WarpSample};
 
@@ -26,9 +24,11 @@ pub struct Fitter {
     pub iterations: usize,
 }
 
+/// Residuals past this many grey levels count linearly (Huber).
+const DELTA: f32 = 10.0;
+
 /// Huber weight for a residual of `r` grey levels.
 fn huber(r: f32) -> f32 {
-    const DELTA: f32 = 10.0;
     if r.abs() <= DELTA {
         1.0
     } else {
@@ -97,10 +97,6 @@ impl Fitter {
         }
     }
 
-    fn mesh(coder: &MotionCoder, theta: &[f32]) -> Vec<Vec2> {
-        coder.mesh_of(theta)
-    }
-
     /// Luminance residuals of each parameter set (`sets.len()` ≤ the Jacobian's).
     fn residuals(
         &self,
@@ -113,7 +109,7 @@ impl Fitter {
     ) -> Vec<Vec<f32>> {
         let mut verts = Vec::with_capacity(sets.len() * self.vertices);
         for s in sets {
-            verts.extend(Self::mesh(coder, s).iter().map(|p| [p.x, p.y]));
+            verts.extend(coder.mesh_of(s).iter().map(|p| [p.x, p.y]));
         }
         let n = self.samples * sets.len();
         let yuv = k.warp_texture(rgba, width, height, &verts, &self.batched[..n]);
@@ -132,10 +128,10 @@ impl Fitter {
             .iter()
             .map(|&e| {
                 let a = e.abs();
-                if a <= 10.0 {
+                if a <= DELTA {
                     0.5 * e * e
                 } else {
-                    10.0 * (a - 5.0)
+                    DELTA * (a - 0.5 * DELTA)
                 }
             })
             .sum();

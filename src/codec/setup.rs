@@ -4,12 +4,12 @@
 //! here, quantized, and the encoder codes with the quantized copies.
 
 use anyhow::{bail, Result};
-use glam::{Vec2, Vec3};
+use glam::Vec2;
 
 use super::motion::{MotionBasis, MotionCoder};
 use super::packet::{FrameLayout, Put, Reader};
 use super::pca::Basis;
-use super::toi::{Area, Placement, AREAS};
+use super::toi::{Placement, AREAS};
 use crate::gpu::kernels::BlendParams;
 
 /// Largest frame side the decoder accepts.
@@ -295,19 +295,4 @@ impl Setup {
             blend,
         })
     }
-
-    /// Reference vertices as the renderer takes them.
-    pub fn reference_vertices(&self) -> Vec<Vec3> {
-        self.motion
-            .reference
-            .iter()
-            .zip(&self.depth)
-            .map(|(p, z)| p.extend(*z))
-            .collect()
-    }
-}
-
-/// Area by index, for messages.
-pub fn area_name(i: usize) -> &'static str {
-    AREAS.get(i).map_or("?", |a: &Area| a.name())
 }

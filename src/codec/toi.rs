@@ -91,8 +91,9 @@ impl Area {
         }
     }
 
+    /// Position in `AREAS` (the declaration order).
     pub fn index(self) -> usize {
-        AREAS.iter().position(|&a| a == self).unwrap_or(0)
+        self as usize
     }
 }
 
