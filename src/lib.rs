@@ -6,4 +6,5 @@ pub mod capture;
 pub mod codec;
 pub mod gpu;
 pub mod model;
+pub mod net;
 pub mod render;

@@ -195,6 +195,53 @@ enum Command {
         #[command(flatten)]
         backend: Backend,
     },
+    /// A call: `--listen [ADDR:]PORT` waits for one caller and prints the pairing code;
+    /// `CODE@HOST:PORT` calls. Each side sends its own face and shows the other's.
+    Call {
+        /// The listener's CODE@HOST:PORT (omit with --listen).
+        target: Option<String>,
+        /// Wait for a caller on [ADDR:]PORT (port 0: any free port).
+        #[arg(long, conflicts_with = "target")]
+        listen: Option<String>,
+        /// No window: the input clip plays as the camera and the other side is recorded.
+        #[arg(long)]
+        headless: bool,
+        /// A .y4m clip to send as the camera (default: the sample clip in assets/).
+        #[arg(long)]
+        input: Option<String>,
+        /// Record every frame shown of the other person to this .y4m.
+        #[arg(long)]
+        record: Option<PathBuf>,
+        /// Target rate of the frame packets, kbit/s (lowered when the path carries less).
+        #[arg(long, default_value_t = 8.0)]
+        kbps: f32,
+        /// Hang up after this many captured frames.
+        #[arg(long)]
+        frames: Option<u64>,
+        /// A simulated bad network under QUIC, e.g. loss=0.2,reorder=0.05,jitter=100ms,
+        /// delay=80ms,dup=0.01,blackout=10s+3s.
+        #[arg(long)]
+        impair: Option<String>,
+        /// Replay the clip slower than its own rate (0.01..1), so a machine too slow for
+        /// real time codes every frame; the coder still codes at the clip's rate.
+        #[arg(long, default_value_t = 1.0)]
+        speed: f64,
+        /// Start the clip over at its end (a short clip for a long call).
+        #[arg(long = "loop")]
+        looped: bool,
+        /// Face frames the coder trains its bases on before the call starts.
+        #[arg(long, default_value_t = 40)]
+        train_frames: usize,
+        /// The face model: a .fcm from `enroll`, "generic", or "auto" (enrolled from the
+        /// input's first frames; the default).
+        #[arg(long)]
+        model: Option<String>,
+        /// Seed of the simulated network.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        #[command(flatten)]
+        backend: Backend,
+    },
     /// facecall against H.264 and AV1 (ffmpeg) at the same total bytes: PSNR-Y, SSIM-Y and
     /// the thesis's SNR over the face and the whole frame.
     BenchCodec {
@@ -282,16 +329,21 @@ enum Command {
     },
 }
 
+impl Backend {
+    fn choice(self) -> facecall::gpu::Choice {
+        if self.cpu {
+            facecall::gpu::Choice::Cpu
+        } else {
+            facecall::gpu::Choice::Gpu {
+                software: self.software_adapter,
+                all_gpu: self.all_gpu,
+            }
+        }
+    }
+}
+
 fn kernels(b: Backend) -> anyhow::Result<Box<dyn Kernels>> {
-    if b.cpu {
-        return Ok(Box::new(facecall::gpu::cpu::CpuKernels));
-    }
-    let ctx = facecall::gpu::context::GpuContext::new(b.software_adapter)?;
-    let gpu = facecall::gpu::dispatch::GpuKernels::new(std::sync::Arc::new(ctx))?;
-    if b.all_gpu {
-        return Ok(Box::new(gpu));
-    }
-    Ok(Box::new(facecall::gpu::RoutedKernels::new(gpu)))
+    Ok(b.choice().kernels()?)
 }
 
 /// The embedded default source: assets/sample_cap12.y4m beside the working directory or the
@@ -562,6 +614,37 @@ fn run() -> anyhow::Result<()> {
                 output.display()
             );
         }
+        Command::Call {
+            target,
+            listen,
+            headless,
+            input,
+            record,
+            kbps,
+            frames,
+            impair,
+            speed,
+            looped,
+            train_frames,
+            model,
+            seed,
+            backend,
+        } => call(CallArgs {
+            target,
+            listen,
+            headless,
+            input,
+            record,
+            kbps,
+            frames,
+            impair,
+            speed,
+            looped,
+            train_frames,
+            model,
+            seed,
+            backend,
+        })?,
         Command::BenchCodec {
             input,
             kbps,
@@ -905,20 +988,8 @@ fn load_model(spec: &str) -> anyhow::Result<facecall::model::FaceModel> {
     facecall::model::FaceModel::load(std::path::Path::new(spec))
 }
 
-/// The wgpu mesh renderer for the chosen backend; None (the CPU rasterizer) with --cpu or when
-/// no adapter opens.
 fn renderer(b: Backend) -> Option<std::sync::Arc<facecall::render::MeshRenderer>> {
-    if b.cpu {
-        return None;
-    }
-    let ctx = facecall::gpu::context::GpuContext::new(b.software_adapter).ok()?;
-    match facecall::render::MeshRenderer::new(std::sync::Arc::new(ctx)) {
-        Ok(r) => Some(std::sync::Arc::new(r)),
-        Err(e) => {
-            eprintln!("render: {e}; drawing on the CPU");
-            None
-        }
-    }
+    b.choice().renderer()
 }
 
 fn open_clip(video: Option<String>) -> anyhow::Result<Box<dyn capture::FrameSource>> {
@@ -1157,9 +1228,148 @@ fn synth(
     Ok(())
 }
 
+struct CallArgs {
+    target: Option<String>,
+    listen: Option<String>,
+    headless: bool,
+    input: Option<String>,
+    record: Option<PathBuf>,
+    kbps: f32,
+    frames: Option<u64>,
+    impair: Option<String>,
+    speed: f64,
+    looped: bool,
+    train_frames: usize,
+    model: Option<String>,
+    seed: u64,
+    backend: Backend,
+}
+
+/// `[ADDR:]PORT` -> a socket address (all interfaces when only a port is given).
+fn listen_addr(s: &str) -> anyhow::Result<std::net::SocketAddr> {
+    if let Ok(port) = s.parse::<u16>() {
+        return Ok(std::net::SocketAddr::from(([0, 0, 0, 0], port)));
+    }
+    s.parse()
+        .with_context(|| format!("--listen {s}: expected PORT or ADDR:PORT"))
+}
+
+/// The address other machines reach this one at (the route to the internet's source
+/// address; nothing is sent).
+fn outward_ip() -> Option<std::net::IpAddr> {
+    let s = std::net::UdpSocket::bind("0.0.0.0:0").ok()?;
+    s.connect("192.0.2.1:9").ok()?;
+    s.local_addr().ok().map(|a| a.ip())
+}
+
+fn call(a: CallArgs) -> anyhow::Result<()> {
+    use facecall::net::headless::{dial, listen, Side};
+    use std::net::ToSocketAddrs;
+    if !(a.kbps.is_finite() && a.kbps > 0.0) {
+        anyhow::bail!("--kbps must be a positive number");
+    }
+    if !a.headless {
+        eprintln!("call: the call window comes with the desktop app; running headless");
+    }
+    let input = input_or_sample(a.input, "call: no --input given, sending")?;
+    let mut side = Side::new(input.clone());
+    side.record = a.record;
+    side.kbps = a.kbps;
+    side.frames = a.frames;
+    side.speed = a.speed;
+    side.looped = a.looped;
+    side.train_frames = a.train_frames.max(1);
+    side.compute = a.backend.choice();
+    side.link.seed = a.seed;
+    if let Some(spec) = &a.impair {
+        side.link.impair = facecall::net::impair::Impairment::parse(spec)?;
+    }
+    side.model = match a.model.as_deref().unwrap_or("auto") {
+        "auto" => {
+            let k = kernels(a.backend)?;
+            let mut src = capture::open_source(&input)?;
+            match facecall::model::enroll::video::enroll_video(k.as_ref(), src.as_mut(), 10) {
+                Ok(e) => e.model,
+                Err(e) => {
+                    eprintln!("call: {e:#}; adapting the generic model instead");
+                    facecall::model::FaceModel::generic()
+                }
+            }
+        }
+        m => load_model(m)?,
+    };
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?;
+    let report = rt.block_on(async {
+        let s2 = stop.clone();
+        tokio::spawn(async move {
+            if tokio::signal::ctrl_c().await.is_ok() {
+                eprintln!("call: hanging up");
+                s2.store(true, std::sync::atomic::Ordering::Relaxed);
+            }
+        });
+        match (&a.listen, &a.target) {
+            (Some(l), _) => {
+                let addr = listen_addr(l)?;
+                listen(&side, addr, None, Some(stop.clone()), |bound, code| {
+                    println!(
+                        "{}",
+                        serde_json::json!({"listening": bound.to_string(), "code": code.to_string()})
+                    );
+                    let host = if bound.ip().is_unspecified() {
+                        outward_ip().unwrap_or(bound.ip())
+                    } else {
+                        bound.ip()
+                    };
+                    eprintln!(
+                        "call: waiting for the other person. Give them: facecall call {code}@{}",
+                        std::net::SocketAddr::new(host, bound.port())
+                    );
+                })
+                .await
+            }
+            (None, Some(t)) => {
+                let (code, host) = t.rsplit_once('@').with_context(|| {
+                    format!("'{t}': expected CODE@HOST:PORT, as the listener printed it")
+                })?;
+                let code = facecall::net::pairing::PairingCode::parse(code)?;
+                let addr = host
+                    .to_socket_addrs()
+                    .with_context(|| format!("'{host}': not a HOST:PORT"))?
+                    .next()
+                    .with_context(|| format!("'{host}': no address"))?;
+                eprintln!("call: calling {addr}");
+                dial(&side, &code, addr, None, Some(stop.clone())).await
+            }
+            (None, None) => anyhow::bail!("call: give CODE@HOST:PORT to call, or --listen PORT"),
+        }
+    })?;
+    eprintln!(
+        "call: {} after {:.1} s: sent {} frames, received {} ({} concealed, {:.1} % lost), \
+         {:.2} kbit/s media, {:.2} kbit/s on the wire, RTT {:.1} ms",
+        report.ended,
+        report.seconds,
+        report.sent_frames,
+        report.received_frames,
+        report.concealed_frames,
+        100.0 * report.loss,
+        report.kbps_media,
+        report.kbps_wire,
+        report.rtt_ms
+    );
+    println!("{}", report.json_line());
+    Ok(())
+}
+
 fn main() {
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+        )
         .with_writer(std::io::stderr)
         .init();
     if let Err(e) = run() {

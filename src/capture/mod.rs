@@ -7,6 +7,7 @@
 
 mod camera;
 mod image_seq;
+mod replay;
 mod thread;
 mod y4m;
 
@@ -15,6 +16,7 @@ use std::path::Path;
 
 pub use camera::{list_cameras, CameraSource};
 pub use image_seq::{ImageSequence, DEFAULT_FPS};
+pub use replay::Replay;
 pub use thread::{spawn_capture, CaptureHandle};
 pub use y4m::{Chroma, ColourRange, Y4mReader, Y4mWriter, YuvFrame, MAX_DIMENSION, MAX_PIXELS};
 

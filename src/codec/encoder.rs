@@ -96,8 +96,161 @@ pub struct Analysis {
     pub seconds: f64,
 }
 
-/// Reads `src` once: analysis, adaptation of `model` (tracked frame to frame), and from the
-/// first frame with a face on, the textures of interest through each frame's mesh.
+/// The sender's analysis, one frame at a time: templates, adaptation of the model (tracked
+/// frame to frame) and, from the first frame with a face on (the reference), the textures of
+/// interest through each frame's mesh. Keeps every frame's mesh and textures for the bases
+/// while `keep` is on (a whole clip for `encode`; the first frames of a call).
+pub struct Tracker {
+    info: SourceInfo,
+    analyzer: Analyzer,
+    adapter: Adapter,
+    triangles: Vec<[u32; 3]>,
+    prev: Option<AdaptedMesh>,
+    reference: Option<Reference>,
+    meshes: Vec<Option<Vec<Vec2>>>,
+    textures: Vec<Option<Vec<Vec<f32>>>>,
+    frames: usize,
+    start: Instant,
+    pub keep: bool,
+}
+
+// (frame index, pixels, depth, placements, warp table) of the reference frame.
+type Reference = (usize, Vec<u8>, Vec<f32>, Vec<Placement>, Vec<WarpSample>);
+
+impl Tracker {
+    pub fn new(k: &dyn Kernels, info: &SourceInfo, model: FaceModel) -> Result<Self> {
+        if info.width == 0 || info.height == 0 {
+            bail!("{}: zero-size frames", info.description);
+        }
+        let mut analyzer = Analyzer::new(info.width, info.height);
+        if info.fps_num > 0 && info.fps_den > 0 {
+            analyzer.set_frame_rate(info.fps_num as f32 / info.fps_den as f32);
+        }
+        let order = if k.name() == "cpu" {
+            EomOrder::Sequential
+        } else {
+            EomOrder::Coloured
+        };
+        let adapter = Adapter::new(model, order);
+        let triangles = adapter.model.mesh.triangles.clone();
+        Ok(Self {
+            info: info.clone(),
+            analyzer,
+            adapter,
+            triangles,
+            prev: None,
+            reference: None,
+            meshes: Vec::new(),
+            textures: Vec::new(),
+            frames: 0,
+            start: Instant::now(),
+            keep: true,
+        })
+    }
+
+    /// Frames tracked so far.
+    pub fn frames(&self) -> usize {
+        self.frames
+    }
+
+    pub fn has_reference(&self) -> bool {
+        self.reference.is_some()
+    }
+
+    /// Frames kept with a face on, from the reference on.
+    pub fn kept_faces(&self) -> usize {
+        self.meshes.iter().filter(|m| m.is_some()).count()
+    }
+
+    /// Tracks one frame; its mesh (None: no face, or no reference yet).
+    pub fn track(&mut self, k: &dyn Kernels, rgba: &[u8]) -> Result<Option<Vec<Vec2>>> {
+        let info = &self.info;
+        if rgba.len() != (info.width * info.height * 4) as usize {
+            bail!(
+                "{}: frame {} has {} bytes, the stream is {}x{}",
+                info.description,
+                self.frames,
+                rgba.len(),
+                info.width,
+                info.height
+            );
+        }
+        let i = self.frames;
+        self.frames += 1;
+        let a = self.analyzer.process(k, rgba, i as u64);
+        let adapted = a.features.as_ref().and_then(|f| {
+            self.adapter.track(
+                k,
+                &a.planes.y,
+                Targets::Points(&f.points),
+                self.prev.as_ref(),
+            )
+        });
+        self.prev = adapted.clone();
+        let mesh = adapted.as_ref().map(|m| m.fine.clone());
+        if self.reference.is_none() {
+            if let Some(m) = &adapted {
+                let top = m.fine.iter().map(|p| p.y).fold(f32::INFINITY, f32::min);
+                let lm = &self.adapter.model.mesh.landmarks;
+                let p = |j: usize| m.fine[lm[j] as usize];
+                if let Some(pl) = toi::place(&p, top) {
+                    let table = toi::warp_table(&pl, &m.fine, &self.triangles);
+                    let depth = m.vertices.iter().map(|v| v.z).collect();
+                    self.reference = Some((i, rgba.to_vec(), depth, pl, table));
+                }
+            }
+        }
+        let mesh = if self.reference.is_some() { mesh } else { None };
+        if self.keep {
+            let tex = match (&self.reference, &mesh) {
+                (Some((_, _, _, pl, table)), Some(m)) => {
+                    let v: Vec<[f32; 2]> = m.iter().map(|p| [p.x, p.y]).collect();
+                    Some(toi::extract(
+                        k,
+                        pl,
+                        table,
+                        rgba,
+                        info.width,
+                        info.height,
+                        &v,
+                    ))
+                }
+                _ => None,
+            };
+            self.meshes.push(mesh.clone());
+            self.textures.push(tex);
+        }
+        Ok(mesh)
+    }
+
+    /// What was kept, as an analysis to prepare a coder from; stops keeping.
+    pub fn take_analysis(&mut self) -> Result<Analysis> {
+        self.keep = false;
+        let Some((reference_index, reference_rgba, reference_depth, placements, table)) =
+            self.reference.clone()
+        else {
+            bail!(
+                "{}: no face found in {} frames: nothing to code a face model from",
+                self.info.description,
+                self.frames
+            );
+        };
+        Ok(Analysis {
+            frames: self.meshes.len(),
+            info: self.info.clone(),
+            reference_index,
+            reference_rgba,
+            reference_depth,
+            meshes: std::mem::take(&mut self.meshes),
+            placements,
+            table,
+            textures: std::mem::take(&mut self.textures),
+            seconds: self.start.elapsed().as_secs_f64(),
+        })
+    }
+}
+
+/// Reads `src` once through a [`Tracker`].
 pub fn analyse(
     k: &dyn Kernels,
     src: &mut dyn FrameSource,
@@ -106,29 +259,9 @@ pub fn analyse(
     progress: bool,
 ) -> Result<Analysis> {
     let info = src.info().clone();
-    if info.width == 0 || info.height == 0 {
-        bail!("{}: zero-size frames", info.description);
-    }
-    let mut analyzer = Analyzer::new(info.width, info.height);
-    if info.fps_num > 0 && info.fps_den > 0 {
-        analyzer.set_frame_rate(info.fps_num as f32 / info.fps_den as f32);
-    }
-    let order = if k.name() == "cpu" {
-        EomOrder::Sequential
-    } else {
-        EomOrder::Coloured
-    };
-    let adapter = Adapter::new(model, order);
-    let triangles = adapter.model.mesh.triangles.clone();
-    let mut prev: Option<AdaptedMesh> = None;
-    let mut meshes = Vec::new();
-    let mut textures = Vec::new();
-    // (frame index, pixels, depth, placements, warp table) of the reference frame.
-    type Reference = (usize, Vec<u8>, Vec<f32>, Vec<Placement>, Vec<WarpSample>);
-    let mut reference: Option<Reference> = None;
-    let start = Instant::now();
+    let mut tracker = Tracker::new(k, &info, model)?;
     let mut last = Instant::now();
-    while max_frames.is_none_or(|m| meshes.len() < m) {
+    while max_frames.is_none_or(|m| tracker.frames() < m) {
         let Some(frame) = src.next_frame()? else {
             break;
         };
@@ -136,79 +269,25 @@ pub fn analyse(
             bail!(
                 "{}: frame {} is {}x{}, the stream {}x{}",
                 info.description,
-                meshes.len(),
+                tracker.frames(),
                 frame.width,
                 frame.height,
                 info.width,
                 info.height
             );
         }
-        let i = meshes.len();
-        let a = analyzer.process(k, &frame.rgba, i as u64);
-        let adapted = a
-            .features
-            .as_ref()
-            .and_then(|f| adapter.track(k, &a.planes.y, Targets::Points(&f.points), prev.as_ref()));
-        prev = adapted.clone();
-        let mesh = adapted.as_ref().map(|m| m.fine.clone());
-        if reference.is_none() {
-            if let Some(m) = &adapted {
-                let top = m.fine.iter().map(|p| p.y).fold(f32::INFINITY, f32::min);
-                let lm = &adapter.model.mesh.landmarks;
-                let p = |j: usize| m.fine[lm[j] as usize];
-                if let Some(pl) = toi::place(&p, top) {
-                    let table = toi::warp_table(&pl, &m.fine, &triangles);
-                    let depth = m.vertices.iter().map(|v| v.z).collect();
-                    reference = Some((i, frame.rgba.clone(), depth, pl, table));
-                }
-            }
-        }
-        let tex = match (&reference, &mesh) {
-            (Some((_, _, _, pl, table)), Some(m)) => {
-                let v: Vec<[f32; 2]> = m.iter().map(|p| [p.x, p.y]).collect();
-                Some(toi::extract(
-                    k,
-                    pl,
-                    table,
-                    &frame.rgba,
-                    info.width,
-                    info.height,
-                    &v,
-                ))
-            }
-            _ => None,
-        };
-        meshes.push(if reference.is_some() { mesh } else { None });
-        textures.push(tex);
+        tracker.track(k, &frame.rgba)?;
         if progress && last.elapsed() > Duration::from_secs(1) {
             last = Instant::now();
-            let fps = meshes.len() as f64 / start.elapsed().as_secs_f64();
+            let n = tracker.frames();
+            let fps = n as f64 / tracker.start.elapsed().as_secs_f64();
             match info.frames {
-                Some(t) => eprintln!("encode: analysed {}/{t} frames, {fps:.1} fps", meshes.len()),
-                None => eprintln!("encode: analysed {} frames, {fps:.1} fps", meshes.len()),
+                Some(t) => eprintln!("encode: analysed {n}/{t} frames, {fps:.1} fps"),
+                None => eprintln!("encode: analysed {n} frames, {fps:.1} fps"),
             }
         }
     }
-    let Some((reference_index, reference_rgba, reference_depth, placements, table)) = reference
-    else {
-        bail!(
-            "{}: no face found in {} frames: nothing to code a face model from",
-            info.description,
-            meshes.len()
-        );
-    };
-    Ok(Analysis {
-        frames: meshes.len(),
-        info,
-        reference_index,
-        reference_rgba,
-        reference_depth,
-        meshes,
-        placements,
-        table,
-        textures,
-        seconds: start.elapsed().as_secs_f64(),
-    })
+    tracker.take_analysis()
 }
 
 /// The encoded stream and what it cost.
@@ -507,6 +586,17 @@ pub struct FrameCoder {
 }
 
 impl FrameCoder {
+    /// A new target rate for the frames from now on (rate adaptation in a call); the bases and
+    /// the motion coder keep the size the setup announced.
+    pub fn set_kbps(&mut self, kbps: f32) {
+        self.budget = kbps.max(0.5) as f64 * 1000.0 / self.fps;
+        self.burst = 2.0 * self.budget;
+    }
+
+    pub fn kbps(&self) -> f32 {
+        (self.budget * self.fps / 1000.0) as f32
+    }
+
     /// One frame packet: frame `i` (RGBA) and its tracked mesh (None: no face).
     pub fn code(
         &mut self,

@@ -116,6 +116,31 @@ pub fn kind_of(packet: &[u8]) -> Result<u8> {
     }
 }
 
+/// A frame packet's bits without its kind byte, sequence number and checksum, for a transport
+/// that authenticates every datagram and numbers them itself (QUIC): four bytes a frame, which
+/// at 25 frames a second is 0.8 kbit/s. Checks the packet first.
+pub fn frame_bits(packet: &[u8]) -> Result<&[u8]> {
+    if kind_of(packet)? != KIND_FRAME || packet.len() < FRAME_OVERHEAD {
+        bail!("not a frame packet");
+    }
+    let (data, crc) = packet.split_at(packet.len() - 2);
+    if crc32fast::hash(data) as u16 != u16::from_le_bytes([crc[0], crc[1]]) {
+        bail!("frame packet checksum mismatch");
+    }
+    Ok(&data[2..])
+}
+
+/// The frame packet `frame_bits` came from, given its sequence number.
+pub fn frame_from_bits(seq: u8, bits: &[u8]) -> Vec<u8> {
+    let mut out = Vec::with_capacity(bits.len() + FRAME_OVERHEAD);
+    out.push(kind_byte(KIND_FRAME));
+    out.push(seq);
+    out.extend_from_slice(bits);
+    let crc = crc32fast::hash(&out) as u16;
+    out.u16(crc);
+    out
+}
+
 /// Wraps a setup body: deflate, length, CRC-32.
 pub fn seal_setup(body: &[u8]) -> Vec<u8> {
     let mut out = vec![kind_byte(KIND_SETUP)];
@@ -316,6 +341,13 @@ mod tests {
         let b = none.write(&layout()).unwrap();
         assert_eq!(b.len(), FRAME_OVERHEAD + 1);
         assert_eq!(FrameParams::read(&b, &layout()).unwrap(), none);
+        // The wire form drops four bytes and restores the packet exactly.
+        let bits = frame_bits(&bytes).unwrap();
+        assert_eq!(bits.len(), bytes.len() - FRAME_OVERHEAD);
+        assert_eq!(frame_from_bits(200, bits), bytes);
+        let mut bad = bytes.clone();
+        bad[2] ^= 1;
+        assert!(frame_bits(&bad).is_err());
     }
 
     #[test]

@@ -13,3 +13,44 @@ pub use dispatch::GpuKernels;
 pub use kernels::{ColourSets, GrowParams, HoughRadii, Kernels};
 pub use routed::RoutedKernels;
 pub use types::*;
+
+/// Where the work runs, as the command line chooses it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Choice {
+    /// The plain-Rust CPU references.
+    Cpu,
+    /// GPU kernels (organ crops, texture warps and blends on their CPU twins, where a
+    /// dispatch costs more than the work), or every kernel on the GPU with `all_gpu`.
+    Gpu { software: bool, all_gpu: bool },
+}
+
+impl Choice {
+    pub fn kernels(self) -> Result<Box<dyn Kernels>, GpuError> {
+        match self {
+            Choice::Cpu => Ok(Box::new(cpu::CpuKernels)),
+            Choice::Gpu { software, all_gpu } => {
+                let gpu = GpuKernels::new(std::sync::Arc::new(GpuContext::new(software)?))?;
+                if all_gpu {
+                    Ok(Box::new(gpu))
+                } else {
+                    Ok(Box::new(RoutedKernels::new(gpu)))
+                }
+            }
+        }
+    }
+
+    /// The wgpu mesh renderer; None (the CPU rasterizer) on the CPU or when no adapter opens.
+    pub fn renderer(self) -> Option<std::sync::Arc<crate::render::MeshRenderer>> {
+        let Choice::Gpu { software, .. } = self else {
+            return None;
+        };
+        let ctx = GpuContext::new(software).ok()?;
+        match crate::render::MeshRenderer::new(std::sync::Arc::new(ctx)) {
+            Ok(r) => Some(std::sync::Arc::new(r)),
+            Err(e) => {
+                tracing::warn!("render: {e}; drawing on the CPU");
+                None
+            }
+        }
+    }
+}

@@ -1,0 +1,198 @@
+//! Headless calls: a clip replayed as the camera, the other person's frames recorded. What
+//! `facecall call --headless` runs, and the helper that puts two such calls back to back on
+//! loopback for the integration tests and `cargo run --example call_pair`.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use image::RgbaImage;
+
+use super::call::{self, CallIo, CallOptions, CallReport, Recorder, Screen, Shown};
+use super::link::{self, LinkConfig, Listener};
+use super::pairing::PairingCode;
+use crate::capture::Replay;
+use crate::codec::encoder::EncoderConfig;
+use crate::gpu::Choice;
+use crate::model::FaceModel;
+
+/// One side of a headless call.
+#[derive(Clone)]
+pub struct Side {
+    pub input: String,
+    pub record: Option<PathBuf>,
+    pub kbps: f32,
+    pub frames: Option<u64>,
+    /// Replay pace (1: the clip's own rate).
+    pub speed: f64,
+    pub looped: bool,
+    pub train_frames: usize,
+    pub model: FaceModel,
+    pub link: LinkConfig,
+    pub compute: Choice,
+}
+
+impl Side {
+    pub fn new(input: impl Into<String>) -> Self {
+        Self {
+            input: input.into(),
+            record: None,
+            kbps: 8.0,
+            frames: None,
+            speed: 1.0,
+            looped: false,
+            train_frames: 40,
+            model: FaceModel::generic(),
+            link: LinkConfig::default(),
+            compute: Choice::Cpu,
+        }
+    }
+}
+
+/// Drops what it is shown (a side that only sends).
+struct Nowhere;
+
+impl Screen for Nowhere {
+    fn show(&mut self, _: &RgbaImage, _: Shown) -> Result<()> {
+        Ok(())
+    }
+}
+
+fn io(side: &Side) -> Result<(CallIo, CallOptions)> {
+    let replay =
+        Replay::open(&side.input, side.looped, side.speed).with_context(|| side.input.clone())?;
+    let codec_info = replay.clip_info().clone();
+    let screen: Box<dyn Screen> = match &side.record {
+        Some(p) => Box::new(Recorder::new(p)),
+        None => Box::new(Nowhere),
+    };
+    let io = CallIo {
+        source: Box::new(replay),
+        codec_info,
+        encode_kernels: side.compute.kernels()?,
+        decode_kernels: side.compute.kernels()?,
+        renderer: side.compute.renderer(),
+        screen,
+        model: side.model.clone(),
+    };
+    let opts = CallOptions {
+        encoder: EncoderConfig::new(side.kbps),
+        train_frames: side.train_frames,
+        max_frames: side.frames,
+        epoch: Instant::now(),
+        stop: Arc::new(AtomicBool::new(false)),
+    };
+    Ok((io, opts))
+}
+
+/// Listens on `addr`, tells `on_listening` the bound address and the code, runs the call.
+pub async fn listen(
+    side: &Side,
+    addr: SocketAddr,
+    epoch: Option<Instant>,
+    stop: Option<Arc<AtomicBool>>,
+    on_listening: impl FnOnce(SocketAddr, PairingCode),
+) -> Result<CallReport> {
+    let (io, mut opts) = io(side)?;
+    opts.epoch = epoch.unwrap_or(opts.epoch);
+    opts.stop = stop.unwrap_or(opts.stop);
+    let l = Listener::bind(addr, &side.link)?;
+    on_listening(l.addr, l.code);
+    let session = l.accept().await?;
+    call::run(session, io, opts).await
+}
+
+/// Calls `addr` with `code` and runs the call.
+pub async fn dial(
+    side: &Side,
+    code: &PairingCode,
+    addr: SocketAddr,
+    epoch: Option<Instant>,
+    stop: Option<Arc<AtomicBool>>,
+) -> Result<CallReport> {
+    let (io, mut opts) = io(side)?;
+    opts.epoch = epoch.unwrap_or(opts.epoch);
+    opts.stop = stop.unwrap_or(opts.stop);
+    let session = link::connect(code, addr, &side.link).await?;
+    call::run(session, io, opts).await
+}
+
+/// Two headless calls on 127.0.0.1 in this process, `a` listening and `b` calling, on one
+/// clock (so the report's timings join across the two).
+pub fn pair_on_loopback(a: &Side, b: &Side) -> Result<(CallReport, CallReport)> {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?;
+    let epoch = Instant::now();
+    rt.block_on(async {
+        let (tx, rx) = tokio::sync::oneshot::channel();
+        let a2 = a.clone();
+        let listener = tokio::spawn(async move {
+            listen(
+                &a2,
+                "127.0.0.1:0".parse()?,
+                Some(epoch),
+                None,
+                move |addr, code| {
+                    let _ = tx.send((addr, code));
+                },
+            )
+            .await
+        });
+        let (addr, code) = rx.await.context("the listener did not start")?;
+        let rb = dial(b, &code, addr, Some(epoch), None).await;
+        let ra = listener.await.context("the listener task")?;
+        Ok((ra?, rb?))
+    })
+}
+
+/// Per-stage latency of frames sent by `tx` and shown by `rx` (same clock): the stages'
+/// median and 95th percentile, ms.
+pub fn latency_stages(tx: &CallReport, rx: &CallReport) -> Vec<(&'static str, f64, f64)> {
+    let by_seq: std::collections::HashMap<u64, &call::SendTimes> =
+        tx.send_times.iter().map(|t| (t.seq, t)).collect();
+    let mut st: [Vec<f64>; 8] = Default::default();
+    for r in &rx.recv_times {
+        let Some(s) = by_seq.get(&r.seq) else {
+            continue;
+        };
+        let d = |a: u64, b: u64| b.saturating_sub(a) as f64 / 1e3;
+        st[0].push(d(s.capture, s.picked));
+        st[1].push(d(s.picked, s.analysed));
+        st[2].push(d(s.analysed, s.encoded));
+        st[3].push(d(s.encoded, s.sent));
+        st[4].push(d(s.sent, r.arrived));
+        st[5].push(d(r.arrived, r.played));
+        st[6].push(d(r.played, r.shown));
+        st[7].push(d(s.capture, r.shown));
+    }
+    let names = [
+        "capture (queue)",
+        "analysis",
+        "encode",
+        "to network",
+        "network",
+        "jitter buffer",
+        "decode + render",
+        "glass to glass",
+    ];
+    names
+        .iter()
+        .zip(st.iter_mut())
+        .map(|(n, v)| {
+            v.sort_by(f64::total_cmp);
+            let q = |p: f64| {
+                if v.is_empty() {
+                    f64::NAN
+                } else {
+                    v[((v.len() - 1) as f64 * p).round() as usize]
+                }
+            };
+            (*n, q(0.5), q(0.95))
+        })
+        .collect()
+}

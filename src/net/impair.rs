@@ -1,0 +1,177 @@
+//! A simulated bad network under the QUIC socket (`--impair`): what happens to each outgoing
+//! UDP datagram, decided by a seeded generator so a run can be repeated.
+//!
+//! `loss=0.2,reorder=0.05,delay=80ms,jitter=100ms,dup=0.01,blackout=10s+3s`
+//! - loss: probability a datagram vanishes; dup: probability it is sent twice;
+//! - delay: fixed one-way delay; jitter: a uniform extra delay in [0, jitter);
+//! - reorder: probability a datagram is held back by a further 2 × (delay + jitter) + 20 ms,
+//!   so later ones overtake it;
+//! - blackout=START+LENGTH: nothing gets through for LENGTH from START after the socket opens
+//!   (repeatable: `blackout=10s+3s,blackout=30s+1s`).
+
+use std::time::Duration;
+
+use anyhow::{bail, Context, Result};
+
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Impairment {
+    pub loss: f64,
+    pub reorder: f64,
+    pub dup: f64,
+    pub delay: Duration,
+    pub jitter: Duration,
+    pub blackouts: Vec<(Duration, Duration)>,
+}
+
+fn duration(s: &str) -> Result<Duration> {
+    let s = s.trim();
+    let (num, scale) = if let Some(v) = s.strip_suffix("ms") {
+        (v, 1e-3)
+    } else if let Some(v) = s.strip_suffix('s') {
+        (v, 1.0)
+    } else {
+        (s, 1e-3)
+    };
+    let v: f64 = num
+        .parse()
+        .with_context(|| format!("'{s}' is not a duration (e.g. 80ms, 3s)"))?;
+    if !(0.0..=3600.0).contains(&(v * scale)) {
+        bail!("'{s}': a duration must be between 0 and an hour");
+    }
+    Ok(Duration::from_secs_f64(v * scale))
+}
+
+fn probability(k: &str, v: &str) -> Result<f64> {
+    let p: f64 = v
+        .parse()
+        .with_context(|| format!("{k}={v}: not a number"))?;
+    if !(0.0..=1.0).contains(&p) {
+        bail!("{k}={v}: a probability must be in 0..1");
+    }
+    Ok(p)
+}
+
+impl Impairment {
+    pub fn parse(spec: &str) -> Result<Self> {
+        let mut m = Impairment::default();
+        for item in spec.split(',').map(str::trim).filter(|s| !s.is_empty()) {
+            let (k, v) = item
+                .split_once('=')
+                .with_context(|| format!("--impair: '{item}' is not KEY=VALUE"))?;
+            match k {
+                "loss" => m.loss = probability(k, v)?,
+                "reorder" => m.reorder = probability(k, v)?,
+                "dup" => m.dup = probability(k, v)?,
+                "delay" => m.delay = duration(v)?,
+                "jitter" => m.jitter = duration(v)?,
+                "blackout" => {
+                    let (a, b) = v.split_once('+').with_context(|| {
+                        format!("blackout={v}: expected START+LENGTH, e.g. 10s+3s")
+                    })?;
+                    m.blackouts.push((duration(a)?, duration(b)?));
+                }
+                _ => bail!(
+                    "--impair: unknown key '{k}' (loss, reorder, delay, jitter, dup, blackout)"
+                ),
+            }
+        }
+        Ok(m)
+    }
+
+    pub fn is_clean(&self) -> bool {
+        *self == Impairment::default()
+    }
+
+    /// The delays after which copies of a datagram sent at `since_start` leave (none: lost).
+    pub fn fate(&self, since_start: Duration, rng: &mut Rng) -> Vec<Duration> {
+        if self
+            .blackouts
+            .iter()
+            .any(|&(a, l)| since_start >= a && since_start < a + l)
+        {
+            return Vec::new();
+        }
+        if rng.uniform() < self.loss {
+            return Vec::new();
+        }
+        let copies = if rng.uniform() < self.dup { 2 } else { 1 };
+        (0..copies)
+            .map(|_| {
+                let mut d = self.delay + self.jitter.mul_f64(rng.uniform());
+                if rng.uniform() < self.reorder {
+                    d += (self.delay + self.jitter) * 2 + Duration::from_millis(20);
+                }
+                d
+            })
+            .collect()
+    }
+}
+
+/// splitmix64: small, seedable, good enough to decide packet fates.
+#[derive(Clone, Debug)]
+pub struct Rng(u64);
+
+impl Rng {
+    pub fn new(seed: u64) -> Self {
+        Self(seed)
+    }
+
+    /// Uniform in [0, 1).
+    pub fn uniform(&mut self) -> f64 {
+        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parses_the_issue_examples() {
+        let m =
+            Impairment::parse("loss=0.2,reorder=0.05,delay=80ms,jitter=100ms,dup=0.01").unwrap();
+        assert_eq!(m.loss, 0.2);
+        assert_eq!(m.delay, Duration::from_millis(80));
+        assert_eq!(m.jitter, Duration::from_millis(100));
+        let b = Impairment::parse("blackout=10s+3s").unwrap();
+        assert_eq!(
+            b.blackouts,
+            vec![(Duration::from_secs(10), Duration::from_secs(3))]
+        );
+        assert!(Impairment::parse("").unwrap().is_clean());
+        for bad in ["loss=2", "loss", "speed=3", "delay=fast", "blackout=10s"] {
+            assert!(Impairment::parse(bad).is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn fates_follow_the_probabilities() {
+        let m = Impairment::parse("loss=0.2,dup=0.1,jitter=100ms,reorder=0.05").unwrap();
+        let mut rng = Rng::new(5);
+        let n = 20_000;
+        let (mut lost, mut copies, mut held) = (0, 0, 0);
+        for _ in 0..n {
+            let f = m.fate(Duration::from_secs(1), &mut rng);
+            if f.is_empty() {
+                lost += 1;
+            }
+            copies += f.len();
+            held += f
+                .iter()
+                .filter(|d| **d >= Duration::from_millis(220))
+                .count();
+            assert!(f.iter().all(|d| *d < Duration::from_millis(320)));
+        }
+        let r = |x: usize| x as f64 / n as f64;
+        assert!((r(lost) - 0.2).abs() < 0.015, "{}", r(lost));
+        assert!((r(copies) - 0.8 * 1.1).abs() < 0.02, "{}", r(copies));
+        assert!((r(held) - 0.88 * 0.05).abs() < 0.01, "{}", r(held));
+        let b = Impairment::parse("blackout=10s+3s").unwrap();
+        assert!(b.fate(Duration::from_secs(11), &mut rng).is_empty());
+        assert_eq!(b.fate(Duration::from_secs(13), &mut rng).len(), 1);
+    }
+}

@@ -1,0 +1,109 @@
+//! Rate adaptation: the coder's target is the user's rate, unless the path carries less. What
+//! the path carries is read from QUIC's congestion controller (congestion window over the
+//! round trip, half of it, as the media shares the path with acknowledgements and the other
+//! direction); datagrams the send buffer had to drop cut the target by 30 %, and it recovers
+//! by 0.5 kbit/s a second. Random loss alone does not lower the rate: at these rates the
+//! frames are tiny and sending fewer bits would not make the network lose fewer of them.
+
+#[derive(Clone, Debug)]
+pub struct RateControl {
+    user_kbps: f32,
+    target: f32,
+    drops_seen: u64,
+    last_us: Option<u64>,
+}
+
+/// What the shell reads off the connection.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct PathSample {
+    pub rtt_us: u64,
+    pub cwnd_bytes: u64,
+    /// Datagrams dropped unsent so far (cumulative).
+    pub send_drops: u64,
+}
+
+/// Below this the coder sends the head pose and little else.
+pub const FLOOR_KBPS: f32 = 1.5;
+
+impl RateControl {
+    pub fn new(user_kbps: f32) -> Self {
+        Self {
+            user_kbps,
+            target: user_kbps,
+            drops_seen: 0,
+            last_us: None,
+        }
+    }
+
+    pub fn set_user(&mut self, kbps: f32) {
+        self.user_kbps = kbps;
+        self.target = self.target.min(kbps);
+    }
+
+    pub fn target(&self) -> f32 {
+        self.target
+    }
+
+    /// The path's capacity estimate, kbit/s.
+    pub fn path_kbps(s: &PathSample) -> f32 {
+        let rtt = (s.rtt_us.max(1000)) as f32 / 1e6;
+        0.5 * s.cwnd_bytes as f32 * 8.0 / rtt / 1000.0
+    }
+
+    pub fn update(&mut self, now_us: u64, s: &PathSample) -> f32 {
+        let dt = self
+            .last_us
+            .map_or(0.0, |t| now_us.saturating_sub(t) as f32 / 1e6);
+        self.last_us = Some(now_us);
+        if s.send_drops > self.drops_seen {
+            self.drops_seen = s.send_drops;
+            self.target *= 0.7;
+        } else {
+            self.target += 0.5 * dt;
+        }
+        self.target = self
+            .target
+            .min(self.user_kbps)
+            .min(Self::path_kbps(s))
+            .max(FLOOR_KBPS.min(self.user_kbps));
+        self.target
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn follows_the_path_and_backs_off_on_drops() {
+        let mut r = RateControl::new(8.0);
+        let wide = PathSample {
+            rtt_us: 50_000,
+            cwnd_bytes: 12_000,
+            send_drops: 0,
+        };
+        assert_eq!(r.update(0, &wide), 8.0);
+        // A path of 2400 bytes a second: 9.6 kbit/s, half of it for the media.
+        let narrow = PathSample {
+            rtt_us: 1_000_000,
+            cwnd_bytes: 1_200,
+            send_drops: 0,
+        };
+        assert!((r.update(1_000_000, &narrow) - 4.8).abs() < 1e-3);
+        let drops = PathSample {
+            send_drops: 3,
+            ..wide
+        };
+        let t = r.update(2_000_000, &drops);
+        assert!((t - 4.8 * 0.7).abs() < 1e-3, "{t}");
+        // Recovers 0.5 kbit/s a second, up to the user's rate.
+        let t = r.update(4_000_000, &drops);
+        assert!((t - (3.36 + 1.0)).abs() < 1e-3, "{t}");
+        for s in 5..40 {
+            r.update(s * 1_000_000, &drops);
+        }
+        assert_eq!(r.target(), 8.0);
+        r.set_user(4.0);
+        assert_eq!(r.update(41_000_000, &drops), 4.0);
+    }
+}

@@ -1,0 +1,168 @@
+//! The UDP socket under quinn, with an optional simulated bad network on the way out
+//! (`--impair`): quinn accepts any `AsyncUdpSocket`, so the impairment sits below QUIC and QUIC
+//! sees real loss, reordering and delay. Delayed datagrams wait in a bounded delay line served
+//! by one task; a datagram that finds the line full is lost, as on a congested router.
+
+use std::collections::BinaryHeap;
+use std::fmt;
+use std::io::{self, IoSliceMut};
+use std::net::SocketAddr;
+use std::pin::Pin;
+use std::sync::{Arc, Mutex};
+use std::task::{Context, Poll};
+use std::time::Instant;
+
+use quinn::udp::{RecvMeta, Transmit};
+use quinn::{AsyncUdpSocket, Runtime, TokioRuntime, UdpPoller};
+use tokio::sync::mpsc;
+
+use super::impair::{Impairment, Rng};
+
+const DELAY_LINE: usize = 4096;
+
+struct Delayed {
+    due: Instant,
+    order: u64,
+    to: SocketAddr,
+    bytes: Vec<u8>,
+}
+
+impl PartialEq for Delayed {
+    fn eq(&self, o: &Self) -> bool {
+        (self.due, self.order) == (o.due, o.order)
+    }
+}
+impl Eq for Delayed {}
+impl PartialOrd for Delayed {
+    fn partial_cmp(&self, o: &Self) -> Option<std::cmp::Ordering> {
+        Some(self.cmp(o))
+    }
+}
+impl Ord for Delayed {
+    // The heap pops its greatest: the earliest due first.
+    fn cmp(&self, o: &Self) -> std::cmp::Ordering {
+        (o.due, o.order).cmp(&(self.due, self.order))
+    }
+}
+
+pub struct ImpairedSocket {
+    inner: Arc<dyn AsyncUdpSocket>,
+    plan: Impairment,
+    start: Instant,
+    state: Mutex<(Rng, u64)>,
+    line: mpsc::Sender<Delayed>,
+}
+
+impl fmt::Debug for ImpairedSocket {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("ImpairedSocket")
+            .field("plan", &self.plan)
+            .finish()
+    }
+}
+
+/// A socket bound to `addr` for quinn: plain, or impaired by `plan` (seeded by `seed`).
+/// Call inside a tokio runtime.
+pub fn bind(addr: SocketAddr, plan: &Impairment, seed: u64) -> io::Result<Arc<dyn AsyncUdpSocket>> {
+    let std_sock = std::net::UdpSocket::bind(addr)?;
+    let inner = TokioRuntime.wrap_udp_socket(std_sock)?;
+    if plan.is_clean() {
+        return Ok(inner);
+    }
+    let (tx, mut rx) = mpsc::channel::<Delayed>(DELAY_LINE);
+    let out = inner.clone();
+    tokio::spawn(async move {
+        let mut heap = BinaryHeap::new();
+        loop {
+            let next = heap.peek().map(|d: &Delayed| d.due);
+            tokio::select! {
+                got = rx.recv() => match got {
+                    Some(d) => heap.push(d),
+                    None if heap.is_empty() => break,
+                    None => {}
+                },
+                _ = async {
+                    match next {
+                        Some(t) => tokio::time::sleep_until(t.into()).await,
+                        None => std::future::pending::<()>().await,
+                    }
+                } => {
+                    let now = Instant::now();
+                    while heap.peek().is_some_and(|d| d.due <= now) {
+                        if let Some(d) = heap.pop() {
+                            let t = Transmit {
+                                destination: d.to,
+                                ecn: None,
+                                contents: &d.bytes,
+                                segment_size: None,
+                                src_ip: None,
+                            };
+                            // A full socket buffer loses the datagram, as UDP would.
+                            let _ = out.try_send(&t);
+                        }
+                    }
+                }
+            }
+        }
+    });
+    Ok(Arc::new(ImpairedSocket {
+        inner,
+        plan: plan.clone(),
+        start: Instant::now(),
+        state: Mutex::new((Rng::new(seed), 0)),
+        line: tx,
+    }))
+}
+
+impl AsyncUdpSocket for ImpairedSocket {
+    fn create_io_poller(self: Arc<Self>) -> Pin<Box<dyn UdpPoller>> {
+        self.inner.clone().create_io_poller()
+    }
+
+    fn try_send(&self, t: &Transmit) -> io::Result<()> {
+        let now = Instant::now();
+        let fates = {
+            let mut s = self.state.lock().unwrap_or_else(|e| e.into_inner());
+            self.plan.fate(now - self.start, &mut s.0)
+        };
+        for d in fates {
+            if d.is_zero() {
+                let _ = self.inner.try_send(t);
+                continue;
+            }
+            let order = {
+                let mut s = self.state.lock().unwrap_or_else(|e| e.into_inner());
+                s.1 += 1;
+                s.1
+            };
+            let _ = self.line.try_send(Delayed {
+                due: now + d,
+                order,
+                to: t.destination,
+                bytes: t.contents.to_vec(),
+            });
+        }
+        Ok(())
+    }
+
+    fn poll_recv(
+        &self,
+        cx: &mut Context,
+        bufs: &mut [IoSliceMut<'_>],
+        meta: &mut [RecvMeta],
+    ) -> Poll<io::Result<usize>> {
+        self.inner.poll_recv(cx, bufs, meta)
+    }
+
+    fn local_addr(&self) -> io::Result<SocketAddr> {
+        self.inner.local_addr()
+    }
+
+    fn max_receive_segments(&self) -> usize {
+        self.inner.max_receive_segments()
+    }
+
+    fn may_fragment(&self) -> bool {
+        self.inner.may_fragment()
+    }
+}

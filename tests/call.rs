@@ -1,0 +1,239 @@
+//! Calls over QUIC on 127.0.0.1, in this process: two headless sides that see each other,
+//! the same through a bad network, and the listener's door (wrong codes, a second caller, a
+//! flood of junk datagrams).
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use facecall::capture::{FrameSource, Replay, Y4mReader};
+use facecall::codec::bench::luma;
+use facecall::codec::quality::frame_scores;
+use facecall::net::call::CallReport;
+use facecall::net::headless::{pair_on_loopback, Side};
+use facecall::net::impair::Impairment;
+use facecall::net::link::{self, LinkConfig, Listener};
+use facecall::net::pairing::PairingCode;
+
+fn sample() -> String {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("assets/sample_cap12.y4m")
+        .to_string_lossy()
+        .into_owned()
+}
+
+fn side(input: &str, record: &Path) -> Side {
+    let mut s = Side::new(input);
+    s.record = Some(record.to_path_buf());
+    s.frames = Some(36);
+    s.train_frames = 8;
+    s.speed = 0.4;
+    s.looped = true;
+    s
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("facecall-call-{}-{name}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// Mean whole-frame SSIM-Y of a recording against the input it shows (from the first sent
+/// frame on, the input looped), and the number of frames recorded.
+fn ssim_against(recording: &Path, input: &str, first: u64) -> (f64, usize) {
+    let mut rec = Y4mReader::open(recording).unwrap();
+    let mut orig = Replay::open(input, true, 1.0).unwrap();
+    for _ in 0..first {
+        orig.next_frame().unwrap().unwrap();
+    }
+    let (mut sum, mut n) = (0.0, 0);
+    while let Some(r) = rec.next_frame().unwrap() {
+        let o = orig.next_frame().unwrap().unwrap();
+        let s = frame_scores(&luma(&o.rgba), &luma(&r.rgba), o.width, o.height, None).unwrap();
+        sum += s.ssim;
+        n += 1;
+    }
+    (sum / n.max(1) as f64, n)
+}
+
+fn check_side(name: &str, me: &CallReport, peer: &CallReport, recording: &Path, peer_input: &str) {
+    eprintln!("{name}: {}", me.json_line());
+    assert!(
+        peer.sent_frames >= 10,
+        "{name}: the peer sent {}",
+        peer.sent_frames
+    );
+    let shown = me.received_frames + me.concealed_frames;
+    assert_eq!(shown, peer.sent_frames, "{name}: one output per frame sent");
+    let (ssim, n) = ssim_against(recording, peer_input, peer.training_frames);
+    assert_eq!(
+        n as u64,
+        shown + me.peer_skipped,
+        "{name}: the recording holds every frame shown"
+    );
+    assert!(
+        ssim > 0.6,
+        "{name}: recording SSIM {ssim:.3} against the peer's input"
+    );
+    let line: serde_json::Value = serde_json::from_str(&me.json_line()).unwrap();
+    for k in [
+        "sent_frames",
+        "received_frames",
+        "concealed_frames",
+        "kbps_media",
+        "kbps_wire",
+        "rtt_ms",
+        "loss",
+    ] {
+        assert!(line.get(k).is_some(), "{name}: stats line lacks {k}");
+    }
+}
+
+#[test]
+fn two_sides_see_each_other() {
+    let d = tmp("clean");
+    let a = side(&sample(), &d.join("a.y4m"));
+    // The other person: the same clip a second in, so each recording is told apart.
+    let b = side(&sample(), &d.join("b.y4m"));
+    let (ra, rb) = pair_on_loopback(&a, &b).unwrap();
+    check_side("listener", &ra, &rb, &d.join("a.y4m"), &sample());
+    check_side("caller", &rb, &ra, &d.join("b.y4m"), &sample());
+    for r in [&ra, &rb] {
+        let shown = r.received_frames + r.concealed_frames;
+        assert!(
+            r.received_frames as f64 >= 0.98 * shown as f64,
+            "{} of {shown} frames concealed on a clean loopback",
+            r.concealed_frames
+        );
+        assert!(r.kbps_media > 0.0 && r.kbps_wire > r.kbps_media * 0.5);
+        assert!(r.setup_bytes_sent > 1000 && r.setup_bytes_received > 1000);
+    }
+    // Glass to glass is measured for every frame shown.
+    let stages = facecall::net::headless::latency_stages(&ra, &rb);
+    let g2g = stages.iter().find(|s| s.0 == "glass to glass").unwrap();
+    assert!(g2g.1.is_finite() && g2g.1 > 0.0, "{stages:?}");
+}
+
+#[test]
+fn a_bad_network_conceals_losses_and_every_frame_is_output() {
+    let d = tmp("impaired");
+    let mut a = side(&sample(), &d.join("a.y4m"));
+    let mut b = side(&sample(), &d.join("b.y4m"));
+    let bad = Impairment::parse("loss=0.2,reorder=0.05,jitter=100ms").unwrap();
+    a.link.impair = bad.clone();
+    a.link.seed = 11;
+    b.link.impair = bad;
+    b.link.seed = 12;
+    let (ra, rb) = pair_on_loopback(&a, &b).unwrap();
+    check_side("listener", &ra, &rb, &d.join("a.y4m"), &sample());
+    check_side("caller", &rb, &ra, &d.join("b.y4m"), &sample());
+    let concealed = ra.concealed_frames + rb.concealed_frames;
+    let shown = concealed + ra.received_frames + rb.received_frames;
+    let share = concealed as f64 / shown as f64;
+    // 20 % of datagrams lost each way; frames are single datagrams at these rates.
+    assert!((0.05..0.4).contains(&share), "concealed share {share:.3}");
+}
+
+fn rt() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap()
+}
+
+#[test]
+fn wrong_codes_and_a_second_caller_are_refused_before_any_media() {
+    rt().block_on(async {
+        let cfg = LinkConfig::default();
+        let l = Listener::bind("127.0.0.1:0".parse().unwrap(), &cfg).unwrap();
+        let (addr, code) = (l.addr, l.code);
+        let accepted = tokio::spawn(l.accept());
+
+        // The right certificate, the wrong secret: the listener says no.
+        let mut wrong = code;
+        wrong.secret[0] ^= 0x5a;
+        let e = link::connect(&wrong, addr, &cfg).await.err().unwrap();
+        assert!(e.to_string().contains("wrong pairing code"), "{e}");
+
+        // Another listener's fingerprint: the caller itself refuses the certificate.
+        let mut forged = code;
+        forged.fingerprint[3] ^= 1;
+        let e = link::connect(&forged, addr, &cfg).await.err().unwrap();
+        assert!(e.to_string().contains("certificate"), "{e}");
+
+        // The right code gets in.
+        let me = link::connect(&code, addr, &cfg).await.unwrap();
+        let them = accepted.await.unwrap().unwrap();
+        assert!(them.is_listener && !me.is_listener);
+
+        // The slot is taken: the right code again is turned away.
+        let e = link::connect(&code, addr, &cfg).await.err().unwrap();
+        assert!(e.to_string().contains("someone else"), "{e}");
+        // The paired connection is untouched.
+        assert!(me.conn.close_reason().is_none());
+    });
+}
+
+fn rss_kb() -> u64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmRSS:"))
+                .and_then(|l| l.split_whitespace().nth(1).and_then(|v| v.parse().ok()))
+        })
+        .unwrap_or(0)
+}
+
+#[test]
+fn a_flood_of_junk_datagrams_neither_ends_the_call_nor_grows_memory() {
+    rt().block_on(async {
+        let cfg = LinkConfig::default();
+        let l = Listener::bind("127.0.0.1:0".parse().unwrap(), &cfg).unwrap();
+        let (addr, code): (SocketAddr, PairingCode) = (l.addr, l.code);
+        let accepted = tokio::spawn(l.accept());
+        let me = link::connect(&code, addr, &cfg).await.unwrap();
+        let them = accepted.await.unwrap().unwrap();
+        // A steady trickle of media-sized datagrams on the paired connection, while junk
+        // pours in from another socket.
+        let before = rss_kb();
+        let junk = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+        let start = Instant::now();
+        let mut s = 0x1234_5678u64;
+        let mut sent = 0u64;
+        let mut got = 0u64;
+        while start.elapsed() < Duration::from_secs(10) {
+            for _ in 0..200 {
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                let len = 1 + (s >> 54) as usize;
+                let bytes: Vec<u8> = (0..len).map(|i| (s >> (i % 56)) as u8).collect();
+                let _ = junk.send_to(&bytes, addr);
+            }
+            me.conn
+                .send_datagram(bytes::Bytes::from_static(b"media"))
+                .unwrap();
+            sent += 1;
+            if let Ok(Ok(_)) =
+                tokio::time::timeout(Duration::from_millis(40), them.conn.read_datagram()).await
+            {
+                got += 1;
+            }
+        }
+        while let Ok(Ok(_)) =
+            tokio::time::timeout(Duration::from_millis(200), them.conn.read_datagram()).await
+        {
+            got += 1;
+        }
+        let grown = rss_kb().saturating_sub(before);
+        eprintln!("flood: {got} of {sent} media datagrams through, memory +{grown} kB");
+        assert!(them.conn.close_reason().is_none(), "the call survived");
+        assert!(
+            got * 10 >= sent * 8,
+            "{got} of {sent} media datagrams through the flood"
+        );
+        assert!(grown < 10_000, "memory grew by {grown} kB");
+    });
+}
