@@ -206,7 +206,8 @@ enum Command {
         /// No window: the input clip plays as the camera and the other side is recorded.
         #[arg(long)]
         headless: bool,
-        /// A .y4m clip to send as the camera (default: the sample clip in assets/).
+        /// A .y4m clip to send as the camera (default: the sample clip in assets/), or a
+        /// stream from `encode` (.fcv) to send as coded, at its own frame rate.
         #[arg(long)]
         input: Option<String>,
         /// Record every frame shown of the other person to this .y4m.
@@ -239,8 +240,31 @@ enum Command {
         /// Seed of the simulated network.
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        /// Frames a datagram may carry: 2 (the default) halves QUIC's per-packet cost at
+        /// the price of up to a frame period of waiting; 1 sends each frame at once.
+        #[arg(long, default_value_t = facecall::net::headless::DEFAULT_BUNDLE)]
+        bundle: usize,
         #[command(flatten)]
         backend: Backend,
+    },
+    /// Scores a recording (a call's, a decode's) against the clip it shows: PSNR-Y, SSIM-Y
+    /// and the thesis SNR over the whole frame and, with reference landmarks, the face.
+    Compare {
+        recording: PathBuf,
+        original: String,
+        /// The clip frame the recording's first frame shows (a call's `training_frames`).
+        #[arg(long, default_value_t = 0)]
+        from: u64,
+        /// Leave the recording's first frames out (to score a local decode over the frames
+        /// a call's recording holds).
+        #[arg(long, default_value_t = 0)]
+        skip: u64,
+        /// The clip started over at its end (a call with --loop).
+        #[arg(long = "loop")]
+        looped: bool,
+        /// Reference landmarks of the clip (`<clip>.ref.jsonl`) for the face mask.
+        #[arg(long)]
+        landmarks: Option<PathBuf>,
     },
     /// facecall against H.264 and AV1 (ffmpeg) at the same total bytes: PSNR-Y, SSIM-Y and
     /// the thesis's SNR over the face and the whole frame.
@@ -628,6 +652,7 @@ fn run() -> anyhow::Result<()> {
             train_frames,
             model,
             seed,
+            bundle,
             backend,
         } => call(CallArgs {
             target,
@@ -643,8 +668,27 @@ fn run() -> anyhow::Result<()> {
             train_frames,
             model,
             seed,
+            bundle,
             backend,
         })?,
+        Command::Compare {
+            recording,
+            original,
+            from,
+            skip,
+            looped,
+            landmarks,
+        } => {
+            let q = facecall::codec::bench::compare(
+                &recording,
+                &original,
+                from,
+                skip,
+                looped,
+                landmarks.as_deref(),
+            )?;
+            println!("{}", serde_json::to_string(&q)?);
+        }
         Command::BenchCodec {
             input,
             kbps,
@@ -1242,6 +1286,7 @@ struct CallArgs {
     train_frames: usize,
     model: Option<String>,
     seed: u64,
+    bundle: usize,
     backend: Backend,
 }
 
@@ -1281,10 +1326,15 @@ fn call(a: CallArgs) -> anyhow::Result<()> {
     side.train_frames = a.train_frames.max(1);
     side.compute = a.backend.choice();
     side.link.seed = a.seed;
+    side.bundle = a.bundle.clamp(1, 8);
     if let Some(spec) = &a.impair {
         side.link.impair = facecall::net::impair::Impairment::parse(spec)?;
     }
-    side.model = match a.model.as_deref().unwrap_or("auto") {
+    side.model = match a.model.as_deref().unwrap_or(if input.ends_with(".fcv") {
+        "generic"
+    } else {
+        "auto"
+    }) {
         "auto" => {
             let k = kernels(a.backend)?;
             let mut src = capture::open_source(&input)?;

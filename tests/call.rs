@@ -65,7 +65,8 @@ fn check_side(name: &str, me: &CallReport, peer: &CallReport, recording: &Path, 
     );
     let shown = me.received_frames + me.concealed_frames;
     assert_eq!(shown, peer.sent_frames, "{name}: one output per frame sent");
-    let (ssim, n) = ssim_against(recording, peer_input, peer.training_frames);
+    assert!(me.first_index >= peer.training_frames);
+    let (ssim, n) = ssim_against(recording, peer_input, me.first_index);
     assert_eq!(
         n as u64,
         shown + me.peer_skipped,
@@ -119,6 +120,9 @@ fn a_bad_network_conceals_losses_and_every_frame_is_output() {
     let d = tmp("impaired");
     let mut a = side(&sample(), &d.join("a.y4m"));
     let mut b = side(&sample(), &d.join("b.y4m"));
+    // The setup takes a few round trips through the loss: a longer call.
+    a.frames = Some(60);
+    b.frames = Some(60);
     let bad = Impairment::parse("loss=0.2,reorder=0.05,jitter=100ms").unwrap();
     a.link.impair = bad.clone();
     a.link.seed = 11;
@@ -132,6 +136,81 @@ fn a_bad_network_conceals_losses_and_every_frame_is_output() {
     let share = concealed as f64 / shown as f64;
     // 20 % of datagrams lost each way; frames are single datagrams at these rates.
     assert!((0.05..0.4).contains(&share), "concealed share {share:.3}");
+}
+
+/// A stream from `encode` sent through the call arrives as the local decode has it, picture for
+/// picture: the network adds nothing and takes nothing on a clean link.
+#[test]
+fn a_coded_stream_arrives_as_decoded_locally() {
+    use facecall::codec::{encoder, fcv, stream::decode_stream};
+    use facecall::gpu::cpu::CpuKernels;
+    let d = tmp("coded");
+    let mut src = facecall::capture::open_source(&sample()).unwrap();
+    let an = encoder::analyse(
+        &CpuKernels,
+        src.as_mut(),
+        facecall::model::FaceModel::generic(),
+        Some(16),
+        false,
+    )
+    .unwrap();
+    let mut src = facecall::capture::open_source(&sample()).unwrap();
+    let enc = encoder::encode(
+        &CpuKernels,
+        &an,
+        src.as_mut(),
+        &encoder::EncoderConfig::new(8.0),
+        false,
+    )
+    .unwrap();
+    let path = d.join("sample.fcv");
+    let mut file = Vec::new();
+    fcv::write(&mut file, &enc.setup, &enc.frames).unwrap();
+    std::fs::write(&path, &file).unwrap();
+    // The local decode, through a .y4m as the recordings are.
+    let stream = fcv::read_file(&path).unwrap();
+    let (w, h) = (an.info.width, an.info.height);
+    let mut out = facecall::capture::Y4mWriter::create(d.join("local.y4m"), w, h, 25, 1).unwrap();
+    decode_stream(&CpuKernels, None, &stream, &mut |img| {
+        out.write_frame(&facecall::capture::Frame {
+            width: w,
+            height: h,
+            pts: 0,
+            rgba: img.into_raw(),
+        })?;
+        Ok(())
+    })
+    .unwrap();
+    out.finish().unwrap();
+
+    let coded = path.to_string_lossy().into_owned();
+    let mut a = Side::new(coded.clone());
+    a.record = Some(d.join("a.y4m"));
+    let mut b = Side::new(coded);
+    b.record = Some(d.join("b.y4m"));
+    let (ra, rb) = pair_on_loopback(&a, &b).unwrap();
+    for (r, rec) in [(&ra, "a.y4m"), (&rb, "b.y4m")] {
+        assert_eq!(r.sent_frames, 16, "{}", r.json_line());
+        assert_eq!(
+            (r.received_frames, r.concealed_frames),
+            (16, 0),
+            "{}",
+            r.json_line()
+        );
+        let mut y = Y4mReader::open(d.join(rec)).unwrap();
+        let mut l = Y4mReader::open(d.join("local.y4m")).unwrap();
+        let mut i = 0;
+        while let Some(f) = l.next_frame().unwrap() {
+            let g = y.next_frame().unwrap().unwrap();
+            assert!(
+                f.rgba == g.rgba,
+                "{rec}: frame {i} differs from the local decode"
+            );
+            i += 1;
+        }
+        assert_eq!(i, 16);
+        assert!(y.next_frame().unwrap().is_none());
+    }
 }
 
 fn rt() -> tokio::runtime::Runtime {
@@ -186,8 +265,25 @@ fn rss_kb() -> u64 {
         .unwrap_or(0)
 }
 
+/// The memory bar needs a process of its own: the other tests' calls share this one's.
 #[test]
 fn a_flood_of_junk_datagrams_neither_ends_the_call_nor_grows_memory() {
+    let out = std::process::Command::new(std::env::current_exe().unwrap())
+        .args(["--exact", "flood_alone", "--ignored", "--nocapture"])
+        .output()
+        .unwrap();
+    let text =
+        String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr);
+    eprintln!("{text}");
+    assert!(
+        out.status.success() && text.contains("flood:"),
+        "the flood run failed"
+    );
+}
+
+#[test]
+#[ignore = "run by a_flood_of_junk_datagrams_neither_ends_the_call_nor_grows_memory in its own process"]
+fn flood_alone() {
     rt().block_on(async {
         let cfg = LinkConfig::default();
         let l = Listener::bind("127.0.0.1:0".parse().unwrap(), &cfg).unwrap();
@@ -203,6 +299,7 @@ fn a_flood_of_junk_datagrams_neither_ends_the_call_nor_grows_memory() {
         let mut s = 0x1234_5678u64;
         let mut sent = 0u64;
         let mut got = 0u64;
+        let mut junk_sent = 0u64;
         while start.elapsed() < Duration::from_secs(10) {
             for _ in 0..200 {
                 s = s
@@ -210,7 +307,9 @@ fn a_flood_of_junk_datagrams_neither_ends_the_call_nor_grows_memory() {
                     .wrapping_add(1442695040888963407);
                 let len = 1 + (s >> 54) as usize;
                 let bytes: Vec<u8> = (0..len).map(|i| (s >> (i % 56)) as u8).collect();
-                let _ = junk.send_to(&bytes, addr);
+                if junk.send_to(&bytes, addr).is_ok() {
+                    junk_sent += 1;
+                }
             }
             me.conn
                 .send_datagram(bytes::Bytes::from_static(b"media"))
@@ -228,7 +327,10 @@ fn a_flood_of_junk_datagrams_neither_ends_the_call_nor_grows_memory() {
             got += 1;
         }
         let grown = rss_kb().saturating_sub(before);
-        eprintln!("flood: {got} of {sent} media datagrams through, memory +{grown} kB");
+        eprintln!(
+            "flood: {junk_sent} junk datagrams in {:.1} s; {got} of {sent} media datagrams through, memory +{grown} kB",
+            start.elapsed().as_secs_f64()
+        );
         assert!(them.conn.close_reason().is_none(), "the call survived");
         assert!(
             got * 10 >= sent * 8,

@@ -49,17 +49,7 @@ pub fn face_masks(an: &Analysis, landmarks: Option<&Path>) -> Result<Vec<Option<
     if let Some(path) = landmarks {
         let refs = crate::analysis::eval::read_jsonl(path)?;
         return Ok((0..an.frames)
-            .map(|i| {
-                let pts: std::collections::BTreeMap<u32, (f32, f32)> = refs
-                    .get(&(i as u64))
-                    .map(crate::analysis::eval::points)
-                    .unwrap_or_default()
-                    .into_iter()
-                    .map(|(k, (x, y))| (k, (x as f32, y as f32)))
-                    .collect();
-                super::quality::landmark_face_polygon(&pts)
-                    .map(|poly| super::quality::polygon_mask(&poly, w, h))
-            })
+            .map(|i| landmark_mask(&refs, i as u64, w, h))
             .collect());
     }
     let tris = crate::model::FaceMesh::generic().triangles;
@@ -68,6 +58,21 @@ pub fn face_masks(an: &Analysis, landmarks: Option<&Path>) -> Result<Vec<Option<
         .iter()
         .map(|m| m.as_ref().map(|m| mesh_mask(m, &tris, w, h)))
         .collect())
+}
+
+type References = std::collections::BTreeMap<u64, serde_json::Value>;
+
+/// The face polygon of reference landmarks of frame `i`, as a mask.
+fn landmark_mask(refs: &References, i: u64, w: u32, h: u32) -> Option<Vec<bool>> {
+    let pts: std::collections::BTreeMap<u32, (f32, f32)> = refs
+        .get(&i)
+        .map(crate::analysis::eval::points)
+        .unwrap_or_default()
+        .into_iter()
+        .map(|(k, (x, y))| (k, (x as f32, y as f32)))
+        .collect();
+    super::quality::landmark_face_polygon(&pts)
+        .map(|poly| super::quality::polygon_mask(&poly, w, h))
 }
 
 /// Face-region and whole-frame scores of a decoded sequence against the original.
@@ -345,4 +350,68 @@ pub fn print_table(rows: &[Row]) {
             q.frame.ssim
         );
     }
+}
+
+/// Scores a recording against the clip it shows: recording frame j against clip frame
+/// `from + j` (the clip started over at its end with `looped`), the first `skip` left out, the face masked by reference
+/// landmarks when given (frame `i` of the clip takes the landmarks of frame `i mod length`).
+pub fn compare(
+    recording: &Path,
+    original: &str,
+    from: u64,
+    skip: u64,
+    looped: bool,
+    landmarks: Option<&Path>,
+) -> Result<Quality> {
+    let refs = landmarks
+        .map(crate::analysis::eval::read_jsonl)
+        .transpose()?;
+    let mut rec = Y4mReader::open(recording)?;
+    let mut orig = crate::capture::Replay::open(original, looped, 1.0)?;
+    let length = orig.clip_info().frames.unwrap_or(u64::MAX).max(1);
+    for i in 0..from {
+        if orig.next_frame()?.is_none() {
+            anyhow::bail!("{original} has {i} frames, fewer than --from {from}");
+        }
+    }
+    let (mut face, mut frame) = (Accumulator::new(), Accumulator::new());
+    let mut i = from;
+    while let Some(r) = rec.next_frame()? {
+        if i < from + skip {
+            orig.next_frame()?;
+            i += 1;
+            continue;
+        }
+        let Some(o) = orig.next_frame()? else {
+            anyhow::bail!("the recording is longer than {original} (from frame {from})");
+        };
+        if (o.width, o.height) != (r.width, r.height) {
+            anyhow::bail!(
+                "the recording is {}x{}, {original} {}x{}",
+                r.width,
+                r.height,
+                o.width,
+                o.height
+            );
+        }
+        let (w, h) = (o.width, o.height);
+        let (a, b) = (luma(&o.rgba), luma(&r.rgba));
+        if let Some(s) = frame_scores(&a, &b, w, h, None) {
+            frame.push(s);
+        }
+        if let Some(m) = refs
+            .as_ref()
+            .and_then(|r| landmark_mask(r, i % length, w, h))
+        {
+            if let Some(s) = frame_scores(&a, &b, w, h, Some(&m)) {
+                face.push(s);
+            }
+        }
+        i += 1;
+    }
+    Ok(Quality {
+        face_frames: face.count(),
+        face: face.mean().unwrap_or_default(),
+        frame: frame.mean().unwrap_or_default(),
+    })
 }

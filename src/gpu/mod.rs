@@ -29,7 +29,17 @@ impl Choice {
         match self {
             Choice::Cpu => Ok(Box::new(cpu::CpuKernels)),
             Choice::Gpu { software, all_gpu } => {
-                let gpu = GpuKernels::new(std::sync::Arc::new(GpuContext::new(software)?))?;
+                let ctx = match GpuContext::new(software) {
+                    Ok(c) => c,
+                    // No hardware adapter: the CPU references are the fallback (asked for the
+                    // software adapter explicitly, its absence is an error).
+                    Err(e) if !software => {
+                        tracing::warn!("{e}; running the CPU references");
+                        return Ok(Box::new(cpu::CpuKernels));
+                    }
+                    Err(e) => return Err(e),
+                };
+                let gpu = GpuKernels::new(std::sync::Arc::new(ctx))?;
                 if all_gpu {
                     Ok(Box::new(gpu))
                 } else {

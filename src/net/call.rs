@@ -14,7 +14,7 @@ use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use anyhow::{anyhow, Result};
+use anyhow::{anyhow, Context, Result};
 use bytes::Bytes;
 use crossbeam_channel as cb;
 use image::RgbaImage;
@@ -23,11 +23,12 @@ use tokio::sync::mpsc;
 use super::control::Control;
 use super::jitter::{JitterBuffer, JitterConfig, Playout};
 use super::link::{read_control, write_control, Session, CLOSE_BYE};
-use super::media::{self, Reassembler};
+use super::media::{self, Body, Reassembler};
 use super::rate::{PathSample, RateControl};
 use crate::capture::{spawn_capture, FrameSource, SourceInfo, Y4mWriter};
 use crate::codec::decoder::Decoder;
 use crate::codec::encoder::{prepare, EncoderConfig, FrameCoder, Tracker};
+use crate::codec::fcv::Stream;
 use crate::codec::packet::{frame_bits, frame_from_bits, open_setup};
 use crate::codec::setup::Setup;
 use crate::gpu::kernels::Kernels;
@@ -118,20 +119,38 @@ pub struct CallOptions {
     pub epoch: Instant,
     /// Set to hang up (Ctrl-C, the UI's button).
     pub stop: Arc<AtomicBool>,
+    /// Frames a datagram may carry (1: each frame on its own, the lowest latency).
+    pub bundle: usize,
 }
 
 /// The pipelines' ends: the camera (or a replayed clip) and the GPU work of each direction.
 pub struct CallIo {
-    pub source: Box<dyn FrameSource>,
-    /// The frame size and rate the coder codes at (a replayed clip's own rate even when it is
-    /// paced slower).
-    pub codec_info: SourceInfo,
-    pub encode_kernels: Box<dyn Kernels>,
+    pub media: Media,
     pub decode_kernels: Box<dyn Kernels>,
     pub renderer: Option<Arc<MeshRenderer>>,
     pub screen: Box<dyn Screen>,
-    /// The face model the sender adapts (the person's own, or the generic one).
-    pub model: FaceModel,
+}
+
+/// What this side sends.
+pub enum Media {
+    /// A camera (or a clip played as one), analysed and coded live.
+    Live {
+        source: Box<dyn FrameSource>,
+        /// The frame size and rate the coder codes at (a replayed clip's own rate even when
+        /// it is paced slower).
+        codec_info: SourceInfo,
+        kernels: Box<dyn Kernels>,
+        /// The face model the sender adapts (the person's own, or the generic one).
+        model: Box<FaceModel>,
+    },
+    /// A stream `encode` made, sent at `period` a frame: the network and the receiver at the
+    /// clip's own pace on a machine too slow to analyse live (the coder is not in the loop,
+    /// so the rate does not adapt).
+    Coded {
+        stream: Stream,
+        period: Duration,
+        looped: bool,
+    },
 }
 
 /// Per sent frame, µs from the epoch.
@@ -175,11 +194,17 @@ pub struct CallReport {
     pub rtt_ms: f64,
     /// Share of the peer's frames lost or damaged on the way.
     pub loss: f64,
-    /// The same rate per second of the clip's own time (differs when replayed slower).
+    /// The same rates per second of the clip's own time (differ when replayed slower; the
+    /// wire's is then an upper bound: acknowledgements a slow pace cannot piggyback).
     pub kbps_media_clip: f64,
+    pub kbps_wire_clip: f64,
     /// Frames captured but not coded: the training frames, and those the pipeline was too
     /// slow for (dropped by the capture queue or by a full network queue).
     pub training_frames: u64,
+    /// Frames captured after the setup went out, before the peer could decode them.
+    pub waiting_frames: u64,
+    /// The peer's capture index of the first frame shown (a recording's first frame).
+    pub first_index: u64,
     pub skipped_capture: u64,
     pub skipped_network_queue: u64,
     /// Datagrams quinn's send buffer dropped (oldest first).
@@ -218,7 +243,9 @@ impl CallReport {
                 "kbps_wire",
                 "rtt_ms",
                 "kbps_media_clip",
+                "kbps_wire_clip",
                 "target_kbps",
+                "jitter_delay_ms",
             ] {
                 if let Some(x) = o.get(k).and_then(|x| x.as_f64()) {
                     o.insert(k.into(), serde_json::json!((x * 100.0).round() / 100.0));
@@ -266,6 +293,7 @@ enum FromScreen {
 #[derive(Default)]
 struct SenderCounters {
     training: AtomicU64,
+    waiting: AtomicU64,
     queue_full: AtomicU64,
     capture_dropped: AtomicU64,
     media_bytes: AtomicU64,
@@ -284,7 +312,7 @@ fn sender_pipeline(
     opts: &CallOptions,
     model: FaceModel,
     to_net: mpsc::Sender<Outgoing>,
-    rate: Arc<AtomicU32>,
+    (rate, go): (Arc<AtomicU32>, Arc<AtomicBool>),
     counters: Arc<SenderCounters>,
 ) -> Result<()> {
     let paced = source.info().clone();
@@ -320,7 +348,10 @@ fn sender_pipeline(
             None => {
                 counters.training.fetch_add(1, Ordering::Relaxed);
                 if tracker.kept_faces() < opts.train_frames {
-                    if !announced && rel as f64 > 10.0 / period.as_secs_f64() {
+                    if !announced
+                        && tracker.kept_faces() == 0
+                        && rel as f64 > 10.0 / period.as_secs_f64()
+                    {
                         announced = true;
                         tracing::warn!("no face in view yet: the call starts when one is");
                     }
@@ -338,6 +369,10 @@ fn sender_pipeline(
                 continue;
             }
         };
+        if !go.load(Ordering::Relaxed) {
+            counters.waiting.fetch_add(1, Ordering::Relaxed);
+            continue;
+        }
         let target = f32::from_bits(rate.load(Ordering::Relaxed));
         if (target - c.kbps()).abs() > 0.05 {
             c.set_kbps(target);
@@ -372,8 +407,72 @@ fn sender_pipeline(
     result
 }
 
+/// A coded stream sent as if live, paced at `period` from the first frame.
+fn coded_pipeline(
+    stream: Stream,
+    period: Duration,
+    looped: bool,
+    opts: &CallOptions,
+    to_net: mpsc::Sender<Outgoing>,
+    go: Arc<AtomicBool>,
+    counters: Arc<SenderCounters>,
+) -> Result<()> {
+    if stream.frames.is_empty() {
+        anyhow::bail!("the stream has no frames");
+    }
+    if to_net.blocking_send(Outgoing::Setup(stream.setup)).is_err() {
+        return Ok(());
+    }
+    // The stream starts from its first frame once the peer can decode it.
+    while !go.load(Ordering::Relaxed) {
+        if opts.stop.load(Ordering::Relaxed) || to_net.is_closed() {
+            return Ok(());
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let start = Instant::now();
+    let n = stream.frames.len() as u64;
+    for i in 0u64.. {
+        if opts.stop.load(Ordering::Relaxed)
+            || opts.max_frames.is_some_and(|m| i >= m)
+            || (!looped && i >= n)
+        {
+            break;
+        }
+        let due = start + period * i as u32;
+        if let Some(wait) = due.checked_duration_since(Instant::now()) {
+            std::thread::sleep(wait);
+        }
+        let packet = stream.frames[(i % n) as usize].clone();
+        let at = due.saturating_duration_since(opts.epoch).as_micros() as u64;
+        let times = SendTimes {
+            capture: at,
+            picked: at,
+            analysed: at,
+            encoded: us(opts.epoch),
+            ..Default::default()
+        };
+        counters
+            .media_bytes
+            .fetch_add(packet.len() as u64, Ordering::Relaxed);
+        match to_net.try_send(Outgoing::Frame {
+            index: i,
+            packet,
+            times,
+        }) {
+            Ok(()) => {}
+            Err(mpsc::error::TrySendError::Full(_)) => {
+                counters.queue_full.fetch_add(1, Ordering::Relaxed);
+            }
+            Err(mpsc::error::TrySendError::Closed(_)) => break,
+        }
+    }
+    Ok(())
+}
+
 #[derive(Default)]
 struct ScreenCounters {
+    first_index: AtomicU64,
     received: AtomicU64,
     concealed: AtomicU64,
     damaged: AtomicU64,
@@ -435,6 +534,9 @@ fn receiver_pipeline(
                         )?;
                     }
                 }
+                if last_index.is_none() {
+                    counters.first_index.store(index, Ordering::Relaxed);
+                }
                 last_index = Some(index);
                 let (img, concealed) = match packet.map(|p| d.frame(k.as_ref(), &p)) {
                     Some(Ok((_, img))) => {
@@ -495,20 +597,41 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
     } = session;
     let user_kbps = opts.encoder.kbps;
     let rate = Arc::new(AtomicU32::new(user_kbps.to_bits()));
+    // Set when the peer can decode our frames: nothing is coded for nobody before.
+    let go = Arc::new(AtomicBool::new(false));
     let mut rc = RateControl::new(user_kbps);
     let CallIo {
-        source,
-        codec_info,
-        encode_kernels,
+        media,
         decode_kernels,
         renderer,
         screen,
-        model,
     } = io;
-    let clip_fps = codec_info.fps_num.max(1) as f64 / codec_info.fps_den.max(1) as f64;
-    let pace_us = {
-        let i = source.info();
-        (1e6 * i.fps_den.max(1) as f64 / i.fps_num.max(1) as f64).round() as u32
+    let (clip_fps, pace_us) = match &media {
+        Media::Live {
+            source, codec_info, ..
+        } => {
+            let i = source.info();
+            (
+                codec_info.fps_num.max(1) as f64 / codec_info.fps_den.max(1) as f64,
+                (1e6 * i.fps_den.max(1) as f64 / i.fps_num.max(1) as f64).round() as u32,
+            )
+        }
+        Media::Coded { stream, period, .. } => {
+            let fps = open_setup(&stream.setup)
+                .and_then(|b| Setup::from_bytes(&b))
+                .map(|s| s.fps())
+                .context("the stream's setup")?;
+            (fps, period.as_micros().clamp(1000, u32::MAX as u128) as u32)
+        }
+    };
+    // A frame waits up to a little over a frame period for a second one to share its
+    // datagram, but never more than 50 ms: where frames come slower than that, bundling would
+    // only add latency, so they go out alone.
+    let bundle_wait = Duration::from_micros(pace_us as u64 * 11 / 10);
+    let bundle = if bundle_wait <= Duration::from_millis(50) {
+        opts.bundle.clamp(1, media::MAX_BUNDLE)
+    } else {
+        1
     };
 
     // The two pipelines on their own threads.
@@ -516,25 +639,38 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
     let send_counters = Arc::new(SenderCounters::default());
     let opts = Arc::new(opts);
     let sender = {
-        let (rate, counters, opts, tx) = (
+        let (rate, counters, opts, tx, go) = (
             rate.clone(),
             send_counters.clone(),
             opts.clone(),
             out_tx.clone(),
+            go.clone(),
         );
         std::thread::Builder::new()
             .name("call-send".into())
             .spawn(move || {
-                let r = sender_pipeline(
-                    source,
-                    codec_info,
-                    encode_kernels,
-                    &opts,
-                    model,
-                    tx.clone(),
-                    rate,
-                    counters,
-                );
+                let r = match media {
+                    Media::Live {
+                        source,
+                        codec_info,
+                        kernels,
+                        model,
+                    } => sender_pipeline(
+                        source,
+                        codec_info,
+                        kernels,
+                        &opts,
+                        *model,
+                        tx.clone(),
+                        (rate, go),
+                        counters,
+                    ),
+                    Media::Coded {
+                        stream,
+                        period,
+                        looped,
+                    } => coded_pipeline(stream, period, looped, &opts, tx.clone(), go, counters),
+                };
                 let _ = tx.blocking_send(Outgoing::End(r.map_err(|e| format!("{e:#}"))));
             })?
     };
@@ -612,7 +748,10 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
     let mut index_hi = 0u64;
     let mut my_setup: Option<Vec<u8>> = None;
     let mut peer_ready = false;
-    let mut ready_at: Option<(Instant, u64, u64)> = None;
+    // The media phase starts when both setups are through: (when, UDP bytes and datagrams
+    // sent until then, frames sent until then).
+    let mut ready_at: Option<(Instant, u64, u64, u64)> = None;
+    let mut my_ready = false;
     let mut sent = 0u64;
     let mut send_times: Vec<SendTimes> = Vec::new();
     let mut local_done = false;
@@ -622,6 +761,8 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
     let mut local_error: Option<String> = None;
     let ended;
     let mut first_sent: Option<Instant> = None;
+    let mut pending: Vec<(u64, Vec<u8>, SendTimes)> = Vec::new();
+    let mut pending_since = Instant::now();
     let mut last_sent = Instant::now();
     let mut tick = tokio::time::interval(Duration::from_millis(5));
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
@@ -684,48 +825,38 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
                     let _ = write_control(&mut ctl_send, &Control::Pace { period_us: pace_us }).await;
                     spawn_setup(conn.clone(), bytes);
                 }
-                Some(Outgoing::Frame { index, packet, mut times }) => {
+                Some(Outgoing::Frame { index, packet, times }) => {
                     if !peer_ready {
                         send_counters.queue_full.fetch_add(1, Ordering::Relaxed);
                         continue;
                     }
-                    let max = conn.max_datagram_size().unwrap_or(0);
-                    let sent_ok = frame_bits(&packet).and_then(|bits| Ok(media::packetize(sent, index, bits, max)?));
-                    match sent_ok {
-                        Ok(dgs) => {
-                            let total: usize = dgs.iter().map(Vec::len).sum();
-                            if conn.datagram_send_buffer_space() < total {
-                                report.send_drops += dgs.len() as u64;
+                    match frame_bits(&packet) {
+                        Ok(bits) => {
+                            if pending.is_empty() {
+                                pending_since = Instant::now();
                             }
-                            for d in dgs {
-                                if let Err(e) = conn.send_datagram(Bytes::from(d)) {
-                                    tracing::warn!("datagram: {e}");
-                                    report.send_drops += 1;
-                                }
-                            }
+                            pending.push((index, bits.to_vec(), times));
                         }
-                        Err(e) => {
-                            tracing::warn!("frame {sent} not sent: {e}");
-                            report.send_drops += 1;
-                        }
+                        Err(e) => tracing::warn!("frame not sent: {e}"),
                     }
-                    times.seq = sent;
-                    times.sent = us(epoch);
-                    if send_times.len() < 1_000_000 {
-                        send_times.push(times);
+                    if pending.len() >= bundle {
+                        sent += flush(&conn, &mut pending, sent, epoch, &mut report, &mut send_times);
                     }
-                    sent += 1;
                     first_sent.get_or_insert_with(Instant::now);
                     last_sent = Instant::now();
                 }
                 Some(Outgoing::End(r)) => {
+                    sent += flush(&conn, &mut pending, sent, epoch, &mut report, &mut send_times);
                     local_done = true;
                     if let Err(e) = r {
                         tracing::error!("{e}");
                         local_error = Some(e);
                     }
                 }
-                None => local_done = true,
+                None => {
+                    sent += flush(&conn, &mut pending, sent, epoch, &mut report, &mut send_times);
+                    local_done = true;
+                }
             },
             d = dg_rx.recv() => {
                 let Some((d, arrived)) = d else { continue };
@@ -736,16 +867,24 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
                 };
                 let seq = media::extend(seq_hi, p.seq);
                 let index = media::extend(index_hi, p.index);
-                let whole = match p.part {
-                    None => Some(p.payload.to_vec()),
-                    Some((part, count)) => reasm.add(seq, index, part, count, p.payload),
+                let frames: Vec<(u64, u64, Vec<u8>)> = match p.body {
+                    Body::Whole(b) => vec![(seq, index, b.to_vec())],
+                    Body::Part { part, count, bytes } => reasm
+                        .add(seq, index, part, count, bytes)
+                        .map(|f| vec![(seq, index, f)])
+                        .unwrap_or_default(),
+                    Body::Bundle(items) => items
+                        .into_iter()
+                        .enumerate()
+                        .map(|(k, (off, b))| (seq + k as u64, index + off, b.to_vec()))
+                        .collect(),
                 };
-                if let Some(bits) = whole {
+                for (seq, index, bits) in frames {
+                    seq_hi = seq_hi.max(seq);
+                    index_hi = index_hi.max(index);
+                    got_any = true;
                     // The codec's own framing back on (QUIC vouched for the bytes).
                     let packet = frame_from_bits(seq as u8, &bits);
-                    seq_hi = seq_hi.max(seq);
-                    got_any = true;
-                    index_hi = index_hi.max(index);
                     if arrivals.len() < 4096 {
                         arrivals.insert(seq, arrived);
                     }
@@ -773,9 +912,7 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
             c = ctl_rx.recv() => match c {
                 Some(Ok(Control::Ready)) => {
                     peer_ready = true;
-                    tracing::debug!("QUIC at the peer's Ready: {:?}", conn.stats());
-                    let u = conn.stats().udp_tx;
-                    ready_at = Some((Instant::now(), u.bytes, u.datagrams));
+                    go.store(true, Ordering::Relaxed);
                 }
                 Some(Ok(Control::Pace { period_us })) => peer_period_us = Some(period_us.clamp(1_000, 10_000_000)),
                 Some(Ok(Control::Refresh)) => {
@@ -797,12 +934,23 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
                 None => {}
             },
             f = scr_rx.recv() => match f {
-                Some(FromScreen::Ready) => { let _ = write_control(&mut ctl_send, &Control::Ready).await; }
+                Some(FromScreen::Ready) => {
+                    my_ready = true;
+                    let _ = write_control(&mut ctl_send, &Control::Ready).await;
+                }
                 Some(FromScreen::Refresh) => { let _ = write_control(&mut ctl_send, &Control::Refresh).await; }
                 None => {}
             },
             _ = tick.tick() => {
                 let now = us(epoch);
+                if ready_at.is_none() && peer_ready && my_ready {
+                    tracing::debug!("QUIC when both setups are through: {:?}", conn.stats());
+                    let u = conn.stats().udp_tx;
+                    ready_at = Some((Instant::now(), u.bytes, u.datagrams, sent));
+                }
+                if !pending.is_empty() && pending_since.elapsed() >= bundle_wait {
+                    sent += flush(&conn, &mut pending, sent, epoch, &mut report, &mut send_times);
+                }
                 if let Some(jb) = jitter.as_mut() {
                     for p in jb.poll(now) {
                         let seq = match &p { Playout::Frame { seq, .. } | Playout::Lost { seq } => *seq };
@@ -848,7 +996,8 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
                     }
                 }
                 if let Some(r) = conn.close_reason() {
-                    if !(bye_sent && peer_done) {
+                    // After the peer's Bye its close is the normal end; what is buffered still plays.
+                    if peer_bye.is_none() {
                         closed_reason = Some(r.to_string());
                     }
                 }
@@ -856,8 +1005,12 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
         }
     }
 
-    // Wind down: both pipelines stop, the link closes.
+    // Wind down: both pipelines stop; the control stream is finished and, before closing,
+    // the peer has read it to the end (our Bye with it), or a second has passed.
     opts.stop.store(true, Ordering::Relaxed);
+    if closed_reason.is_none() && ctl_send.finish().is_ok() {
+        let _ = tokio::time::timeout(Duration::from_secs(1), ctl_send.stopped()).await;
+    }
     // What is still buffered is shown; what never came before the end is concealed.
     if !peer_done {
         if let Some(jb) = jitter.as_mut() {
@@ -892,8 +1045,12 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
         stream: st.frame_tx.stream,
         ping: st.frame_tx.ping,
     };
-    if let Some((t, b, n)) = ready_at {
+    if let Some((t, b, n, f)) = ready_at {
         report.wire_datagrams = st.udp_tx.datagrams - n;
+        if sent > f {
+            report.kbps_wire_clip =
+                (st.udp_tx.bytes - b) as f64 * 8.0 / ((sent - f) as f64 / clip_fps) / 1e3;
+        }
         let secs = t.elapsed().as_secs_f64();
         if secs > 0.0 {
             report.kbps_wire = (st.udp_tx.bytes - b) as f64 * 8.0 / secs / 1e3;
@@ -930,6 +1087,8 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
         0.0
     };
     report.training_frames = send_counters.training.load(Ordering::Relaxed);
+    report.waiting_frames = send_counters.waiting.load(Ordering::Relaxed);
+    report.first_index = screen_counters.first_index.load(Ordering::Relaxed);
     report.skipped_capture = send_counters.capture_dropped.load(Ordering::Relaxed);
     report.skipped_network_queue = send_counters.queue_full.load(Ordering::Relaxed);
     report.send_times = send_times;
@@ -951,4 +1110,54 @@ fn spawn_setup(conn: quinn::Connection, bytes: Vec<u8>) {
             tracing::warn!("sending the setup: {e}");
         }
     });
+}
+
+/// Sends the frames waiting for a datagram (two or more as a bundle where they fit), from
+/// sequence number `seq` on; returns how many went out.
+fn flush(
+    conn: &quinn::Connection,
+    pending: &mut Vec<(u64, Vec<u8>, SendTimes)>,
+    seq: u64,
+    epoch: Instant,
+    report: &mut CallReport,
+    log: &mut Vec<SendTimes>,
+) -> u64 {
+    if pending.is_empty() {
+        return 0;
+    }
+    let max = conn.max_datagram_size().unwrap_or(0);
+    let frames: Vec<(u64, &[u8])> = pending.iter().map(|(i, b, _)| (*i, &b[..])).collect();
+    let datagrams: Vec<Vec<u8>> = match media::bundle(seq, &frames, max) {
+        Some(d) => vec![d],
+        None => pending
+            .iter()
+            .enumerate()
+            .flat_map(|(k, (index, bits, _))| {
+                media::packetize(seq + k as u64, *index, bits, max).unwrap_or_else(|e| {
+                    tracing::warn!("frame {} not sent: {e}", seq + k as u64);
+                    Vec::new()
+                })
+            })
+            .collect(),
+    };
+    let total: usize = datagrams.iter().map(Vec::len).sum();
+    if conn.datagram_send_buffer_space() < total {
+        report.send_drops += datagrams.len() as u64;
+    }
+    for d in datagrams {
+        if let Err(e) = conn.send_datagram(Bytes::from(d)) {
+            tracing::warn!("datagram: {e}");
+            report.send_drops += 1;
+        }
+    }
+    let now = us(epoch);
+    let n = pending.len() as u64;
+    for (k, (_, _, mut t)) in pending.drain(..).enumerate() {
+        t.seq = seq + k as u64;
+        t.sent = now;
+        if log.len() < 1_000_000 {
+            log.push(t);
+        }
+    }
+    n
 }

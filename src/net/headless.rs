@@ -3,25 +3,32 @@
 //! loopback for the integration tests and `cargo run --example call_pair`.
 
 use std::net::SocketAddr;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use image::RgbaImage;
 
-use super::call::{self, CallIo, CallOptions, CallReport, Recorder, Screen, Shown};
+use super::call::{self, CallIo, CallOptions, CallReport, Media, Recorder, Screen, Shown};
 use super::link::{self, LinkConfig, Listener};
 use super::pairing::PairingCode;
 use crate::capture::Replay;
 use crate::codec::encoder::EncoderConfig;
+use crate::codec::packet::open_setup;
+use crate::codec::setup::Setup;
 use crate::gpu::Choice;
 use crate::model::FaceModel;
+
+/// Two small frames a datagram: at ~25 bytes a frame QUIC's per-packet cost is the larger
+/// part of the rate, and the second frame of a pair waits for nobody.
+pub const DEFAULT_BUNDLE: usize = 2;
 
 /// One side of a headless call.
 #[derive(Clone)]
 pub struct Side {
+    /// A clip (analysed and coded live) or a stream from `encode` (.fcv, sent as coded).
     pub input: String,
     pub record: Option<PathBuf>,
     pub kbps: f32,
@@ -33,6 +40,8 @@ pub struct Side {
     pub model: FaceModel,
     pub link: LinkConfig,
     pub compute: Choice,
+    /// Frames a datagram may carry.
+    pub bundle: usize,
 }
 
 impl Side {
@@ -48,6 +57,7 @@ impl Side {
             model: FaceModel::generic(),
             link: LinkConfig::default(),
             compute: Choice::Cpu,
+            bundle: DEFAULT_BUNDLE,
         }
     }
 }
@@ -62,21 +72,33 @@ impl Screen for Nowhere {
 }
 
 fn io(side: &Side) -> Result<(CallIo, CallOptions)> {
-    let replay =
-        Replay::open(&side.input, side.looped, side.speed).with_context(|| side.input.clone())?;
-    let codec_info = replay.clip_info().clone();
+    let media = if side.input.to_ascii_lowercase().ends_with(".fcv") {
+        let stream = crate::codec::fcv::read_file(Path::new(&side.input))?;
+        let setup = Setup::from_bytes(&open_setup(&stream.setup)?)?;
+        Media::Coded {
+            stream,
+            period: Duration::from_secs_f64(1.0 / (setup.fps() * side.speed)),
+            looped: side.looped,
+        }
+    } else {
+        let replay = Replay::open(&side.input, side.looped, side.speed)
+            .with_context(|| side.input.clone())?;
+        Media::Live {
+            codec_info: replay.clip_info().clone(),
+            source: Box::new(replay),
+            kernels: side.compute.kernels()?,
+            model: Box::new(side.model.clone()),
+        }
+    };
     let screen: Box<dyn Screen> = match &side.record {
         Some(p) => Box::new(Recorder::new(p)),
         None => Box::new(Nowhere),
     };
     let io = CallIo {
-        source: Box::new(replay),
-        codec_info,
-        encode_kernels: side.compute.kernels()?,
+        media,
         decode_kernels: side.compute.kernels()?,
         renderer: side.compute.renderer(),
         screen,
-        model: side.model.clone(),
     };
     let opts = CallOptions {
         encoder: EncoderConfig::new(side.kbps),
@@ -84,6 +106,7 @@ fn io(side: &Side) -> Result<(CallIo, CallOptions)> {
         max_frames: side.frames,
         epoch: Instant::now(),
         stop: Arc::new(AtomicBool::new(false)),
+        bundle: side.bundle,
     };
     Ok((io, opts))
 }

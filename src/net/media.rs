@@ -5,7 +5,10 @@
 //! pipeline) from frames the network lost (a gap in the sequence numbers).
 //!
 //! Header bytes count at these rates: at 25 frames a second, every byte is 0.2 kbit/s, so the
-//! header is kept to what the receiver needs and a split frame pays one more byte.
+//! header is kept to what the receiver needs and a split frame pays one more byte. For the same
+//! reason consecutive small frames may share a datagram (a bundle: QUIC's ~25 bytes of packet
+//! header, tag and acknowledgement are paid once for both, at the price of the first frame
+//! waiting for the second).
 
 use std::collections::BTreeMap;
 
@@ -15,7 +18,12 @@ use thiserror::Error;
 pub const TAG_WHOLE: u8 = 0xF1;
 /// One fragment of a frame packet; the byte after the header says which (index << 4 | count).
 pub const TAG_PART: u8 = 0xF2;
+/// Consecutive frames in one datagram: after the header a count, then per frame its capture
+/// index step from the previous one (not for the first), its length (LEB128) and its bytes.
+pub const TAG_BUNDLE: u8 = 0xF3;
 pub const HEADER: usize = 5;
+/// Frames a bundle holds at most.
+pub const MAX_BUNDLE: usize = 8;
 /// A frame packet is split into 15 datagrams at most (4 bits of count).
 pub const MAX_PARTS: usize = 15;
 
@@ -31,6 +39,8 @@ pub enum MediaError {
     TooLarge { len: usize, max: usize },
     #[error("datagrams of {0} bytes cannot carry a frame")]
     TinyDatagram(usize),
+    #[error("malformed bundle")]
+    Bundle,
 }
 
 /// One received media datagram, its counters as sent (16 bits).
@@ -38,9 +48,53 @@ pub enum MediaError {
 pub struct Datagram<'a> {
     pub seq: u16,
     pub index: u16,
-    /// (part, parts) for a fragment.
-    pub part: Option<(u8, u8)>,
-    pub payload: &'a [u8],
+    pub body: Body<'a>,
+}
+
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Body<'a> {
+    Whole(&'a [u8]),
+    Part {
+        part: u8,
+        count: u8,
+        bytes: &'a [u8],
+    },
+    /// Frames `seq`, `seq + 1`, ...: (capture index offset from `index`, bytes).
+    Bundle(Vec<(u64, &'a [u8])>),
+}
+
+/// Frames (capture index, bytes) with consecutive sequence numbers from `seq` in one
+/// datagram of at most `max` bytes; None when they do not fit or cannot be bundled.
+pub fn bundle(seq: u64, frames: &[(u64, &[u8])], max: usize) -> Option<Vec<u8>> {
+    if frames.len() < 2 || frames.len() > MAX_BUNDLE {
+        return None;
+    }
+    let mut v = Vec::with_capacity(max);
+    v.push(TAG_BUNDLE);
+    v.extend_from_slice(&(seq as u16).to_le_bytes());
+    v.extend_from_slice(&(frames[0].0 as u16).to_le_bytes());
+    v.push(frames.len() as u8);
+    let mut prev = frames[0].0;
+    for (i, &(index, bytes)) in frames.iter().enumerate() {
+        if i > 0 {
+            let step = index
+                .checked_sub(prev)
+                .filter(|&d| (1..=255).contains(&d))?;
+            v.push(step as u8);
+            prev = index;
+        }
+        let mut n = bytes.len();
+        loop {
+            let b = (n & 0x7f) as u8;
+            n >>= 7;
+            v.push(if n > 0 { b | 0x80 } else { b });
+            if n == 0 {
+                break;
+            }
+        }
+        v.extend_from_slice(bytes);
+    }
+    (v.len() <= max).then_some(v)
 }
 
 /// Splits frame packet `packet` (send sequence `seq`, capture index `index`) into datagrams of
@@ -92,33 +146,66 @@ pub fn parse(d: &[u8]) -> Result<Datagram<'_>, MediaError> {
     }
     let seq = u16::from_le_bytes([d[1], d[2]]);
     let index = u16::from_le_bytes([d[3], d[4]]);
-    match d[0] {
-        TAG_WHOLE => Ok(Datagram {
-            seq,
-            index,
-            part: None,
-            payload: &d[HEADER..],
-        }),
+    let body = match d[0] {
+        TAG_WHOLE => Body::Whole(&d[HEADER..]),
         TAG_PART => {
             let Some(&b) = d.get(HEADER) else {
                 return Err(MediaError::Short(d.len()));
             };
-            let (index_p, count) = (b >> 4, b & 15);
-            if count < 2 || index_p >= count {
-                return Err(MediaError::Fragment {
-                    index: index_p,
-                    count,
-                });
+            let (part, count) = (b >> 4, b & 15);
+            if count < 2 || part >= count {
+                return Err(MediaError::Fragment { index: part, count });
             }
-            Ok(Datagram {
-                seq,
-                index,
-                part: Some((index_p, count)),
-                payload: &d[HEADER + 1..],
-            })
+            Body::Part {
+                part,
+                count,
+                bytes: &d[HEADER + 1..],
+            }
         }
-        t => Err(MediaError::Tag(t)),
+        TAG_BUNDLE => Body::Bundle(parse_bundle(&d[HEADER..]).ok_or(MediaError::Bundle)?),
+        t => return Err(MediaError::Tag(t)),
+    };
+    Ok(Datagram { seq, index, body })
+}
+
+fn parse_bundle(b: &[u8]) -> Option<Vec<(u64, &[u8])>> {
+    let (&n, mut rest) = b.split_first()?;
+    if !(2..=MAX_BUNDLE as u8).contains(&n) {
+        return None;
     }
+    let mut out = Vec::with_capacity(n as usize);
+    let mut offset = 0u64;
+    for i in 0..n {
+        if i > 0 {
+            let (&step, r) = rest.split_first()?;
+            if step == 0 {
+                return None;
+            }
+            offset += step as u64;
+            rest = r;
+        }
+        let mut len = 0usize;
+        let mut shift = 0;
+        loop {
+            let (&byte, r) = rest.split_first()?;
+            rest = r;
+            len |= ((byte & 0x7f) as usize) << shift;
+            if byte & 0x80 == 0 {
+                break;
+            }
+            shift += 7;
+            if shift > 14 {
+                return None;
+            }
+        }
+        if len > rest.len() {
+            return None;
+        }
+        let (bytes, r) = rest.split_at(len);
+        out.push((offset, bytes));
+        rest = r;
+    }
+    rest.is_empty().then_some(out)
 }
 
 /// The 64-bit counter nearest to `last` whose low 16 bits are `low` (RTP-style extension).
@@ -206,7 +293,7 @@ mod tests {
         let p = parse(&d[0]).unwrap();
         assert_eq!(extend(69_990, p.seq), 70_000);
         assert_eq!(extend(123_400, p.index), 123_456);
-        assert_eq!(p.payload, &small[..]);
+        assert_eq!(p.body, Body::Whole(&small[..]));
 
         let big: Vec<u8> = (0..3000u32).map(|i| (i * 7) as u8).collect();
         let d = packetize(5, 9, &big, 1200).unwrap();
@@ -218,12 +305,44 @@ mod tests {
         let mut out = None;
         for &i in &order {
             let p = parse(&d[i]).unwrap();
-            let (part, count) = p.part.unwrap();
-            if let Some(f) = r.add(p.seq as u64, p.index as u64, part, count, p.payload) {
+            let Body::Part { part, count, bytes } = p.body else {
+                panic!("{:?}", p.body)
+            };
+            if let Some(f) = r.add(p.seq as u64, p.index as u64, part, count, bytes) {
                 out = Some(f);
             }
         }
         assert_eq!(out.unwrap(), big);
+    }
+
+    #[test]
+    fn bundles_round_trip_and_refuse_what_does_not_fit() {
+        let (a, b, c) = (vec![1u8; 30], vec![2u8; 200], vec![]);
+        let frames = [(10u64, &a[..]), (11, &b[..]), (13, &c[..])];
+        let d = bundle(7, &frames, 1200).unwrap();
+        // 5 header + count + (len) + 2 × (step + len) + 1 extra length byte for 200.
+        assert_eq!(d.len(), 5 + 1 + 1 + 30 + 1 + 2 + 200 + 1 + 1);
+        let p = parse(&d).unwrap();
+        assert_eq!((p.seq, p.index), (7, 10));
+        assert_eq!(
+            p.body,
+            Body::Bundle(vec![(0, &a[..]), (1, &b[..]), (3, &c[..])])
+        );
+        assert!(
+            bundle(7, &frames, 100).is_none(),
+            "too big for the datagram"
+        );
+        assert!(
+            bundle(7, &frames[..1], 1200).is_none(),
+            "one frame is not a bundle"
+        );
+        assert!(
+            bundle(7, &[(5, &a[..]), (5, &a[..])], 1200).is_none(),
+            "no index step"
+        );
+        for cut in 6..d.len() {
+            assert!(parse(&d[..cut]).is_err(), "cut at {cut}");
+        }
     }
 
     #[test]

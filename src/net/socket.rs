@@ -1,6 +1,6 @@
 //! The UDP socket under quinn, with an optional simulated bad network on the way out
 //! (`--impair`): quinn accepts any `AsyncUdpSocket`, so the impairment sits below QUIC and QUIC
-//! sees real loss, reordering and delay. Delayed datagrams wait in a bounded delay line served
+//! sees real loss, reordering and delay. Without impairment it passes datagrams straight on. Delayed datagrams wait in a bounded delay line served
 //! by one task; a datagram that finds the line full is lost, as on a congested router.
 
 use std::collections::BinaryHeap;
@@ -66,10 +66,16 @@ impl fmt::Debug for ImpairedSocket {
 pub fn bind(addr: SocketAddr, plan: &Impairment, seed: u64) -> io::Result<Arc<dyn AsyncUdpSocket>> {
     let std_sock = std::net::UdpSocket::bind(addr)?;
     let inner = TokioRuntime.wrap_udp_socket(std_sock)?;
-    if plan.is_clean() {
-        return Ok(inner);
-    }
     let (tx, mut rx) = mpsc::channel::<Delayed>(DELAY_LINE);
+    if plan.is_clean() {
+        return Ok(Arc::new(ImpairedSocket {
+            inner,
+            plan: plan.clone(),
+            start: Instant::now(),
+            state: Mutex::new((Rng::new(seed), 0)),
+            line: tx,
+        }));
+    }
     let out = inner.clone();
     tokio::spawn(async move {
         let mut heap = BinaryHeap::new();
@@ -120,6 +126,18 @@ impl AsyncUdpSocket for ImpairedSocket {
     }
 
     fn try_send(&self, t: &Transmit) -> io::Result<()> {
+        // Sent without ECN marks: a peer that sees ECT echoes three counters in every ACK,
+        // several bytes a packet at a few kbit/s, on a path this traffic never congests.
+        let t = &Transmit {
+            destination: t.destination,
+            ecn: None,
+            contents: t.contents,
+            segment_size: t.segment_size,
+            src_ip: t.src_ip,
+        };
+        if self.plan.is_clean() {
+            return self.inner.try_send(t);
+        }
         let now = Instant::now();
         let fates = {
             let mut s = self.state.lock().unwrap_or_else(|e| e.into_inner());
