@@ -12,4 +12,7 @@ pub mod link;
 pub mod media;
 pub mod pairing;
 pub mod rate;
+pub mod receiver;
+pub mod report;
+pub mod sender;
 pub mod socket;

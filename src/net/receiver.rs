@@ -1,0 +1,261 @@
+//! The other person's face on its way in: the played-out frames decoded and shown (a
+//! window, a recording) on their own thread; a lost or damaged frame shows the last good
+//! picture, a frame the sender skipped holds it too, so what is shown lines up with the
+//! sender's capture.
+
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::{anyhow, Result};
+use crossbeam_channel as cb;
+use image::RgbaImage;
+use tokio::sync::mpsc;
+
+use super::report::{us, RecvTimes};
+use crate::capture::Y4mWriter;
+use crate::codec::decoder::Decoder;
+use crate::codec::setup::Setup;
+use crate::gpu::kernels::Kernels;
+use crate::render::MeshRenderer;
+
+/// Where the other person's frames go: a window, a recording, a test's buffer.
+pub trait Screen: Send {
+    /// The other side's setup arrived (frame size and rate).
+    fn start(&mut self, _setup: &Setup) -> Result<()> {
+        Ok(())
+    }
+    fn show(&mut self, img: &RgbaImage, shown: Shown) -> Result<()>;
+    fn finish(&mut self) -> Result<()> {
+        Ok(())
+    }
+}
+
+#[derive(Clone, Copy, Debug)]
+pub struct Shown {
+    /// The peer's capture index of this frame (counted from its first sent frame).
+    pub index: u64,
+    /// Lost or damaged: the last good picture held.
+    pub concealed: bool,
+    /// A frame the peer's pipeline skipped (too slow): the last picture held.
+    pub skipped: bool,
+}
+
+/// Records every frame shown, one per capture index of the peer from its first sent frame
+/// (held frames included), so the recording lines up with the peer's input.
+pub struct Recorder {
+    path: std::path::PathBuf,
+    out: Option<Y4mWriter>,
+    pub frames: u64,
+}
+
+impl Recorder {
+    pub fn new(path: impl Into<std::path::PathBuf>) -> Self {
+        Self {
+            path: path.into(),
+            out: None,
+            frames: 0,
+        }
+    }
+}
+
+impl Screen for Recorder {
+    fn start(&mut self, s: &Setup) -> Result<()> {
+        if self.out.is_none() {
+            self.out = Some(Y4mWriter::create(
+                &self.path, s.width, s.height, s.fps_num, s.fps_den,
+            )?);
+        }
+        Ok(())
+    }
+
+    fn show(&mut self, img: &RgbaImage, _: Shown) -> Result<()> {
+        let out = self
+            .out
+            .as_mut()
+            .ok_or_else(|| anyhow!("a frame before the setup"))?;
+        out.write_frame(&crate::capture::Frame {
+            width: img.width(),
+            height: img.height(),
+            pts: self.frames,
+            rgba: img.as_raw().clone(),
+        })?;
+        self.frames += 1;
+        Ok(())
+    }
+
+    fn finish(&mut self) -> Result<()> {
+        match self.out.take() {
+            Some(o) => Ok(o.finish()?),
+            None => Ok(()),
+        }
+    }
+}
+
+pub(super) enum Inbound {
+    Setup(Vec<u8>),
+    Play {
+        seq: u64,
+        index: Option<u64>,
+        packet: Option<Vec<u8>>,
+        arrived: u64,
+        played: u64,
+    },
+    End,
+}
+
+pub(super) enum FromScreen {
+    Ready,
+    Refresh,
+}
+
+#[derive(Default)]
+pub(super) struct ScreenCounters {
+    pub(super) first_index: AtomicU64,
+    pub(super) received: AtomicU64,
+    pub(super) concealed: AtomicU64,
+    pub(super) damaged: AtomicU64,
+    pub(super) skipped: AtomicU64,
+}
+
+/// Decode → screen, on the calling thread until `End`.
+pub(super) fn receiver_pipeline(
+    rx: cb::Receiver<Inbound>,
+    k: Box<dyn Kernels>,
+    renderer: Option<Arc<MeshRenderer>>,
+    mut screen: Box<dyn Screen>,
+    to_net: mpsc::UnboundedSender<FromScreen>,
+    epoch: Instant,
+    counters: Arc<ScreenCounters>,
+) -> Result<Vec<RecvTimes>> {
+    let mut dec: Option<Decoder> = None;
+    let mut last_index: Option<u64> = None;
+    let mut times = Vec::new();
+    let mut bad_run = 0u32;
+    let mut lead_lost = 0u64;
+    while let Ok(m) = rx.recv() {
+        match m {
+            Inbound::Setup(bytes) => match Decoder::new(&bytes, renderer.clone()) {
+                Ok(d) => {
+                    screen.start(&d.setup)?;
+                    dec = Some(d);
+                    let _ = to_net.send(FromScreen::Ready);
+                }
+                Err(e) => {
+                    tracing::warn!("the other side's setup does not decode: {e}; asking again");
+                    let _ = to_net.send(FromScreen::Refresh);
+                }
+            },
+            Inbound::Play {
+                seq,
+                index,
+                packet,
+                arrived,
+                played,
+            } => {
+                let Some(d) = dec.as_mut() else {
+                    continue;
+                };
+                if index.is_none() && last_index.is_none() {
+                    // The stream's first frames lost: their indices come with the first frame.
+                    lead_lost += 1;
+                    continue;
+                }
+                let index = index.unwrap_or_else(|| last_index.map_or(0, |l| l + 1));
+                if last_index.is_none() && lead_lost > 0 {
+                    let first = index.saturating_sub(lead_lost);
+                    for i in first..index {
+                        counters.concealed.fetch_add(1, Ordering::Relaxed);
+                        screen.show(
+                            &d.hold(),
+                            Shown {
+                                index: i,
+                                concealed: true,
+                                skipped: false,
+                            },
+                        )?;
+                    }
+                    counters.first_index.store(first, Ordering::Relaxed);
+                    last_index = Some(index - 1).filter(|_| index > first);
+                }
+                if let Some(l) = last_index {
+                    if index <= l {
+                        // Only possible after guessing a lost frame's index: keep the count.
+                        continue;
+                    }
+                    for i in l + 1..index {
+                        counters.skipped.fetch_add(1, Ordering::Relaxed);
+                        screen.show(
+                            &d.hold(),
+                            Shown {
+                                index: i,
+                                concealed: false,
+                                skipped: true,
+                            },
+                        )?;
+                    }
+                }
+                if last_index.is_none() && lead_lost == 0 {
+                    counters.first_index.store(index, Ordering::Relaxed);
+                }
+                last_index = Some(index);
+                let (img, concealed) = match packet.map(|p| d.frame(k.as_ref(), &p)) {
+                    Some(Ok((_, img))) => {
+                        bad_run = 0;
+                        (img, false)
+                    }
+                    Some(Err(e)) => {
+                        counters.damaged.fetch_add(1, Ordering::Relaxed);
+                        bad_run += 1;
+                        if bad_run == 25 {
+                            tracing::warn!("25 frames in a row do not decode ({e}); asking for the setup again");
+                            let _ = to_net.send(FromScreen::Refresh);
+                        }
+                        (d.hold(), true)
+                    }
+                    None => (d.hold(), true),
+                };
+                let decoded = us(epoch);
+                if concealed {
+                    counters.concealed.fetch_add(1, Ordering::Relaxed);
+                } else {
+                    counters.received.fetch_add(1, Ordering::Relaxed);
+                }
+                screen.show(
+                    &img,
+                    Shown {
+                        index,
+                        concealed,
+                        skipped: false,
+                    },
+                )?;
+                if !concealed && times.len() < 1_000_000 {
+                    times.push(RecvTimes {
+                        seq,
+                        arrived,
+                        played,
+                        decoded,
+                        shown: us(epoch),
+                    });
+                }
+            }
+            Inbound::End => break,
+        }
+    }
+    // Nothing but losses came: they are shown all the same, one per frame sent.
+    if let (None, Some(d)) = (last_index, dec.as_ref()) {
+        for i in 0..lead_lost {
+            counters.concealed.fetch_add(1, Ordering::Relaxed);
+            screen.show(
+                &d.hold(),
+                Shown {
+                    index: i,
+                    concealed: true,
+                    skipped: false,
+                },
+            )?;
+        }
+    }
+    screen.finish()?;
+    Ok(times)
+}

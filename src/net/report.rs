@@ -1,0 +1,118 @@
+//! What a call reports: the contract's stats line and the per-frame timings the latency
+//! figures are joined from.
+
+use std::time::Instant;
+
+/// Per sent frame, µs from the epoch.
+#[derive(Clone, Copy, Debug, Default, serde::Serialize)]
+pub struct SendTimes {
+    pub seq: u64,
+    pub capture: u64,
+    pub picked: u64,
+    pub analysed: u64,
+    pub encoded: u64,
+    pub sent: u64,
+}
+
+/// Per frame shown, µs from the epoch.
+#[derive(Clone, Copy, Debug, Default, serde::Serialize)]
+pub struct RecvTimes {
+    pub seq: u64,
+    pub arrived: u64,
+    pub played: u64,
+    pub decoded: u64,
+    pub shown: u64,
+}
+
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct QuicFrames {
+    pub datagram: u64,
+    pub ack: u64,
+    pub stream: u64,
+    pub ping: u64,
+}
+
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct CallReport {
+    pub sent_frames: u64,
+    pub received_frames: u64,
+    pub concealed_frames: u64,
+    /// Frame packets sent, kbit/s over the media phase.
+    pub kbps_media: f64,
+    /// UDP bytes quinn sent over the media phase (after the setup was through), kbit/s.
+    pub kbps_wire: f64,
+    pub rtt_ms: f64,
+    /// Share of the peer's frames lost or damaged on the way.
+    pub loss: f64,
+    /// The same rates per second of the clip's own time (differ when replayed slower; the
+    /// wire's is then an upper bound: acknowledgements a slow pace cannot piggyback).
+    pub kbps_media_clip: f64,
+    pub kbps_wire_clip: f64,
+    /// Frames captured but not coded: the training frames, and those the pipeline was too
+    /// slow for (dropped by the capture queue or by a full network queue).
+    pub training_frames: u64,
+    /// Frames captured after the setup went out, before the peer could decode them.
+    pub waiting_frames: u64,
+    /// The peer's capture index of the first frame shown (a recording's first frame).
+    pub first_index: u64,
+    pub skipped_capture: u64,
+    pub skipped_network_queue: u64,
+    /// Datagrams quinn's send buffer dropped (oldest first).
+    pub send_drops: u64,
+    /// Held frames in the recording for frames the peer skipped.
+    pub peer_skipped: u64,
+    pub late_frames: u64,
+    pub damaged_frames: u64,
+    pub setup_bytes_sent: u64,
+    pub setup_bytes_received: u64,
+    pub wire_bytes_total: u64,
+    /// UDP datagrams quinn sent over the media phase, and frames of the whole call by kind:
+    /// where QUIC's overhead goes.
+    pub wire_datagrams: u64,
+    pub quic_frames: QuicFrames,
+    pub target_kbps: f64,
+    pub jitter_delay_ms: f64,
+    /// What the peer reported of our frames: (played, lost, late).
+    pub peer_view: (u64, u64, u64),
+    pub seconds: f64,
+    /// How the call ended, in words.
+    pub ended: String,
+    #[serde(skip)]
+    pub send_times: Vec<SendTimes>,
+    #[serde(skip)]
+    pub recv_times: Vec<RecvTimes>,
+}
+
+impl CallReport {
+    /// The contract's JSON stats line.
+    pub fn json_line(&self) -> String {
+        let mut v = serde_json::to_value(self).unwrap_or_default();
+        if let Some(o) = v.as_object_mut() {
+            for k in [
+                "kbps_media",
+                "kbps_wire",
+                "rtt_ms",
+                "kbps_media_clip",
+                "kbps_wire_clip",
+                "target_kbps",
+                "jitter_delay_ms",
+            ] {
+                if let Some(x) = o.get(k).and_then(|x| x.as_f64()) {
+                    o.insert(k.into(), serde_json::json!((x * 100.0).round() / 100.0));
+                }
+            }
+            if let Some(x) = o.get("loss").and_then(|x| x.as_f64()) {
+                o.insert(
+                    "loss".into(),
+                    serde_json::json!((x * 10000.0).round() / 10000.0),
+                );
+            }
+        }
+        v.to_string()
+    }
+}
+
+/// µs since `epoch`, the clock every timing of a call counts on.
+pub(super) fn us(epoch: Instant) -> u64 {
+    epoch.elapsed().as_micros() as u64
+}

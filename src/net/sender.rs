@@ -1,0 +1,228 @@
+//! This side's face on its way out: capture → analysis → coder on one thread (or a coded
+//! stream replayed at its own pace), handing frame packets to the network without ever
+//! waiting on it: a frame the network side cannot take is dropped and counted.
+
+use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{anyhow, Result};
+use crossbeam_channel as cb;
+use tokio::sync::mpsc;
+
+use super::call::CallOptions;
+use super::report::{us, SendTimes};
+use crate::capture::{spawn_capture, FrameSource, SourceInfo};
+use crate::codec::encoder::{prepare, FrameCoder, Tracker};
+use crate::codec::fcv::Stream;
+use crate::gpu::kernels::Kernels;
+use crate::model::FaceModel;
+
+/// What this side sends.
+pub enum Media {
+    /// A camera (or a clip played as one), analysed and coded live.
+    Live {
+        source: Box<dyn FrameSource>,
+        /// The frame size and rate the coder codes at (a replayed clip's own rate even when
+        /// it is paced slower).
+        codec_info: SourceInfo,
+        kernels: Box<dyn Kernels>,
+        /// The face model the sender adapts (the person's own, or the generic one).
+        model: Box<FaceModel>,
+    },
+    /// A stream `encode` made, sent at `period` a frame: the network and the receiver at the
+    /// clip's own pace on a machine too slow to analyse live (the coder is not in the loop,
+    /// so the rate does not adapt).
+    Coded {
+        stream: Stream,
+        period: Duration,
+        looped: bool,
+    },
+}
+
+pub(super) enum Outgoing {
+    Setup(Vec<u8>),
+    Frame {
+        index: u64,
+        packet: Vec<u8>,
+        times: SendTimes,
+    },
+    /// The local pipeline stopped; `Err` says why when it failed.
+    End(Result<(), String>),
+}
+
+#[derive(Default)]
+pub(super) struct SenderCounters {
+    pub(super) training: AtomicU64,
+    pub(super) waiting: AtomicU64,
+    pub(super) queue_full: AtomicU64,
+    pub(super) capture_dropped: AtomicU64,
+    pub(super) media_bytes: AtomicU64,
+}
+
+/// Capture → analysis → coder, on the calling thread until the source ends or `stop`.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn sender_pipeline(
+    source: Box<dyn FrameSource>,
+    info: SourceInfo,
+    k: Box<dyn Kernels>,
+    opts: &CallOptions,
+    model: FaceModel,
+    to_net: mpsc::Sender<Outgoing>,
+    (rate, go): (Arc<AtomicU32>, Arc<AtomicBool>),
+    counters: Arc<SenderCounters>,
+) -> Result<()> {
+    let paced = source.info().clone();
+    let period = Duration::from_secs_f64(paced.fps_den.max(1) as f64 / paced.fps_num.max(1) as f64);
+    let cap = spawn_capture(source, 2, true);
+    let dropped = cap.dropped_counter();
+    let mut tracker = Tracker::new(k.as_ref(), &info, model)?;
+    let mut coder: Option<FrameCoder> = None;
+    let mut first: Option<(Instant, u64)> = None;
+    let mut coded = 0usize;
+    let mut announced = false;
+    let result = loop {
+        if opts.stop.load(Ordering::Relaxed) {
+            break Ok(());
+        }
+        let frame = match cap.frames.recv_timeout(Duration::from_millis(100)) {
+            Ok(Ok(f)) => f,
+            Ok(Err(e)) => break Err(anyhow!("camera: {e}")),
+            Err(cb::RecvTimeoutError::Timeout) => continue,
+            Err(cb::RecvTimeoutError::Disconnected) => break Ok(()),
+        };
+        let picked = us(opts.epoch);
+        let (t0, pts0) = *first.get_or_insert((Instant::now(), frame.pts));
+        let rel = frame.pts.saturating_sub(pts0);
+        if opts.max_frames.is_some_and(|m| rel >= m) {
+            break Ok(());
+        }
+        let capture = (t0 + period * rel as u32).saturating_duration_since(opts.epoch);
+        let mesh = tracker.track(k.as_ref(), &frame.rgba)?;
+        let analysed = us(opts.epoch);
+        let c = match coder.as_mut() {
+            Some(c) => c,
+            None => {
+                counters.training.fetch_add(1, Ordering::Relaxed);
+                if tracker.kept_faces() < opts.train_frames {
+                    if !announced
+                        && tracker.kept_faces() == 0
+                        && rel as f64 > 10.0 / period.as_secs_f64()
+                    {
+                        announced = true;
+                        tracing::warn!("no face in view yet: the call starts when one is");
+                    }
+                    continue;
+                }
+                let an = tracker.take_analysis()?;
+                let c = prepare(k.as_ref(), &an, &opts.encoder)?;
+                if to_net
+                    .blocking_send(Outgoing::Setup(c.setup_packet.clone()))
+                    .is_err()
+                {
+                    break Ok(());
+                }
+                coder = Some(c);
+                continue;
+            }
+        };
+        if !go.load(Ordering::Relaxed) {
+            counters.waiting.fetch_add(1, Ordering::Relaxed);
+            continue;
+        }
+        let target = f32::from_bits(rate.load(Ordering::Relaxed));
+        if (target - c.kbps()).abs() > 0.05 {
+            c.set_kbps(target);
+        }
+        let packet = c.code(k.as_ref(), coded, &frame.rgba, mesh.as_deref())?;
+        coded += 1;
+        let times = SendTimes {
+            capture: capture.as_micros() as u64,
+            picked,
+            analysed,
+            encoded: us(opts.epoch),
+            ..Default::default()
+        };
+        counters
+            .media_bytes
+            .fetch_add(packet.len() as u64, Ordering::Relaxed);
+        match to_net.try_send(Outgoing::Frame {
+            index: rel,
+            packet,
+            times,
+        }) {
+            Ok(()) => {}
+            Err(mpsc::error::TrySendError::Full(_)) => {
+                counters.queue_full.fetch_add(1, Ordering::Relaxed);
+            }
+            Err(mpsc::error::TrySendError::Closed(_)) => break Ok(()),
+        }
+    };
+    counters
+        .capture_dropped
+        .store(dropped.load(Ordering::Relaxed), Ordering::Relaxed);
+    result
+}
+
+/// A coded stream sent as if live, paced at `period` from the first frame.
+pub(super) fn coded_pipeline(
+    stream: Stream,
+    period: Duration,
+    looped: bool,
+    opts: &CallOptions,
+    to_net: mpsc::Sender<Outgoing>,
+    go: Arc<AtomicBool>,
+    counters: Arc<SenderCounters>,
+) -> Result<()> {
+    if stream.frames.is_empty() {
+        anyhow::bail!("the stream has no frames");
+    }
+    if to_net.blocking_send(Outgoing::Setup(stream.setup)).is_err() {
+        return Ok(());
+    }
+    // The stream starts from its first frame once the peer can decode it.
+    while !go.load(Ordering::Relaxed) {
+        if opts.stop.load(Ordering::Relaxed) || to_net.is_closed() {
+            return Ok(());
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let start = Instant::now();
+    let n = stream.frames.len() as u64;
+    for i in 0u64.. {
+        if opts.stop.load(Ordering::Relaxed)
+            || opts.max_frames.is_some_and(|m| i >= m)
+            || (!looped && i >= n)
+        {
+            break;
+        }
+        let due = start + period * i as u32;
+        if let Some(wait) = due.checked_duration_since(Instant::now()) {
+            std::thread::sleep(wait);
+        }
+        let packet = stream.frames[(i % n) as usize].clone();
+        let at = due.saturating_duration_since(opts.epoch).as_micros() as u64;
+        let times = SendTimes {
+            capture: at,
+            picked: at,
+            analysed: at,
+            encoded: us(opts.epoch),
+            ..Default::default()
+        };
+        counters
+            .media_bytes
+            .fetch_add(packet.len() as u64, Ordering::Relaxed);
+        match to_net.try_send(Outgoing::Frame {
+            index: i,
+            packet,
+            times,
+        }) {
+            Ok(()) => {}
+            Err(mpsc::error::TrySendError::Full(_)) => {
+                counters.queue_full.fetch_add(1, Ordering::Relaxed);
+            }
+            Err(mpsc::error::TrySendError::Closed(_)) => break,
+        }
+    }
+    Ok(())
+}
