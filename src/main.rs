@@ -197,56 +197,7 @@ enum Command {
     },
     /// A call: `--listen [ADDR:]PORT` waits for one caller and prints the pairing code;
     /// `CODE@HOST:PORT` calls. Each side sends its own face and shows the other's.
-    Call {
-        /// The listener's CODE@HOST:PORT (omit with --listen).
-        target: Option<String>,
-        /// Wait for a caller on [ADDR:]PORT (port 0: any free port).
-        #[arg(long, conflicts_with = "target")]
-        listen: Option<String>,
-        /// No window: the input clip plays as the camera and the other side is recorded.
-        #[arg(long)]
-        headless: bool,
-        /// A .y4m clip to send as the camera (default: the sample clip in assets/), or a
-        /// stream from `encode` (.fcv) to send as coded, at its own frame rate.
-        #[arg(long)]
-        input: Option<String>,
-        /// Record every frame shown of the other person to this .y4m.
-        #[arg(long)]
-        record: Option<PathBuf>,
-        /// Target rate of the frame packets, kbit/s (lowered when the path carries less).
-        #[arg(long, default_value_t = 8.0)]
-        kbps: f32,
-        /// Hang up after this many captured frames.
-        #[arg(long)]
-        frames: Option<u64>,
-        /// A simulated bad network under QUIC, e.g. loss=0.2,reorder=0.05,jitter=100ms,
-        /// delay=80ms,dup=0.01,blackout=10s+3s.
-        #[arg(long)]
-        impair: Option<String>,
-        /// Replay the clip slower than its own rate (0.01..1), so a machine too slow for
-        /// real time codes every frame; the coder still codes at the clip's rate.
-        #[arg(long, default_value_t = 1.0)]
-        speed: f64,
-        /// Start the clip over at its end (a short clip for a long call).
-        #[arg(long = "loop")]
-        looped: bool,
-        /// Face frames the coder trains its bases on before the call starts.
-        #[arg(long, default_value_t = 40)]
-        train_frames: usize,
-        /// The face model: a .fcm from `enroll`, "generic", or "auto" (enrolled from the
-        /// input's first frames; the default).
-        #[arg(long)]
-        model: Option<String>,
-        /// Seed of the simulated network.
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
-        /// Frames a datagram may carry: 2 (the default) halves QUIC's per-packet cost at
-        /// the price of up to a frame period of waiting; 1 sends each frame at once.
-        #[arg(long, default_value_t = facecall::net::headless::DEFAULT_BUNDLE)]
-        bundle: usize,
-        #[command(flatten)]
-        backend: Backend,
-    },
+    Call(CallArgs),
     /// Scores a recording (a call's, a decode's) against the clip it shows: PSNR-Y, SSIM-Y
     /// and the thesis SNR over the whole frame and, with reference landmarks, the face.
     Compare {
@@ -638,39 +589,7 @@ fn run() -> anyhow::Result<()> {
                 output.display()
             );
         }
-        Command::Call {
-            target,
-            listen,
-            headless,
-            input,
-            record,
-            kbps,
-            frames,
-            impair,
-            speed,
-            looped,
-            train_frames,
-            model,
-            seed,
-            bundle,
-            backend,
-        } => call(CallArgs {
-            target,
-            listen,
-            headless,
-            input,
-            record,
-            kbps,
-            frames,
-            impair,
-            speed,
-            looped,
-            train_frames,
-            model,
-            seed,
-            bundle,
-            backend,
-        })?,
+        Command::Call(args) => call(args)?,
         Command::Compare {
             recording,
             original,
@@ -1272,21 +1191,55 @@ fn synth(
     Ok(())
 }
 
+#[derive(Args)]
 struct CallArgs {
+    /// The listener's CODE@HOST:PORT (omit with --listen).
     target: Option<String>,
+    /// Wait for a caller on [ADDR:]PORT (port 0: any free port).
+    #[arg(long, conflicts_with = "target")]
     listen: Option<String>,
+    /// No window: the input clip plays as the camera and the other side is recorded.
+    #[arg(long)]
     headless: bool,
+    /// A .y4m clip to send as the camera (default: the sample clip in assets/), or a
+    /// stream from `encode` (.fcv) to send as coded, at its own frame rate.
+    #[arg(long)]
     input: Option<String>,
+    /// Record every frame shown of the other person to this .y4m.
+    #[arg(long)]
     record: Option<PathBuf>,
+    /// Target rate of the frame packets, kbit/s (lowered when the path carries less).
+    #[arg(long, default_value_t = 8.0)]
     kbps: f32,
+    /// Hang up after this many captured frames.
+    #[arg(long)]
     frames: Option<u64>,
+    /// A simulated bad network under QUIC, e.g. loss=0.2,reorder=0.05,jitter=100ms,
+    /// delay=80ms,dup=0.01,blackout=10s+3s.
+    #[arg(long)]
     impair: Option<String>,
+    /// Replay the clip slower than its own rate (0.01..1), so a machine too slow for
+    /// real time codes every frame; the coder still codes at the clip's rate.
+    #[arg(long, default_value_t = 1.0)]
     speed: f64,
+    /// Start the clip over at its end (a short clip for a long call).
+    #[arg(long = "loop")]
     looped: bool,
+    /// Face frames the coder trains its bases on before the call starts.
+    #[arg(long, default_value_t = 40)]
     train_frames: usize,
+    /// The face model: a .fcm from `enroll`, "generic", or "auto" (enrolled from the
+    /// input's first frames; the default).
+    #[arg(long)]
     model: Option<String>,
+    /// Seed of the simulated network.
+    #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// Frames a datagram may carry: 2 (the default) halves QUIC's per-packet cost at
+    /// the price of up to a frame period of waiting; 1 sends each frame at once.
+    #[arg(long, default_value_t = facecall::net::headless::DEFAULT_BUNDLE)]
     bundle: usize,
+    #[command(flatten)]
     backend: Backend,
 }
 

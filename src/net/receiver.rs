@@ -164,17 +164,7 @@ pub(super) fn receiver_pipeline(
                 let index = index.unwrap_or_else(|| last_index.map_or(0, |l| l + 1));
                 if last_index.is_none() && lead_lost > 0 {
                     let first = index.saturating_sub(lead_lost);
-                    for i in first..index {
-                        counters.concealed.fetch_add(1, Ordering::Relaxed);
-                        screen.show(
-                            &d.hold(),
-                            Shown {
-                                index: i,
-                                concealed: true,
-                                skipped: false,
-                            },
-                        )?;
-                    }
+                    show_lost(screen.as_mut(), d, first..index, &counters)?;
                     counters.first_index.store(first, Ordering::Relaxed);
                     last_index = Some(index - 1).filter(|_| index > first);
                 }
@@ -244,18 +234,29 @@ pub(super) fn receiver_pipeline(
     }
     // Nothing but losses came: they are shown all the same, one per frame sent.
     if let (None, Some(d)) = (last_index, dec.as_ref()) {
-        for i in 0..lead_lost {
-            counters.concealed.fetch_add(1, Ordering::Relaxed);
-            screen.show(
-                &d.hold(),
-                Shown {
-                    index: i,
-                    concealed: true,
-                    skipped: false,
-                },
-            )?;
-        }
+        show_lost(screen.as_mut(), d, 0..lead_lost, &counters)?;
     }
     screen.finish()?;
     Ok(times)
+}
+
+/// Frames that never came, at capture indices `range`: the last good picture, counted.
+fn show_lost(
+    screen: &mut dyn Screen,
+    d: &Decoder,
+    range: std::ops::Range<u64>,
+    counters: &ScreenCounters,
+) -> Result<()> {
+    for index in range {
+        counters.concealed.fetch_add(1, Ordering::Relaxed);
+        screen.show(
+            &d.hold(),
+            Shown {
+                index,
+                concealed: true,
+                skipped: false,
+            },
+        )?;
+    }
+    Ok(())
 }

@@ -143,19 +143,8 @@ pub(super) fn sender_pipeline(
             encoded: us(opts.epoch),
             ..Default::default()
         };
-        counters
-            .media_bytes
-            .fetch_add(packet.len() as u64, Ordering::Relaxed);
-        match to_net.try_send(Outgoing::Frame {
-            index: rel,
-            packet,
-            times,
-        }) {
-            Ok(()) => {}
-            Err(mpsc::error::TrySendError::Full(_)) => {
-                counters.queue_full.fetch_add(1, Ordering::Relaxed);
-            }
-            Err(mpsc::error::TrySendError::Closed(_)) => break Ok(()),
+        if !hand_over(&to_net, &counters, rel, packet, times) {
+            break Ok(());
         }
     };
     counters
@@ -209,20 +198,35 @@ pub(super) fn coded_pipeline(
             encoded: us(opts.epoch),
             ..Default::default()
         };
-        counters
-            .media_bytes
-            .fetch_add(packet.len() as u64, Ordering::Relaxed);
-        match to_net.try_send(Outgoing::Frame {
-            index: i,
-            packet,
-            times,
-        }) {
-            Ok(()) => {}
-            Err(mpsc::error::TrySendError::Full(_)) => {
-                counters.queue_full.fetch_add(1, Ordering::Relaxed);
-            }
-            Err(mpsc::error::TrySendError::Closed(_)) => break,
+        if !hand_over(&to_net, &counters, i, packet, times) {
+            break;
         }
     }
     Ok(())
+}
+
+/// Gives a frame packet to the network side without waiting: a full queue drops it (counted).
+/// False once the network side is gone.
+fn hand_over(
+    to_net: &mpsc::Sender<Outgoing>,
+    counters: &SenderCounters,
+    index: u64,
+    packet: Vec<u8>,
+    times: SendTimes,
+) -> bool {
+    counters
+        .media_bytes
+        .fetch_add(packet.len() as u64, Ordering::Relaxed);
+    match to_net.try_send(Outgoing::Frame {
+        index,
+        packet,
+        times,
+    }) {
+        Ok(()) => true,
+        Err(mpsc::error::TrySendError::Full(_)) => {
+            counters.queue_full.fetch_add(1, Ordering::Relaxed);
+            true
+        }
+        Err(mpsc::error::TrySendError::Closed(_)) => false,
+    }
 }
