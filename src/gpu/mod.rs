@@ -34,7 +34,8 @@ impl Choice {
                     // No hardware adapter: the CPU references are the fallback (asked for the
                     // software adapter explicitly, its absence is an error).
                     Err(e) if !software => {
-                        tracing::warn!("{e}; running the CPU references");
+                        static SAID: std::sync::Once = std::sync::Once::new();
+                        SAID.call_once(|| eprintln!("facecall: {e}; running the CPU references"));
                         return Ok(Box::new(cpu::CpuKernels));
                     }
                     Err(e) => return Err(e),

@@ -236,6 +236,8 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
     let started = Instant::now();
     let mut local_bye_at: Option<Instant> = None;
     let mut closed_reason: Option<String> = None;
+    let mut peer_queue_ms = 0u32;
+    report.lowest_target_kbps = user_kbps as f64;
 
     loop {
         if local_done && !bye_sent {
@@ -320,7 +322,11 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
                         spawn_setup(conn.clone(), s.clone());
                     }
                 }
-                Some(Ok(Control::Report { played, lost, late, .. })) => report.peer_view = (played, lost, late),
+                Some(Ok(Control::Report { played, lost, late, queue_ms, .. })) => {
+                    report.peer_view = (played, lost, late);
+                    peer_queue_ms = queue_ms as u32;
+                    report.peak_queue_ms = report.peak_queue_ms.max(queue_ms as u32);
+                }
                 Some(Ok(Control::Bye { sent: n })) => {
                     peer_bye = Some((n, Instant::now()));
                     opts.stop.store(true, Ordering::Relaxed);
@@ -367,10 +373,16 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
                         rtt_us: st.path.rtt.as_micros() as u64,
                         cwnd_bytes: st.path.cwnd,
                         send_drops: outbox.drops,
+                        queue_ms: peer_queue_ms,
                     });
                     rate.store(t.to_bits(), Ordering::Relaxed);
+                    report.lowest_target_kbps = report.lowest_target_kbps.min(t as f64);
                 }
-                if last_report.elapsed() >= Duration::from_secs(5) {
+                // The receiver's view every few seconds; four times a second while a queue shows,
+                // so that the sender's rate follows a bottleneck within a second.
+                let queue_ms = incoming.jitter.as_ref().map_or(0, |j| j.queue_us(now) / 1000);
+                let every = if queue_ms > 60 { Duration::from_millis(250) } else { Duration::from_secs(5) };
+                if last_report.elapsed() >= every {
                     last_report = Instant::now();
                     if let Some(jb) = &incoming.jitter {
                         let s = &jb.stats;
@@ -379,6 +391,7 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
                             lost: s.lost,
                             late: s.late,
                             delay_ms: s.delay_ms.min(65_535.0) as u16,
+                            queue_ms: queue_ms.min(65_535) as u16,
                         }).await;
                     }
                 }

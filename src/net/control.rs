@@ -23,6 +23,8 @@ pub enum Control {
         lost: u64,
         late: u64,
         delay_ms: u16,
+        /// The queue building up on the path, as the receiver's transit times show it.
+        queue_ms: u16,
     },
     /// Hang-up: the sender's last frame count, so the tail that never came is concealed.
     Bye { sent: u64 },
@@ -47,12 +49,14 @@ impl Control {
                 lost,
                 late,
                 delay_ms,
+                queue_ms,
             } => {
-                let mut b = Vec::with_capacity(26);
+                let mut b = Vec::with_capacity(28);
                 b.extend_from_slice(&played.to_le_bytes());
                 b.extend_from_slice(&lost.to_le_bytes());
                 b.extend_from_slice(&late.to_le_bytes());
                 b.extend_from_slice(&delay_ms.to_le_bytes());
+                b.extend_from_slice(&queue_ms.to_le_bytes());
                 (5, b)
             }
             Control::Bye { sent } => (6, sent.to_le_bytes().to_vec()),
@@ -110,12 +114,13 @@ impl Control {
                 Control::Refresh
             }
             5 => {
-                exact(26)?;
+                exact(28)?;
                 Control::Report {
                     played: u64_at(0)?,
                     lost: u64_at(8)?,
                     late: u64_at(16)?,
                     delay_ms: u16::from_le_bytes([body[24], body[25]]),
+                    queue_ms: u16::from_le_bytes([body[26], body[27]]),
                 }
             }
             6 => {
@@ -152,6 +157,7 @@ mod tests {
                 lost: 2,
                 late: 3,
                 delay_ms: 40,
+                queue_ms: 5,
             },
             Control::Bye { sent: 77 },
             Control::Pace { period_us: 40_000 },

@@ -7,7 +7,9 @@
 //! - reorder: probability a datagram is held back by a further 2 × (delay + jitter) + 20 ms,
 //!   so later ones overtake it;
 //! - blackout=START+LENGTH: nothing gets through for LENGTH from START after the socket opens
-//!   (repeatable: `blackout=10s+3s,blackout=30s+1s`).
+//!   (repeatable: `blackout=10s+3s,blackout=30s+1s`);
+//! - rate=BITS: a bottleneck of BITS a second (`rate=6kbit`, `rate=6000`) with a drop-tail queue
+//!   of `queue=` (default 300ms): what it cannot carry waits, then is lost.
 
 use std::time::Duration;
 
@@ -21,6 +23,9 @@ pub struct Impairment {
     pub delay: Duration,
     pub jitter: Duration,
     pub blackouts: Vec<(Duration, Duration)>,
+    /// Bottleneck rate, bits a second (0: none), and its queue.
+    pub rate_bps: u64,
+    pub queue: Option<Duration>,
 }
 
 fn duration(s: &str) -> Result<Duration> {
@@ -64,6 +69,20 @@ impl Impairment {
                 "dup" => m.dup = probability(k, v)?,
                 "delay" => m.delay = duration(v)?,
                 "jitter" => m.jitter = duration(v)?,
+                "rate" => {
+                    let (num, scale) = match v.strip_suffix("kbit") {
+                        Some(n) => (n, 1000.0),
+                        None => (v.strip_suffix("bit").unwrap_or(v), 1.0),
+                    };
+                    let r: f64 = num
+                        .parse()
+                        .with_context(|| format!("rate={v}: expected e.g. 6kbit"))?;
+                    if !(100.0..=1e10).contains(&(r * scale)) {
+                        bail!("rate={v}: between 100 bit/s and 10 Gbit/s");
+                    }
+                    m.rate_bps = (r * scale) as u64;
+                }
+                "queue" => m.queue = Some(duration(v)?),
                 "blackout" => {
                     let (a, b) = v.split_once('+').with_context(|| {
                         format!("blackout={v}: expected START+LENGTH, e.g. 10s+3s")
@@ -71,7 +90,7 @@ impl Impairment {
                     m.blackouts.push((duration(a)?, duration(b)?));
                 }
                 _ => bail!(
-                    "--impair: unknown key '{k}' (loss, reorder, delay, jitter, dup, blackout)"
+                    "--impair: unknown key '{k}' (loss, reorder, delay, jitter, dup, blackout, rate, queue)"
                 ),
             }
         }
@@ -104,6 +123,37 @@ impl Impairment {
                 d
             })
             .collect()
+    }
+}
+
+/// A bottleneck link: one datagram at a time at `rate_bps`, a drop-tail queue of `queue`.
+#[derive(Clone, Debug)]
+pub struct Bottleneck {
+    rate_bps: u64,
+    queue: Duration,
+    /// When the link is free again, from the socket's start.
+    free_at: Duration,
+}
+
+impl Bottleneck {
+    pub fn new(plan: &Impairment) -> Option<Self> {
+        (plan.rate_bps > 0).then(|| Self {
+            rate_bps: plan.rate_bps,
+            queue: plan.queue.unwrap_or(Duration::from_millis(300)),
+            free_at: Duration::ZERO,
+        })
+    }
+
+    /// A datagram of `bytes` reaching the link at `at`: when it leaves it, or None when the
+    /// queue is full.
+    pub fn admit(&mut self, at: Duration, bytes: usize) -> Option<Duration> {
+        let start = self.free_at.max(at);
+        if start - at > self.queue {
+            return None;
+        }
+        let done = start + Duration::from_secs_f64(bytes as f64 * 8.0 / self.rate_bps as f64);
+        self.free_at = done;
+        Some(done)
     }
 }
 
@@ -173,5 +223,21 @@ mod tests {
         let b = Impairment::parse("blackout=10s+3s").unwrap();
         assert!(b.fate(Duration::from_secs(11), &mut rng).is_empty());
         assert_eq!(b.fate(Duration::from_secs(13), &mut rng).len(), 1);
+    }
+
+    #[test]
+    fn a_bottleneck_queues_then_drops() {
+        let m = Impairment::parse("rate=8kbit,queue=100ms").unwrap();
+        assert_eq!(m.rate_bps, 8000);
+        let mut b = Bottleneck::new(&m).unwrap();
+        // 100-byte datagrams take 100 ms each at 8 kbit/s.
+        let ms = Duration::from_millis;
+        assert_eq!(b.admit(ms(0), 100), Some(ms(100)));
+        assert_eq!(b.admit(ms(0), 100), Some(ms(200)), "waits its turn");
+        assert_eq!(b.admit(ms(50), 100), None, "150 ms of queue ahead: dropped");
+        assert_eq!(b.admit(ms(150), 100), Some(ms(300)), "50 ms ahead: queued");
+        assert_eq!(b.admit(ms(1000), 100), Some(ms(1100)), "drained");
+        assert!(Impairment::parse("rate=fast").is_err());
+        assert!(Bottleneck::new(&Impairment::default()).is_none());
     }
 }

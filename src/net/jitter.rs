@@ -57,6 +57,8 @@ pub struct JitterBuffer {
     frames: BTreeMap<u64, (u64, Vec<u8>)>,
     /// (arrival, transit) of recent frames, transit = arrival − index × period (µs, signed).
     samples: VecDeque<(u64, i64)>,
+    /// The same over the last ten seconds, for the queueing estimate.
+    history: VecDeque<(u64, i64)>,
     offset: Option<i64>,
     delay: f64,
     pub stats: JitterStats,
@@ -65,6 +67,7 @@ pub struct JitterBuffer {
 /// A frame this far ahead of the play-out point is not plausible from an honest sender.
 const MAX_AHEAD: u64 = 2048;
 const MAX_BUFFERED: usize = 512;
+const HISTORY_US: u64 = 10_000_000;
 
 impl JitterBuffer {
     pub fn new(cfg: JitterConfig) -> Self {
@@ -74,6 +77,7 @@ impl JitterBuffer {
             next: 0,
             frames: BTreeMap::new(),
             samples: VecDeque::new(),
+            history: VecDeque::new(),
             offset: None,
             delay,
             stats: JitterStats::default(),
@@ -105,6 +109,15 @@ impl JitterBuffer {
         self.frames.insert(seq, (index, packet));
         let transit = now as i64 - (index * self.cfg.period_us) as i64;
         self.samples.push_back((now, transit));
+        self.history.push_back((now, transit));
+        while self.history.len() > 1024
+            || self
+                .history
+                .front()
+                .is_some_and(|&(t, _)| t + HISTORY_US < now)
+        {
+            self.history.pop_front();
+        }
         while self
             .samples
             .front()
@@ -126,6 +139,23 @@ impl JitterBuffer {
             self.delay + 0.02 * (target - self.delay)
         };
         self.stats.delay_ms = self.delay / 1000.0;
+    }
+
+    /// How far the smallest transit of the last second sits above the smallest of the last
+    /// ten, µs: a queue building up on the path. Jitter alone leaves it near zero (the fastest
+    /// frame of a second still gets through fast); a bottleneck raises every frame's transit.
+    pub fn queue_us(&self, now: u64) -> u64 {
+        let recent = self
+            .history
+            .iter()
+            .filter(|&&(t, _)| t + 1_000_000 >= now)
+            .map(|s| s.1);
+        let (n, min_recent) = recent.fold((0, i64::MAX), |(n, m), v| (n + 1, m.min(v)));
+        if n < 3 {
+            return 0;
+        }
+        let base = self.history.iter().map(|s| s.1).min().unwrap_or(min_recent);
+        (min_recent - base).max(0) as u64
     }
 
     fn due(&self, index: u64) -> u64 {
@@ -285,6 +315,33 @@ mod tests {
         let first_after = played_at.iter().find(|(s, _)| *s >= 125).unwrap();
         assert!(first_after.1 < 5_100_000, "resumed at {} µs", first_after.1);
         assert_eq!(jb.stats.lost, 75);
+    }
+
+    #[test]
+    fn a_growing_queue_shows_and_jitter_does_not() {
+        let mut jb = JitterBuffer::new(JitterConfig::for_fps(25.0));
+        let mut rng = Rng::new(9);
+        // 5 s of 100 ms uniform jitter: no queue.
+        for i in 0..125u64 {
+            let at = i * 40_000 + (rng.uniform() * 100_000.0) as u64;
+            jb.push(at, i, i, vec![]);
+            jb.poll(at);
+        }
+        // Far below the 80 ms the rate control reacts to.
+        assert!(
+            jb.queue_us(5_000_000) < 40_000,
+            "{}",
+            jb.queue_us(5_000_000)
+        );
+        // Then every frame 10 ms later than the one before: a queue filling up.
+        for k in 0..50u64 {
+            let i = 125 + k;
+            let at = i * 40_000 + 10_000 * k;
+            jb.push(at, i, i, vec![]);
+            jb.poll(at);
+        }
+        let q = jb.queue_us(175 * 40_000 + 500_000);
+        assert!(q > 250_000, "{q}");
     }
 
     #[test]

@@ -1,9 +1,16 @@
-//! Rate adaptation: the coder's target is the user's rate, unless the path carries less. What
-//! the path carries is read from QUIC's congestion controller (congestion window over the
-//! round trip, half of it, as the media shares the path with acknowledgements and the other
-//! direction); datagrams the send buffer had to drop cut the target by 30 %, and it recovers
-//! by 0.5 kbit/s a second. Random loss alone does not lower the rate: at these rates the
-//! frames are tiny and sending fewer bits would not make the network lose fewer of them.
+//! Rate adaptation: the coder's target is the user's rate, unless the path carries less.
+//! - QUIC's congestion controller bounds it (congestion window over the round trip, half of
+//!   it, as the media shares the path with acknowledgements and the other direction). At
+//!   ~10 kbit/s that bound rarely bites: even a minimal window of two packets a round trip is
+//!   far more, so
+//! - the receiver's view of the queue decides (as in WebRTC's delay-based estimate): when the
+//!   fastest frame of the last second took over 80 ms longer than the fastest of the last ten,
+//!   a bottleneck is filling and the target drops 15 % (at most twice a second); below 30 ms it
+//!   grows by 0.5 kbit/s a second;
+//! - datagrams the send buffer had to drop cut it by 30 %.
+//!
+//! Random loss alone does not lower the rate: at these rates the frames are tiny and sending
+//! fewer bits would not make the network lose fewer of them.
 
 #[derive(Clone, Debug)]
 pub struct RateControl {
@@ -11,6 +18,7 @@ pub struct RateControl {
     target: f32,
     drops_seen: u64,
     last_us: Option<u64>,
+    last_cut_us: u64,
 }
 
 /// What the shell reads off the connection.
@@ -20,6 +28,8 @@ pub struct PathSample {
     pub cwnd_bytes: u64,
     /// Datagrams dropped unsent so far (cumulative).
     pub send_drops: u64,
+    /// The queue the peer last reported, ms.
+    pub queue_ms: u32,
 }
 
 /// Below this the coder sends the head pose and little else.
@@ -32,6 +42,7 @@ impl RateControl {
             target: user_kbps,
             drops_seen: 0,
             last_us: None,
+            last_cut_us: 0,
         }
     }
 
@@ -58,7 +69,13 @@ impl RateControl {
         if s.send_drops > self.drops_seen {
             self.drops_seen = s.send_drops;
             self.target *= 0.7;
-        } else {
+            self.last_cut_us = now_us;
+        } else if s.queue_ms > 80 {
+            if now_us >= self.last_cut_us + 500_000 {
+                self.target *= 0.85;
+                self.last_cut_us = now_us;
+            }
+        } else if s.queue_ms < 30 {
             self.target += 0.5 * dt;
         }
         self.target = self
@@ -81,6 +98,7 @@ mod tests {
             rtt_us: 50_000,
             cwnd_bytes: 12_000,
             send_drops: 0,
+            queue_ms: 0,
         };
         assert_eq!(r.update(0, &wide), 8.0);
         // A path of 2400 bytes a second: 9.6 kbit/s, half of it for the media.
@@ -88,6 +106,7 @@ mod tests {
             rtt_us: 1_000_000,
             cwnd_bytes: 1_200,
             send_drops: 0,
+            queue_ms: 0,
         };
         assert!((r.update(1_000_000, &narrow) - 4.8).abs() < 1e-3);
         let drops = PathSample {
@@ -105,5 +124,28 @@ mod tests {
         assert_eq!(r.target(), 8.0);
         r.set_user(4.0);
         assert_eq!(r.update(41_000_000, &drops), 4.0);
+    }
+
+    #[test]
+    fn a_filling_queue_lowers_the_rate_until_it_drains() {
+        let mut r = RateControl::new(8.0);
+        let mut s = PathSample {
+            rtt_us: 50_000,
+            cwnd_bytes: 12_000,
+            send_drops: 0,
+            queue_ms: 200,
+        };
+        r.update(0, &s);
+        // Four updates a second for two seconds: at most two cuts a second.
+        for k in 1..=8 {
+            r.update(k * 250_000, &s);
+        }
+        let t = r.target();
+        assert!((t - 8.0 * 0.85f32.powi(4)).abs() < 0.01, "{t}");
+        // A queue between the thresholds holds the rate; a drained one lets it grow.
+        s.queue_ms = 50;
+        assert_eq!(r.update(2_250_000, &s), t);
+        s.queue_ms = 10;
+        assert!((r.update(4_250_000, &s) - (t + 1.0)).abs() < 1e-3);
     }
 }

@@ -71,6 +71,9 @@ pub struct CallReport {
     pub wire_datagrams: u64,
     pub quic_frames: QuicFrames,
     pub target_kbps: f64,
+    /// The lowest target rate adaptation set, and the largest queue the peer reported.
+    pub lowest_target_kbps: f64,
+    pub peak_queue_ms: u32,
     pub jitter_delay_ms: f64,
     /// What the peer reported of our frames: (played, lost, late).
     pub peer_view: (u64, u64, u64),
@@ -95,6 +98,7 @@ impl CallReport {
                 "kbps_media_clip",
                 "kbps_wire_clip",
                 "target_kbps",
+                "lowest_target_kbps",
                 "jitter_delay_ms",
             ] {
                 if let Some(x) = o.get(k).and_then(|x| x.as_f64()) {

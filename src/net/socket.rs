@@ -16,7 +16,7 @@ use quinn::udp::{RecvMeta, Transmit};
 use quinn::{AsyncUdpSocket, Runtime, TokioRuntime, UdpPoller};
 use tokio::sync::mpsc;
 
-use super::impair::{Impairment, Rng};
+use super::impair::{Bottleneck, Impairment, Rng};
 
 const DELAY_LINE: usize = 4096;
 
@@ -49,7 +49,8 @@ pub struct ImpairedSocket {
     inner: Arc<dyn AsyncUdpSocket>,
     plan: Impairment,
     start: Instant,
-    state: Mutex<(Rng, u64)>,
+    /// The fate generator, the delay line's order counter, the bottleneck.
+    state: Mutex<(Rng, u64, Option<Bottleneck>)>,
     line: mpsc::Sender<Delayed>,
 }
 
@@ -72,7 +73,7 @@ pub fn bind(addr: SocketAddr, plan: &Impairment, seed: u64) -> io::Result<Arc<dy
             inner,
             plan: plan.clone(),
             start: Instant::now(),
-            state: Mutex::new((Rng::new(seed), 0)),
+            state: Mutex::new((Rng::new(seed), 0, None)),
             line: tx,
         }));
     }
@@ -115,7 +116,7 @@ pub fn bind(addr: SocketAddr, plan: &Impairment, seed: u64) -> io::Result<Arc<dy
         inner,
         plan: plan.clone(),
         start: Instant::now(),
-        state: Mutex::new((Rng::new(seed), 0)),
+        state: Mutex::new((Rng::new(seed), 0, Bottleneck::new(plan))),
         line: tx,
     }))
 }
@@ -139,9 +140,18 @@ impl AsyncUdpSocket for ImpairedSocket {
             return self.inner.try_send(t);
         }
         let now = Instant::now();
-        let fates = {
+        let fates: Vec<std::time::Duration> = {
             let mut s = self.state.lock().unwrap_or_else(|e| e.into_inner());
-            self.plan.fate(now - self.start, &mut s.0)
+            let at = now - self.start;
+            let fates = self.plan.fate(at, &mut s.0);
+            // The bottleneck sits at the sender's end of the path: queue, then the delays.
+            match s.2.as_mut() {
+                None => fates,
+                Some(b) => fates
+                    .into_iter()
+                    .filter_map(|d| b.admit(at, t.contents.len()).map(|done| done - at + d))
+                    .collect(),
+            }
         };
         for d in fates {
             if d.is_zero() {
