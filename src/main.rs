@@ -1215,7 +1215,7 @@ struct CallArgs {
     #[arg(long)]
     frames: Option<u64>,
     /// A simulated bad network under QUIC, e.g. loss=0.2,reorder=0.05,jitter=100ms,
-    /// delay=80ms,dup=0.01,blackout=10s+3s.
+    /// delay=80ms,dup=0.01,blackout=10s+3s,rate=3kbit@20s,queue=300ms.
     #[arg(long)]
     impair: Option<String>,
     /// Replay the clip slower than its own rate (0.01..1), so a machine too slow for

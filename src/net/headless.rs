@@ -178,7 +178,7 @@ pub fn pair_on_loopback(a: &Side, b: &Side) -> Result<(CallReport, CallReport)> 
 pub fn latency_stages(tx: &CallReport, rx: &CallReport) -> Vec<(&'static str, f64, f64)> {
     let by_seq: std::collections::HashMap<u64, &call::SendTimes> =
         tx.send_times.iter().map(|t| (t.seq, t)).collect();
-    let mut st: [Vec<f64>; 8] = Default::default();
+    let mut st: [Vec<f64>; 9] = Default::default();
     for r in &rx.recv_times {
         let Some(s) = by_seq.get(&r.seq) else {
             continue;
@@ -190,8 +190,9 @@ pub fn latency_stages(tx: &CallReport, rx: &CallReport) -> Vec<(&'static str, f6
         st[3].push(d(s.encoded, s.sent));
         st[4].push(d(s.sent, r.arrived));
         st[5].push(d(r.arrived, r.played));
-        st[6].push(d(r.played, r.shown));
-        st[7].push(d(s.capture, r.shown));
+        st[6].push(d(r.played, r.decoded));
+        st[7].push(d(r.decoded, r.shown));
+        st[8].push(d(s.capture, r.shown));
     }
     let names = [
         "capture (queue)",
@@ -201,6 +202,7 @@ pub fn latency_stages(tx: &CallReport, rx: &CallReport) -> Vec<(&'static str, f6
         "network",
         "jitter buffer",
         "decode + render",
+        "display",
         "glass to glass",
     ];
     names

@@ -8,8 +8,9 @@
 //!   so later ones overtake it;
 //! - blackout=START+LENGTH: nothing gets through for LENGTH from START after the socket opens
 //!   (repeatable: `blackout=10s+3s,blackout=30s+1s`);
-//! - rate=BITS: a bottleneck of BITS a second (`rate=6kbit`, `rate=6000`) with a drop-tail queue
-//!   of `queue=` (default 300ms): what it cannot carry waits, then is lost.
+//! - rate=BITS[@START]: a bottleneck of BITS a second (`rate=6kbit`, `rate=6000`), from START
+//!   after the socket opens (`rate=3kbit@20s`: the setup crosses first), with a drop-tail
+//!   queue of `queue=` (default 300ms): what it cannot carry waits, then is lost.
 
 use std::time::Duration;
 
@@ -25,6 +26,7 @@ pub struct Impairment {
     pub blackouts: Vec<(Duration, Duration)>,
     /// Bottleneck rate, bits a second (0: none), and its queue.
     pub rate_bps: u64,
+    pub rate_from: Duration,
     pub queue: Option<Duration>,
 }
 
@@ -70,6 +72,11 @@ impl Impairment {
                 "delay" => m.delay = duration(v)?,
                 "jitter" => m.jitter = duration(v)?,
                 "rate" => {
+                    let (v, from) = match v.split_once('@') {
+                        Some((r, t)) => (r, duration(t)?),
+                        None => (v, Duration::ZERO),
+                    };
+                    m.rate_from = from;
                     let (num, scale) = match v.strip_suffix("kbit") {
                         Some(n) => (n, 1000.0),
                         None => (v.strip_suffix("bit").unwrap_or(v), 1.0),
@@ -130,6 +137,7 @@ impl Impairment {
 #[derive(Clone, Debug)]
 pub struct Bottleneck {
     rate_bps: u64,
+    from: Duration,
     queue: Duration,
     /// When the link is free again, from the socket's start.
     free_at: Duration,
@@ -139,6 +147,7 @@ impl Bottleneck {
     pub fn new(plan: &Impairment) -> Option<Self> {
         (plan.rate_bps > 0).then(|| Self {
             rate_bps: plan.rate_bps,
+            from: plan.rate_from,
             queue: plan.queue.unwrap_or(Duration::from_millis(300)),
             free_at: Duration::ZERO,
         })
@@ -147,6 +156,9 @@ impl Bottleneck {
     /// A datagram of `bytes` reaching the link at `at`: when it leaves it, or None when the
     /// queue is full.
     pub fn admit(&mut self, at: Duration, bytes: usize) -> Option<Duration> {
+        if at < self.from {
+            return Some(at);
+        }
         let start = self.free_at.max(at);
         if start - at > self.queue {
             return None;
@@ -238,6 +250,10 @@ mod tests {
         assert_eq!(b.admit(ms(150), 100), Some(ms(300)), "50 ms ahead: queued");
         assert_eq!(b.admit(ms(1000), 100), Some(ms(1100)), "drained");
         assert!(Impairment::parse("rate=fast").is_err());
+        let late = Impairment::parse("rate=8kbit@2s").unwrap();
+        let mut b = Bottleneck::new(&late).unwrap();
+        assert_eq!(b.admit(ms(0), 1000), Some(ms(0)), "no bottleneck yet");
+        assert_eq!(b.admit(ms(2000), 100), Some(ms(2100)));
         assert!(Bottleneck::new(&Impairment::default()).is_none());
     }
 }
