@@ -374,6 +374,7 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
                         cwnd_bytes: st.path.cwnd,
                         send_drops: outbox.drops,
                         queue_ms: peer_queue_ms,
+                        rtt_excess_ms: st.path.rtt.saturating_sub(st.path.min_rtt).as_millis() as u32,
                     });
                     rate.store(t.to_bits(), Ordering::Relaxed);
                     report.lowest_target_kbps = report.lowest_target_kbps.min(t as f64);

@@ -5,8 +5,10 @@
 //!   far more, so
 //! - the receiver's view of the queue decides (as in WebRTC's delay-based estimate): when the
 //!   fastest frame of the last second took over 80 ms longer than the fastest of the last ten,
-//!   a bottleneck is filling and the target drops 15 % (at most twice a second); below 30 ms it
-//!   grows by 0.5 kbit/s a second;
+//!   and QUIC's smoothed round trip sits over 80 ms above its minimum, a bottleneck is filling
+//!   and the target drops 15 % (at most twice a second); below 30 ms it grows by 0.5 kbit/s a
+//!   second. Both, because each alone is fooled: the frames' transit counts from capture, so a
+//!   sender whose analysis slows down looks queued; the round trip swings with plain jitter;
 //! - datagrams the send buffer had to drop cut it by 30 %.
 //!
 //! Random loss alone does not lower the rate: at these rates the frames are tiny and sending
@@ -30,6 +32,8 @@ pub struct PathSample {
     pub send_drops: u64,
     /// The queue the peer last reported, ms.
     pub queue_ms: u32,
+    /// QUIC's smoothed round trip over its minimum, ms.
+    pub rtt_excess_ms: u32,
 }
 
 /// Below this the coder sends the head pose and little else.
@@ -70,7 +74,7 @@ impl RateControl {
             self.drops_seen = s.send_drops;
             self.target *= 0.7;
             self.last_cut_us = now_us;
-        } else if s.queue_ms > 80 {
+        } else if s.queue_ms > 80 && s.rtt_excess_ms > 80 {
             if now_us >= self.last_cut_us + 500_000 {
                 self.target *= 0.85;
                 self.last_cut_us = now_us;
@@ -99,6 +103,7 @@ mod tests {
             cwnd_bytes: 12_000,
             send_drops: 0,
             queue_ms: 0,
+            rtt_excess_ms: 0,
         };
         assert_eq!(r.update(0, &wide), 8.0);
         // A path of 2400 bytes a second: 9.6 kbit/s, half of it for the media.
@@ -107,6 +112,7 @@ mod tests {
             cwnd_bytes: 1_200,
             send_drops: 0,
             queue_ms: 0,
+            rtt_excess_ms: 0,
         };
         assert!((r.update(1_000_000, &narrow) - 4.8).abs() < 1e-3);
         let drops = PathSample {
@@ -134,6 +140,7 @@ mod tests {
             cwnd_bytes: 12_000,
             send_drops: 0,
             queue_ms: 200,
+            rtt_excess_ms: 150,
         };
         r.update(0, &s);
         // Four updates a second for two seconds: at most two cuts a second.
@@ -142,6 +149,13 @@ mod tests {
         }
         let t = r.target();
         assert!((t - 8.0 * 0.85f32.powi(4)).abs() < 0.01, "{t}");
+        // A slow sender (transit up, round trip not) or plain jitter (the reverse) is no queue.
+        let (q, e) = (s.queue_ms, s.rtt_excess_ms);
+        s.rtt_excess_ms = 5;
+        assert_eq!(r.update(2_000_000, &s), t);
+        (s.queue_ms, s.rtt_excess_ms) = (5, 150);
+        assert_eq!(r.update(2_000_000, &s), t);
+        (s.queue_ms, s.rtt_excess_ms) = (q, e);
         // A queue between the thresholds holds the rate; a drained one lets it grow.
         s.queue_ms = 50;
         assert_eq!(r.update(2_250_000, &s), t);
