@@ -15,7 +15,7 @@ use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use anyhow::{anyhow, Context, Result};
+use anyhow::{anyhow, Result};
 use bytes::Bytes;
 use crossbeam_channel as cb;
 use tokio::sync::mpsc;
@@ -30,7 +30,7 @@ pub use super::receiver::{Recorder, Screen, Shown};
 use super::report::{us, QuicFrames};
 pub use super::report::{CallReport, RecvTimes, SendTimes};
 pub use super::sender::Media;
-use super::sender::{coded_pipeline, sender_pipeline, Outgoing, SenderCounters};
+use super::sender::{coded_pipeline, sender_pipeline, Outgoing, SenderCounters, ToNet};
 use crate::codec::encoder::EncoderConfig;
 use crate::codec::packet::{frame_bits, frame_from_bits, open_setup};
 use crate::codec::setup::Setup;
@@ -91,13 +91,10 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
                 (1e6 * i.fps_den.max(1) as f64 / i.fps_num.max(1) as f64).round() as u32,
             )
         }
-        Media::Coded { stream, period, .. } => {
-            let fps = open_setup(&stream.setup)
-                .and_then(|b| Setup::from_bytes(&b))
-                .map(|s| s.fps())
-                .context("the stream's setup")?;
-            (fps, period.as_micros().clamp(1000, u32::MAX as u128) as u32)
-        }
+        Media::Coded { fps, period, .. } => (
+            *fps,
+            period.as_micros().clamp(1000, u32::MAX as u128) as u32,
+        ),
     };
     // A frame waits up to a little over a frame period for a second one to share its
     // datagram, but never more than 50 ms: where frames come slower than that, bundling would
@@ -114,13 +111,13 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
     let send_counters = Arc::new(SenderCounters::default());
     let opts = Arc::new(opts);
     let sender = {
-        let (rate, counters, opts, tx, go) = (
-            rate.clone(),
-            send_counters.clone(),
-            opts.clone(),
-            out_tx.clone(),
-            go.clone(),
-        );
+        let net = ToNet {
+            tx: out_tx.clone(),
+            rate: rate.clone(),
+            go: go.clone(),
+            counters: send_counters.clone(),
+        };
+        let opts = opts.clone();
         std::thread::Builder::new()
             .name("call-send".into())
             .spawn(move || {
@@ -130,23 +127,17 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
                         codec_info,
                         kernels,
                         model,
-                    } => sender_pipeline(
-                        source,
-                        codec_info,
-                        kernels,
-                        &opts,
-                        *model,
-                        tx.clone(),
-                        (rate, go),
-                        counters,
-                    ),
+                    } => sender_pipeline(source, codec_info, kernels, *model, &opts, &net),
                     Media::Coded {
                         stream,
                         period,
                         looped,
-                    } => coded_pipeline(stream, period, looped, &opts, tx.clone(), go, counters),
+                        ..
+                    } => coded_pipeline(stream, period, looped, &opts, &net),
                 };
-                let _ = tx.blocking_send(Outgoing::End(r.map_err(|e| format!("{e:#}"))));
+                let _ = net
+                    .tx
+                    .blocking_send(Outgoing::End(r.map_err(|e| format!("{e:#}"))));
             })?
     };
     drop(out_tx);
@@ -218,7 +209,6 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
     let mut incoming = Incoming::new(in_tx);
     let mut outbox = Outbox::new(conn.clone(), bundle, bundle_wait, epoch);
     let mut my_setup: Option<Vec<u8>> = None;
-    let mut peer_ready = false;
     // The media phase starts when both setups are through: (when, UDP bytes and datagrams
     // sent until then, frames sent until then).
     let mut ready_at: Option<(Instant, u64, u64, u64)> = None;
@@ -274,7 +264,7 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
                     spawn_setup(conn.clone(), bytes);
                 }
                 Some(Outgoing::Frame { index, packet, times }) => {
-                    if peer_ready {
+                    if go.load(Ordering::Relaxed) {
                         outbox.push(index, &packet, times);
                     } else {
                         send_counters.queue_full.fetch_add(1, Ordering::Relaxed);
@@ -303,7 +293,7 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
             s = setup_rx.recv() => {
                 let Some(bytes) = s else { continue };
                 let n = bytes.len() as u64;
-                match incoming.setup(bytes) {
+                match incoming.setup(&bytes) {
                     Ok(()) => report.setup_bytes_received = n,
                     Err(e) => {
                         tracing::warn!("the other side's setup is unreadable: {e}; asking again");
@@ -312,10 +302,7 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
                 }
             }
             c = ctl_rx.recv() => match c {
-                Some(Ok(Control::Ready)) => {
-                    peer_ready = true;
-                    go.store(true, Ordering::Relaxed);
-                }
+                Some(Ok(Control::Ready)) => go.store(true, Ordering::Relaxed),
                 Some(Ok(Control::Pace { period_us })) => incoming.peer_period_us = Some(period_us.clamp(1_000, 10_000_000)),
                 Some(Ok(Control::Refresh)) => {
                     if let Some(s) = &my_setup {
@@ -349,7 +336,7 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
             },
             _ = tick.tick() => {
                 let now = us(epoch);
-                if ready_at.is_none() && peer_ready && my_ready {
+                if ready_at.is_none() && my_ready && go.load(Ordering::Relaxed) {
                     tracing::debug!("QUIC when both setups are through: {:?}", conn.stats());
                     let u = conn.stats().udp_tx;
                     ready_at = Some((Instant::now(), u.bytes, u.datagrams, outbox.sent));
@@ -534,52 +521,57 @@ impl Incoming {
         }
     }
 
-    /// The peer's setup: the jitter buffer runs at its pace from now on.
-    fn setup(&mut self, bytes: Vec<u8>) -> Result<()> {
-        let fps = Setup::from_bytes(&open_setup(&bytes)?)?.fps();
-        let period = self.peer_period_us.map_or(1e6 / fps, |p| p as f64);
+    /// The peer's setup (parsed here, once, for its frame rate and for the decoder): the
+    /// jitter buffer runs at its pace from now on.
+    fn setup(&mut self, bytes: &[u8]) -> Result<()> {
+        let setup = Setup::from_bytes(&open_setup(bytes)?)?;
+        let period = self.peer_period_us.map_or(1e6 / setup.fps(), |p| p as f64);
         if self.jitter.is_none() {
             self.jitter = Some(JitterBuffer::new(JitterConfig::for_fps(1e6 / period)));
         }
-        let _ = self.to_screen.send(Inbound::Setup(bytes));
+        let _ = self.to_screen.send(Inbound::Setup(Box::new(setup)));
         Ok(())
     }
 
     /// One datagram; false if it does not parse. Nothing is taken before the setup.
     fn datagram(&mut self, d: &[u8], arrived: u64) -> bool {
-        let Some(jb) = self.jitter.as_mut() else {
+        if self.jitter.is_none() {
             return true;
-        };
+        }
         let Ok(p) = media::parse(d) else {
             return false;
         };
         let seq = media::extend(self.seq_hi, p.seq);
         let index = media::extend(self.index_hi, p.index);
-        let frames: Vec<(u64, u64, Vec<u8>)> = match p.body {
-            Body::Whole(b) => vec![(seq, index, b.to_vec())],
-            Body::Part { part, count, bytes } => self
-                .reasm
-                .add(seq, index, part, count, bytes)
-                .map(|f| vec![(seq, index, f)])
-                .unwrap_or_default(),
-            Body::Bundle(items) => items
-                .into_iter()
-                .enumerate()
-                .map(|(k, (off, b))| (seq + k as u64, index + off, b.to_vec()))
-                .collect(),
-        };
-        for (seq, index, bits) in frames {
-            self.seq_hi = self.seq_hi.max(seq);
-            self.index_hi = self.index_hi.max(index);
-            self.heard = true;
-            // The codec's own framing back on (QUIC vouched for the bytes).
-            let packet = frame_from_bits(seq as u8, &bits);
-            if self.arrivals.len() < 4096 {
-                self.arrivals.insert(seq, arrived);
+        match p.body {
+            Body::Whole(b) => self.frame(seq, index, b, arrived),
+            Body::Part { part, count, bytes } => {
+                if let Some(f) = self.reasm.add(seq, index, part, count, bytes) {
+                    self.frame(seq, index, &f, arrived);
+                }
             }
-            jb.push(arrived, seq, index, packet);
+            Body::Bundle(items) => {
+                for (k, (off, b)) in items.into_iter().enumerate() {
+                    self.frame(seq + k as u64, index + off, b, arrived);
+                }
+            }
         }
         true
+    }
+
+    /// One whole frame's bits into the jitter buffer.
+    fn frame(&mut self, seq: u64, index: u64, bits: &[u8], arrived: u64) {
+        let Some(jb) = self.jitter.as_mut() else {
+            return;
+        };
+        self.seq_hi = self.seq_hi.max(seq);
+        self.index_hi = self.index_hi.max(index);
+        self.heard = true;
+        if self.arrivals.len() < 4096 {
+            self.arrivals.insert(seq, arrived);
+        }
+        // The codec's own framing back on (QUIC vouched for the bytes).
+        jb.push(arrived, seq, index, frame_from_bits(seq as u8, bits));
     }
 
     fn next_seq(&self) -> u64 {

@@ -74,10 +74,11 @@ impl Screen for Nowhere {
 fn io(side: &Side) -> Result<(CallIo, CallOptions)> {
     let media = if side.input.to_ascii_lowercase().ends_with(".fcv") {
         let stream = crate::codec::fcv::read_file(Path::new(&side.input))?;
-        let setup = Setup::from_bytes(&open_setup(&stream.setup)?)?;
+        let fps = Setup::from_bytes(&open_setup(&stream.setup)?)?.fps();
         Media::Coded {
             stream,
-            period: Duration::from_secs_f64(1.0 / (setup.fps() * side.speed)),
+            fps,
+            period: Duration::from_secs_f64(1.0 / (fps * side.speed)),
             looped: side.looped,
         }
     } else {

@@ -406,12 +406,12 @@ pub fn refusal(e: quinn::ConnectionError, addr: SocketAddr) -> anyhow::Error {
         E::ConnectionClosed(c) if c.error_code == quinn::TransportErrorCode::CONNECTION_REFUSED => {
             anyhow!("{addr} refused the call: someone else is already in it")
         }
-        E::TransportError(t) if t.to_string().contains("certificate") => anyhow!(
-            "{addr}: its certificate does not match the pairing code (a wrong code, or someone in between)"
-        ),
-        E::ConnectionClosed(c) if format!("{c}").contains("certificate") => anyhow!(
-            "{addr}: its certificate does not match the pairing code (a wrong code, or someone in between)"
-        ),
+        // Our verifier's refusal surfaces as a TLS alert, locally or from the peer.
+        E::TransportError(_) | E::ConnectionClosed(_) if e.to_string().contains("certificate") => {
+            anyhow!(
+                "{addr}: its certificate does not match the pairing code (a wrong code, or someone in between)"
+            )
+        }
         E::TimedOut => anyhow!("{addr} stopped answering"),
         _ => anyhow!("call to {addr}: {e}"),
     }

@@ -93,7 +93,7 @@ impl Screen for Recorder {
 }
 
 pub(super) enum Inbound {
-    Setup(Vec<u8>),
+    Setup(Box<Setup>),
     Play {
         seq: u64,
         index: Option<u64>,
@@ -135,7 +135,7 @@ pub(super) fn receiver_pipeline(
     let mut lead_lost = 0u64;
     while let Ok(m) = rx.recv() {
         match m {
-            Inbound::Setup(bytes) => match Decoder::new(&bytes, renderer.clone()) {
+            Inbound::Setup(setup) => match Decoder::from_setup(*setup, renderer.clone()) {
                 Ok(d) => {
                     screen.start(&d.setup)?;
                     dec = Some(d);

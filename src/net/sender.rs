@@ -35,6 +35,8 @@ pub enum Media {
     /// so the rate does not adapt).
     Coded {
         stream: Stream,
+        /// The stream's own frame rate (its setup's), and the period it is sent at.
+        fps: f64,
         period: Duration,
         looped: bool,
     },
@@ -60,18 +62,51 @@ pub(super) struct SenderCounters {
     pub(super) media_bytes: AtomicU64,
 }
 
+/// What a sending pipeline shares with the network side: the queue of packets, the rate the
+/// network asks for, whether the peer can decode yet, and the counters.
+pub(super) struct ToNet {
+    pub(super) tx: mpsc::Sender<Outgoing>,
+    pub(super) rate: Arc<AtomicU32>,
+    pub(super) go: Arc<AtomicBool>,
+    pub(super) counters: Arc<SenderCounters>,
+}
+
+impl ToNet {
+    /// Gives a frame packet to the network side without waiting: a full queue drops it
+    /// (counted). False once the network side is gone.
+    fn hand_over(&self, index: u64, packet: Vec<u8>, times: SendTimes) -> bool {
+        self.counters
+            .media_bytes
+            .fetch_add(packet.len() as u64, Ordering::Relaxed);
+        match self.tx.try_send(Outgoing::Frame {
+            index,
+            packet,
+            times,
+        }) {
+            Ok(()) => true,
+            Err(mpsc::error::TrySendError::Full(_)) => {
+                self.counters.queue_full.fetch_add(1, Ordering::Relaxed);
+                true
+            }
+            Err(mpsc::error::TrySendError::Closed(_)) => false,
+        }
+    }
+
+    fn go(&self) -> bool {
+        self.go.load(Ordering::Relaxed)
+    }
+}
+
 /// Capture → analysis → coder, on the calling thread until the source ends or `stop`.
-#[allow(clippy::too_many_arguments)]
 pub(super) fn sender_pipeline(
     source: Box<dyn FrameSource>,
     info: SourceInfo,
     k: Box<dyn Kernels>,
-    opts: &CallOptions,
     model: FaceModel,
-    to_net: mpsc::Sender<Outgoing>,
-    (rate, go): (Arc<AtomicU32>, Arc<AtomicBool>),
-    counters: Arc<SenderCounters>,
+    opts: &CallOptions,
+    net: &ToNet,
 ) -> Result<()> {
+    let counters = &net.counters;
     let paced = source.info().clone();
     let period = Duration::from_secs_f64(paced.fps_den.max(1) as f64 / paced.fps_num.max(1) as f64);
     let cap = spawn_capture(source, 2, true);
@@ -116,7 +151,8 @@ pub(super) fn sender_pipeline(
                 }
                 let an = tracker.take_analysis()?;
                 let c = prepare(k.as_ref(), &an, &opts.encoder)?;
-                if to_net
+                if net
+                    .tx
                     .blocking_send(Outgoing::Setup(c.setup_packet.clone()))
                     .is_err()
                 {
@@ -126,11 +162,11 @@ pub(super) fn sender_pipeline(
                 continue;
             }
         };
-        if !go.load(Ordering::Relaxed) {
+        if !net.go() {
             counters.waiting.fetch_add(1, Ordering::Relaxed);
             continue;
         }
-        let target = f32::from_bits(rate.load(Ordering::Relaxed));
+        let target = f32::from_bits(net.rate.load(Ordering::Relaxed));
         if (target - c.kbps()).abs() > 0.05 {
             c.set_kbps(target);
         }
@@ -143,7 +179,7 @@ pub(super) fn sender_pipeline(
             encoded: us(opts.epoch),
             ..Default::default()
         };
-        if !hand_over(&to_net, &counters, rel, packet, times) {
+        if !net.hand_over(rel, packet, times) {
             break Ok(());
         }
     };
@@ -159,19 +195,17 @@ pub(super) fn coded_pipeline(
     period: Duration,
     looped: bool,
     opts: &CallOptions,
-    to_net: mpsc::Sender<Outgoing>,
-    go: Arc<AtomicBool>,
-    counters: Arc<SenderCounters>,
+    net: &ToNet,
 ) -> Result<()> {
     if stream.frames.is_empty() {
         anyhow::bail!("the stream has no frames");
     }
-    if to_net.blocking_send(Outgoing::Setup(stream.setup)).is_err() {
+    if net.tx.blocking_send(Outgoing::Setup(stream.setup)).is_err() {
         return Ok(());
     }
     // The stream starts from its first frame once the peer can decode it.
-    while !go.load(Ordering::Relaxed) {
-        if opts.stop.load(Ordering::Relaxed) || to_net.is_closed() {
+    while !net.go() {
+        if opts.stop.load(Ordering::Relaxed) || net.tx.is_closed() {
             return Ok(());
         }
         std::thread::sleep(Duration::from_millis(5));
@@ -198,35 +232,9 @@ pub(super) fn coded_pipeline(
             encoded: us(opts.epoch),
             ..Default::default()
         };
-        if !hand_over(&to_net, &counters, i, packet, times) {
+        if !net.hand_over(i, packet, times) {
             break;
         }
     }
     Ok(())
-}
-
-/// Gives a frame packet to the network side without waiting: a full queue drops it (counted).
-/// False once the network side is gone.
-fn hand_over(
-    to_net: &mpsc::Sender<Outgoing>,
-    counters: &SenderCounters,
-    index: u64,
-    packet: Vec<u8>,
-    times: SendTimes,
-) -> bool {
-    counters
-        .media_bytes
-        .fetch_add(packet.len() as u64, Ordering::Relaxed);
-    match to_net.try_send(Outgoing::Frame {
-        index,
-        packet,
-        times,
-    }) {
-        Ok(()) => true,
-        Err(mpsc::error::TrySendError::Full(_)) => {
-            counters.queue_full.fetch_add(1, Ordering::Relaxed);
-            true
-        }
-        Err(mpsc::error::TrySendError::Closed(_)) => false,
-    }
 }

@@ -51,7 +51,8 @@ pub struct ImpairedSocket {
     start: Instant,
     /// The fate generator, the delay line's order counter, the bottleneck.
     state: Mutex<(Rng, u64, Option<Bottleneck>)>,
-    line: mpsc::Sender<Delayed>,
+    /// The delay line (None: a clean socket, datagrams go straight out).
+    line: Option<mpsc::Sender<Delayed>>,
 }
 
 impl fmt::Debug for ImpairedSocket {
@@ -67,17 +68,19 @@ impl fmt::Debug for ImpairedSocket {
 pub fn bind(addr: SocketAddr, plan: &Impairment, seed: u64) -> io::Result<Arc<dyn AsyncUdpSocket>> {
     let std_sock = std::net::UdpSocket::bind(addr)?;
     let inner = TokioRuntime.wrap_udp_socket(std_sock)?;
+    let line = (!plan.is_clean()).then(|| delay_line(inner.clone()));
+    Ok(Arc::new(ImpairedSocket {
+        inner,
+        plan: plan.clone(),
+        start: Instant::now(),
+        state: Mutex::new((Rng::new(seed), 0, Bottleneck::new(plan))),
+        line,
+    }))
+}
+
+/// The task sending delayed datagrams when they fall due, earliest first.
+fn delay_line(out: Arc<dyn AsyncUdpSocket>) -> mpsc::Sender<Delayed> {
     let (tx, mut rx) = mpsc::channel::<Delayed>(DELAY_LINE);
-    if plan.is_clean() {
-        return Ok(Arc::new(ImpairedSocket {
-            inner,
-            plan: plan.clone(),
-            start: Instant::now(),
-            state: Mutex::new((Rng::new(seed), 0, None)),
-            line: tx,
-        }));
-    }
-    let out = inner.clone();
     tokio::spawn(async move {
         let mut heap = BinaryHeap::new();
         loop {
@@ -112,13 +115,7 @@ pub fn bind(addr: SocketAddr, plan: &Impairment, seed: u64) -> io::Result<Arc<dy
             }
         }
     });
-    Ok(Arc::new(ImpairedSocket {
-        inner,
-        plan: plan.clone(),
-        start: Instant::now(),
-        state: Mutex::new((Rng::new(seed), 0, Bottleneck::new(plan))),
-        line: tx,
-    }))
+    tx
 }
 
 impl AsyncUdpSocket for ImpairedSocket {
@@ -136,34 +133,35 @@ impl AsyncUdpSocket for ImpairedSocket {
             segment_size: t.segment_size,
             src_ip: t.src_ip,
         };
-        if self.plan.is_clean() {
+        let Some(line) = &self.line else {
             return self.inner.try_send(t);
-        }
-        let now = Instant::now();
-        let fates: Vec<std::time::Duration> = {
-            let mut s = self.state.lock().unwrap_or_else(|e| e.into_inner());
-            let at = now - self.start;
-            let fates = self.plan.fate(at, &mut s.0);
-            // The bottleneck sits at the sender's end of the path: queue, then the delays.
-            match s.2.as_mut() {
-                None => fates,
-                Some(b) => fates
-                    .into_iter()
-                    .filter_map(|d| b.admit(at, t.contents.len()).map(|done| done - at + d))
-                    .collect(),
-            }
         };
-        for d in fates {
+        let now = Instant::now();
+        // (delay, order in the line) of each copy that survives.
+        let fates: Vec<(std::time::Duration, u64)> = {
+            let mut s = self.state.lock().unwrap_or_else(|e| e.into_inner());
+            let (rng, order, bottleneck) = &mut *s;
+            let at = now - self.start;
+            self.plan
+                .fate(at, rng)
+                .into_iter()
+                // The bottleneck sits at the sender's end of the path: queue, then the delays.
+                .filter_map(|d| match bottleneck.as_mut() {
+                    None => Some(d),
+                    Some(b) => b.admit(at, t.contents.len()).map(|done| done - at + d),
+                })
+                .map(|d| {
+                    *order += 1;
+                    (d, *order)
+                })
+                .collect()
+        };
+        for (d, order) in fates {
             if d.is_zero() {
                 let _ = self.inner.try_send(t);
                 continue;
             }
-            let order = {
-                let mut s = self.state.lock().unwrap_or_else(|e| e.into_inner());
-                s.1 += 1;
-                s.1
-            };
-            let _ = self.line.try_send(Delayed {
+            let _ = line.try_send(Delayed {
                 due: now + d,
                 order,
                 to: t.destination,
