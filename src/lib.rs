@@ -5,6 +5,8 @@ pub mod analysis;
 pub mod capture;
 pub mod codec;
 pub mod gpu;
+pub mod live;
 pub mod model;
 pub mod net;
 pub mod render;
+pub mod ui;

@@ -14,11 +14,78 @@ use std::path::PathBuf;
 #[command(
     name = "facecall",
     version,
-    about = "Model-based face videophone (Yin 2000) — analysis stage"
+    about = "Model-based face videophone (Yin 2000): with no command, the desktop app"
 )]
 struct Cli {
     #[command(subcommand)]
-    cmd: Command,
+    cmd: Option<Command>,
+}
+
+/// The desktop app's options (`facecall app`, `facecall preview`).
+#[derive(Args, Clone)]
+struct AppArgs {
+    /// A clip to use as the camera (.y4m or frames); default: the first camera, or the sample
+    /// clip when there is none.
+    #[arg(long)]
+    input: Option<PathBuf>,
+    /// Use the software Vulkan adapter (Mesa lavapipe) for the window.
+    #[arg(long)]
+    software_adapter: bool,
+    /// Run the analysis on the window's GPU (default: when it is a real GPU, not lavapipe).
+    #[arg(long, conflicts_with = "cpu")]
+    gpu_compute: bool,
+    /// Run the analysis on the CPU references.
+    #[arg(long)]
+    cpu: bool,
+    /// The person's face model (default: person.fcm in the platform's data directory).
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// Listen for a call straight away on PORT or ADDR:PORT (prints the code as JSON).
+    #[arg(long, conflicts_with = "call")]
+    listen: Option<String>,
+    /// Call CODE@HOST:PORT straight away.
+    #[arg(long)]
+    call: Option<String>,
+    /// Target bitrate, kbit/s.
+    #[arg(long)]
+    kbps: Option<f32>,
+    /// Face frames the coder learns from before it codes.
+    #[arg(long)]
+    train_frames: Option<usize>,
+    /// Save a screenshot of the window to this PNG after --screenshot-after seconds.
+    #[arg(long)]
+    screenshot: Option<PathBuf>,
+    #[arg(long, default_value_t = 20.0)]
+    screenshot_after: f64,
+    /// Close the window after this many seconds (scripted runs).
+    #[arg(long)]
+    exit_after: Option<f64>,
+    /// Ignore the remembered settings.
+    #[arg(long)]
+    fresh: bool,
+}
+
+fn app(a: AppArgs, start: facecall::ui::Start) -> anyhow::Result<()> {
+    let opts = facecall::ui::AppOptions {
+        start,
+        input: a.input,
+        model_path: a.model,
+        listen: a.listen,
+        dial: a.call,
+        train_frames: a.train_frames,
+        kbps: a.kbps,
+        screenshot: a.screenshot.map(|p| (p, a.screenshot_after)),
+        exit_after: a.exit_after,
+        gpu_compute: if a.cpu {
+            Some(false)
+        } else if a.gpu_compute {
+            Some(true)
+        } else {
+            None
+        },
+        fresh: a.fresh,
+    };
+    facecall::ui::run(opts, a.software_adapter)
 }
 
 #[derive(Args, Clone, Copy)]
@@ -198,6 +265,11 @@ enum Command {
     /// A call: `--listen [ADDR:]PORT` waits for one caller and prints the pairing code;
     /// `CODE@HOST:PORT` calls. Each side sends its own face and shows the other's.
     Call(CallArgs),
+    /// The desktop app: self view, loopback preview, enrollment, calls, live stats.
+    App(AppArgs),
+    /// The desktop app, opened into the loopback preview: your face encoded and decoded side
+    /// by side at the chosen bitrate.
+    Preview(AppArgs),
     /// Scores a recording (a call's, a decode's) against the clip it shows: PSNR-Y, SSIM-Y
     /// and the thesis SNR over the whole frame and, with reference landmarks, the face.
     Compare {
@@ -321,15 +393,8 @@ fn kernels(b: Backend) -> anyhow::Result<Box<dyn Kernels>> {
     Ok(b.choice().kernels()?)
 }
 
-/// The embedded default source: assets/sample_cap12.y4m beside the working directory or the
-/// crate the binary was built from.
 fn default_clip() -> anyhow::Result<PathBuf> {
-    let rel = PathBuf::from("assets/sample_cap12.y4m");
-    let built = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(&rel);
-    [rel, built]
-        .into_iter()
-        .find(|p| p.exists())
-        .context("no input given and the sample clip assets/sample_cap12.y4m is missing")
+    Ok(capture::sample_clip()?)
 }
 
 fn parse_camera(s: &str) -> anyhow::Result<CameraMode> {
@@ -388,7 +453,17 @@ fn print_score_header() {
 
 fn run() -> anyhow::Result<()> {
     let cli = Cli::parse();
-    match cli.cmd {
+    let Some(cmd) = cli.cmd else {
+        #[derive(Parser)]
+        struct Defaults {
+            #[command(flatten)]
+            a: AppArgs,
+        }
+        return app(Defaults::parse_from(["facecall"]).a, facecall::ui::Start::Home);
+    };
+    match cmd {
+        Command::App(a) => app(a, facecall::ui::Start::Home)?,
+        Command::Preview(a) => app(a, facecall::ui::Start::Preview)?,
         Command::Enroll {
             video,
             front,
@@ -1244,25 +1319,8 @@ struct CallArgs {
 }
 
 /// `[ADDR:]PORT` -> a socket address (all interfaces when only a port is given).
-fn listen_addr(s: &str) -> anyhow::Result<std::net::SocketAddr> {
-    if let Ok(port) = s.parse::<u16>() {
-        return Ok(std::net::SocketAddr::from(([0, 0, 0, 0], port)));
-    }
-    s.parse()
-        .with_context(|| format!("--listen {s}: expected PORT or ADDR:PORT"))
-}
-
-/// The address other machines reach this one at (the route to the internet's source
-/// address; nothing is sent).
-fn outward_ip() -> Option<std::net::IpAddr> {
-    let s = std::net::UdpSocket::bind("0.0.0.0:0").ok()?;
-    s.connect("192.0.2.1:9").ok()?;
-    s.local_addr().ok().map(|a| a.ip())
-}
-
 fn call(a: CallArgs) -> anyhow::Result<()> {
     use facecall::net::headless::{dial, listen, Side};
-    use std::net::ToSocketAddrs;
     if !(a.kbps.is_finite() && a.kbps > 0.0) {
         anyhow::bail!("--kbps must be a positive number");
     }
@@ -1316,14 +1374,14 @@ fn call(a: CallArgs) -> anyhow::Result<()> {
         });
         match (&a.listen, &a.target) {
             (Some(l), _) => {
-                let addr = listen_addr(l)?;
+                let addr = facecall::net::link::parse_listen(l)?;
                 listen(&side, addr, None, Some(stop.clone()), |bound, code| {
                     println!(
                         "{}",
                         serde_json::json!({"listening": bound.to_string(), "code": code.to_string()})
                     );
                     let host = if bound.ip().is_unspecified() {
-                        outward_ip().unwrap_or(bound.ip())
+                        facecall::net::link::outward_ip().unwrap_or(bound.ip())
                     } else {
                         bound.ip()
                     };
@@ -1335,15 +1393,7 @@ fn call(a: CallArgs) -> anyhow::Result<()> {
                 .await
             }
             (None, Some(t)) => {
-                let (code, host) = t.rsplit_once('@').with_context(|| {
-                    format!("'{t}': expected CODE@HOST:PORT, as the listener printed it")
-                })?;
-                let code = facecall::net::pairing::PairingCode::parse(code)?;
-                let addr = host
-                    .to_socket_addrs()
-                    .with_context(|| format!("'{host}': not a HOST:PORT"))?
-                    .next()
-                    .with_context(|| format!("'{host}': no address"))?;
+                let (code, addr) = facecall::net::link::parse_peer(t)?;
                 eprintln!("call: calling {addr}");
                 dial(&side, &code, addr, None, Some(stop.clone())).await
             }

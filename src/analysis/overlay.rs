@@ -297,26 +297,44 @@ fn draw_features(
     fs: &super::templates::FeatureSet,
     tf: &dyn Fn(f32, f32) -> (f32, f32),
 ) {
+    for c in feature_curves(fs) {
+        polyline(img, &c.points, tf, c.colour);
+    }
+}
+
+/// A fitted template's outline in image coordinates, in its overlay colour.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Curve {
+    pub points: Vec<(f32, f32)>,
+    pub colour: [u8; 3],
+}
+
+/// The fitted templates as curves: irises, lids, brows, lips (dimmed when the mouth fit was
+/// rejected), nostrils, nose sides, chin.
+pub fn feature_curves(fs: &super::templates::FeatureSet) -> Vec<Curve> {
     let sample = |n: usize, f: &dyn Fn(f32) -> (f32, f32)| -> Vec<(f32, f32)> {
         (0..=n).map(|i| f(i as f32 / n as f32)).collect()
     };
+    let mut out = Vec::new();
+    let mut push = |points, colour| out.push(Curve { points, colour });
     for e in &fs.eyes {
         let i = e.iris;
         let circle = sample(40, &|t| {
             let a = t * std::f32::consts::TAU;
             (i.x + i.r * a.cos(), i.y + i.r * a.sin())
         });
-        polyline(img, &circle, tf, YELLOW);
+        push(circle, YELLOW);
         let l = e.lids;
         for upper in [true, false] {
-            let c = sample(24, &|t| l.lid_point(upper, (2.0 * t - 1.0) * l.w));
-            polyline(img, &c, tf, GREEN);
+            push(
+                sample(24, &|t| l.lid_point(upper, (2.0 * t - 1.0) * l.w)),
+                GREEN,
+            );
         }
     }
     for b in fs.brows.iter().flatten() {
         for depth in [0.0, 1.0] {
-            let c = sample(12, &|t| b.point(t, depth));
-            polyline(img, &c, tf, [255, 150, 30]);
+            push(sample(12, &|t| b.point(t, depth)), [255, 150, 30]);
         }
     }
     if let Some(m) = &fs.mouth {
@@ -327,21 +345,78 @@ fn draw_features(
             [140, 60, 140]
         };
         for c in 0..n {
-            let pts = sample(24, &|t| m.curve_point(c, (2.0 * t - 1.0) * m.l));
-            polyline(img, &pts, tf, col);
+            push(sample(24, &|t| m.curve_point(c, (2.0 * t - 1.0) * m.l)), col);
         }
     }
     for n in fs.nostrils.iter().flatten() {
-        polyline(img, &n.outline(24), tf, [40, 230, 230]);
+        push(n.outline(24), [40, 230, 230]);
     }
     for s in fs.sides.iter().flatten() {
-        let c = sample(12, &|t| s.point(t));
-        polyline(img, &c, tf, [40, 230, 230]);
+        push(sample(12, &|t| s.point(t)), [40, 230, 230]);
     }
     if let Some(c) = &fs.chin {
         for side in [-1.0, 1.0] {
-            let pts = sample(16, &|t| c.point(side, t));
-            polyline(img, &pts, tf, [255, 255, 255]);
+            push(sample(16, &|t| c.point(side, t)), [255, 255, 255]);
+        }
+    }
+    out
+}
+
+/// A frame of this side's as analysed: what the self view shows.
+#[derive(Clone, Debug)]
+pub struct Seen {
+    /// Capture index, counted from the first frame.
+    pub index: u64,
+    pub image: std::sync::Arc<RgbaImage>,
+    pub marks: Marks,
+    /// The adapted mesh's vertices in the frame (None: no face tracked).
+    pub mesh: Option<Vec<glam::Vec2>>,
+}
+
+/// What the self view draws over a frame, as plain data (the UI draws it with its own
+/// painter; nothing here knows of it).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Marks {
+    /// The tracked head box [left, top, right, bottom].
+    pub head: Option<[i32; 4]>,
+    /// The organ windows, each in its colour.
+    pub windows: Vec<([i32; 4], [u8; 3])>,
+    pub curves: Vec<Curve>,
+    /// The iBUG-68 points the templates measure.
+    pub points: Vec<(f32, f32)>,
+    /// The thesis's 27 fiducial points (those found).
+    pub fiducials: Vec<(f32, f32)>,
+}
+
+impl Marks {
+    pub fn of(a: &FrameAnalysis) -> Self {
+        let windows = a
+            .loc
+            .as_ref()
+            .map(|l| {
+                ORGANS
+                    .iter()
+                    .map(|&o| {
+                        let r = l.windows.get(o);
+                        ([r.left, r.top, r.right, r.bottom], organ_colour(o))
+                    })
+                    .collect()
+            })
+            .unwrap_or_default();
+        let (curves, points, fiducials) = match &a.features {
+            Some(fs) => (
+                feature_curves(fs),
+                fs.points.values().copied().collect(),
+                fs.fiducial_points.iter().flatten().copied().collect(),
+            ),
+            None => Default::default(),
+        };
+        Self {
+            head: a.record.head,
+            windows,
+            curves,
+            points,
+            fiducials,
         }
     }
 }

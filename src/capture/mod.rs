@@ -158,6 +158,16 @@ impl CaptureError {
 /// - a path ending in `.y4m` -> [`Y4mReader`];
 /// - a directory, or a glob pattern such as `shots/*.png` -> [`ImageSequence`] at
 ///   [`DEFAULT_FPS`].
+/// The embedded default source: `assets/sample_cap12.y4m` beside the working directory or in
+/// the crate the binary was built from.
+pub fn sample_clip() -> Result<std::path::PathBuf, CaptureError> {
+    let rel = std::path::PathBuf::from("assets/sample_cap12.y4m");
+    let built = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(&rel);
+    [rel, built].into_iter().find(|p| p.exists()).ok_or_else(|| {
+        CaptureError::NotFound("the sample clip assets/sample_cap12.y4m".into())
+    })
+}
+
 pub fn open_source(spec: &str) -> Result<Box<dyn FrameSource>, CaptureError> {
     if spec == "camera" {
         return Ok(Box::new(CameraSource::open(None)?));

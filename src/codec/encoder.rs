@@ -111,6 +111,7 @@ pub struct Tracker {
     textures: Vec<Option<Vec<Vec<f32>>>>,
     frames: usize,
     start: Instant,
+    marks: crate::analysis::overlay::Marks,
     pub keep: bool,
 }
 
@@ -144,6 +145,7 @@ impl Tracker {
             textures: Vec::new(),
             frames: 0,
             start: Instant::now(),
+            marks: Default::default(),
             keep: true,
         })
     }
@@ -151,6 +153,12 @@ impl Tracker {
     /// Frames tracked so far.
     pub fn frames(&self) -> usize {
         self.frames
+    }
+
+    /// The last frame's head box, organ windows and fitted templates (the self view's
+    /// overlays).
+    pub fn marks(&self) -> &crate::analysis::overlay::Marks {
+        &self.marks
     }
 
     pub fn has_reference(&self) -> bool {
@@ -178,6 +186,7 @@ impl Tracker {
         let i = self.frames;
         self.frames += 1;
         let a = self.analyzer.process(k, rgba, i as u64);
+        self.marks = crate::analysis::overlay::Marks::of(&a);
         let adapted = a.features.as_ref().and_then(|f| {
             self.adapter.track(
                 k,

@@ -25,6 +25,7 @@ use super::jitter::{JitterBuffer, JitterConfig, Playout};
 use super::link::{read_control, write_control, Session, CLOSE_BYE};
 use super::media::{self, Body, Reassembler};
 use super::rate::{PathSample, RateControl};
+use super::watch::{Phase, Watch};
 use super::receiver::{receiver_pipeline, FromScreen, Inbound, ScreenCounters};
 pub use super::receiver::{Recorder, Screen, Shown};
 use super::report::{us, QuicFrames};
@@ -50,6 +51,8 @@ pub struct CallOptions {
     pub stop: Arc<AtomicBool>,
     /// Frames a datagram may carry (1: each frame on its own, the lowest latency).
     pub bundle: usize,
+    /// The app's live view of the call and its bitrate slider (None: headless).
+    pub watch: Option<Arc<Watch>>,
 }
 
 /// The pipelines' ends: the camera (or a replayed clip) and the GPU work of each direction.
@@ -228,6 +231,8 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
     let mut closed_reason: Option<String> = None;
     let mut peer_queue_ms = 0u32;
     report.lowest_target_kbps = user_kbps as f64;
+    let mut user_kbps_now = user_kbps;
+    let mut live = LiveSampler::default();
 
     loop {
         if local_done && !bye_sent {
@@ -356,6 +361,23 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
                 if last_rate.elapsed() >= Duration::from_millis(250) {
                     last_rate = Instant::now();
                     let st = conn.stats();
+                    if let Some(w) = &opts.watch {
+                        if (w.kbps() - user_kbps_now).abs() > 0.01 {
+                            user_kbps_now = w.kbps();
+                            rc.set_user(user_kbps_now);
+                        }
+                        let phase = if ready_at.is_some() {
+                            Phase::Connected
+                        } else if my_setup.is_some() {
+                            Phase::WaitingForPeer
+                        } else {
+                            Phase::Training {
+                                faces: send_counters.faces.load(Ordering::Relaxed),
+                                needed: opts.train_frames as u64,
+                            }
+                        };
+                        live.sample(w, phase, &st, outbox.sent, &screen_counters, &send_counters, incoming.delay_us());
+                    }
                     let t = rc.update(now, &PathSample {
                         rtt_us: st.path.rtt.as_micros() as u64,
                         cwnd_bytes: st.path.cwnd,
@@ -364,6 +386,9 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
                         rtt_excess_ms: st.path.rtt.saturating_sub(st.path.min_rtt).as_millis() as u32,
                     });
                     rate.store(t.to_bits(), Ordering::Relaxed);
+                    if let Some(w) = &opts.watch {
+                        w.update(|s| s.target_kbps = t as f64);
+                    }
                     report.lowest_target_kbps = report.lowest_target_kbps.min(t as f64);
                 }
                 // The receiver's view every few seconds; four times a second while a queue shows,
@@ -475,8 +500,67 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
     report.skipped_network_queue = send_counters.queue_full.load(Ordering::Relaxed);
     report.send_times = std::mem::take(&mut outbox.log);
     report.recv_times = recv_times;
+    if let Some(w) = &opts.watch {
+        w.update(|s| s.phase = Phase::Ended);
+    }
     report.ended = ended;
     Ok(report)
+}
+
+/// The previous sample the live figures are differences from.
+#[derive(Default)]
+struct LiveSampler {
+    last: Option<(Instant, u64, u64, u64, u64, u64)>,
+}
+
+impl LiveSampler {
+    /// Updates `w` at most twice a second from the connection's and the pipelines' counters.
+    #[allow(clippy::too_many_arguments)]
+    fn sample(
+        &mut self,
+        w: &Watch,
+        phase: Phase,
+        st: &quinn::ConnectionStats,
+        sent: u64,
+        screen: &ScreenCounters,
+        sender: &SenderCounters,
+        _delay_us: u64,
+    ) {
+        let now = Instant::now();
+        let received = screen.received.load(Ordering::Relaxed);
+        let concealed = screen.concealed.load(Ordering::Relaxed);
+        let cur = (now, st.udp_tx.bytes, st.udp_rx.bytes, sent, received, concealed);
+        let Some(prev) = self.last else {
+            self.last = Some(cur);
+            return;
+        };
+        let dt = now.duration_since(prev.0).as_secs_f64();
+        if dt < 0.5 {
+            return;
+        }
+        self.last = Some(cur);
+        let shown = (received - prev.4) + (concealed - prev.5);
+        let ms = |a: &std::sync::atomic::AtomicU64| a.load(Ordering::Relaxed) as f64 / 1e3;
+        w.update(|s| {
+            s.phase = phase;
+            s.rtt_ms = st.path.rtt.as_secs_f64() * 1e3;
+            s.kbps_sent = (cur.1 - prev.1) as f64 * 8.0 / dt / 1e3;
+            s.kbps_received = (cur.2 - prev.2) as f64 * 8.0 / dt / 1e3;
+            s.fps_sent = (cur.3 - prev.3) as f64 / dt;
+            s.fps_received = (received - prev.4) as f64 / dt;
+            s.loss = if shown > 0 {
+                (concealed - prev.5) as f64 / shown as f64
+            } else {
+                0.0
+            };
+            s.concealed = concealed;
+            s.dropped = sender.queue_full.load(Ordering::Relaxed)
+                + sender.capture_dropped.load(Ordering::Relaxed);
+            s.analysis_ms = ms(&sender.analysis_us);
+            s.encode_ms = ms(&sender.encode_us);
+            s.decode_ms = ms(&screen.decode_us);
+        });
+    }
 }
 
 fn spawn_setup(conn: quinn::Connection, bytes: Vec<u8>) {

@@ -108,6 +108,7 @@ fn io(side: &Side) -> Result<(CallIo, CallOptions)> {
         epoch: Instant::now(),
         stop: Arc::new(AtomicBool::new(false)),
         bundle: side.bundle,
+        watch: None,
     };
     Ok((io, opts))
 }

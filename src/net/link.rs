@@ -394,6 +394,40 @@ pub async fn connect(code: &PairingCode, addr: SocketAddr, cfg: &LinkConfig) -> 
 }
 
 /// One line for why a call did not go through.
+/// `PORT` (on every interface) or `ADDR:PORT`.
+pub fn parse_listen(s: &str) -> Result<SocketAddr> {
+    if let Ok(port) = s.trim().parse::<u16>() {
+        return Ok(SocketAddr::from(([0, 0, 0, 0], port)));
+    }
+    s.trim()
+        .parse()
+        .with_context(|| format!("{s}: expected PORT or ADDR:PORT"))
+}
+
+/// The address other machines reach this one at (the route to the internet's source
+/// address; nothing is sent).
+pub fn outward_ip() -> Option<std::net::IpAddr> {
+    let s = std::net::UdpSocket::bind("0.0.0.0:0").ok()?;
+    s.connect("192.0.2.1:9").ok()?;
+    s.local_addr().ok().map(|a| a.ip())
+}
+
+/// `CODE@HOST:PORT`, as a listener prints it: the code checked, the host looked up.
+pub fn parse_peer(s: &str) -> Result<(PairingCode, SocketAddr)> {
+    use std::net::ToSocketAddrs;
+    let (code, host) = s
+        .trim()
+        .rsplit_once('@')
+        .with_context(|| format!("'{s}': expected CODE@HOST:PORT, as the listener printed it"))?;
+    let code = PairingCode::parse(code)?;
+    let addr = host
+        .to_socket_addrs()
+        .with_context(|| format!("'{host}': not a HOST:PORT"))?
+        .next()
+        .with_context(|| format!("'{host}': no address"))?;
+    Ok((code, addr))
+}
+
 pub fn refusal(e: quinn::ConnectionError, addr: SocketAddr) -> anyhow::Error {
     use quinn::ConnectionError as E;
     match &e {

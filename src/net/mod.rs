@@ -16,3 +16,4 @@ pub mod receiver;
 pub mod report;
 pub mod sender;
 pub mod socket;
+pub mod watch;

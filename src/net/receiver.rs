@@ -116,6 +116,8 @@ pub(super) struct ScreenCounters {
     pub(super) concealed: AtomicU64,
     pub(super) damaged: AtomicU64,
     pub(super) skipped: AtomicU64,
+    /// The last frame's decode and render time, µs.
+    pub(super) decode_us: AtomicU64,
 }
 
 /// Decode → screen, on the calling thread until `End`.
@@ -189,6 +191,7 @@ pub(super) fn receiver_pipeline(
                     counters.first_index.store(index, Ordering::Relaxed);
                 }
                 last_index = Some(index);
+                let decoding = us(epoch);
                 let (img, concealed) = match packet.map(|p| d.frame(k.as_ref(), &p)) {
                     Some(Ok((_, img))) => {
                         bad_run = 0;
@@ -206,6 +209,9 @@ pub(super) fn receiver_pipeline(
                     None => (d.hold(), true),
                 };
                 let decoded = us(epoch);
+                counters
+                    .decode_us
+                    .store(decoded.saturating_sub(decoding), Ordering::Relaxed);
                 if concealed {
                     counters.concealed.fetch_add(1, Ordering::Relaxed);
                 } else {

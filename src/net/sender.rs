@@ -12,6 +12,7 @@ use tokio::sync::mpsc;
 
 use super::call::CallOptions;
 use super::report::{us, SendTimes};
+use crate::analysis::overlay::Seen;
 use crate::capture::{spawn_capture, FrameSource, SourceInfo};
 use crate::codec::encoder::{prepare, FrameCoder, Tracker};
 use crate::codec::fcv::Stream;
@@ -60,6 +61,11 @@ pub(super) struct SenderCounters {
     pub(super) queue_full: AtomicU64,
     pub(super) capture_dropped: AtomicU64,
     pub(super) media_bytes: AtomicU64,
+    /// Face frames the coder has to train on so far, and the last frame's analysis and
+    /// coding times (µs): the app's live figures.
+    pub(super) faces: AtomicU64,
+    pub(super) analysis_us: AtomicU64,
+    pub(super) encode_us: AtomicU64,
 }
 
 /// What a sending pipeline shares with the network side: the queue of packets, the rate the
@@ -135,6 +141,23 @@ pub(super) fn sender_pipeline(
         let capture = (t0 + period * rel as u32).saturating_duration_since(opts.epoch);
         let mesh = tracker.track(k.as_ref(), &frame.rgba)?;
         let analysed = us(opts.epoch);
+        counters
+            .analysis_us
+            .store(analysed.saturating_sub(picked), Ordering::Relaxed);
+        counters
+            .faces
+            .store(tracker.kept_faces() as u64, Ordering::Relaxed);
+        if let Some(w) = &opts.watch {
+            w.show_self(|| Seen {
+                index: rel,
+                image: Arc::new(
+                    image::RgbaImage::from_raw(frame.width, frame.height, frame.rgba.clone())
+                        .unwrap_or_default(),
+                ),
+                marks: tracker.marks().clone(),
+                mesh: mesh.clone(),
+            });
+        }
         let c = match coder.as_mut() {
             Some(c) => c,
             None => {
@@ -172,6 +195,9 @@ pub(super) fn sender_pipeline(
         }
         let packet = c.code(k.as_ref(), coded, &frame.rgba, mesh.as_deref())?;
         coded += 1;
+        counters
+            .encode_us
+            .store(us(opts.epoch).saturating_sub(analysed), Ordering::Relaxed);
         let times = SendTimes {
             capture: capture.as_micros() as u64,
             picked,

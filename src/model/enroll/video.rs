@@ -34,6 +34,17 @@ pub fn enroll_video(
     src: &mut dyn FrameSource,
     max_frames: usize,
 ) -> Result<VideoEnrollment> {
+    enroll_video_watched(k, src, max_frames, &mut |_, _| {})
+}
+
+/// [`enroll_video`], showing each frame and its analysis to `watch` (the app's guided
+/// enrollment draws them).
+pub fn enroll_video_watched(
+    k: &dyn Kernels,
+    src: &mut dyn FrameSource,
+    max_frames: usize,
+    watch: &mut dyn FnMut(&crate::capture::Frame, &crate::analysis::FrameAnalysis),
+) -> Result<VideoEnrollment> {
     let info = src.info().clone();
     let mut analyzer = Analyzer::new(info.width, info.height);
     if info.fps_num > 0 && info.fps_den > 0 {
@@ -50,6 +61,7 @@ pub fn enroll_video(
             bail!("{}: frame {i} changes size", info.description);
         }
         let a = analyzer.process(k, &frame.rgba, i);
+        watch(&frame, &a);
         if let Some(f) = &a.features {
             if NEEDED
                 .iter()

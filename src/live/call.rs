@@ -1,0 +1,213 @@
+//! A call from the app: listen (and show the pairing code) or dial a `CODE@HOST:PORT`, then
+//! the same `net::call::run` as `facecall call`, on a tokio runtime of its own thread, with
+//! this side's analysed frames and the other person's decoded ones handed to the UI.
+
+use std::net::SocketAddr;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::Result;
+use crossbeam_channel as cb;
+use image::RgbaImage;
+
+use super::{Compute, Event, Events, Latest, Source};
+use crate::analysis::overlay::Seen;
+use crate::codec::encoder::EncoderConfig;
+use crate::net::call::{self, CallIo, CallOptions, Media, Screen, Shown};
+use crate::net::link::{self, LinkConfig, Listener};
+use crate::net::pairing::PairingCode;
+use crate::net::watch::{LiveStats, Watch};
+use crate::model::FaceModel;
+
+#[derive(Clone, Debug)]
+pub enum Role {
+    Listen(SocketAddr),
+    Dial { code: PairingCode, addr: SocketAddr },
+}
+
+#[derive(Clone, Debug)]
+pub struct CallConfig {
+    pub source: Source,
+    pub kbps: f32,
+    pub train_frames: usize,
+    pub model: FaceModel,
+    pub compute: Compute,
+    pub link: LinkConfig,
+}
+
+/// A running call; dropping it hangs up.
+pub struct AppCall {
+    pub seen: Latest<Seen>,
+    pub remote: Latest<Arc<RgbaImage>>,
+    pub events: cb::Receiver<Event>,
+    watch: Arc<Watch>,
+    stop: Arc<AtomicBool>,
+    started: Instant,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+/// The other person's frames, to the UI's slot.
+struct ToUi(Latest<Arc<RgbaImage>>);
+
+impl Screen for ToUi {
+    fn show(&mut self, img: &RgbaImage, _: Shown) -> Result<()> {
+        self.0.put(Arc::new(img.clone()));
+        Ok(())
+    }
+}
+
+impl AppCall {
+    pub fn start(role: Role, cfg: CallConfig) -> Result<Self> {
+        let (events, rx) = Events::channel();
+        let seen = Latest::default();
+        let remote = Latest::default();
+        let (self_tx, self_rx) = cb::bounded::<Seen>(1);
+        let watch = Arc::new(Watch::new(cfg.kbps, Some(self_tx)));
+        let stop = Arc::new(AtomicBool::new(false));
+        // The self view's frames, from the sender's channel into the UI's slot.
+        {
+            let seen = seen.clone();
+            std::thread::Builder::new()
+                .name("call-self-view".into())
+                .spawn(move || {
+                    for s in self_rx {
+                        seen.put(s);
+                    }
+                })?;
+        }
+        let thread = {
+            let (remote, watch, stop) = (remote.clone(), watch.clone(), stop.clone());
+            super::spawn("call", events, move |ev| {
+                let rt = tokio::runtime::Builder::new_multi_thread()
+                    .worker_threads(2)
+                    .enable_all()
+                    .build()?;
+                let r = rt.block_on(run(role, cfg, remote, watch.clone(), stop, ev));
+                // The self-view channel closes with the watch's last user.
+                drop(watch);
+                r
+            })?
+        };
+        Ok(Self {
+            seen,
+            remote,
+            events: rx,
+            watch,
+            stop,
+            started: Instant::now(),
+            thread: Some(thread),
+        })
+    }
+
+    pub fn set_kbps(&self, kbps: f32) {
+        self.watch.set_kbps(kbps);
+    }
+
+    pub fn stats(&self) -> LiveStats {
+        self.watch.stats()
+    }
+
+    /// Seconds since the call was started (the plots' clock).
+    pub fn elapsed(&self) -> f64 {
+        self.started.elapsed().as_secs_f64()
+    }
+
+    pub fn hang_up(&self) {
+        self.stop.store(true, Ordering::Relaxed);
+    }
+}
+
+impl Drop for AppCall {
+    fn drop(&mut self) {
+        self.hang_up();
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+async fn stopped(stop: &AtomicBool) {
+    while !stop.load(Ordering::Relaxed) {
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+async fn run(
+    role: Role,
+    cfg: CallConfig,
+    remote: Latest<Arc<RgbaImage>>,
+    watch: Arc<Watch>,
+    stop: Arc<AtomicBool>,
+    ev: &Events,
+) -> Result<()> {
+    let session = match role {
+        Role::Listen(addr) => {
+            let l = Listener::bind(addr, &cfg.link)?;
+            ev.send(Event::Listening {
+                addr: l.addr,
+                code: l.code.to_string(),
+            });
+            tokio::select! {
+                s = l.accept() => s?,
+                _ = stopped(&stop) => {
+                    ev.send(Event::Ended("stopped listening".into()));
+                    return Ok(());
+                }
+            }
+        }
+        Role::Dial { code, addr } => {
+            ev.send(Event::Note(format!("calling {addr}")));
+            tokio::select! {
+                s = link::connect(&code, addr, &cfg.link) => s?,
+                _ = stopped(&stop) => {
+                    ev.send(Event::Ended("call cancelled".into()));
+                    return Ok(());
+                }
+            }
+        }
+    };
+    ev.send(Event::Note("connected: learning your face".into()));
+    let (source, codec_info) = match cfg.source.open() {
+        Ok(s) => s,
+        Err(e) if cfg.source != Source::Sample => {
+            ev.send(Event::Warning(format!(
+                "{}: {e:#}; sending the sample clip instead",
+                cfg.source.describe()
+            )));
+            Source::Sample.open()?
+        }
+        Err(e) => return Err(e),
+    };
+    let io = CallIo {
+        media: Media::Live {
+            source,
+            codec_info,
+            kernels: cfg.compute.kernels()?,
+            model: Box::new(cfg.model.clone()),
+        },
+        decode_kernels: cfg.compute.kernels()?,
+        renderer: cfg.compute.renderer(),
+        screen: Box::new(ToUi(remote)),
+    };
+    let opts = CallOptions {
+        encoder: EncoderConfig::new(cfg.kbps),
+        train_frames: cfg.train_frames,
+        max_frames: None,
+        epoch: Instant::now(),
+        stop,
+        bundle: crate::net::headless::DEFAULT_BUNDLE,
+        watch: Some(watch),
+    };
+    let r = call::run(session, io, opts).await?;
+    ev.send(Event::Ended(format!(
+        "{} after {:.0} s: {} frames sent, {} received ({:.1} % lost), {:.1} kbit/s on the wire",
+        r.ended,
+        r.seconds,
+        r.sent_frames,
+        r.received_frames,
+        100.0 * r.loss,
+        r.kbps_wire
+    )));
+    Ok(())
+}

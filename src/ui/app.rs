@@ -1,0 +1,838 @@
+//! The window: self view with overlays, the other side's (or the loopback's) face, the call
+//! panel, the plots. It owns the UI state only; the sessions in `live` do the work on their
+//! own threads and this reads what they hand over, once a frame, without waiting.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use egui::{Color32, RichText};
+
+use super::plots::History;
+use super::settings::Settings;
+use super::view::{draw_marks, Picture};
+use crate::analysis::overlay::Seen;
+use crate::live::call::{AppCall, CallConfig, Role};
+use crate::live::enroll::{self, Enrollment};
+use crate::live::preview::{Preview, PreviewConfig};
+use crate::live::{Compute, Event, Sample, Source};
+use crate::model::FaceModel;
+use crate::net::watch::Phase;
+
+/// What the window opens into.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Start {
+    /// The self view, the call panel ready (`facecall` / `facecall app`).
+    Home,
+    /// The loopback preview (`facecall preview`).
+    Preview,
+}
+
+/// How the app is started (the command line's options).
+#[derive(Clone, Debug)]
+pub struct AppOptions {
+    pub start: Start,
+    /// A clip to use as the camera this run (overrides the remembered source).
+    pub input: Option<PathBuf>,
+    /// Where the person's model is kept (default: `person.fcm` in the data directory).
+    pub model_path: Option<PathBuf>,
+    /// Start a call straight away: listen on this, or call this `CODE@HOST:PORT`.
+    pub listen: Option<String>,
+    pub dial: Option<String>,
+    pub train_frames: Option<usize>,
+    pub kbps: Option<f32>,
+    /// Save a screenshot here after this many seconds (then quit when `exit_after`).
+    pub screenshot: Option<(PathBuf, f64)>,
+    pub exit_after: Option<f64>,
+    /// Run the analysis on the window's wgpu device (default: when it is a real GPU).
+    pub gpu_compute: Option<bool>,
+    /// Start the camera picker afresh (ignore remembered settings).
+    pub fresh: bool,
+}
+
+impl Default for AppOptions {
+    fn default() -> Self {
+        Self {
+            start: Start::Home,
+            input: None,
+            model_path: None,
+            listen: None,
+            dial: None,
+            train_frames: None,
+            kbps: None,
+            screenshot: None,
+            exit_after: None,
+            gpu_compute: None,
+            fresh: false,
+        }
+    }
+}
+
+enum Session {
+    Idle,
+    Preview(Preview),
+    Call(Box<CallUi>),
+    Enroll(Enrollment),
+}
+
+struct CallUi {
+    call: AppCall,
+    listening: Option<(std::net::SocketAddr, String)>,
+    dialled: Option<String>,
+    last_sample: f64,
+    last_remote: Instant,
+    started: Instant,
+}
+
+/// How serious a status line is.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Level {
+    Info,
+    Warning,
+    Error,
+}
+
+pub struct FacecallApp {
+    pub settings: Settings,
+    opts: AppOptions,
+    compute: Compute,
+    session: Session,
+    self_pic: Picture,
+    remote_pic: Picture,
+    seen: Option<Seen>,
+    /// The model's mesh edges, for the wireframe overlay.
+    edges: Arc<Vec<[u32; 2]>>,
+    model: FaceModel,
+    model_path: Option<PathBuf>,
+    /// The status line and how serious it is.
+    pub status: (String, Level),
+    /// A message that stays until dismissed (a failed call, an unreadable model).
+    pub alert: Option<String>,
+    history: History,
+    cameras: Vec<(u32, String)>,
+    peer_input: String,
+    started: Instant,
+    /// Seconds from start to the first self-view frame.
+    pub first_frame_s: Option<f64>,
+    ui_frames: (Instant, u32),
+    pub ui_fps: f64,
+    shot_taken: bool,
+    ui_total: u64,
+    /// Whether the running preview codes (the loopback) or only tracks.
+    looped: bool,
+}
+
+impl FacecallApp {
+    pub fn new(cc: &eframe::CreationContext<'_>, opts: AppOptions) -> Self {
+        let mut settings: Settings = if opts.fresh {
+            Settings::default()
+        } else {
+            cc.storage
+                .and_then(|s| eframe::get_value(s, eframe::APP_KEY))
+                .unwrap_or_default()
+        };
+        if let Some(p) = &opts.input {
+            settings.source = Source::File(p.clone());
+        }
+        if let Some(k) = opts.kbps {
+            settings.kbps = k;
+        }
+        if let Some(t) = opts.train_frames {
+            settings.train_frames = t.max(1);
+        }
+        let compute = match &cc.wgpu_render_state {
+            Some(rs) => {
+                let info = rs.adapter.get_info();
+                let real_gpu = info.device_type != wgpu::DeviceType::Cpu;
+                if opts.gpu_compute.unwrap_or(real_gpu) {
+                    Compute::Shared(Arc::new(crate::gpu::GpuContext::from_parts(
+                        rs.device.clone(),
+                        rs.queue.clone(),
+                        info,
+                    )))
+                } else {
+                    Compute::Cpu
+                }
+            }
+            None => Compute::Cpu,
+        };
+        let model_path = opts.model_path.clone().or_else(enroll::model_path);
+        let mut app = Self {
+            settings,
+            compute,
+            session: Session::Idle,
+            self_pic: Picture::default(),
+            remote_pic: Picture::default(),
+            seen: None,
+            edges: Arc::new(FaceModel::generic().mesh.edges),
+            model: FaceModel::generic(),
+            model_path,
+            status: (String::new(), Level::Info),
+            alert: None,
+            history: History::default(),
+            cameras: crate::capture::list_cameras(),
+            peer_input: String::new(),
+            started: Instant::now(),
+            first_frame_s: None,
+            ui_frames: (Instant::now(), 0),
+            ui_fps: 0.0,
+            shot_taken: false,
+            looped: false,
+            ui_total: 0,
+            opts,
+        };
+        app.peer_input = app.settings.last_peer.clone();
+        app.load_model();
+        if app.settings.source == Source::Sample && app.opts.input.is_none() {
+            // A camera when there is one; the sample clip, saying so, when not.
+            if let Some((i, _)) = app.cameras.first() {
+                app.settings.source = Source::Camera(*i);
+            }
+        }
+        if let Source::Camera(i) = app.settings.source {
+            if !app.cameras.iter().any(|c| c.0 == i) {
+                app.settings.source = Source::Sample;
+            }
+        }
+        if app.settings.source == Source::Sample {
+            app.set_status("no camera found: showing the sample clip", Level::Warning);
+        }
+        if let Some(l) = app.opts.listen.clone() {
+            app.listen(&l);
+        } else if let Some(d) = app.opts.dial.clone() {
+            app.peer_input = d.clone();
+            app.dial(&d);
+        } else {
+            app.start_preview(app.opts.start == Start::Preview);
+        }
+        app
+    }
+
+    fn set_status(&mut self, s: impl Into<String>, level: Level) {
+        self.status = (s.into(), level);
+    }
+
+    fn load_model(&mut self) {
+        let Some(path) = self.model_path.clone() else {
+            return;
+        };
+        match enroll::load_person(&path) {
+            Ok(Some(m)) => {
+                self.edges = Arc::new(m.mesh.edges.clone());
+                self.model = m;
+            }
+            Ok(None) => {}
+            Err(e) => {
+                self.model = FaceModel::generic();
+                self.alert = Some(format!(
+                    "Your face model is unusable ({e:#}). Using the generic model; \
+                     enroll again from the Session menu."
+                ));
+            }
+        }
+    }
+
+    /// Whether a personal model is in use.
+    pub fn has_personal_model(&self) -> bool {
+        self.model.source != "generic"
+    }
+
+    pub fn session_name(&self) -> &'static str {
+        match &self.session {
+            Session::Idle => "idle",
+            Session::Preview(_) if self.looped => "preview",
+            Session::Preview(_) => "self view",
+            Session::Call(_) => "call",
+            Session::Enroll(_) => "enroll",
+        }
+    }
+
+    /// The pairing target to give the other person while listening.
+    pub fn listening_code(&self) -> Option<String> {
+        match &self.session {
+            Session::Call(c) => c.listening.as_ref().map(|(addr, code)| {
+                let host = if addr.ip().is_unspecified() {
+                    crate::net::link::outward_ip().unwrap_or(addr.ip())
+                } else {
+                    addr.ip()
+                };
+                format!("{code}@{}", std::net::SocketAddr::new(host, addr.port()))
+            }),
+            _ => None,
+        }
+    }
+
+    /// Frames shown in the self view and the remote (or loopback) view so far.
+    pub fn frames_shown(&self) -> (u64, u64) {
+        (self.self_pic.frames, self.remote_pic.frames)
+    }
+
+    pub fn set_peer(&mut self, s: &str) {
+        self.peer_input = s.to_string();
+    }
+
+    fn stop_session(&mut self) {
+        // Dropping a session stops its threads (and releases the camera) before the next.
+        self.session = Session::Idle;
+    }
+
+    fn reset_views(&mut self, scored: bool) {
+        self.remote_pic = Picture::default();
+        self.history.clear(scored);
+    }
+
+    /// The self view, with the loopback (`code`) or alone.
+    pub fn start_preview(&mut self, code: bool) {
+        self.stop_session();
+        self.reset_views(code);
+        self.looped = code;
+        let cfg = PreviewConfig {
+            source: self.settings.source.clone(),
+            kbps: self.settings.kbps,
+            train_frames: self.settings.train_frames,
+            model: self.model.clone(),
+            compute: self.compute.clone(),
+            code,
+        };
+        match Preview::start(cfg) {
+            Ok(p) => self.session = Session::Preview(p),
+            Err(e) => self.alert = Some(format!("the preview did not start: {e:#}")),
+        }
+    }
+
+    fn call_config(&self) -> CallConfig {
+        CallConfig {
+            source: self.settings.source.clone(),
+            kbps: self.settings.kbps,
+            train_frames: self.settings.train_frames,
+            model: self.model.clone(),
+            compute: self.compute.clone(),
+            link: Default::default(),
+        }
+    }
+
+    pub fn listen(&mut self, spec: &str) {
+        let addr = match crate::net::link::parse_listen(spec) {
+            Ok(a) => a,
+            Err(e) => {
+                self.alert = Some(format!("{e:#}"));
+                return;
+            }
+        };
+        self.start_call(Role::Listen(addr), None);
+    }
+
+    pub fn dial(&mut self, target: &str) {
+        match crate::net::link::parse_peer(target) {
+            Ok((code, addr)) => {
+                self.settings.last_peer = target.trim().to_string();
+                self.start_call(Role::Dial { code, addr }, Some(target.trim().to_string()));
+            }
+            Err(e) => self.alert = Some(format!("{e:#}")),
+        }
+    }
+
+    fn start_call(&mut self, role: Role, dialled: Option<String>) {
+        self.stop_session();
+        self.reset_views(false);
+        match AppCall::start(role, self.call_config()) {
+            Ok(call) => {
+                self.session = Session::Call(Box::new(CallUi {
+                    call,
+                    listening: None,
+                    dialled,
+                    last_sample: 0.0,
+                    last_remote: Instant::now(),
+                    started: Instant::now(),
+                }))
+            }
+            Err(e) => self.alert = Some(format!("the call did not start: {e:#}")),
+        }
+    }
+
+    pub fn hang_up(&mut self) {
+        if let Session::Call(c) = &self.session {
+            c.call.hang_up();
+            self.set_status("hanging up", Level::Info);
+        }
+    }
+
+    pub fn enroll(&mut self) {
+        let Some(path) = self.model_path.clone() else {
+            self.alert = Some("this platform has no data directory to keep a model in".into());
+            return;
+        };
+        self.stop_session();
+        self.reset_views(true);
+        match Enrollment::start(self.settings.source.clone(), self.compute.clone(), path) {
+            Ok(e) => self.session = Session::Enroll(e),
+            Err(e) => self.alert = Some(format!("enrollment did not start: {e:#}")),
+        }
+    }
+
+    fn set_kbps(&mut self, kbps: f32) {
+        self.settings.kbps = kbps;
+        match &self.session {
+            Session::Preview(p) => p.set_kbps(kbps),
+            Session::Call(c) => c.call.set_kbps(kbps),
+            _ => {}
+        }
+    }
+
+    /// Takes what the session handed over since the last frame.
+    pub fn pump(&mut self, ctx: &egui::Context) {
+        let (events, seen, remote) = match &mut self.session {
+            Session::Idle => return,
+            Session::Preview(p) => (
+                p.events.try_iter().collect::<Vec<_>>(),
+                p.seen.take(),
+                p.decoded.take(),
+            ),
+            Session::Call(c) => (
+                c.call.events.try_iter().collect(),
+                c.call.seen.take(),
+                c.call.remote.take(),
+            ),
+            Session::Enroll(e) => (e.events.try_iter().collect(), e.seen.take(), None),
+        };
+        if let Some(s) = seen {
+            self.self_pic.set(ctx, "self view", &s.image);
+            if self.first_frame_s.is_none() {
+                self.first_frame_s = Some(self.started.elapsed().as_secs_f64());
+            }
+            self.seen = Some(s);
+        }
+        if let Some(r) = remote {
+            self.remote_pic.set(ctx, "remote view", &r);
+            if let Session::Call(c) = &mut self.session {
+                c.last_remote = Instant::now();
+            }
+        }
+        let mut ended = None;
+        for e in events {
+            match e {
+                Event::Note(s) => self.set_status(s, Level::Info),
+                Event::Warning(s) => self.set_status(s, Level::Warning),
+                Event::Sample(s) => self.history.push(s),
+                Event::Listening { addr, code } => {
+                    if let Session::Call(c) = &mut self.session {
+                        c.listening = Some((addr, code));
+                    }
+                }
+                Event::Ended(s) => ended = Some((s, false)),
+                Event::Failed(s) => ended = Some((s, true)),
+                Event::Enrolled(p) => {
+                    self.load_model();
+                    self.set_status(format!("enrolled: {}", p.display()), Level::Info);
+                    ended = Some(("enrolled".into(), false));
+                }
+            }
+        }
+        if let Session::Call(c) = &mut self.session {
+            let t = c.call.elapsed();
+            if t - c.last_sample >= 0.5 {
+                c.last_sample = t;
+                let s = c.call.stats();
+                self.history.push(Sample {
+                    t,
+                    kbps_sent: s.kbps_sent,
+                    kbps_received: s.kbps_received,
+                    fps_sent: s.fps_sent,
+                    fps_received: s.fps_received,
+                    analysis_ms: s.analysis_ms,
+                    encode_ms: s.encode_ms,
+                    decode_ms: s.decode_ms,
+                    rtt_ms: s.rtt_ms,
+                    loss: s.loss,
+                    concealed: s.concealed,
+                    dropped: s.dropped,
+                    psnr: None,
+                    ssim: None,
+                });
+            }
+        }
+        if let Some((msg, failed)) = ended {
+            let was_call = matches!(self.session, Session::Call(_));
+            let enrolled = msg == "enrolled";
+            let cancelled = msg.contains("cancelled");
+            self.stop_session();
+            if failed {
+                self.alert = Some(msg.clone());
+                self.set_status(msg, Level::Error);
+            } else if !enrolled {
+                self.set_status(msg, Level::Info);
+            }
+            // Back to the self view after a call or an enrollment (a failed preview stays
+            // stopped: restarting would fail the same way).
+            if was_call || enrolled || (!failed && cancelled) {
+                self.start_preview(false);
+            }
+        }
+    }
+
+    /// The call's state in words.
+    pub fn call_state(&self) -> Option<(String, Level)> {
+        let Session::Call(c) = &self.session else {
+            return None;
+        };
+        let s = c.call.stats();
+        let waited = c.started.elapsed().as_secs_f64();
+        Some(match s.phase {
+            Phase::Starting if c.listening.is_some() => {
+                ("waiting for the other person".into(), Level::Info)
+            }
+            Phase::Starting => match &c.dialled {
+                Some(d) if waited < 1.0 => (format!("calling {d}"), Level::Info),
+                _ => ("connecting".into(), Level::Info),
+            },
+            Phase::Training { faces, needed } => (
+                format!("connected: learning your face ({faces} of {needed} frames)"),
+                Level::Info,
+            ),
+            Phase::WaitingForPeer => (
+                "connected: waiting for the other person's face model".into(),
+                Level::Info,
+            ),
+            Phase::Connected => {
+                let silent = c.last_remote.elapsed();
+                if silent > Duration::from_secs(2) {
+                    (
+                        format!(
+                            "no picture from the other person for {:.0} s",
+                            silent.as_secs_f64()
+                        ),
+                        Level::Warning,
+                    )
+                } else if s.loss > 0.05 {
+                    (
+                        format!("network poor: {:.0} % loss", 100.0 * s.loss),
+                        Level::Warning,
+                    )
+                } else if s.rtt_ms > 400.0 {
+                    (
+                        format!("network slow: {:.0} ms round trip", s.rtt_ms),
+                        Level::Warning,
+                    )
+                } else {
+                    ("connected".into(), Level::Info)
+                }
+            }
+            Phase::Ended => ("call ended".into(), Level::Info),
+        })
+    }
+
+    fn count_ui_frame(&mut self) {
+        self.ui_frames.1 += 1;
+        self.ui_total += 1;
+        let dt = self.ui_frames.0.elapsed().as_secs_f64();
+        if dt >= 1.0 {
+            self.ui_fps = self.ui_frames.1 as f64 / dt;
+            self.ui_frames = (Instant::now(), 0);
+            let t = match &self.session {
+                Session::Call(c) => c.call.elapsed(),
+                _ => self.history.last().map_or(0.0, |s| s.t),
+            };
+            self.history.push_ui_fps(t, self.ui_fps);
+        }
+    }
+
+    fn menu_bar(&mut self, ui: &mut egui::Ui) {
+        egui::MenuBar::new().ui(ui, |ui| {
+            ui.menu_button("Session", |ui| {
+                if ui.button("Loopback preview").clicked() {
+                    self.start_preview(true);
+                }
+                if ui.button("Self view only").clicked() {
+                    self.start_preview(false);
+                }
+                if ui.button("Enroll again").clicked() {
+                    self.enroll();
+                }
+                if ui.button("Stop").clicked() {
+                    self.stop_session();
+                    self.set_status("stopped", Level::Info);
+                }
+                ui.separator();
+                if ui.button("Quit").clicked() {
+                    ui.ctx().send_viewport_cmd(egui::ViewportCommand::Close);
+                }
+            });
+            ui.menu_button("Camera", |ui| {
+                let mut chosen = None;
+                for (i, name) in &self.cameras {
+                    if ui
+                        .selectable_label(
+                            self.settings.source == Source::Camera(*i),
+                            format!("{i}: {name}"),
+                        )
+                        .clicked()
+                    {
+                        chosen = Some(Source::Camera(*i));
+                    }
+                }
+                if self.cameras.is_empty() {
+                    ui.label("no camera found");
+                }
+                if ui
+                    .selectable_label(self.settings.source == Source::Sample, "Sample clip")
+                    .clicked()
+                {
+                    chosen = Some(Source::Sample);
+                }
+                if let Some(p) = &self.opts.input {
+                    let s = Source::File(p.clone());
+                    if ui
+                        .selectable_label(self.settings.source == s, p.display().to_string())
+                        .clicked()
+                    {
+                        chosen = Some(s);
+                    }
+                }
+                ui.separator();
+                if ui.button("Look for cameras again").clicked() {
+                    self.cameras = crate::capture::list_cameras();
+                }
+                if let Some(s) = chosen {
+                    self.settings.source = s;
+                    if !matches!(self.session, Session::Call(_)) {
+                        self.start_preview(self.looped);
+                    }
+                }
+            });
+            ui.menu_button("Overlays", |ui| {
+                let o = &mut self.settings.overlays;
+                ui.checkbox(&mut o.windows, "Head box and organ windows");
+                ui.checkbox(&mut o.templates, "Fitted templates");
+                ui.checkbox(&mut o.fiducials, "Fiducial points");
+                ui.checkbox(&mut o.mesh, "Adapted mesh");
+            });
+            ui.separator();
+            ui.label(format!(
+                "{} · {} · {}",
+                self.settings.source.describe(),
+                if self.has_personal_model() {
+                    "your face model"
+                } else {
+                    "generic face model (enroll for yours)"
+                },
+                match self.compute {
+                    Compute::Cpu => "analysis on the CPU",
+                    Compute::Shared(_) => "analysis on the GPU",
+                }
+            ));
+        });
+    }
+
+    fn call_panel(&mut self, ui: &mut egui::Ui) {
+        ui.heading("Call");
+        let in_call = matches!(self.session, Session::Call(_));
+        if let Some((s, level)) = self.call_state() {
+            ui.label(colored(&s, level));
+        }
+        if let Some(code) = self.listening_code() {
+            ui.label("Give the other person:");
+            ui.add(egui::Label::new(RichText::new(&code).monospace()).selectable(true));
+            if ui.button("Copy").clicked() {
+                ui.ctx().copy_text(code);
+            }
+        }
+        if in_call {
+            if ui.button("Hang up").clicked() {
+                self.hang_up();
+            }
+        } else {
+            ui.horizontal(|ui| {
+                ui.label("Port");
+                ui.add(egui::TextEdit::singleline(&mut self.settings.listen).desired_width(60.0));
+                if ui.button("Listen").clicked() {
+                    let l = self.settings.listen.clone();
+                    self.listen(&l);
+                }
+            });
+            ui.label("or call a code:");
+            ui.add(
+                egui::TextEdit::singleline(&mut self.peer_input)
+                    .hint_text("CODE@HOST:PORT")
+                    .desired_width(f32::INFINITY),
+            );
+            if ui.button("Call").clicked() {
+                let t = self.peer_input.clone();
+                self.dial(&t);
+            }
+        }
+        ui.separator();
+        let mut kbps = self.settings.kbps;
+        ui.label("Bitrate");
+        if ui
+            .add(egui::Slider::new(&mut kbps, 2.0..=32.0).suffix(" kbit/s"))
+            .changed()
+        {
+            self.set_kbps(kbps);
+        }
+        ui.separator();
+        ui.heading("Now");
+        if let Some(s) = self.history.last() {
+            egui::Grid::new("now").num_columns(2).show(ui, |ui| {
+                let mut row = |k: &str, v: String| {
+                    ui.label(k);
+                    ui.label(v);
+                    ui.end_row();
+                };
+                row("sent", format!("{:.1} kbit/s", s.kbps_sent));
+                row("received", format!("{:.1} kbit/s", s.kbps_received));
+                row("pipeline", format!("{:.1} fps", s.fps_sent));
+                row("UI", format!("{:.0} fps", self.ui_fps));
+                row(
+                    "analysis / code / decode",
+                    format!(
+                        "{:.0} / {:.0} / {:.0} ms",
+                        s.analysis_ms, s.encode_ms, s.decode_ms
+                    ),
+                );
+                if self.history.scored {
+                    if let (Some(p), Some(q)) = (s.psnr, s.ssim) {
+                        row("face PSNR / SSIM", format!("{p:.1} dB / {q:.3}"));
+                    }
+                } else {
+                    row("RTT", format!("{:.0} ms", s.rtt_ms));
+                    row("loss", format!("{:.1} %", 100.0 * s.loss));
+                    row(
+                        "concealed / dropped",
+                        format!("{} / {}", s.concealed, s.dropped),
+                    );
+                }
+            });
+        } else {
+            ui.label(format!("UI {:.0} fps", self.ui_fps));
+        }
+    }
+
+    fn views(&mut self, ui: &mut egui::Ui) {
+        let remote_title = match &self.session {
+            Session::Call(_) => "The other person (as decoded)",
+            Session::Enroll(_) => "Enrollment",
+            _ => "What they would see (encoded, then decoded)",
+        };
+        let placeholder = match &self.session {
+            Session::Call(_) => "their face comes once both models are through",
+            Session::Enroll(_) => "look at the camera and hold still",
+            Session::Preview(_) if self.looped => "learning your face…",
+            Session::Preview(_) => {
+                "Session → Loopback preview shows what they would see; or call someone"
+            }
+            Session::Idle => "stopped",
+        };
+        let half = (ui.available_width() - 12.0) / 2.0;
+        let h = ui.available_height();
+        ui.horizontal(|ui| {
+            ui.allocate_ui(egui::vec2(half, h), |ui| {
+                ui.vertical(|ui| {
+                    ui.label(RichText::new("You (tracked)").strong());
+                    if let Some(at) = self.self_pic.show(ui, "waiting for the camera…") {
+                        if let Some(s) = &self.seen {
+                            let mesh = s.mesh.as_deref().map(|m| (m, self.edges.as_slice()));
+                            draw_marks(ui.painter(), at, &s.marks, mesh, self.settings.overlays);
+                        }
+                    }
+                });
+            });
+            ui.allocate_ui(egui::vec2(half, h), |ui| {
+                ui.vertical(|ui| {
+                    ui.label(RichText::new(remote_title).strong());
+                    self.remote_pic.show(ui, placeholder);
+                });
+            });
+        });
+    }
+
+    fn screenshot(&mut self, ctx: &egui::Context) {
+        let t = self.started.elapsed().as_secs_f64();
+        if let Some((path, after)) = self.opts.screenshot.clone() {
+            if !self.shot_taken && t >= after {
+                self.shot_taken = true;
+                ctx.send_viewport_cmd(egui::ViewportCommand::Screenshot(
+                    egui::ScreenshotCallback::new(move |img| {
+                        let [w, h] = img.size;
+                        let px: Vec<u8> = img.pixels.iter().flat_map(|c| c.to_array()).collect();
+                        match image::RgbaImage::from_raw(w as u32, h as u32, px) {
+                            Some(i) => match i.save(&path) {
+                                Ok(()) => eprintln!("app: screenshot {}", path.display()),
+                                Err(e) => eprintln!("app: {}: {e}", path.display()),
+                            },
+                            None => eprintln!("app: the screenshot has a wrong size"),
+                        }
+                    }),
+                ));
+            }
+        }
+        if self.opts.exit_after.is_some_and(|e| t >= e) {
+            ctx.send_viewport_cmd(egui::ViewportCommand::Close);
+        }
+    }
+
+    /// One line for scripts: what the run measured (printed on exit).
+    pub fn summary(&self) -> serde_json::Value {
+        serde_json::json!({
+            "session": self.session_name(),
+            "first_self_view_s": self.first_frame_s,
+            "ui_fps": self.ui_fps,
+            "ui_fps_mean": self.ui_total as f64 / self.started.elapsed().as_secs_f64().max(1e-3),
+            "self_frames": self.self_pic.frames,
+            "remote_frames": self.remote_pic.frames,
+            "pipeline_fps": self.history.last().map(|s| s.fps_sent),
+            "status": self.status.0,
+        })
+    }
+}
+
+fn colored(s: &str, level: Level) -> RichText {
+    let t = RichText::new(s);
+    match level {
+        Level::Info => t,
+        Level::Warning => t.color(Color32::from_rgb(240, 190, 60)),
+        Level::Error => t.color(Color32::from_rgb(240, 80, 80)),
+    }
+}
+
+impl eframe::App for FacecallApp {
+    fn ui(&mut self, ui: &mut egui::Ui, _frame: &mut eframe::Frame) {
+        let ctx = ui.ctx().clone();
+        self.pump(&ctx);
+        self.count_ui_frame();
+        egui::Panel::top("menu").show(ui, |ui| self.menu_bar(ui));
+        egui::Panel::bottom("status").show(ui, |ui| {
+            ui.horizontal(|ui| {
+                let (s, level) = self.status.clone();
+                ui.label(colored(&s, level));
+            });
+        });
+        if let Some(a) = self.alert.clone() {
+            egui::Panel::top("alert").show(ui, |ui| {
+                ui.horizontal(|ui| {
+                    ui.label(colored(&a, Level::Error));
+                    if ui.button("Dismiss").clicked() {
+                        self.alert = None;
+                    }
+                });
+            });
+        }
+        egui::Panel::bottom("plots")
+            .resizable(false)
+            .exact_size(200.0)
+            .show(ui, |ui| self.history.show(ui));
+        egui::Panel::right("call")
+            .resizable(false)
+            .exact_size(270.0)
+            .show(ui, |ui| self.call_panel(ui));
+        egui::CentralPanel::default_margins().show(ui, |ui| self.views(ui));
+        self.screenshot(&ctx);
+        if !matches!(self.session, Session::Idle) || self.opts.screenshot.is_some() {
+            // The sessions produce at their own pace; the window looks for news at ~30 Hz.
+            ctx.request_repaint_after(Duration::from_millis(33));
+        }
+    }
+
+    fn save(&mut self, storage: &mut dyn eframe::Storage) {
+        eframe::set_value(storage, eframe::APP_KEY, &self.settings);
+    }
+}

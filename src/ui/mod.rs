@@ -1,0 +1,95 @@
+//! The desktop app (eframe on its wgpu renderer): state and panels only. Capture, analysis,
+//! coding and the network run in `live`'s sessions; the renderer in `render` knows nothing of
+//! egui's state.
+
+pub mod app;
+pub mod plots;
+pub mod settings;
+pub mod view;
+
+use std::sync::Arc;
+
+pub use app::{AppOptions, FacecallApp, Start};
+
+/// The window's wgpu setup: with `software`, only a CPU adapter (lavapipe) is taken.
+pub fn wgpu_setup(software: bool) -> egui_wgpu::WgpuSetup {
+    let mut setup = egui_wgpu::WgpuSetupCreateNew::without_display_handle();
+    setup
+        .instance_descriptor
+        .backends
+        .remove(wgpu::Backends::BROWSER_WEBGPU);
+    if software {
+        setup.native_adapter_selector = Some(Arc::new(|adapters, _surface| {
+            adapters
+                .iter()
+                .find(|a| a.get_info().device_type == wgpu::DeviceType::Cpu)
+                .cloned()
+                .ok_or_else(|| {
+                    "no software adapter (lavapipe): install mesa-vulkan-drivers".to_string()
+                })
+        }));
+    }
+    egui_wgpu::WgpuSetup::CreateNew(setup)
+}
+
+/// Opens the window and runs until it is closed; prints the run's summary line on exit.
+pub fn run(opts: AppOptions, software: bool) -> anyhow::Result<()> {
+    let native = eframe::NativeOptions {
+        renderer: eframe::Renderer::Wgpu,
+        viewport: egui::ViewportBuilder::default()
+            .with_title("facecall")
+            .with_inner_size([1400.0, 860.0])
+            .with_min_inner_size([800.0, 560.0]),
+        wgpu_options: egui_wgpu::WgpuConfiguration {
+            wgpu_setup: wgpu_setup(software),
+            surface: egui_wgpu::SurfaceConfig {
+                present_mode: match std::env::var("FACECALL_PRESENT").as_deref() {
+                    Ok("immediate") => wgpu::PresentMode::AutoNoVsync,
+                    _ => wgpu::PresentMode::AutoVsync,
+                },
+                desired_maximum_frame_latency: std::env::var("FACECALL_LATENCY").ok().and_then(|v| v.parse().ok()),
+            },
+            ..Default::default()
+        },
+        persist_window: true,
+        // Dithering is a per-pixel noise term: on lavapipe it costs a third of the frame.
+        dithering: std::env::var("FACECALL_DITHER").is_ok(),
+        ..Default::default()
+    };
+    let summary = Arc::new(std::sync::Mutex::new(None::<serde_json::Value>));
+    let out = summary.clone();
+    eframe::run_native(
+        "facecall",
+        native,
+        Box::new(move |cc| {
+            Ok(Box::new(Summarised {
+                app: FacecallApp::new(cc, opts),
+                out,
+            }))
+        }),
+    )
+    .map_err(|e| anyhow::anyhow!("the window did not open: {e}"))?;
+    if let Some(s) = summary.lock().ok().and_then(|s| s.clone()) {
+        println!("{s}");
+    }
+    Ok(())
+}
+
+/// The app, keeping its summary for the command line on the way out.
+struct Summarised {
+    app: FacecallApp,
+    out: Arc<std::sync::Mutex<Option<serde_json::Value>>>,
+}
+
+impl eframe::App for Summarised {
+    fn ui(&mut self, ui: &mut egui::Ui, frame: &mut eframe::Frame) {
+        self.app.ui(ui, frame);
+        if let Ok(mut s) = self.out.lock() {
+            *s = Some(self.app.summary());
+        }
+    }
+
+    fn save(&mut self, storage: &mut dyn eframe::Storage) {
+        self.app.save(storage);
+    }
+}
