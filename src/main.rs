@@ -84,6 +84,7 @@ fn app(a: AppArgs, start: facecall::ui::Start) -> anyhow::Result<()> {
             None
         },
         fresh: a.fresh,
+        ..Default::default()
     };
     facecall::ui::run(opts, a.software_adapter)
 }
@@ -459,7 +460,10 @@ fn run() -> anyhow::Result<()> {
             #[command(flatten)]
             a: AppArgs,
         }
-        return app(Defaults::parse_from(["facecall"]).a, facecall::ui::Start::Home);
+        return app(
+            Defaults::parse_from(["facecall"]).a,
+            facecall::ui::Start::Home,
+        );
     };
     match cmd {
         Command::App(a) => app(a, facecall::ui::Start::Home)?,

@@ -345,7 +345,10 @@ pub fn feature_curves(fs: &super::templates::FeatureSet) -> Vec<Curve> {
             [140, 60, 140]
         };
         for c in 0..n {
-            push(sample(24, &|t| m.curve_point(c, (2.0 * t - 1.0) * m.l)), col);
+            push(
+                sample(24, &|t| m.curve_point(c, (2.0 * t - 1.0) * m.l)),
+                col,
+            );
         }
     }
     for n in fs.nostrils.iter().flatten() {

@@ -163,9 +163,10 @@ impl CaptureError {
 pub fn sample_clip() -> Result<std::path::PathBuf, CaptureError> {
     let rel = std::path::PathBuf::from("assets/sample_cap12.y4m");
     let built = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(&rel);
-    [rel, built].into_iter().find(|p| p.exists()).ok_or_else(|| {
-        CaptureError::NotFound("the sample clip assets/sample_cap12.y4m".into())
-    })
+    [rel, built]
+        .into_iter()
+        .find(|p| p.exists())
+        .ok_or_else(|| CaptureError::NotFound("the sample clip assets/sample_cap12.y4m".into()))
 }
 
 pub fn open_source(spec: &str) -> Result<Box<dyn FrameSource>, CaptureError> {

@@ -14,11 +14,11 @@ use image::RgbaImage;
 use super::{Compute, Event, Events, Latest, Source};
 use crate::analysis::overlay::Seen;
 use crate::codec::encoder::EncoderConfig;
+use crate::model::FaceModel;
 use crate::net::call::{self, CallIo, CallOptions, Media, Screen, Shown};
 use crate::net::link::{self, LinkConfig, Listener};
 use crate::net::pairing::PairingCode;
 use crate::net::watch::{LiveStats, Watch};
-use crate::model::FaceModel;
 
 #[derive(Clone, Debug)]
 pub enum Role {

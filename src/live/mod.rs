@@ -121,7 +121,10 @@ pub enum Event {
     Warning(String),
     Sample(Sample),
     /// A listening call's address and pairing code (what to give the other person).
-    Listening { addr: std::net::SocketAddr, code: String },
+    Listening {
+        addr: std::net::SocketAddr,
+        code: String,
+    },
     /// The session ended; the line says how.
     Ended(String),
     /// It failed; the line says why. The session is over.

@@ -169,10 +169,7 @@ fn run_source(
         }
         let fps = if frame_times.len() > 1 {
             (frame_times.len() - 1) as f64
-                / now
-                    .duration_since(frame_times[0])
-                    .as_secs_f64()
-                    .max(1e-3)
+                / now.duration_since(frame_times[0]).as_secs_f64().max(1e-3)
         } else {
             0.0
         };

@@ -25,13 +25,13 @@ use super::jitter::{JitterBuffer, JitterConfig, Playout};
 use super::link::{read_control, write_control, Session, CLOSE_BYE};
 use super::media::{self, Body, Reassembler};
 use super::rate::{PathSample, RateControl};
-use super::watch::{Phase, Watch};
 use super::receiver::{receiver_pipeline, FromScreen, Inbound, ScreenCounters};
 pub use super::receiver::{Recorder, Screen, Shown};
 use super::report::{us, QuicFrames};
 pub use super::report::{CallReport, RecvTimes, SendTimes};
 pub use super::sender::Media;
 use super::sender::{coded_pipeline, sender_pipeline, Outgoing, SenderCounters, ToNet};
+use super::watch::{Phase, Watch};
 use crate::codec::encoder::EncoderConfig;
 use crate::codec::packet::{frame_bits, frame_from_bits, open_setup};
 use crate::codec::setup::Setup;
@@ -529,7 +529,14 @@ impl LiveSampler {
         let now = Instant::now();
         let received = screen.received.load(Ordering::Relaxed);
         let concealed = screen.concealed.load(Ordering::Relaxed);
-        let cur = (now, st.udp_tx.bytes, st.udp_rx.bytes, sent, received, concealed);
+        let cur = (
+            now,
+            st.udp_tx.bytes,
+            st.udp_rx.bytes,
+            sent,
+            received,
+            concealed,
+        );
         let Some(prev) = self.last else {
             self.last = Some(cur);
             return;

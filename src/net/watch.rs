@@ -69,7 +69,8 @@ impl Watch {
     }
 
     pub fn set_kbps(&self, kbps: f32) {
-        self.kbps.store(kbps.clamp(1.0, 1000.0).to_bits(), Ordering::Relaxed);
+        self.kbps
+            .store(kbps.clamp(1.0, 1000.0).to_bits(), Ordering::Relaxed);
     }
 
     pub fn kbps(&self) -> f32 {

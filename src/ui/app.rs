@@ -48,6 +48,10 @@ pub struct AppOptions {
     pub gpu_compute: Option<bool>,
     /// Start the camera picker afresh (ignore remembered settings).
     pub fresh: bool,
+    /// Start the self view (or preview) on opening (off: a still window, for snapshots).
+    pub autostart: bool,
+    /// The QUIC link's settings for calls (impairment, timeouts).
+    pub link: crate::net::link::LinkConfig,
 }
 
 impl Default for AppOptions {
@@ -64,6 +68,8 @@ impl Default for AppOptions {
             exit_after: None,
             gpu_compute: None,
             fresh: false,
+            autostart: true,
+            link: Default::default(),
         }
     }
 }
@@ -106,6 +112,9 @@ pub struct FacecallApp {
     model_path: Option<PathBuf>,
     /// The status line and how serious it is.
     pub status: (String, Level),
+    /// What went wrong in the running session that it carries on from (a camera gone, a
+    /// frame that did not decode); cleared when a session starts.
+    pub warning: Option<String>,
     /// A message that stays until dismissed (a failed call, an unreadable model).
     pub alert: Option<String>,
     history: History,
@@ -169,6 +178,7 @@ impl FacecallApp {
             model_path,
             status: (String::new(), Level::Info),
             alert: None,
+            warning: None,
             history: History::default(),
             cameras: crate::capture::list_cameras(),
             peer_input: String::new(),
@@ -202,7 +212,7 @@ impl FacecallApp {
         } else if let Some(d) = app.opts.dial.clone() {
             app.peer_input = d.clone();
             app.dial(&d);
-        } else {
+        } else if app.opts.autostart {
             app.start_preview(app.opts.start == Start::Preview);
         }
         app
@@ -277,6 +287,7 @@ impl FacecallApp {
     }
 
     fn reset_views(&mut self, scored: bool) {
+        self.warning = None;
         self.remote_pic = Picture::default();
         self.history.clear(scored);
     }
@@ -307,7 +318,7 @@ impl FacecallApp {
             train_frames: self.settings.train_frames,
             model: self.model.clone(),
             compute: self.compute.clone(),
-            link: Default::default(),
+            link: self.opts.link.clone(),
         }
     }
 
@@ -379,6 +390,23 @@ impl FacecallApp {
         }
     }
 
+    /// Puts a frame of this side's, with its overlays, in the self view.
+    pub fn show_seen(&mut self, ctx: &egui::Context, s: Seen) {
+        self.self_pic.set(ctx, "self view", &s.image);
+        if self.first_frame_s.is_none() {
+            self.first_frame_s = Some(self.started.elapsed().as_secs_f64());
+        }
+        self.seen = Some(s);
+    }
+
+    /// Puts the other side's (or the loopback's) picture in the remote view.
+    pub fn show_remote(&mut self, ctx: &egui::Context, img: &image::RgbaImage) {
+        self.remote_pic.set(ctx, "remote view", img);
+        if let Session::Call(c) = &mut self.session {
+            c.last_remote = Instant::now();
+        }
+    }
+
     /// Takes what the session handed over since the last frame.
     pub fn pump(&mut self, ctx: &egui::Context) {
         let (events, seen, remote) = match &mut self.session {
@@ -396,23 +424,16 @@ impl FacecallApp {
             Session::Enroll(e) => (e.events.try_iter().collect(), e.seen.take(), None),
         };
         if let Some(s) = seen {
-            self.self_pic.set(ctx, "self view", &s.image);
-            if self.first_frame_s.is_none() {
-                self.first_frame_s = Some(self.started.elapsed().as_secs_f64());
-            }
-            self.seen = Some(s);
+            self.show_seen(ctx, s);
         }
         if let Some(r) = remote {
-            self.remote_pic.set(ctx, "remote view", &r);
-            if let Session::Call(c) = &mut self.session {
-                c.last_remote = Instant::now();
-            }
+            self.show_remote(ctx, &r);
         }
         let mut ended = None;
         for e in events {
             match e {
                 Event::Note(s) => self.set_status(s, Level::Info),
-                Event::Warning(s) => self.set_status(s, Level::Warning),
+                Event::Warning(s) => self.warning = Some(s),
                 Event::Sample(s) => self.history.push(s),
                 Event::Listening { addr, code } => {
                     if let Session::Call(c) = &mut self.session {
@@ -529,10 +550,13 @@ impl FacecallApp {
             self.ui_fps = self.ui_frames.1 as f64 / dt;
             self.ui_frames = (Instant::now(), 0);
             let t = match &self.session {
-                Session::Call(c) => c.call.elapsed(),
-                _ => self.history.last().map_or(0.0, |s| s.t),
+                Session::Idle => None,
+                Session::Call(c) => Some(c.call.elapsed()),
+                _ => self.history.last().map(|s| s.t),
             };
-            self.history.push_ui_fps(t, self.ui_fps);
+            if let Some(t) = t {
+                self.history.push_ui_fps(t, self.ui_fps);
+            }
         }
     }
 
@@ -624,7 +648,7 @@ impl FacecallApp {
     }
 
     fn call_panel(&mut self, ui: &mut egui::Ui) {
-        ui.heading("Call");
+        ui.heading("Calls");
         let in_call = matches!(self.session, Session::Call(_));
         if let Some((s, level)) = self.call_state() {
             ui.label(colored(&s, level));
@@ -642,19 +666,21 @@ impl FacecallApp {
             }
         } else {
             ui.horizontal(|ui| {
-                ui.label("Port");
-                ui.add(egui::TextEdit::singleline(&mut self.settings.listen).desired_width(60.0));
+                let l = ui.label("Port");
+                ui.add(egui::TextEdit::singleline(&mut self.settings.listen).desired_width(60.0))
+                    .labelled_by(l.id);
                 if ui.button("Listen").clicked() {
                     let l = self.settings.listen.clone();
                     self.listen(&l);
                 }
             });
-            ui.label("or call a code:");
+            let l = ui.label("or call a code:");
             ui.add(
                 egui::TextEdit::singleline(&mut self.peer_input)
                     .hint_text("CODE@HOST:PORT")
                     .desired_width(f32::INFINITY),
-            );
+            )
+            .labelled_by(l.id);
             if ui.button("Call").clicked() {
                 let t = self.peer_input.clone();
                 self.dial(&t);
@@ -662,9 +688,12 @@ impl FacecallApp {
         }
         ui.separator();
         let mut kbps = self.settings.kbps;
-        ui.label("Bitrate");
         if ui
-            .add(egui::Slider::new(&mut kbps, 2.0..=32.0).suffix(" kbit/s"))
+            .add(
+                egui::Slider::new(&mut kbps, 2.0..=32.0)
+                    .suffix(" kbit/s")
+                    .text("Bitrate"),
+            )
             .changed()
         {
             self.set_kbps(kbps);
@@ -702,8 +731,6 @@ impl FacecallApp {
                     );
                 }
             });
-        } else {
-            ui.label(format!("UI {:.0} fps", self.ui_fps));
         }
     }
 
@@ -718,7 +745,7 @@ impl FacecallApp {
             Session::Enroll(_) => "look at the camera and hold still",
             Session::Preview(_) if self.looped => "learning your face…",
             Session::Preview(_) => {
-                "Session → Loopback preview shows what they would see; or call someone"
+                "Session > Loopback preview shows what they would see; or call someone"
             }
             Session::Idle => "stopped",
         };
@@ -802,6 +829,10 @@ impl eframe::App for FacecallApp {
         egui::Panel::top("menu").show(ui, |ui| self.menu_bar(ui));
         egui::Panel::bottom("status").show(ui, |ui| {
             ui.horizontal(|ui| {
+                if let Some(w) = &self.warning {
+                    ui.label(colored(w, Level::Warning));
+                    ui.separator();
+                }
                 let (s, level) = self.status.clone();
                 ui.label(colored(&s, level));
             });

@@ -47,7 +47,9 @@ pub fn run(opts: AppOptions, software: bool) -> anyhow::Result<()> {
                     Ok("immediate") => wgpu::PresentMode::AutoNoVsync,
                     _ => wgpu::PresentMode::AutoVsync,
                 },
-                desired_maximum_frame_latency: std::env::var("FACECALL_LATENCY").ok().and_then(|v| v.parse().ok()),
+                desired_maximum_frame_latency: std::env::var("FACECALL_LATENCY")
+                    .ok()
+                    .and_then(|v| v.parse().ok()),
             },
             ..Default::default()
         },

@@ -27,11 +27,7 @@ impl History {
 
     pub fn push(&mut self, s: Sample) {
         self.samples.push_back(s);
-        while self
-            .samples
-            .front()
-            .is_some_and(|f| s.t - f.t > SPAN)
-        {
+        while self.samples.front().is_some_and(|f| s.t - f.t > SPAN) {
             self.samples.pop_front();
         }
     }
@@ -73,7 +69,10 @@ impl History {
         ui.horizontal(|ui| {
             plot("kbps", "kbit/s").show(ui, |p| {
                 p.line(Line::new("sent", self.series(|s| Some(s.kbps_sent))));
-                p.line(Line::new("received", self.series(|s| Some(s.kbps_received))));
+                p.line(Line::new(
+                    "received",
+                    self.series(|s| Some(s.kbps_received)),
+                ));
             });
             plot("fps", "frames/s").show(ui, |p| {
                 p.line(Line::new("pipeline", self.series(|s| Some(s.fps_sent))));
@@ -91,14 +90,23 @@ impl History {
             if self.scored {
                 plot("quality", "face quality").show(ui, |p| {
                     p.line(Line::new("PSNR dB", self.series(|s| s.psnr)));
-                    p.line(Line::new("SSIM x100", self.series(|s| s.ssim.map(|v| 100.0 * v))));
+                    p.line(Line::new(
+                        "SSIM x100",
+                        self.series(|s| s.ssim.map(|v| 100.0 * v)),
+                    ));
                 });
             } else {
                 plot("network", "network").show(ui, |p| {
                     p.line(Line::new("RTT ms", self.series(|s| Some(s.rtt_ms))));
                     p.line(Line::new("loss %", self.series(|s| Some(100.0 * s.loss))));
-                    p.line(Line::new("concealed", self.series(|s| Some(s.concealed as f64))));
-                    p.line(Line::new("dropped", self.series(|s| Some(s.dropped as f64))));
+                    p.line(Line::new(
+                        "concealed",
+                        self.series(|s| Some(s.concealed as f64)),
+                    ));
+                    p.line(Line::new(
+                        "dropped",
+                        self.series(|s| Some(s.dropped as f64)),
+                    ));
                 });
             }
         });
