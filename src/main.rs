@@ -60,7 +60,10 @@ struct AppArgs {
     /// Close the window after this many seconds (scripted runs).
     #[arg(long)]
     exit_after: Option<f64>,
-    /// Ignore the remembered settings.
+    /// The window's size, WIDTHxHEIGHT (default 1280x800, or what the last run left).
+    #[arg(long, value_parser = parse_size)]
+    size: Option<[f32; 2]>,
+    /// Ignore the remembered settings and window size, and remember nothing of this run.
     #[arg(long)]
     fresh: bool,
 }
@@ -86,7 +89,22 @@ fn app(a: AppArgs, start: facecall::ui::Start) -> anyhow::Result<()> {
         fresh: a.fresh,
         ..Default::default()
     };
-    facecall::ui::run(opts, a.software_adapter)
+    facecall::ui::run(opts, a.software_adapter, a.size)
+}
+
+fn parse_size(s: &str) -> Result<[f32; 2], String> {
+    let (w, h) = s
+        .split_once(['x', 'X'])
+        .ok_or_else(|| format!("{s}: expected WIDTHxHEIGHT, e.g. 1280x800"))?;
+    let n = |v: &str| {
+        v.trim()
+            .parse::<u16>()
+            .ok()
+            .filter(|&v| v >= 200)
+            .map(f32::from)
+            .ok_or_else(|| format!("{s}: sizes are whole numbers from 200 up"))
+    };
+    Ok([n(w)?, n(h)?])
 }
 
 #[derive(Args, Clone, Copy)]
@@ -1277,7 +1295,8 @@ struct CallArgs {
     /// Wait for a caller on [ADDR:]PORT (port 0: any free port).
     #[arg(long, conflicts_with = "target")]
     listen: Option<String>,
-    /// No window: the input clip plays as the camera and the other side is recorded.
+    /// No window: the input clip plays as the camera and the other side is recorded (without
+    /// it, the call opens in the app's window when there is a display).
     #[arg(long)]
     headless: bool,
     /// A .y4m clip to send as the camera (default: the sample clip in assets/), or a
@@ -1328,8 +1347,42 @@ fn call(a: CallArgs) -> anyhow::Result<()> {
     if !(a.kbps.is_finite() && a.kbps > 0.0) {
         anyhow::bail!("--kbps must be a positive number");
     }
-    if !a.headless {
-        eprintln!("call: the call window comes with the desktop app; running headless");
+    let display =
+        std::env::var_os("DISPLAY").is_some() || std::env::var_os("WAYLAND_DISPLAY").is_some();
+    if !a.headless && !display {
+        eprintln!("call: no display; running headless (the other side is recorded with --record)");
+    }
+    if !a.headless && display {
+        if a.input
+            .as_deref()
+            .is_some_and(|i| i.to_ascii_lowercase().ends_with(".fcv"))
+        {
+            anyhow::bail!("call: a coded stream (.fcv) is sent with --headless; the window sends a camera or a clip");
+        }
+        let link = facecall::net::link::LinkConfig {
+            impair: match &a.impair {
+                Some(s) => facecall::net::impair::Impairment::parse(s)?,
+                None => Default::default(),
+            },
+            seed: a.seed,
+            ..Default::default()
+        };
+        let opts = facecall::ui::AppOptions {
+            start: facecall::ui::Start::Home,
+            input: a.input.map(PathBuf::from),
+            model_path: a
+                .model
+                .filter(|m| m != "generic" && m != "auto")
+                .map(PathBuf::from),
+            listen: a.listen,
+            dial: a.target,
+            train_frames: Some(a.train_frames.max(1)),
+            kbps: Some(a.kbps),
+            gpu_compute: a.backend.cpu.then_some(false),
+            link,
+            ..Default::default()
+        };
+        return facecall::ui::run(opts, a.backend.software_adapter, None);
     }
     let input = input_or_sample(a.input, "call: no --input given, sending")?;
     let mut side = Side::new(input.clone());

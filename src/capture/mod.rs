@@ -153,11 +153,6 @@ impl CaptureError {
     }
 }
 
-/// Opens a source from a spec:
-/// - `camera` or `camera:N` (N = device index) -> [`CameraSource`];
-/// - a path ending in `.y4m` -> [`Y4mReader`];
-/// - a directory, or a glob pattern such as `shots/*.png` -> [`ImageSequence`] at
-///   [`DEFAULT_FPS`].
 /// The embedded default source: `assets/sample_cap12.y4m` beside the working directory or in
 /// the crate the binary was built from.
 pub fn sample_clip() -> Result<std::path::PathBuf, CaptureError> {
@@ -169,6 +164,11 @@ pub fn sample_clip() -> Result<std::path::PathBuf, CaptureError> {
         .ok_or_else(|| CaptureError::NotFound("the sample clip assets/sample_cap12.y4m".into()))
 }
 
+/// Opens a source from a spec:
+/// - `camera` or `camera:N` (N = device index) -> [`CameraSource`];
+/// - a path ending in `.y4m` -> [`Y4mReader`];
+/// - a directory, or a glob pattern such as `shots/*.png` -> [`ImageSequence`] at
+///   [`DEFAULT_FPS`].
 pub fn open_source(spec: &str) -> Result<Box<dyn FrameSource>, CaptureError> {
     if spec == "camera" {
         return Ok(Box::new(CameraSource::open(None)?));

@@ -15,16 +15,16 @@ use super::pca::dequantize;
 use super::setup::{Setup, MAX_SIDE};
 use super::toi;
 use crate::gpu::kernels::{Kernels, Patch};
-use crate::render::{MeshDraw, MeshRenderer};
+use crate::render::{FaceScene, MeshRenderer};
 
 pub struct Decoder {
     pub setup: Setup,
     layout: FrameLayout,
-    reference: RgbaImage,
+    reference: Arc<RgbaImage>,
     /// One draw a frame: the head-region grid's nodes (the first `grid_nodes`), then the face
     /// mesh's; texture coordinates and triangles fixed by the setup.
-    uvs: Vec<Vec2>,
-    triangles: Vec<[u32; 3]>,
+    uvs: Arc<Vec<Vec2>>,
+    triangles: Arc<Vec<[u32; 3]>>,
     grid_nodes: usize,
     /// Half extents of the reference mesh about its centre (the head region's unit).
     reach: Vec2,
@@ -32,6 +32,8 @@ pub struct Decoder {
     last: RgbaImage,
     /// The output before `last` (what a gap before the newest frame holds).
     before: RgbaImage,
+    /// What `last` was drawn from (a window draws it again on its own device).
+    last_scene: Option<Arc<FaceScene>>,
 }
 
 /// Decodes the reference JPEG, refusing sizes other than the setup's before allocating.
@@ -100,10 +102,11 @@ impl Decoder {
             last: reference.clone(),
             before: reference.clone(),
             setup,
-            reference,
-            uvs,
-            triangles,
+            reference: Arc::new(reference),
+            uvs: Arc::new(uvs),
+            triangles: Arc::new(triangles),
             renderer,
+            last_scene: None,
         })
     }
 
@@ -113,6 +116,11 @@ impl Decoder {
 
     pub fn reference(&self) -> &RgbaImage {
         &self.reference
+    }
+
+    /// The scene of the newest decoded frame (None before the first).
+    pub fn last_scene(&self) -> Option<Arc<FaceScene>> {
+        self.last_scene.clone()
     }
 
     /// The output held for a lost frame.
@@ -129,7 +137,9 @@ impl Decoder {
     /// Decodes one frame packet; on error the caller conceals with `hold`.
     pub fn frame(&mut self, k: &dyn Kernels, packet: &[u8]) -> Result<(u8, RgbaImage)> {
         let p = FrameParams::read(packet, &self.layout)?;
-        let img = self.synthesize(k, &p)?;
+        let scene = self.scene(k, &p)?;
+        let img = self.render(&scene)?;
+        self.last_scene = Some(Arc::new(scene));
         self.before = std::mem::replace(&mut self.last, img.clone());
         Ok((p.seq, img))
     }
@@ -179,8 +189,21 @@ impl Decoder {
     }
 
     pub fn synthesize(&self, k: &dyn Kernels, p: &FrameParams) -> Result<RgbaImage> {
+        self.render(&self.scene(k, p)?)
+    }
+
+    /// What a frame draws: the head-region grid behind and the face mesh in front, textured
+    /// with the reference and the frame's active textures, over the reference frame (no face:
+    /// the reference frame alone).
+    pub fn scene(&self, k: &dyn Kernels, p: &FrameParams) -> Result<FaceScene> {
         let Some(f) = &p.face else {
-            return Ok(self.reference.clone());
+            return Ok(FaceScene {
+                positions: Vec::new(),
+                uvs: self.uvs.clone(),
+                triangles: self.triangles.clone(),
+                texture: self.reference.clone(),
+                background: self.reference.clone(),
+            });
         };
         let face = self.mesh(f);
         if face.iter().any(|v| !v.is_finite()) {
@@ -189,19 +212,30 @@ impl Decoder {
                 p.seq
             );
         }
-        let texture = self.texture(k, f)?;
-        // One draw: the head-region grid behind, the face mesh in front.
+        let texture = match self.texture(k, f)? {
+            Cow::Borrowed(_) => self.reference.clone(),
+            Cow::Owned(t) => Arc::new(t),
+        };
         let far = -2.0 * face.iter().map(|v| v.z.abs()).fold(1.0, f32::max);
         let mut positions = self.head_region(f, far);
         positions.extend_from_slice(&face);
-        let draw = MeshDraw {
-            positions: &positions,
-            uvs: &self.uvs,
-            triangles: &self.triangles,
-        };
+        Ok(FaceScene {
+            positions,
+            uvs: self.uvs.clone(),
+            triangles: self.triangles.clone(),
+            texture,
+            background: self.reference.clone(),
+        })
+    }
+
+    fn render(&self, scene: &FaceScene) -> Result<RgbaImage> {
+        if scene.positions.is_empty() {
+            return Ok((*scene.background).clone());
+        }
+        let draw = scene.draw();
         let rendered = match &self.renderer {
-            Some(r) => r.render(&draw, &texture, &self.reference)?,
-            None => crate::render::raster::rasterize(&draw, &texture, &self.reference),
+            Some(r) => r.render(&draw, &scene.texture, &scene.background)?,
+            None => crate::render::raster::rasterize(&draw, &scene.texture, &scene.background),
         };
         Ok(rendered.image)
     }

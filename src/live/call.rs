@@ -19,6 +19,7 @@ use crate::net::call::{self, CallIo, CallOptions, Media, Screen, Shown};
 use crate::net::link::{self, LinkConfig, Listener};
 use crate::net::pairing::PairingCode;
 use crate::net::watch::{LiveStats, Watch};
+use crate::render::FaceScene;
 
 #[derive(Clone, Debug)]
 pub enum Role {
@@ -40,6 +41,7 @@ pub struct CallConfig {
 pub struct AppCall {
     pub seen: Latest<Seen>,
     pub remote: Latest<Arc<RgbaImage>>,
+    pub remote_scene: Latest<Arc<FaceScene>>,
     pub events: cb::Receiver<Event>,
     watch: Arc<Watch>,
     stop: Arc<AtomicBool>,
@@ -47,12 +49,24 @@ pub struct AppCall {
     thread: Option<std::thread::JoinHandle<()>>,
 }
 
-/// The other person's frames, to the UI's slot.
-struct ToUi(Latest<Arc<RgbaImage>>);
+/// The other person's frames, to the UI's slots: the scene a frame was drawn from when
+/// there is one (the window draws it), else the picture.
+struct ToUi {
+    pictures: Latest<Arc<RgbaImage>>,
+    scenes: Latest<Arc<FaceScene>>,
+    scene: bool,
+}
 
 impl Screen for ToUi {
+    fn show_scene(&mut self, scene: Arc<FaceScene>) {
+        self.scenes.put(scene);
+        self.scene = true;
+    }
+
     fn show(&mut self, img: &RgbaImage, _: Shown) -> Result<()> {
-        self.0.put(Arc::new(img.clone()));
+        if !std::mem::take(&mut self.scene) {
+            self.pictures.put(Arc::new(img.clone()));
+        }
         Ok(())
     }
 }
@@ -62,6 +76,7 @@ impl AppCall {
         let (events, rx) = Events::channel();
         let seen = Latest::default();
         let remote = Latest::default();
+        let remote_scene = Latest::default();
         let (self_tx, self_rx) = cb::bounded::<Seen>(1);
         let watch = Arc::new(Watch::new(cfg.kbps, Some(self_tx)));
         let stop = Arc::new(AtomicBool::new(false));
@@ -77,13 +92,18 @@ impl AppCall {
                 })?;
         }
         let thread = {
-            let (remote, watch, stop) = (remote.clone(), watch.clone(), stop.clone());
+            let screen = ToUi {
+                pictures: remote.clone(),
+                scenes: remote_scene.clone(),
+                scene: false,
+            };
+            let (watch, stop) = (watch.clone(), stop.clone());
             super::spawn("call", events, move |ev| {
                 let rt = tokio::runtime::Builder::new_multi_thread()
                     .worker_threads(2)
                     .enable_all()
                     .build()?;
-                let r = rt.block_on(run(role, cfg, remote, watch.clone(), stop, ev));
+                let r = rt.block_on(run(role, cfg, screen, watch.clone(), stop, ev));
                 // The self-view channel closes with the watch's last user.
                 drop(watch);
                 r
@@ -92,6 +112,7 @@ impl AppCall {
         Ok(Self {
             seen,
             remote,
+            remote_scene,
             events: rx,
             watch,
             stop,
@@ -136,7 +157,7 @@ async fn stopped(stop: &AtomicBool) {
 async fn run(
     role: Role,
     cfg: CallConfig,
-    remote: Latest<Arc<RgbaImage>>,
+    screen: ToUi,
     watch: Arc<Watch>,
     stop: Arc<AtomicBool>,
     ev: &Events,
@@ -188,7 +209,7 @@ async fn run(
         },
         decode_kernels: cfg.compute.kernels()?,
         renderer: cfg.compute.renderer(),
-        screen: Box::new(ToUi(remote)),
+        screen: Box::new(screen),
     };
     let opts = CallOptions {
         encoder: EncoderConfig::new(cfg.kbps),

@@ -132,7 +132,7 @@ fn run(
                     mesh: None,
                 });
             }
-            if n % 5 == 0 {
+            if n.is_multiple_of(5) {
                 ev.send(Event::Note(format!(
                     "hold still: frame {n} of {ENROLL_FRAMES}"
                 )));

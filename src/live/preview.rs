@@ -19,6 +19,7 @@ use crate::codec::decoder::Decoder;
 use crate::codec::encoder::{prepare, EncoderConfig, FrameCoder, Tracker};
 use crate::codec::quality::frame_scores;
 use crate::model::FaceModel;
+use crate::render::FaceScene;
 
 #[derive(Clone, Debug)]
 pub struct PreviewConfig {
@@ -36,6 +37,8 @@ pub struct PreviewConfig {
 pub struct Preview {
     pub seen: Latest<Seen>,
     pub decoded: Latest<Arc<RgbaImage>>,
+    /// What the decoded frame was drawn from (the window draws it on its own device).
+    pub scene: Latest<Arc<FaceScene>>,
     pub events: cb::Receiver<Event>,
     kbps: Arc<AtomicU32>,
     stop: Arc<AtomicBool>,
@@ -47,18 +50,24 @@ impl Preview {
         let (events, rx) = Events::channel();
         let seen = Latest::default();
         let decoded = Latest::default();
+        let scene = Latest::default();
         let kbps = Arc::new(AtomicU32::new(cfg.kbps.to_bits()));
         let stop = Arc::new(AtomicBool::new(false));
         let thread = {
-            let (seen, decoded, kbps, stop) =
-                (seen.clone(), decoded.clone(), kbps.clone(), stop.clone());
+            let out = Outputs {
+                seen: seen.clone(),
+                decoded: decoded.clone(),
+                scene: scene.clone(),
+            };
+            let (kbps, stop) = (kbps.clone(), stop.clone());
             super::spawn("preview", events, move |ev| {
-                run(cfg, &seen, &decoded, &kbps, &stop, ev)
+                run(cfg, &out, &kbps, &stop, ev)
             })?
         };
         Ok(Self {
             seen,
             decoded,
+            scene,
             events: rx,
             kbps,
             stop,
@@ -84,18 +93,24 @@ impl Drop for Preview {
     }
 }
 
+/// Where a preview's pictures go.
+struct Outputs {
+    seen: Latest<Seen>,
+    decoded: Latest<Arc<RgbaImage>>,
+    scene: Latest<Arc<FaceScene>>,
+}
+
 /// The source, then the sample clip when the source fails or goes away.
 fn run(
     cfg: PreviewConfig,
-    seen: &Latest<Seen>,
-    decoded: &Latest<Arc<RgbaImage>>,
+    out: &Outputs,
     kbps: &AtomicU32,
     stop: &AtomicBool,
     ev: &Events,
 ) -> Result<()> {
     let mut source = cfg.source.clone();
     loop {
-        match run_source(&cfg, &source, seen, decoded, kbps, stop, ev) {
+        match run_source(&cfg, &source, out, kbps, stop, ev) {
             Ok(()) => {
                 ev.send(Event::Ended("preview stopped".into()));
                 return Ok(());
@@ -115,8 +130,7 @@ fn run(
 fn run_source(
     cfg: &PreviewConfig,
     source: &Source,
-    seen: &Latest<Seen>,
-    decoded: &Latest<Arc<RgbaImage>>,
+    out: &Outputs,
     kbps: &AtomicU32,
     stop: &AtomicBool,
     ev: &Events,
@@ -153,7 +167,7 @@ fn run_source(
             RgbaImage::from_raw(frame.width, frame.height, frame.rgba)
                 .ok_or_else(|| anyhow::anyhow!("a frame of a wrong size"))?,
         );
-        seen.put(Seen {
+        out.seen.put(Seen {
             index: frame.pts,
             image: image.clone(),
             marks: tracker.marks().clone(),
@@ -187,7 +201,7 @@ fn run_source(
         let Some((c, d)) = coder.as_mut() else {
             let faces = tracker.kept_faces();
             if faces < cfg.train_frames {
-                if frame.pts % 5 == 0 {
+                if frame.pts.is_multiple_of(5) {
                     ev.send(Event::Note(if faces == 0 {
                         "no face in view yet: look at the camera".into()
                     } else {
@@ -220,7 +234,7 @@ fn run_source(
         let packet = c.code(k.as_ref(), coded, image.as_raw(), mesh.as_deref())?;
         coded += 1;
         let t2 = Instant::now();
-        let out = match d.frame(k.as_ref(), &packet) {
+        let picture = match d.frame(k.as_ref(), &packet) {
             Ok((_, img)) => img,
             Err(e) => {
                 ev.send(Event::Warning(format!("a frame did not decode: {e:#}")));
@@ -243,7 +257,7 @@ fn run_source(
             let mask = mesh_mask(m, &triangles, w, h);
             if let Some(s) = frame_scores(
                 &luma(image.as_raw()),
-                &luma(out.as_raw()),
+                &luma(picture.as_raw()),
                 w,
                 h,
                 Some(&mask),
@@ -252,7 +266,10 @@ fn run_source(
                 sample.ssim = Some(s.ssim);
             }
         }
-        decoded.put(Arc::new(out));
+        if let Some(s) = d.last_scene() {
+            out.scene.put(s);
+        }
+        out.decoded.put(Arc::new(picture));
         ev.send(Event::Sample(sample));
     }
     Ok(())

@@ -26,6 +26,9 @@ pub trait Screen: Send {
         Ok(())
     }
     fn show(&mut self, img: &RgbaImage, shown: Shown) -> Result<()>;
+    /// What a decoded frame was drawn from, just before it is shown (a window draws the
+    /// scene itself on its own device; a recording has no use for it).
+    fn show_scene(&mut self, _scene: std::sync::Arc<crate::render::FaceScene>) {}
     fn finish(&mut self) -> Result<()> {
         Ok(())
     }
@@ -195,6 +198,9 @@ pub(super) fn receiver_pipeline(
                 let (img, concealed) = match packet.map(|p| d.frame(k.as_ref(), &p)) {
                     Some(Ok((_, img))) => {
                         bad_run = 0;
+                        if let Some(s) = d.last_scene() {
+                            screen.show_scene(s);
+                        }
                         (img, false)
                     }
                     Some(Err(e)) => {

@@ -167,7 +167,7 @@ impl MeshRenderer {
         }
         let indices: Vec<u32> = mesh.valid_triangles().flatten().copied().collect();
         let (submitted, error) = crate::gpu::dispatch::capture_errors(device, || {
-            self.record(mesh, texture, background, &indices, w, h)
+            self.record(mesh, texture, background, &indices, (w, h))
         });
         if let Some(e) = error {
             return Err(e.into());
@@ -182,11 +182,69 @@ impl MeshRenderer {
         texture: &RgbaImage,
         background: &RgbaImage,
         indices: &[u32],
-        w: u32,
-        h: u32,
+        (w, h): (u32, u32),
     ) -> (wgpu::SubmissionIndex, wgpu::Buffer, u32) {
         let device = &self.ctx.device;
         let queue = &self.ctx.queue;
+        let mut bg = background.clone();
+        for p in bg.pixels_mut() {
+            p.0[3] = 0;
+        }
+        let target = upload_texture(
+            device,
+            queue,
+            &bg,
+            wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::COPY_SRC,
+        );
+        let mut encoder = device.create_command_encoder(&Default::default());
+        self.draw_pass(&mut encoder, mesh, texture, indices, &target);
+        let row = (w * 4).div_ceil(wgpu::COPY_BYTES_PER_ROW_ALIGNMENT)
+            * wgpu::COPY_BYTES_PER_ROW_ALIGNMENT;
+        let staging = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("mesh readback"),
+            size: row as u64 * h as u64,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        encoder.copy_texture_to_buffer(
+            wgpu::TexelCopyTextureInfo {
+                texture: &target,
+                mip_level: 0,
+                origin: wgpu::Origin3d::ZERO,
+                aspect: wgpu::TextureAspect::All,
+            },
+            wgpu::TexelCopyBufferInfo {
+                buffer: &staging,
+                layout: wgpu::TexelCopyBufferLayout {
+                    offset: 0,
+                    bytes_per_row: Some(row),
+                    rows_per_image: Some(h),
+                },
+            },
+            wgpu::Extent3d {
+                width: w,
+                height: h,
+                depth_or_array_layers: 1,
+            },
+        );
+        let submission = queue.submit([encoder.finish()]);
+        (submission, staging, row)
+    }
+
+    /// Records the mesh drawn over what `target` already holds (Rgba8Unorm, a render
+    /// attachment of the frame's size) into `encoder`: no read-back. What the window's paint
+    /// callback and the offscreen render share.
+    pub fn draw_pass(
+        &self,
+        encoder: &mut wgpu::CommandEncoder,
+        mesh: &MeshDraw,
+        texture: &RgbaImage,
+        indices: &[u32],
+        target: &wgpu::Texture,
+    ) {
+        let device = &self.ctx.device;
+        let queue = &self.ctx.queue;
+        let (w, h) = (target.width(), target.height());
         let storage = |label, bytes: &[u8]| {
             use wgpu::util::DeviceExt;
             // Zero-length storage bindings are invalid; pad to one word.
@@ -209,16 +267,6 @@ impl MeshRenderer {
         let uv = storage("mesh uvs", bytemuck::cast_slice(&uvs));
         let idx = storage("mesh indices", bytemuck::cast_slice(indices));
         let tex = upload_texture(device, queue, texture, wgpu::TextureUsages::TEXTURE_BINDING);
-        let mut bg = background.clone();
-        for p in bg.pixels_mut() {
-            p.0[3] = 0;
-        }
-        let target = upload_texture(
-            device,
-            queue,
-            &bg,
-            wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::COPY_SRC,
-        );
         let depth = device.create_texture(&wgpu::TextureDescriptor {
             label: Some("mesh depth"),
             size: wgpu::Extent3d {
@@ -266,15 +314,6 @@ impl MeshRenderer {
                 },
             ],
         });
-        let row = (w * 4).div_ceil(wgpu::COPY_BYTES_PER_ROW_ALIGNMENT)
-            * wgpu::COPY_BYTES_PER_ROW_ALIGNMENT;
-        let staging = device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("mesh readback"),
-            size: row as u64 * h as u64,
-            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
-        });
-        let mut encoder = device.create_command_encoder(&Default::default());
         {
             let mut pass = encoder.begin_render_pass(&wgpu::RenderPassDescriptor {
                 label: Some("mesh"),
@@ -305,29 +344,6 @@ impl MeshRenderer {
                 pass.draw(0..indices.len() as u32, 0..1);
             }
         }
-        encoder.copy_texture_to_buffer(
-            wgpu::TexelCopyTextureInfo {
-                texture: &target,
-                mip_level: 0,
-                origin: wgpu::Origin3d::ZERO,
-                aspect: wgpu::TextureAspect::All,
-            },
-            wgpu::TexelCopyBufferInfo {
-                buffer: &staging,
-                layout: wgpu::TexelCopyBufferLayout {
-                    offset: 0,
-                    bytes_per_row: Some(row),
-                    rows_per_image: Some(h),
-                },
-            },
-            wgpu::Extent3d {
-                width: w,
-                height: h,
-                depth_or_array_layers: 1,
-            },
-        );
-        let submission = queue.submit([encoder.finish()]);
-        (submission, staging, row)
     }
 
     fn finish(
@@ -376,7 +392,7 @@ impl MeshRenderer {
     }
 }
 
-fn upload_texture(
+pub(super) fn upload_texture(
     device: &wgpu::Device,
     queue: &wgpu::Queue,
     img: &RgbaImage,

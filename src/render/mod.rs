@@ -4,6 +4,7 @@
 
 pub mod gpu;
 pub mod overlay;
+pub mod paint;
 pub mod raster;
 
 use glam::{Vec2, Vec3};
@@ -42,6 +43,28 @@ impl MeshDraw<'_> {
             0.25 / m
         } else {
             1.0
+        }
+    }
+}
+
+/// A mesh with everything it is drawn with, owned and shareable: what a decoder hands a
+/// window to draw on the window's own device.
+#[derive(Clone, Debug)]
+pub struct FaceScene {
+    pub positions: Vec<Vec3>,
+    pub uvs: std::sync::Arc<Vec<Vec2>>,
+    pub triangles: std::sync::Arc<Vec<[u32; 3]>>,
+    pub texture: std::sync::Arc<RgbaImage>,
+    /// What the mesh is drawn over (the frame's size).
+    pub background: std::sync::Arc<RgbaImage>,
+}
+
+impl FaceScene {
+    pub fn draw(&self) -> MeshDraw<'_> {
+        MeshDraw {
+            positions: &self.positions,
+            uvs: &self.uvs,
+            triangles: &self.triangles,
         }
     }
 }

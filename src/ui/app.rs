@@ -127,6 +127,13 @@ pub struct FacecallApp {
     pub ui_fps: f64,
     shot_taken: bool,
     ui_total: u64,
+    /// The remote view draws decoded scenes with the paint callback on the window's device
+    /// (off: the decoded pictures as textures).
+    pub paint_faces: bool,
+    remote_scene: Option<Arc<crate::render::FaceScene>>,
+    remote_frames: u64,
+    /// The window's clear colour when the panels are left unfilled.
+    clear: Option<Color32>,
     /// Whether the running preview codes (the loopback) or only tracks.
     looped: bool,
 }
@@ -165,6 +172,35 @@ impl FacecallApp {
             }
             None => Compute::Cpu,
         };
+        let paint_faces = cc.wgpu_render_state.as_ref().is_some_and(|rs| {
+            let installed = crate::render::paint::PaintResources::install(
+                &rs.device,
+                &rs.queue,
+                rs.adapter.get_info(),
+                rs.target_format,
+                &mut rs.renderer.write().callback_resources,
+            );
+            if let Err(e) = &installed {
+                tracing::warn!("the face view draws pictures instead of scenes: {e}");
+            }
+            installed.is_ok()
+        });
+        let mut app_clear = None;
+        if let Some(rs) = &cc.wgpu_render_state {
+            if rs.adapter.get_info().device_type == wgpu::DeviceType::Cpu
+                && std::env::var("FACECALL_FEATHER").is_err()
+            {
+                // On a software rasterizer every anti-aliasing fringe is triangles the CPU
+                // sets up: without them the plots cost a third as much.
+                cc.egui_ctx
+                    .tessellation_options_mut(|t| t.feathering = false);
+                // Panels without a fill of their own over the window's clear colour: one
+                // full-window pass of shading less a frame.
+                cc.egui_ctx
+                    .all_styles_mut(|s| s.visuals.panel_fill = Color32::TRANSPARENT);
+                app_clear = Some(PANEL_GREY);
+            }
+        }
         let model_path = opts.model_path.clone().or_else(enroll::model_path);
         let mut app = Self {
             settings,
@@ -189,8 +225,14 @@ impl FacecallApp {
             shot_taken: false,
             looped: false,
             ui_total: 0,
+            paint_faces: false,
+            remote_scene: None,
+            remote_frames: 0,
+            clear: None,
             opts,
         };
+        app.paint_faces = paint_faces;
+        app.clear = app_clear;
         app.peer_input = app.settings.last_peer.clone();
         app.load_model();
         if app.settings.source == Source::Sample && app.opts.input.is_none() {
@@ -274,7 +316,7 @@ impl FacecallApp {
 
     /// Frames shown in the self view and the remote (or loopback) view so far.
     pub fn frames_shown(&self) -> (u64, u64) {
-        (self.self_pic.frames, self.remote_pic.frames)
+        (self.self_pic.frames, self.remote_frames)
     }
 
     pub fn set_peer(&mut self, s: &str) {
@@ -289,6 +331,7 @@ impl FacecallApp {
     fn reset_views(&mut self, scored: bool) {
         self.warning = None;
         self.remote_pic = Picture::default();
+        self.remote_scene = None;
         self.history.clear(scored);
     }
 
@@ -402,6 +445,18 @@ impl FacecallApp {
     /// Puts the other side's (or the loopback's) picture in the remote view.
     pub fn show_remote(&mut self, ctx: &egui::Context, img: &image::RgbaImage) {
         self.remote_pic.set(ctx, "remote view", img);
+        self.remote_scene = None;
+        self.remote_shown();
+    }
+
+    /// Puts a decoded scene in the remote view, drawn by the paint callback.
+    pub fn show_remote_scene(&mut self, scene: Arc<crate::render::FaceScene>) {
+        self.remote_scene = Some(scene);
+        self.remote_shown();
+    }
+
+    fn remote_shown(&mut self) {
+        self.remote_frames += 1;
         if let Session::Call(c) = &mut self.session {
             c.last_remote = Instant::now();
         }
@@ -409,25 +464,29 @@ impl FacecallApp {
 
     /// Takes what the session handed over since the last frame.
     pub fn pump(&mut self, ctx: &egui::Context) {
-        let (events, seen, remote) = match &mut self.session {
+        let (events, seen, remote, scene) = match &mut self.session {
             Session::Idle => return,
             Session::Preview(p) => (
                 p.events.try_iter().collect::<Vec<_>>(),
                 p.seen.take(),
                 p.decoded.take(),
+                p.scene.take(),
             ),
             Session::Call(c) => (
                 c.call.events.try_iter().collect(),
                 c.call.seen.take(),
                 c.call.remote.take(),
+                c.call.remote_scene.take(),
             ),
-            Session::Enroll(e) => (e.events.try_iter().collect(), e.seen.take(), None),
+            Session::Enroll(e) => (e.events.try_iter().collect(), e.seen.take(), None, None),
         };
         if let Some(s) = seen {
             self.show_seen(ctx, s);
         }
-        if let Some(r) = remote {
-            self.show_remote(ctx, &r);
+        match (scene, remote) {
+            (Some(s), _) if self.paint_faces => self.show_remote_scene(s),
+            (_, Some(r)) => self.show_remote(ctx, &r),
+            _ => {}
         }
         let mut ended = None;
         for e in events {
@@ -436,8 +495,20 @@ impl FacecallApp {
                 Event::Warning(s) => self.warning = Some(s),
                 Event::Sample(s) => self.history.push(s),
                 Event::Listening { addr, code } => {
+                    if self.opts.listen.is_some() {
+                        // A scripted listener: the code for whoever starts the other side.
+                        println!(
+                            "{}",
+                            serde_json::json!({"listening": addr.to_string(), "code": code})
+                        );
+                    }
                     if let Session::Call(c) = &mut self.session {
                         c.listening = Some((addr, code));
+                    }
+                    if let Some(t) = self.listening_code() {
+                        eprintln!(
+                            "app: waiting for the other person. Give them: facecall call {t}"
+                        );
                     }
                 }
                 Event::Ended(s) => ended = Some((s, false)),
@@ -754,7 +825,7 @@ impl FacecallApp {
         ui.horizontal(|ui| {
             ui.allocate_ui(egui::vec2(half, h), |ui| {
                 ui.vertical(|ui| {
-                    ui.label(RichText::new("You (tracked)").strong());
+                    ui.add(egui::Label::new(RichText::new("You (tracked)").strong()).truncate());
                     if let Some(at) = self.self_pic.show(ui, "waiting for the camera…") {
                         if let Some(s) = &self.seen {
                             let mesh = s.mesh.as_deref().map(|m| (m, self.edges.as_slice()));
@@ -765,8 +836,13 @@ impl FacecallApp {
             });
             ui.allocate_ui(egui::vec2(half, h), |ui| {
                 ui.vertical(|ui| {
-                    ui.label(RichText::new(remote_title).strong());
-                    self.remote_pic.show(ui, placeholder);
+                    ui.add(egui::Label::new(RichText::new(remote_title).strong()).truncate());
+                    match &self.remote_scene {
+                        Some(scene) if self.paint_faces => paint_scene(ui, scene),
+                        _ => {
+                            self.remote_pic.show(ui, placeholder);
+                        }
+                    }
                 });
             });
         });
@@ -805,11 +881,29 @@ impl FacecallApp {
             "ui_fps": self.ui_fps,
             "ui_fps_mean": self.ui_total as f64 / self.started.elapsed().as_secs_f64().max(1e-3),
             "self_frames": self.self_pic.frames,
-            "remote_frames": self.remote_pic.frames,
+            "remote_frames": self.remote_frames,
             "pipeline_fps": self.history.last().map(|s| s.fps_sent),
             "status": self.status.0,
         })
     }
+}
+
+/// A decoded scene, as large as fits, drawn by the paint callback on the window's device.
+fn paint_scene(ui: &mut egui::Ui, scene: &Arc<crate::render::FaceScene>) {
+    let (w, h) = scene.background.dimensions();
+    let avail = ui.available_size();
+    let scale = (avail.x / w.max(1) as f32)
+        .min(avail.y / h.max(1) as f32)
+        .max(0.05);
+    let (outer, _) = ui.allocate_exact_size(avail, egui::Sense::hover());
+    let rect = egui::Rect::from_center_size(outer.center(), egui::vec2(w as f32, h as f32) * scale);
+    ui.painter().add(egui_wgpu::Callback::new_paint_callback(
+        rect,
+        crate::render::paint::FacePaint {
+            id: 1,
+            scene: scene.clone(),
+        },
+    ));
 }
 
 fn colored(s: &str, level: Level) -> RichText {
@@ -824,6 +918,7 @@ fn colored(s: &str, level: Level) -> RichText {
 impl eframe::App for FacecallApp {
     fn ui(&mut self, ui: &mut egui::Ui, _frame: &mut eframe::Frame) {
         let ctx = ui.ctx().clone();
+        let full = ui.available_size();
         self.pump(&ctx);
         self.count_ui_frame();
         egui::Panel::top("menu").show(ui, |ui| self.menu_bar(ui));
@@ -849,11 +944,15 @@ impl eframe::App for FacecallApp {
         }
         egui::Panel::bottom("plots")
             .resizable(false)
-            .exact_size(200.0)
-            .show(ui, |ui| self.history.show(ui));
+            .exact_size((full.y * 0.27).clamp(110.0, 200.0))
+            .show(ui, |ui| {
+                if std::env::var("FACECALL_NOPLOTS").is_err() {
+                    self.history.show(ui)
+                }
+            });
         egui::Panel::right("call")
             .resizable(false)
-            .exact_size(270.0)
+            .exact_size(if full.x >= 1000.0 { 270.0 } else { 210.0 })
             .show(ui, |ui| self.call_panel(ui));
         egui::CentralPanel::default_margins().show(ui, |ui| self.views(ui));
         self.screenshot(&ctx);
@@ -866,4 +965,13 @@ impl eframe::App for FacecallApp {
     fn save(&mut self, storage: &mut dyn eframe::Storage) {
         eframe::set_value(storage, eframe::APP_KEY, &self.settings);
     }
+
+    fn clear_color(&self, visuals: &egui::Visuals) -> [f32; 4] {
+        self.clear
+            .unwrap_or(visuals.panel_fill)
+            .to_normalized_gamma_f32()
+    }
 }
+
+/// egui's dark panel grey.
+const PANEL_GREY: Color32 = Color32::from_gray(27);

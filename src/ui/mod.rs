@@ -33,13 +33,13 @@ pub fn wgpu_setup(software: bool) -> egui_wgpu::WgpuSetup {
 }
 
 /// Opens the window and runs until it is closed; prints the run's summary line on exit.
-pub fn run(opts: AppOptions, software: bool) -> anyhow::Result<()> {
+pub fn run(opts: AppOptions, software: bool, size: Option<[f32; 2]>) -> anyhow::Result<()> {
     let native = eframe::NativeOptions {
         renderer: eframe::Renderer::Wgpu,
         viewport: egui::ViewportBuilder::default()
             .with_title("facecall")
-            .with_inner_size([1400.0, 860.0])
-            .with_min_inner_size([800.0, 560.0]),
+            .with_inner_size(size.unwrap_or([1280.0, 800.0]))
+            .with_min_inner_size([640.0, 480.0]),
         wgpu_options: egui_wgpu::WgpuConfiguration {
             wgpu_setup: wgpu_setup(software),
             surface: egui_wgpu::SurfaceConfig {
@@ -53,7 +53,11 @@ pub fn run(opts: AppOptions, software: bool) -> anyhow::Result<()> {
             },
             ..Default::default()
         },
-        persist_window: true,
+        // A fresh run neither restores nor overwrites what the person's runs remember (the
+        // window's size included, so scripted screenshots are comparable).
+        persistence_path: opts.fresh.then(|| {
+            std::env::temp_dir().join(format!("facecall-fresh-{}.ron", std::process::id()))
+        }),
         // Dithering is a per-pixel noise term: on lavapipe it costs a third of the frame.
         dithering: std::env::var("FACECALL_DITHER").is_ok(),
         ..Default::default()
@@ -93,5 +97,9 @@ impl eframe::App for Summarised {
 
     fn save(&mut self, storage: &mut dyn eframe::Storage) {
         self.app.save(storage);
+    }
+
+    fn clear_color(&self, visuals: &egui::Visuals) -> [f32; 4] {
+        self.app.clear_color(visuals)
     }
 }

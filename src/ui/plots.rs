@@ -8,6 +8,8 @@ use crate::live::Sample;
 
 /// Seconds of history kept.
 const SPAN: f64 = 60.0;
+/// Points a line is drawn with at most: plotting is most of the window's time on lavapipe.
+const POINTS: usize = 120;
 
 #[derive(Default)]
 pub struct History {
@@ -44,8 +46,10 @@ impl History {
     }
 
     fn series(&self, f: impl Fn(&Sample) -> Option<f64>) -> PlotPoints<'static> {
+        let step = self.samples.len().div_ceil(POINTS).max(1);
         self.samples
             .iter()
+            .step_by(step)
             .filter_map(|s| f(s).filter(|v| v.is_finite()).map(|v| [s.t, v]))
             .collect::<Vec<_>>()
             .into()
