@@ -69,6 +69,40 @@ struct AppArgs {
 }
 
 fn app(a: AppArgs, start: facecall::ui::Start) -> anyhow::Result<()> {
+    let display =
+        std::env::var_os("DISPLAY").is_some() || std::env::var_os("WAYLAND_DISPLAY").is_some();
+    if !display && a.listen.is_none() && a.call.is_none() {
+        // No window to open: the same loopback, headless, into files.
+        let input = match &a.input {
+            Some(p) => p.to_string_lossy().into_owned(),
+            None => capture::sample_clip()?.to_string_lossy().into_owned(),
+        };
+        eprintln!(
+            "facecall: no display, so no window: running the loopback preview headless on {input}; \
+             writing out/preview/decoded.y4m, side_by_side.png and stats.json"
+        );
+        let mut argv = vec![
+            "facecall".to_string(),
+            "encode".into(),
+            input,
+            "-o".into(),
+            "out/preview/stream.fcv".into(),
+            "--loopback".into(),
+            "out/preview".into(),
+        ];
+        if let Some(k) = a.kbps {
+            argv.extend(["--kbps".into(), k.to_string()]);
+        }
+        if let Some(m) = &a.model {
+            argv.extend(["--model".into(), m.to_string_lossy().into_owned()]);
+        }
+        if a.software_adapter {
+            argv.push("--software-adapter".into());
+        } else if a.cpu {
+            argv.push("--cpu".into());
+        }
+        return dispatch(Cli::parse_from(argv));
+    }
     let opts = facecall::ui::AppOptions {
         start,
         input: a.input,
@@ -471,7 +505,10 @@ fn print_score_header() {
 }
 
 fn run() -> anyhow::Result<()> {
-    let cli = Cli::parse();
+    dispatch(Cli::parse())
+}
+
+fn dispatch(cli: Cli) -> anyhow::Result<()> {
     let Some(cmd) = cli.cmd else {
         #[derive(Parser)]
         struct Defaults {

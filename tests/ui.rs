@@ -17,6 +17,14 @@ use facecall::live::Source;
 use facecall::model::FaceModel;
 use facecall::ui::{AppOptions, FacecallApp, Start};
 
+/// The tests that run live pipelines take turns: two at once on a 2-core machine starve
+/// each other's analysis.
+static LIVE: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn live() -> std::sync::MutexGuard<'static, ()> {
+    LIVE.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 fn tmp(name: &str) -> PathBuf {
     // No process id in the name: the paths show in the snapshots.
     let d = std::env::temp_dir().join(format!("facecall-ui-{name}"));
@@ -148,6 +156,7 @@ fn corrupt_model_is_reported_and_the_generic_one_used() {
 
 #[test]
 fn preview_shows_both_views_and_plots() {
+    let _turn = live();
     let dir = tmp("preview");
     let mut o = options(&dir);
     o.start = Start::Preview;
@@ -173,6 +182,7 @@ fn preview_shows_both_views_and_plots() {
 
 #[test]
 fn a_source_that_dies_falls_back_to_the_sample_with_a_message() {
+    let _turn = live();
     let dir = tmp("dies");
     // A clip cut off in its third frame: the read fails as an unplugged camera's does.
     let sample = std::fs::read(facecall::capture::sample_clip().expect("sample")).expect("read");
@@ -235,6 +245,7 @@ fn connect(a: &mut Harness<'_, FacecallApp>, b: &mut Harness<'_, FacecallApp>) {
 
 #[test]
 fn two_apps_call_each_other_by_code_and_hang_up() {
+    let _turn = live();
     let (da, db) = (tmp("call-a"), tmp("call-b"));
     let mut a = harness(options(&da));
     let mut b = harness(options(&db));
@@ -283,6 +294,7 @@ fn two_apps_call_each_other_by_code_and_hang_up() {
 
 #[test]
 fn a_peer_that_vanishes_ends_the_call_with_a_message() {
+    let _turn = live();
     use facecall::net::link::LinkConfig;
     let da = tmp("vanish-a");
     let mut o = options(&da);
@@ -335,4 +347,89 @@ fn a_peer_that_vanishes_ends_the_call_with_a_message() {
         .session_name()
         == "self view"));
     let _ = peer.join();
+}
+
+/// Mean absolute difference of two same-size screenshots, and the share of channels more
+/// than 24 apart.
+fn differ(a: &image::RgbaImage, b: &image::RgbaImage) -> (f64, f64) {
+    assert_eq!(a.dimensions(), b.dimensions());
+    let (mut sum, mut far, mut n) = (0f64, 0usize, 0usize);
+    for (p, q) in a.pixels().zip(b.pixels()) {
+        for c in 0..3 {
+            let d = (p.0[c] as i32 - q.0[c] as i32).unsigned_abs();
+            sum += d as f64;
+            far += (d > 24) as usize;
+            n += 1;
+        }
+    }
+    (sum / n as f64, far as f64 / n as f64)
+}
+
+#[test]
+fn the_paint_callback_shows_what_the_decoder_renders() {
+    use facecall::render::FaceScene;
+    use glam::{Vec2, Vec3};
+    let path = facecall::capture::sample_clip().expect("the sample clip");
+    let mut src = facecall::capture::open_source(&path.to_string_lossy()).expect("open");
+    let mut frames = (0..11).map(|_| {
+        let f = src.next_frame().expect("frame").expect("11 frames");
+        image::RgbaImage::from_raw(f.width, f.height, f.rgba).expect("size")
+    });
+    let background = Arc::new(frames.next().expect("frame 0"));
+    let texture = Arc::new(frames.last().expect("frame 10"));
+    // A quad over the middle, tilted in depth, textured with another frame upside down.
+    let scene = Arc::new(FaceScene {
+        positions: vec![
+            Vec3::new(90.0, 60.0, 1.0),
+            Vec3::new(310.0, 80.0, 2.0),
+            Vec3::new(300.0, 240.0, 1.0),
+            Vec3::new(100.0, 220.0, 0.0),
+        ],
+        uvs: Arc::new(vec![
+            Vec2::new(0.0, 1.0),
+            Vec2::new(1.0, 1.0),
+            Vec2::new(1.0, 0.0),
+            Vec2::new(0.0, 0.0),
+        ]),
+        triangles: Arc::new(vec![[0, 1, 2], [0, 2, 3]]),
+        texture,
+        background: background.clone(),
+    });
+    let cpu = facecall::render::rasterize(&scene.draw(), &scene.texture, &scene.background).image;
+
+    let dir = tmp("paint");
+    let mut o = options(&dir);
+    o.autostart = false;
+    let mut h = harness(o);
+    assert!(
+        h.state().paint_faces,
+        "the paint callback is installed on lavapipe"
+    );
+    h.state_mut().show_remote_scene(scene.clone());
+    h.run_steps(2);
+    let painted = h.render().expect("render");
+    let ctx = h.ctx.clone();
+    h.state_mut().paint_faces = false;
+    h.state_mut().show_remote(&ctx, &cpu);
+    h.run_steps(2);
+    let textured = h.render().expect("render");
+    h.state_mut().show_remote(&ctx, &background);
+    h.run_steps(2);
+    let bare = h.render().expect("render");
+
+    let (mean, far) = differ(&painted, &textured);
+    assert!(
+        mean < 1.5 && far < 0.005,
+        "callback vs CPU picture: mean |d| {mean:.3}, {:.3} % far apart",
+        100.0 * far
+    );
+    // And it drew the quad: without it the view differs plainly.
+    let (mean_bare, _) = differ(&painted, &bare);
+    println!(
+        "callback vs CPU picture: mean |d| {mean:.3}, far {far:.5}; vs no quad {mean_bare:.3}"
+    );
+    assert!(
+        mean_bare > 3.0 * mean.max(0.1),
+        "the quad is not there: {mean_bare:.3}"
+    );
 }
