@@ -121,6 +121,7 @@ fn app(a: AppArgs, start: facecall::ui::Start) -> anyhow::Result<()> {
             None
         },
         fresh: a.fresh,
+        launched: LAUNCHED.get().copied(),
         ..Default::default()
     };
     facecall::ui::run(opts, a.software_adapter, a.size)
@@ -1417,6 +1418,7 @@ fn call(a: CallArgs) -> anyhow::Result<()> {
             kbps: Some(a.kbps),
             gpu_compute: a.backend.cpu.then_some(false),
             link,
+            launched: LAUNCHED.get().copied(),
             ..Default::default()
         };
         return facecall::ui::run(opts, a.backend.software_adapter, None);
@@ -1511,7 +1513,11 @@ fn call(a: CallArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// When the process started (the app counts its start-up from here).
+static LAUNCHED: std::sync::OnceLock<std::time::Instant> = std::sync::OnceLock::new();
+
 fn main() {
+    LAUNCHED.get_or_init(std::time::Instant::now);
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()

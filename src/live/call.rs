@@ -11,10 +11,9 @@ use anyhow::Result;
 use crossbeam_channel as cb;
 use image::RgbaImage;
 
-use super::{Compute, Event, Events, Latest, Source};
+use super::{Event, Events, Latest, SideConfig, Source};
 use crate::analysis::overlay::Seen;
 use crate::codec::encoder::EncoderConfig;
-use crate::model::FaceModel;
 use crate::net::call::{self, CallIo, CallOptions, Media, Screen, Shown};
 use crate::net::link::{self, LinkConfig, Listener};
 use crate::net::pairing::PairingCode;
@@ -29,11 +28,7 @@ pub enum Role {
 
 #[derive(Clone, Debug)]
 pub struct CallConfig {
-    pub source: Source,
-    pub kbps: f32,
-    pub train_frames: usize,
-    pub model: FaceModel,
-    pub compute: Compute,
+    pub side: SideConfig,
     pub link: LinkConfig,
 }
 
@@ -78,7 +73,7 @@ impl AppCall {
         let remote = Latest::default();
         let remote_scene = Latest::default();
         let (self_tx, self_rx) = cb::bounded::<Seen>(1);
-        let watch = Arc::new(Watch::new(cfg.kbps, Some(self_tx)));
+        let watch = Arc::new(Watch::new(cfg.side.kbps, Some(self_tx)));
         let stop = Arc::new(AtomicBool::new(false));
         // The self view's frames, from the sender's channel into the UI's slot.
         {
@@ -189,12 +184,12 @@ async fn run(
         }
     };
     ev.send(Event::Note("connected: learning your face".into()));
-    let (source, codec_info) = match cfg.source.open() {
+    let (source, codec_info) = match cfg.side.source.open() {
         Ok(s) => s,
-        Err(e) if cfg.source != Source::Sample => {
+        Err(e) if cfg.side.source != Source::Sample => {
             ev.send(Event::Warning(format!(
                 "{}: {e:#}; sending the sample clip instead",
-                cfg.source.describe()
+                cfg.side.source.describe()
             )));
             Source::Sample.open()?
         }
@@ -204,16 +199,16 @@ async fn run(
         media: Media::Live {
             source,
             codec_info,
-            kernels: cfg.compute.kernels()?,
-            model: Box::new(cfg.model.clone()),
+            kernels: cfg.side.compute.kernels()?,
+            model: Box::new(cfg.side.model.clone()),
         },
-        decode_kernels: cfg.compute.kernels()?,
-        renderer: cfg.compute.renderer(),
+        decode_kernels: cfg.side.compute.kernels()?,
+        renderer: cfg.side.compute.renderer(),
         screen: Box::new(screen),
     };
     let opts = CallOptions {
-        encoder: EncoderConfig::new(cfg.kbps),
-        train_frames: cfg.train_frames,
+        encoder: EncoderConfig::new(cfg.side.kbps),
+        train_frames: cfg.side.train_frames,
         max_frames: None,
         epoch: Instant::now(),
         stop,

@@ -89,6 +89,17 @@ impl Source {
     }
 }
 
+/// What a sending side is made of, in a preview or a call.
+#[derive(Clone, Debug)]
+pub struct SideConfig {
+    pub source: Source,
+    pub kbps: f32,
+    /// Face frames the coder learns from before the first coded frame.
+    pub train_frames: usize,
+    pub model: crate::model::FaceModel,
+    pub compute: Compute,
+}
+
 /// A point of the live plots.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct Sample {

@@ -11,24 +11,18 @@ use anyhow::Result;
 use crossbeam_channel as cb;
 use image::RgbaImage;
 
-use super::{Compute, Event, Events, Latest, Sample, Source};
+use super::{Event, Events, Latest, Sample, SideConfig, Source};
 use crate::analysis::overlay::Seen;
 use crate::capture::spawn_capture;
 use crate::codec::bench::{luma, mesh_mask};
 use crate::codec::decoder::Decoder;
 use crate::codec::encoder::{prepare, EncoderConfig, FrameCoder, Tracker};
 use crate::codec::quality::frame_scores;
-use crate::model::FaceModel;
 use crate::render::FaceScene;
 
 #[derive(Clone, Debug)]
 pub struct PreviewConfig {
-    pub source: Source,
-    pub kbps: f32,
-    /// Face frames the coder learns from before the first coded frame (as in a call).
-    pub train_frames: usize,
-    pub model: FaceModel,
-    pub compute: Compute,
+    pub side: SideConfig,
     /// Code and decode (the loopback); without, the self view alone (tracking only).
     pub code: bool,
 }
@@ -51,7 +45,7 @@ impl Preview {
         let seen = Latest::default();
         let decoded = Latest::default();
         let scene = Latest::default();
-        let kbps = Arc::new(AtomicU32::new(cfg.kbps.to_bits()));
+        let kbps = Arc::new(AtomicU32::new(cfg.side.kbps.to_bits()));
         let stop = Arc::new(AtomicBool::new(false));
         let thread = {
             let out = Outputs {
@@ -108,7 +102,7 @@ fn run(
     stop: &AtomicBool,
     ev: &Events,
 ) -> Result<()> {
-    let mut source = cfg.source.clone();
+    let mut source = cfg.side.source.clone();
     loop {
         match run_source(&cfg, &source, out, kbps, stop, ev) {
             Ok(()) => {
@@ -135,13 +129,13 @@ fn run_source(
     stop: &AtomicBool,
     ev: &Events,
 ) -> Result<()> {
-    let k = cfg.compute.kernels()?;
+    let k = cfg.side.compute.kernels()?;
     let (src, info) = source.open()?;
     let (w, h) = (info.width, info.height);
     let clip_fps = info.fps_num.max(1) as f64 / info.fps_den.max(1) as f64;
     let cap = spawn_capture(src, 2, true);
-    let mut tracker = Tracker::new(k.as_ref(), &info, cfg.model.clone())?;
-    let triangles = cfg.model.mesh.triangles.clone();
+    let mut tracker = Tracker::new(k.as_ref(), &info, cfg.side.model.clone())?;
+    let triangles = cfg.side.model.mesh.triangles.clone();
     let mut coder: Option<(FrameCoder, Decoder)> = None;
     let start = Instant::now();
     let mut coded = 0usize;
@@ -200,12 +194,15 @@ fn run_source(
         }
         let Some((c, d)) = coder.as_mut() else {
             let faces = tracker.kept_faces();
-            if faces < cfg.train_frames {
+            if faces < cfg.side.train_frames {
                 if frame.pts.is_multiple_of(5) {
                     ev.send(Event::Note(if faces == 0 {
                         "no face in view yet: look at the camera".into()
                     } else {
-                        format!("learning your face: {faces} of {} frames", cfg.train_frames)
+                        format!(
+                            "learning your face: {faces} of {} frames",
+                            cfg.side.train_frames
+                        )
                     }));
                 }
                 ev.send(Event::Sample(sample));
@@ -217,7 +214,7 @@ fn run_source(
                 &an,
                 &EncoderConfig::new(f32::from_bits(kbps.load(Ordering::Relaxed))),
             )?;
-            let d = Decoder::new(&c.setup_packet, cfg.compute.renderer())?;
+            let d = Decoder::new(&c.setup_packet, cfg.side.compute.renderer())?;
             ev.send(Event::Note(format!(
                 "coding at {:.1} kbit/s (setup {} kB, sent once)",
                 c.kbps(),

@@ -15,7 +15,7 @@ use crate::analysis::overlay::Seen;
 use crate::live::call::{AppCall, CallConfig, Role};
 use crate::live::enroll::{self, Enrollment};
 use crate::live::preview::{Preview, PreviewConfig};
-use crate::live::{Compute, Event, Sample, Source};
+use crate::live::{Compute, Event, Sample, SideConfig, Source};
 use crate::model::FaceModel;
 use crate::net::watch::Phase;
 
@@ -52,6 +52,9 @@ pub struct AppOptions {
     pub autostart: bool,
     /// The QUIC link's settings for calls (impairment, timeouts).
     pub link: crate::net::link::LinkConfig,
+    /// When the process started: start-up is counted from here (default: when the app is
+    /// built).
+    pub launched: Option<Instant>,
 }
 
 impl Default for AppOptions {
@@ -70,6 +73,7 @@ impl Default for AppOptions {
             fresh: false,
             autostart: true,
             link: Default::default(),
+            launched: None,
         }
     }
 }
@@ -218,7 +222,7 @@ impl FacecallApp {
             history: History::default(),
             cameras: crate::capture::list_cameras(),
             peer_input: String::new(),
-            started: Instant::now(),
+            started: opts.launched.unwrap_or_else(Instant::now),
             first_frame_s: None,
             ui_frames: (Instant::now(), 0),
             ui_fps: 0.0,
@@ -341,11 +345,7 @@ impl FacecallApp {
         self.reset_views(code);
         self.looped = code;
         let cfg = PreviewConfig {
-            source: self.settings.source.clone(),
-            kbps: self.settings.kbps,
-            train_frames: self.settings.train_frames,
-            model: self.model.clone(),
-            compute: self.compute.clone(),
+            side: self.side_config(),
             code,
         };
         match Preview::start(cfg) {
@@ -354,13 +354,19 @@ impl FacecallApp {
         }
     }
 
-    fn call_config(&self) -> CallConfig {
-        CallConfig {
+    fn side_config(&self) -> SideConfig {
+        SideConfig {
             source: self.settings.source.clone(),
             kbps: self.settings.kbps,
             train_frames: self.settings.train_frames,
             model: self.model.clone(),
             compute: self.compute.clone(),
+        }
+    }
+
+    fn call_config(&self) -> CallConfig {
+        CallConfig {
+            side: self.side_config(),
             link: self.opts.link.clone(),
         }
     }
@@ -437,7 +443,9 @@ impl FacecallApp {
     pub fn show_seen(&mut self, ctx: &egui::Context, s: Seen) {
         self.self_pic.set(ctx, "self view", &s.image);
         if self.first_frame_s.is_none() {
-            self.first_frame_s = Some(self.started.elapsed().as_secs_f64());
+            let t = self.started.elapsed().as_secs_f64();
+            self.first_frame_s = Some(t);
+            tracing::info!("first self-view frame {t:.2} s after launch");
         }
         self.seen = Some(s);
     }
