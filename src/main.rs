@@ -60,6 +60,10 @@ struct AppArgs {
     /// Close the window after this many seconds (scripted runs).
     #[arg(long)]
     exit_after: Option<f64>,
+    /// The network the preview simulates (the call's --impair keys; the preview uses loss,
+    /// delay and jitter), e.g. loss=0.2,delay=100ms,jitter=30ms.
+    #[arg(long)]
+    impair: Option<String>,
     /// The window's size, WIDTHxHEIGHT (default 1280x800, or what the last run left).
     #[arg(long, value_parser = parse_size)]
     size: Option<[f32; 2]>,
@@ -122,6 +126,17 @@ fn app(a: AppArgs, start: facecall::ui::Start) -> anyhow::Result<()> {
         },
         fresh: a.fresh,
         launched: LAUNCHED.get().copied(),
+        network: match &a.impair {
+            Some(s) => {
+                let p = facecall::net::impair::Impairment::parse(s)?;
+                Some(facecall::ui::settings::Network {
+                    loss: p.loss as f32,
+                    delay_ms: p.delay.as_secs_f32() * 1e3,
+                    jitter_ms: p.jitter.as_secs_f32() * 1e3,
+                })
+            }
+            None => None,
+        },
         ..Default::default()
     };
     facecall::ui::run(opts, a.software_adapter, a.size)

@@ -178,6 +178,21 @@ fn preview_shows_both_views_and_plots() {
     let s = h.state().summary();
     assert!(s["pipeline_fps"].as_f64().is_some_and(|f| f > 0.0), "{s}");
     assert!(h.query_by_label("face PSNR / SSIM").is_some());
+
+    // A lossy network: frames go missing, the held pictures are counted and scored.
+    h.state_mut().set_network(facecall::ui::settings::Network {
+        loss: 0.3,
+        delay_ms: 50.0,
+        jitter_ms: 20.0,
+    });
+    assert!(
+        step_until(&mut h, Duration::from_secs(60), |a| a
+            .last_sample()
+            .is_some_and(|s| s.concealed >= 3 && s.loss > 0.0)),
+        "no losses through a 30 % lossy network: {:?}",
+        h.state().last_sample()
+    );
+    assert!(h.query_by_label("lost / concealed").is_some());
 }
 
 #[test]

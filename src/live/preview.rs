@@ -1,10 +1,11 @@
-//! The loopback preview: this side's face analysed, coded at the chosen bitrate, decoded and
-//! scored against the camera's frame, all on one thread, so a person sees at a glance what
-//! the other side would see. The same coder and decoder as a call (`codec::encoder`,
-//! `codec::decoder`), without the network.
+//! The loopback preview: this side's face analysed, coded at the chosen bitrate, sent through
+//! a simulated network (the call's impairment model and its receiver's jitter buffer, no
+//! sockets), decoded and scored against the camera frame each picture stands for, all on one
+//! thread, so a person sees at a glance what the other side would see at a given bitrate and
+//! loss. The same coder, jitter buffer and decoder as a call.
 
 use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::Result;
@@ -18,7 +19,35 @@ use crate::codec::bench::{luma, mesh_mask};
 use crate::codec::decoder::Decoder;
 use crate::codec::encoder::{prepare, EncoderConfig, FrameCoder, Tracker};
 use crate::codec::quality::frame_scores;
+use crate::net::impair::{Impairment, Rng};
+use crate::net::jitter::{JitterBuffer, JitterConfig, Playout};
 use crate::render::FaceScene;
+
+/// Packet sizes over the last two seconds: a media rate at the clip's frame rate.
+#[derive(Default)]
+struct Rate(std::collections::VecDeque<(Instant, usize)>);
+
+impl Rate {
+    fn push(&mut self, at: Instant, bytes: usize) {
+        self.0.push_back((at, bytes));
+        while self
+            .0
+            .front()
+            .is_some_and(|f| at.duration_since(f.0) > Duration::from_secs(2))
+        {
+            self.0.pop_front();
+        }
+    }
+
+    /// kbit/s of video: the packets' mean size times the clip's frame rate.
+    fn kbps(&self, clip_fps: f64) -> f64 {
+        if self.0.is_empty() {
+            return 0.0;
+        }
+        let bytes: usize = self.0.iter().map(|r| r.1).sum();
+        bytes as f64 * 8.0 * clip_fps / self.0.len() as f64 / 1e3
+    }
+}
 
 #[derive(Clone, Debug)]
 pub struct PreviewConfig {
@@ -34,9 +63,16 @@ pub struct Preview {
     /// What the decoded frame was drawn from (the window draws it on its own device).
     pub scene: Latest<Arc<FaceScene>>,
     pub events: cb::Receiver<Event>,
-    kbps: Arc<AtomicU32>,
-    stop: Arc<AtomicBool>,
+    controls: Arc<Controls>,
     thread: Option<std::thread::JoinHandle<()>>,
+}
+
+/// What the person steers while a preview runs.
+struct Controls {
+    kbps: AtomicU32,
+    stop: AtomicBool,
+    /// The simulated network between the coder and the decoder.
+    net: Mutex<Impairment>,
 }
 
 impl Preview {
@@ -45,36 +81,43 @@ impl Preview {
         let seen = Latest::default();
         let decoded = Latest::default();
         let scene = Latest::default();
-        let kbps = Arc::new(AtomicU32::new(cfg.side.kbps.to_bits()));
-        let stop = Arc::new(AtomicBool::new(false));
+        let controls = Arc::new(Controls {
+            kbps: AtomicU32::new(cfg.side.kbps.to_bits()),
+            stop: AtomicBool::new(false),
+            net: Mutex::new(Impairment::default()),
+        });
         let thread = {
             let out = Outputs {
                 seen: seen.clone(),
                 decoded: decoded.clone(),
                 scene: scene.clone(),
             };
-            let (kbps, stop) = (kbps.clone(), stop.clone());
-            super::spawn("preview", events, move |ev| {
-                run(cfg, &out, &kbps, &stop, ev)
-            })?
+            let controls = controls.clone();
+            super::spawn("preview", events, move |ev| run(cfg, &out, &controls, ev))?
         };
         Ok(Self {
             seen,
             decoded,
             scene,
             events: rx,
-            kbps,
-            stop,
+            controls,
             thread: Some(thread),
         })
     }
 
     pub fn set_kbps(&self, kbps: f32) {
-        self.kbps.store(kbps.to_bits(), Ordering::Relaxed);
+        self.controls.kbps.store(kbps.to_bits(), Ordering::Relaxed);
+    }
+
+    /// The simulated network the loopback goes through (loss, delay, jitter, ...).
+    pub fn set_network(&self, plan: Impairment) {
+        if let Ok(mut n) = self.controls.net.lock() {
+            *n = plan;
+        }
     }
 
     pub fn stop(&self) {
-        self.stop.store(true, Ordering::Relaxed);
+        self.controls.stop.store(true, Ordering::Relaxed);
     }
 }
 
@@ -95,16 +138,10 @@ struct Outputs {
 }
 
 /// The source, then the sample clip when the source fails or goes away.
-fn run(
-    cfg: PreviewConfig,
-    out: &Outputs,
-    kbps: &AtomicU32,
-    stop: &AtomicBool,
-    ev: &Events,
-) -> Result<()> {
+fn run(cfg: PreviewConfig, out: &Outputs, controls: &Controls, ev: &Events) -> Result<()> {
     let mut source = cfg.side.source.clone();
     loop {
-        match run_source(&cfg, &source, out, kbps, stop, ev) {
+        match run_source(&cfg, &source, out, controls, ev) {
             Ok(()) => {
                 ev.send(Event::Ended("preview stopped".into()));
                 return Ok(());
@@ -125,10 +162,10 @@ fn run_source(
     cfg: &PreviewConfig,
     source: &Source,
     out: &Outputs,
-    kbps: &AtomicU32,
-    stop: &AtomicBool,
+    controls: &Controls,
     ev: &Events,
 ) -> Result<()> {
+    let (kbps, stop, net) = (&controls.kbps, &controls.stop, &controls.net);
     let k = cfg.side.compute.kernels()?;
     let (src, info) = source.open()?;
     let (w, h) = (info.width, info.height);
@@ -139,8 +176,15 @@ fn run_source(
     let mut coder: Option<(FrameCoder, Decoder)> = None;
     let start = Instant::now();
     let mut coded = 0usize;
-    // (when, bytes) of the packets over the last two seconds: the media rate.
-    let mut recent: std::collections::VecDeque<(Instant, usize)> = Default::default();
+    let (mut sent, mut received) = (Rate::default(), Rate::default());
+    // The simulated path: packets on their way (arrival µs, seq, capture index, bytes), the
+    // receiver's jitter buffer, the originals the shown pictures are scored against.
+    let mut in_flight: Vec<(u64, u64, u64, Vec<u8>)> = Vec::new();
+    let mut jb = JitterBuffer::new(JitterConfig::for_fps(clip_fps));
+    let mut rng = Rng::new(1);
+    let mut originals: std::collections::BTreeMap<u64, (Vec<u8>, Option<Vec<bool>>)> =
+        Default::default();
+    let mut recent_fates: std::collections::VecDeque<(u32, u32)> = Default::default();
     let mut frame_times: std::collections::VecDeque<Instant> = Default::default();
     ev.send(Event::Note(format!(
         "{}: {w}x{h} at {clip_fps:.1} fps{}",
@@ -229,44 +273,89 @@ fn run_source(
         }
         let t1 = Instant::now();
         let packet = c.code(k.as_ref(), coded, image.as_raw(), mesh.as_deref())?;
+        let seq = coded as u64;
         coded += 1;
         let t2 = Instant::now();
-        let picture = match d.frame(k.as_ref(), &packet) {
-            Ok((_, img)) => img,
-            Err(e) => {
-                ev.send(Event::Warning(format!("a frame did not decode: {e:#}")));
-                d.hold()
-            }
-        };
-        let t3 = Instant::now();
-        recent.push_back((t3, packet.len() + 1));
-        while recent.len() > (2.0 * clip_fps) as usize {
-            recent.pop_front();
+        sent.push(t2, packet.len() + 1);
+        // The simulated network: each copy of the packet arrives after its delay, or never.
+        let now_us = start.elapsed().as_micros() as u64;
+        let plan = net.lock().map(|p| p.clone()).unwrap_or_default();
+        for delay in plan.fate(start.elapsed(), &mut rng) {
+            in_flight.push((
+                now_us + delay.as_micros() as u64,
+                seq,
+                frame.pts,
+                packet.clone(),
+            ));
         }
-        // Bits a second of video: the packets' sizes at the clip's own frame rate.
-        let bytes: usize = recent.iter().map(|r| r.1).sum();
-        sample.kbps_sent = bytes as f64 * 8.0 * clip_fps / recent.len() as f64 / 1e3;
-        sample.kbps_received = sample.kbps_sent;
+        let mask = mesh.as_ref().map(|m| mesh_mask(m, &triangles, w, h));
+        originals.insert(seq, (luma(image.as_raw()), mask));
+        while originals.len() > 64 {
+            originals.pop_first();
+        }
+        in_flight.sort_by_key(|f| f.0);
+        while in_flight.first().is_some_and(|f| f.0 <= now_us) {
+            let (_, s, index, p) = in_flight.remove(0);
+            received.push(Instant::now(), p.len() + 1);
+            jb.push(now_us, s, index, p);
+        }
+        let mut shown: Option<(u64, RgbaImage)> = None;
+        let (mut played, mut lost) = (0u32, 0u32);
+        for p in jb.poll(now_us) {
+            match p {
+                Playout::Frame { seq, packet, .. } => {
+                    played += 1;
+                    let picture = match d.frame(k.as_ref(), &packet) {
+                        Ok((_, img)) => {
+                            if let Some(s) = d.last_scene() {
+                                out.scene.put(s);
+                            }
+                            img
+                        }
+                        Err(e) => {
+                            ev.send(Event::Warning(format!("a frame did not decode: {e:#}")));
+                            d.hold()
+                        }
+                    };
+                    shown = Some((seq, picture));
+                }
+                // What the other side shows for a lost frame: the last good picture.
+                Playout::Lost { seq } => {
+                    lost += 1;
+                    shown = Some((seq, d.hold()));
+                }
+            }
+        }
+        let t3 = Instant::now();
+        sample.kbps_sent = sent.kbps(clip_fps);
+        sample.kbps_received = received.kbps(clip_fps);
         sample.fps_received = fps;
         sample.encode_ms = (t2 - t1).as_secs_f64() * 1e3;
         sample.decode_ms = (t3 - t2).as_secs_f64() * 1e3;
-        if let Some(m) = &mesh {
-            let mask = mesh_mask(m, &triangles, w, h);
-            if let Some(s) = frame_scores(
-                &luma(image.as_raw()),
-                &luma(picture.as_raw()),
-                w,
-                h,
-                Some(&mask),
-            ) {
-                sample.psnr = Some(s.psnr);
-                sample.ssim = Some(s.ssim);
+        sample.concealed = jb.stats.lost;
+        sample.rtt_ms = 2.0 * (plan.delay.as_secs_f64() * 1e3);
+        recent_fates.push_back((played, lost));
+        while recent_fates.len() > 50 {
+            recent_fates.pop_front();
+        }
+        let (p, l) = recent_fates
+            .iter()
+            .fold((0u32, 0u32), |a, f| (a.0 + f.0, a.1 + f.1));
+        sample.loss = if p + l > 0 {
+            l as f64 / (p + l) as f64
+        } else {
+            0.0
+        };
+        if let Some((seq, picture)) = shown {
+            // Scored against the frame it stands for: a held picture pays for the loss.
+            if let Some((orig, Some(mask))) = originals.get(&seq) {
+                if let Some(s) = frame_scores(orig, &luma(picture.as_raw()), w, h, Some(mask)) {
+                    sample.psnr = Some(s.psnr);
+                    sample.ssim = Some(s.ssim);
+                }
             }
+            out.decoded.put(Arc::new(picture));
         }
-        if let Some(s) = d.last_scene() {
-            out.scene.put(s);
-        }
-        out.decoded.put(Arc::new(picture));
         ev.send(Event::Sample(sample));
     }
     Ok(())

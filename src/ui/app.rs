@@ -55,6 +55,8 @@ pub struct AppOptions {
     /// When the process started: start-up is counted from here (default: when the app is
     /// built).
     pub launched: Option<Instant>,
+    /// The preview's simulated network (overrides the remembered one).
+    pub network: Option<super::settings::Network>,
 }
 
 impl Default for AppOptions {
@@ -74,6 +76,7 @@ impl Default for AppOptions {
             autostart: true,
             link: Default::default(),
             launched: None,
+            network: None,
         }
     }
 }
@@ -156,6 +159,9 @@ impl FacecallApp {
         }
         if let Some(k) = opts.kbps {
             settings.kbps = k;
+        }
+        if let Some(n) = opts.network {
+            settings.network = n;
         }
         if let Some(t) = opts.train_frames {
             settings.train_frames = t.max(1);
@@ -349,7 +355,10 @@ impl FacecallApp {
             code,
         };
         match Preview::start(cfg) {
-            Ok(p) => self.session = Session::Preview(p),
+            Ok(p) => {
+                p.set_network(self.settings.network.plan());
+                self.session = Session::Preview(p)
+            }
             Err(e) => self.alert = Some(format!("the preview did not start: {e:#}")),
         }
     }
@@ -428,6 +437,19 @@ impl FacecallApp {
             Ok(e) => self.session = Session::Enroll(e),
             Err(e) => self.alert = Some(format!("enrollment did not start: {e:#}")),
         }
+    }
+
+    /// The preview's simulated network (kept for the next preview too).
+    pub fn set_network(&mut self, n: super::settings::Network) {
+        self.settings.network = n;
+        if let Session::Preview(p) = &self.session {
+            p.set_network(n.plan());
+        }
+    }
+
+    /// The newest plot point.
+    pub fn last_sample(&self) -> Option<Sample> {
+        self.history.last().copied()
     }
 
     fn set_kbps(&mut self, kbps: f32) {
@@ -777,6 +799,39 @@ impl FacecallApp {
         {
             self.set_kbps(kbps);
         }
+        if matches!(self.session, Session::Preview(_)) && self.looped {
+            {
+                ui.separator();
+                ui.label("Network (simulated)");
+                let mut n = self.settings.network;
+                let mut loss = 100.0 * n.loss;
+                let mut changed = ui
+                    .add(
+                        egui::Slider::new(&mut loss, 0.0..=50.0)
+                            .suffix(" %")
+                            .text("loss"),
+                    )
+                    .changed();
+                n.loss = loss / 100.0;
+                changed |= ui
+                    .add(
+                        egui::Slider::new(&mut n.delay_ms, 0.0..=500.0)
+                            .suffix(" ms")
+                            .text("delay"),
+                    )
+                    .changed();
+                changed |= ui
+                    .add(
+                        egui::Slider::new(&mut n.jitter_ms, 0.0..=200.0)
+                            .suffix(" ms")
+                            .text("jitter"),
+                    )
+                    .changed();
+                if changed {
+                    self.set_network(n);
+                }
+            }
+        }
         ui.separator();
         ui.heading("Now");
         if let Some(s) = self.history.last() {
@@ -801,6 +856,10 @@ impl FacecallApp {
                     if let (Some(p), Some(q)) = (s.psnr, s.ssim) {
                         row("face PSNR / SSIM", format!("{p:.1} dB / {q:.3}"));
                     }
+                    row(
+                        "lost / concealed",
+                        format!("{:.0} % / {}", 100.0 * s.loss, s.concealed),
+                    );
                 } else {
                     row("RTT", format!("{:.0} ms", s.rtt_ms));
                     row("loss", format!("{:.1} %", 100.0 * s.loss));

@@ -15,6 +15,29 @@ pub struct Settings {
     pub listen: String,
     /// Face frames the coder learns from before a call or preview codes.
     pub train_frames: usize,
+    /// The preview's simulated network.
+    pub network: Network,
+}
+
+/// The loopback preview's simulated network.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
+pub struct Network {
+    /// Share of packets lost, 0..1.
+    pub loss: f32,
+    pub delay_ms: f32,
+    pub jitter_ms: f32,
+}
+
+impl Network {
+    pub fn plan(&self) -> crate::net::impair::Impairment {
+        crate::net::impair::Impairment {
+            loss: self.loss.clamp(0.0, 1.0) as f64,
+            delay: std::time::Duration::from_secs_f32(self.delay_ms.clamp(0.0, 5000.0) / 1e3),
+            jitter: std::time::Duration::from_secs_f32(self.jitter_ms.clamp(0.0, 5000.0) / 1e3),
+            ..Default::default()
+        }
+    }
 }
 
 impl Default for Settings {
@@ -26,6 +49,7 @@ impl Default for Settings {
             last_peer: String::new(),
             listen: "7000".into(),
             train_frames: 40,
+            network: Network::default(),
         }
     }
 }
