@@ -39,13 +39,14 @@ impl Rate {
         }
     }
 
-    /// kbit/s of video: the packets' mean size times the clip's frame rate.
-    fn kbps(&self, clip_fps: f64) -> f64 {
-        if self.0.is_empty() {
+    /// kbit/s of video: the packets' bytes per coded frame (`frames` of them in the window)
+    /// times the clip's frame rate.
+    fn kbps(&self, clip_fps: f64, frames: usize) -> f64 {
+        if frames == 0 {
             return 0.0;
         }
         let bytes: usize = self.0.iter().map(|r| r.1).sum();
-        bytes as f64 * 8.0 * clip_fps / self.0.len() as f64 / 1e3
+        bytes as f64 * 8.0 * clip_fps / frames as f64 / 1e3
     }
 }
 
@@ -327,8 +328,9 @@ fn run_source(
             }
         }
         let t3 = Instant::now();
-        sample.kbps_sent = sent.kbps(clip_fps);
-        sample.kbps_received = received.kbps(clip_fps);
+        // What arrived, per frame sent: the loss shows in the received rate.
+        sample.kbps_sent = sent.kbps(clip_fps, sent.0.len());
+        sample.kbps_received = received.kbps(clip_fps, sent.0.len());
         sample.fps_received = fps;
         sample.encode_ms = (t2 - t1).as_secs_f64() * 1e3;
         sample.decode_ms = (t3 - t2).as_secs_f64() * 1e3;

@@ -334,8 +334,24 @@ impl FacecallApp {
     }
 
     fn stop_session(&mut self) {
-        // Dropping a session stops its threads (and releases the camera) before the next.
-        self.session = Session::Idle;
+        match std::mem::replace(&mut self.session, Session::Idle) {
+            // A call winds down with the other side (its Bye, up to seconds on a dead link)
+            // and an enrollment finishes its frame: off the UI thread. Both let go of the
+            // camera at once; the thread only waits for the rest.
+            Session::Call(c) => {
+                c.call.hang_up();
+                let _ = std::thread::Builder::new()
+                    .name("call-wind-down".into())
+                    .spawn(move || drop(c));
+            }
+            Session::Enroll(e) => {
+                let _ = std::thread::Builder::new()
+                    .name("enroll-wind-down".into())
+                    .spawn(move || drop(e));
+            }
+            // A preview stops within a frame.
+            other => drop(other),
+        }
     }
 
     fn reset_views(&mut self, scored: bool) {
