@@ -355,8 +355,8 @@ fn a_peer_that_vanishes_ends_the_call_with_a_message() {
         "the call did not end; state {:?}",
         a.state().call_state()
     );
-    let status = a.state().status.0.clone();
-    assert!(status.contains("link dropped"), "{status}");
+    let last = a.state().last_call.clone().unwrap_or_default();
+    assert!(last.contains("link dropped"), "{last}");
     // The window goes on: back to the self view.
     assert!(step_until(&mut a, Duration::from_secs(30), |s| s
         .session_name()

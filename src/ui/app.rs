@@ -119,6 +119,8 @@ pub struct FacecallApp {
     model_path: Option<PathBuf>,
     /// The status line and how serious it is.
     pub status: (String, Level),
+    /// How the last call ended (kept in the call panel; the status line moves on).
+    pub last_call: Option<String>,
     /// What went wrong in the running session that it carries on from (a camera gone, a
     /// frame that did not decode); cleared when a session starts.
     pub warning: Option<String>,
@@ -139,8 +141,6 @@ pub struct FacecallApp {
     pub paint_faces: bool,
     remote_scene: Option<Arc<crate::render::FaceScene>>,
     remote_frames: u64,
-    /// The window's clear colour when the panels are left unfilled.
-    clear: Option<Color32>,
     /// Whether the running preview codes (the loopback) or only tracks.
     looped: bool,
 }
@@ -195,20 +195,13 @@ impl FacecallApp {
             }
             installed.is_ok()
         });
-        let mut app_clear = None;
         if let Some(rs) = &cc.wgpu_render_state {
-            if rs.adapter.get_info().device_type == wgpu::DeviceType::Cpu
-                && std::env::var("FACECALL_FEATHER").is_err()
-            {
+            if rs.adapter.get_info().device_type == wgpu::DeviceType::Cpu {
                 // On a software rasterizer every anti-aliasing fringe is triangles the CPU
-                // sets up: without them the plots cost a third as much.
+                // sets up: without them the window draws twice as fast (24 against 11 UI
+                // fps at 1280x800 with the preview running).
                 cc.egui_ctx
                     .tessellation_options_mut(|t| t.feathering = false);
-                // Panels without a fill of their own over the window's clear colour: one
-                // full-window pass of shading less a frame.
-                cc.egui_ctx
-                    .all_styles_mut(|s| s.visuals.panel_fill = Color32::TRANSPARENT);
-                app_clear = Some(PANEL_GREY);
             }
         }
         let model_path = opts.model_path.clone().or_else(enroll::model_path);
@@ -224,6 +217,7 @@ impl FacecallApp {
             model_path,
             status: (String::new(), Level::Info),
             alert: None,
+            last_call: None,
             warning: None,
             history: History::default(),
             cameras: crate::capture::list_cameras(),
@@ -238,11 +232,9 @@ impl FacecallApp {
             paint_faces: false,
             remote_scene: None,
             remote_frames: 0,
-            clear: None,
             opts,
         };
         app.paint_faces = paint_faces;
-        app.clear = app_clear;
         app.peer_input = app.settings.last_peer.clone();
         app.load_model();
         if app.settings.source == Source::Sample && app.opts.input.is_none() {
@@ -593,6 +585,9 @@ impl FacecallApp {
             let was_call = matches!(self.session, Session::Call(_));
             let enrolled = msg == "enrolled";
             let cancelled = msg.contains("cancelled");
+            if was_call {
+                self.last_call = Some(msg.clone());
+            }
             self.stop_session();
             if failed {
                 self.alert = Some(msg.clone());
@@ -769,6 +764,9 @@ impl FacecallApp {
         let in_call = matches!(self.session, Session::Call(_));
         if let Some((s, level)) = self.call_state() {
             ui.label(colored(&s, level));
+        }
+        if let (false, Some(last)) = (in_call, &self.last_call) {
+            ui.add(egui::Label::new(RichText::new(format!("Last call: {last}")).small()).wrap());
         }
         if let Some(code) = self.listening_code() {
             ui.label("Give the other person:");
@@ -1028,11 +1026,7 @@ impl eframe::App for FacecallApp {
         egui::Panel::bottom("plots")
             .resizable(false)
             .exact_size((full.y * 0.27).clamp(110.0, 200.0))
-            .show(ui, |ui| {
-                if std::env::var("FACECALL_NOPLOTS").is_err() {
-                    self.history.show(ui)
-                }
-            });
+            .show(ui, |ui| self.history.show(ui));
         egui::Panel::right("call")
             .resizable(false)
             .exact_size(if full.x >= 1000.0 { 270.0 } else { 210.0 })
@@ -1048,13 +1042,4 @@ impl eframe::App for FacecallApp {
     fn save(&mut self, storage: &mut dyn eframe::Storage) {
         eframe::set_value(storage, eframe::APP_KEY, &self.settings);
     }
-
-    fn clear_color(&self, visuals: &egui::Visuals) -> [f32; 4] {
-        self.clear
-            .unwrap_or(visuals.panel_fill)
-            .to_normalized_gamma_f32()
-    }
 }
-
-/// egui's dark panel grey.
-const PANEL_GREY: Color32 = Color32::from_gray(27);

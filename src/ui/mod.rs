@@ -42,15 +42,6 @@ pub fn run(opts: AppOptions, software: bool, size: Option<[f32; 2]>) -> anyhow::
             .with_min_inner_size([640.0, 480.0]),
         wgpu_options: egui_wgpu::WgpuConfiguration {
             wgpu_setup: wgpu_setup(software),
-            surface: egui_wgpu::SurfaceConfig {
-                present_mode: match std::env::var("FACECALL_PRESENT").as_deref() {
-                    Ok("immediate") => wgpu::PresentMode::AutoNoVsync,
-                    _ => wgpu::PresentMode::AutoVsync,
-                },
-                desired_maximum_frame_latency: std::env::var("FACECALL_LATENCY")
-                    .ok()
-                    .and_then(|v| v.parse().ok()),
-            },
             ..Default::default()
         },
         // A fresh run neither restores nor overwrites what the person's runs remember (the
@@ -58,8 +49,6 @@ pub fn run(opts: AppOptions, software: bool, size: Option<[f32; 2]>) -> anyhow::
         persistence_path: opts.fresh.then(|| {
             std::env::temp_dir().join(format!("facecall-fresh-{}.ron", std::process::id()))
         }),
-        // Dithering is a per-pixel noise term: on lavapipe it costs a third of the frame.
-        dithering: std::env::var("FACECALL_DITHER").is_ok(),
         ..Default::default()
     };
     let summary = Arc::new(std::sync::Mutex::new(None::<serde_json::Value>));
@@ -97,9 +86,5 @@ impl eframe::App for Summarised {
 
     fn save(&mut self, storage: &mut dyn eframe::Storage) {
         self.app.save(storage);
-    }
-
-    fn clear_color(&self, visuals: &egui::Visuals) -> [f32; 4] {
-        self.app.clear_color(visuals)
     }
 }
