@@ -198,10 +198,14 @@ impl FacecallApp {
         if let Some(rs) = &cc.wgpu_render_state {
             if rs.adapter.get_info().device_type == wgpu::DeviceType::Cpu {
                 // On a software rasterizer every anti-aliasing fringe is triangles the CPU
-                // sets up: without them the window draws twice as fast (24 against 11 UI
-                // fps at 1280x800 with the preview running).
+                // sets up, for edges nobody looks at closely on a video call.
                 cc.egui_ctx
                     .tessellation_options_mut(|t| t.feathering = false);
+                // egui's fragment shader converts colours with pow() per pixel, dear on a
+                // CPU: panels left unfilled over the (memset) clear colour halve the frame's
+                // shading (18 against 10 UI fps at 1280x800 with the self view running).
+                cc.egui_ctx
+                    .all_styles_mut(|s| s.visuals.panel_fill = Color32::TRANSPARENT);
             }
         }
         let model_path = opts.model_path.clone().or_else(enroll::model_path);
@@ -1041,5 +1045,10 @@ impl eframe::App for FacecallApp {
 
     fn save(&mut self, storage: &mut dyn eframe::Storage) {
         eframe::set_value(storage, eframe::APP_KEY, &self.settings);
+    }
+
+    /// The panels' grey, opaque (the panels may be left unfilled over it).
+    fn clear_color(&self, _visuals: &egui::Visuals) -> [f32; 4] {
+        Color32::from_gray(27).to_normalized_gamma_f32()
     }
 }

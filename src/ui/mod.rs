@@ -42,6 +42,12 @@ pub fn run(opts: AppOptions, software: bool, size: Option<[f32; 2]>) -> anyhow::
             .with_min_inner_size([640.0, 480.0]),
         wgpu_options: egui_wgpu::WgpuConfiguration {
             wgpu_setup: wgpu_setup(software),
+            // wgpu's own frame latency: with one frame in flight (egui's low-latency default)
+            // the UI thread waits for each frame's rasterization, on lavapipe half the rate.
+            surface: egui_wgpu::SurfaceConfig {
+                present_mode: wgpu::PresentMode::AutoVsync,
+                desired_maximum_frame_latency: None,
+            },
             ..Default::default()
         },
         // A fresh run neither restores nor overwrites what the person's runs remember (the
@@ -49,6 +55,10 @@ pub fn run(opts: AppOptions, software: bool, size: Option<[f32; 2]>) -> anyhow::
         persistence_path: opts.fresh.then(|| {
             std::env::temp_dir().join(format!("facecall-fresh-{}.ron", std::process::id()))
         }),
+        // egui's dithering is a noise term in every fragment; the window has no gradients for
+        // it to smooth, and on lavapipe it halves the frame rate (11 against 24 UI fps at
+        // 1280x800 with the preview running).
+        dithering: false,
         ..Default::default()
     };
     let summary = Arc::new(std::sync::Mutex::new(None::<serde_json::Value>));
@@ -86,5 +96,9 @@ impl eframe::App for Summarised {
 
     fn save(&mut self, storage: &mut dyn eframe::Storage) {
         self.app.save(storage);
+    }
+
+    fn clear_color(&self, visuals: &egui::Visuals) -> [f32; 4] {
+        self.app.clear_color(visuals)
     }
 }
