@@ -448,3 +448,36 @@ fn the_paint_callback_shows_what_the_decoder_renders() {
         "the quad is not there: {mean_bare:.3}"
     );
 }
+
+#[test]
+fn enrollment_from_the_menu_writes_the_model_and_uses_it() {
+    let _turn = live();
+    let dir = tmp("enroll");
+    let mut o = options(&dir);
+    o.autostart = false;
+    let mut h = harness(o);
+    assert!(!h.state().has_personal_model());
+    h.get_by_label("Session").click();
+    h.run_steps(2);
+    h.get_by_label("Enroll again").click();
+    h.run_steps(1);
+    assert_eq!(h.state().session_name(), "enroll");
+    assert!(
+        step_until(&mut h, Duration::from_secs(120), |a| a.has_personal_model()),
+        "no model after enrolling; status {:?}, alert {:?}",
+        h.state().status,
+        h.state().alert
+    );
+    let path = dir.join("person.fcm");
+    let model = FaceModel::load(&path).expect("the enrolled model reads back");
+    assert_eq!(model.source, "video");
+    assert!(
+        h.state().status.0.starts_with("enrolled"),
+        "{:?}",
+        h.state().status
+    );
+    // Back to the self view, with the person's model.
+    assert!(step_until(&mut h, Duration::from_secs(10), |a| a
+        .session_name()
+        == "self view"));
+}
