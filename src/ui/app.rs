@@ -141,6 +141,7 @@ pub struct FacecallApp {
     pub paint_faces: bool,
     remote_scene: Option<Arc<crate::render::FaceScene>>,
     remote_frames: u64,
+    views_w: f32,
     /// Whether the running preview codes (the loopback) or only tracks.
     looped: bool,
 }
@@ -233,6 +234,7 @@ impl FacecallApp {
             shot_taken: false,
             looped: false,
             ui_total: 0,
+            views_w: f32::INFINITY,
             paint_faces: false,
             remote_scene: None,
             remote_frames: 0,
@@ -774,7 +776,11 @@ impl FacecallApp {
         }
         if let Some(code) = self.listening_code() {
             ui.label("Give the other person:");
-            ui.add(egui::Label::new(RichText::new(&code).monospace()).selectable(true));
+            ui.add(
+                egui::Label::new(RichText::new(&code).monospace())
+                    .selectable(true)
+                    .wrap(),
+            );
             if ui.button("Copy").clicked() {
                 ui.ctx().copy_text(code);
             }
@@ -905,13 +911,15 @@ impl FacecallApp {
             }
             Session::Idle => "stopped",
         };
-        let half = (ui.available_width() - 12.0) / 2.0;
+        let half = (ui.available_width().min(self.views_w) - 12.0) / 2.0;
         let h = ui.available_height();
+        // Each view's picture room: half the width, the height less its title.
+        let room = egui::vec2(half, (h - 28.0).max(40.0));
         ui.horizontal(|ui| {
             ui.allocate_ui(egui::vec2(half, h), |ui| {
                 ui.vertical(|ui| {
                     ui.add(egui::Label::new(RichText::new("You (tracked)").strong()).truncate());
-                    if let Some(at) = self.self_pic.show(ui, "waiting for the camera…") {
+                    if let Some(at) = self.self_pic.show(ui, "waiting for the camera…", room) {
                         if let Some(s) = &self.seen {
                             let mesh = s.mesh.as_deref().map(|m| (m, self.edges.as_slice()));
                             draw_marks(ui.painter(), at, &s.marks, mesh, self.settings.overlays);
@@ -923,9 +931,9 @@ impl FacecallApp {
                 ui.vertical(|ui| {
                     ui.add(egui::Label::new(RichText::new(remote_title).strong()).truncate());
                     match &self.remote_scene {
-                        Some(scene) if self.paint_faces => paint_scene(ui, scene),
+                        Some(scene) if self.paint_faces => paint_scene(ui, scene, room),
                         _ => {
-                            self.remote_pic.show(ui, placeholder);
+                            self.remote_pic.show(ui, placeholder, room);
                         }
                     }
                 });
@@ -974,9 +982,8 @@ impl FacecallApp {
 }
 
 /// A decoded scene, as large as fits, drawn by the paint callback on the window's device.
-fn paint_scene(ui: &mut egui::Ui, scene: &Arc<crate::render::FaceScene>) {
+fn paint_scene(ui: &mut egui::Ui, scene: &Arc<crate::render::FaceScene>, avail: egui::Vec2) {
     let (w, h) = scene.background.dimensions();
-    let avail = ui.available_size();
     let scale = (avail.x / w.max(1) as f32)
         .min(avail.y / h.max(1) as f32)
         .max(0.05);
@@ -1004,6 +1011,10 @@ impl eframe::App for FacecallApp {
     fn ui(&mut self, ui: &mut egui::Ui, _frame: &mut eframe::Frame) {
         let ctx = ui.ctx().clone();
         let full = ui.available_size();
+        let right_w = if full.x >= 1000.0 { 270.0 } else { 210.0 };
+        // The views' width, from the window's: the central panel can report more room than
+        // the call panel leaves it.
+        self.views_w = full.x - right_w - 24.0;
         self.pump(&ctx);
         self.count_ui_frame();
         egui::Panel::top("menu").show(ui, |ui| self.menu_bar(ui));
@@ -1033,7 +1044,7 @@ impl eframe::App for FacecallApp {
             .show(ui, |ui| self.history.show(ui));
         egui::Panel::right("call")
             .resizable(false)
-            .exact_size(if full.x >= 1000.0 { 270.0 } else { 210.0 })
+            .exact_size(right_w)
             .show(ui, |ui| self.call_panel(ui));
         egui::CentralPanel::default_margins().show(ui, |ui| self.views(ui));
         self.screenshot(&ctx);

@@ -33,8 +33,7 @@ impl Picture {
 
     /// Draws the picture as large as fits `ui`, keeping its aspect; returns where it went
     /// and the scale from picture pixels to points. `placeholder` shows until a frame comes.
-    pub fn show(&self, ui: &mut egui::Ui, placeholder: &str) -> Option<(Rect, f32)> {
-        let avail = ui.available_size();
+    pub fn show(&self, ui: &mut egui::Ui, placeholder: &str, avail: Vec2) -> Option<(Rect, f32)> {
         let Some(t) = &self.tex else {
             let (rect, _) = ui.allocate_exact_size(avail, egui::Sense::hover());
             ui.painter().rect_filled(rect, 4.0, Color32::from_gray(24));
