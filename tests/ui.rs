@@ -300,11 +300,13 @@ fn two_apps_call_each_other_by_code_and_hang_up() {
         ended(a.state()) && ended(b.state()),
         "the hang-up did not end both"
     );
-    assert!(
-        b.state().status.0.contains("hung up"),
-        "{:?}",
-        b.state().status
-    );
+    let last = b.state().last_call.clone().unwrap_or_default();
+    assert!(last.contains("the other side hung up"), "{last}");
+    assert!(a
+        .state()
+        .last_call
+        .as_deref()
+        .is_some_and(|l| l.starts_with("hung up")));
 }
 
 #[test]
