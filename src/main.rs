@@ -72,10 +72,13 @@ struct AppArgs {
     fresh: bool,
 }
 
+/// Whether a window can open (an X or a Wayland display to open it on).
+fn has_display() -> bool {
+    std::env::var_os("DISPLAY").is_some() || std::env::var_os("WAYLAND_DISPLAY").is_some()
+}
+
 fn app(a: AppArgs, start: facecall::ui::Start) -> anyhow::Result<()> {
-    let display =
-        std::env::var_os("DISPLAY").is_some() || std::env::var_os("WAYLAND_DISPLAY").is_some();
-    if !display && a.listen.is_none() && a.call.is_none() {
+    if !has_display() && a.listen.is_none() && a.call.is_none() {
         // No window to open: the same loopback, headless, into files.
         let input = match &a.input {
             Some(p) => p.to_string_lossy().into_owned(),
@@ -460,10 +463,6 @@ impl Backend {
 
 fn kernels(b: Backend) -> anyhow::Result<Box<dyn Kernels>> {
     Ok(b.choice().kernels()?)
-}
-
-fn default_clip() -> anyhow::Result<PathBuf> {
-    Ok(capture::sample_clip()?)
 }
 
 fn parse_camera(s: &str) -> anyhow::Result<CameraMode> {
@@ -1068,7 +1067,7 @@ fn input_or_sample(input: Option<String>, what: &str) -> anyhow::Result<String> 
     if let Some(i) = input {
         return Ok(i);
     }
-    let sample = default_clip()?;
+    let sample = capture::sample_clip()?;
     eprintln!("{what} the sample clip {}", sample.display());
     Ok(sample.to_string_lossy().into_owned())
 }
@@ -1108,7 +1107,7 @@ fn renderer(b: Backend) -> Option<std::sync::Arc<facecall::render::MeshRenderer>
 fn open_clip(video: Option<String>) -> anyhow::Result<Box<dyn capture::FrameSource>> {
     let input = match video {
         Some(v) => v,
-        None => default_clip()?.to_string_lossy().into_owned(),
+        None => capture::sample_clip()?.to_string_lossy().into_owned(),
     };
     Ok(capture::open_source(&input)?)
 }
@@ -1400,8 +1399,7 @@ fn call(a: CallArgs) -> anyhow::Result<()> {
     if !(a.kbps.is_finite() && a.kbps > 0.0) {
         anyhow::bail!("--kbps must be a positive number");
     }
-    let display =
-        std::env::var_os("DISPLAY").is_some() || std::env::var_os("WAYLAND_DISPLAY").is_some();
+    let display = has_display();
     if !a.headless && !display {
         eprintln!("call: no display; running headless (the other side is recorded with --record)");
     }

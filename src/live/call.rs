@@ -34,7 +34,8 @@ pub struct CallConfig {
 
 /// A running call; dropping it hangs up.
 pub struct AppCall {
-    pub seen: Latest<Seen>,
+    /// This side's analysed frames (the call's sender offers them without waiting).
+    seen: cb::Receiver<Seen>,
     pub remote: Latest<Arc<RgbaImage>>,
     pub remote_scene: Latest<Arc<FaceScene>>,
     pub events: cb::Receiver<Event>,
@@ -69,23 +70,11 @@ impl Screen for ToUi {
 impl AppCall {
     pub fn start(role: Role, cfg: CallConfig) -> Result<Self> {
         let (events, rx) = Events::channel();
-        let seen = Latest::default();
         let remote = Latest::default();
         let remote_scene = Latest::default();
-        let (self_tx, self_rx) = cb::bounded::<Seen>(1);
+        let (self_tx, seen) = cb::bounded::<Seen>(1);
         let watch = Arc::new(Watch::new(cfg.side.kbps, Some(self_tx)));
         let stop = Arc::new(AtomicBool::new(false));
-        // The self view's frames, from the sender's channel into the UI's slot.
-        {
-            let seen = seen.clone();
-            std::thread::Builder::new()
-                .name("call-self-view".into())
-                .spawn(move || {
-                    for s in self_rx {
-                        seen.put(s);
-                    }
-                })?;
-        }
         let thread = {
             let screen = ToUi {
                 pictures: remote.clone(),
@@ -98,10 +87,7 @@ impl AppCall {
                     .worker_threads(2)
                     .enable_all()
                     .build()?;
-                let r = rt.block_on(run(role, cfg, screen, watch.clone(), stop, ev));
-                // The self-view channel closes with the watch's last user.
-                drop(watch);
-                r
+                rt.block_on(run(role, cfg, screen, watch, stop, ev))
             })?
         };
         Ok(Self {
@@ -118,6 +104,11 @@ impl AppCall {
 
     pub fn set_kbps(&self, kbps: f32) {
         self.watch.set_kbps(kbps);
+    }
+
+    /// The newest of this side's analysed frames since the last call, if any.
+    pub fn take_seen(&self) -> Option<Seen> {
+        self.seen.try_iter().last()
     }
 
     pub fn stats(&self) -> LiveStats {

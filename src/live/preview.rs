@@ -173,6 +173,8 @@ fn run_source(
     let clip_fps = info.fps_num.max(1) as f64 / info.fps_den.max(1) as f64;
     let cap = spawn_capture(src, 2, true);
     let mut tracker = Tracker::new(k.as_ref(), &info, cfg.side.model.clone())?;
+    // The self view alone keeps nothing for the bases.
+    tracker.keep = cfg.code;
     let triangles = cfg.side.model.mesh.triangles.clone();
     let mut coder: Option<(FrameCoder, Decoder)> = None;
     let start = Instant::now();
@@ -233,7 +235,6 @@ fn run_source(
             ..Default::default()
         };
         if !cfg.code {
-            tracker.keep = false;
             ev.send(Event::Sample(sample));
             continue;
         }

@@ -376,7 +376,7 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
                                 needed: opts.train_frames as u64,
                             }
                         };
-                        live.sample(w, phase, &st, outbox.sent, &screen_counters, &send_counters, incoming.delay_us());
+                        live.sample(w, phase, &st, outbox.sent, &screen_counters, &send_counters);
                     }
                     let t = rc.update(now, &PathSample {
                         rtt_us: st.path.rtt.as_micros() as u64,
@@ -515,7 +515,6 @@ struct LiveSampler {
 
 impl LiveSampler {
     /// Updates `w` at most twice a second from the connection's and the pipelines' counters.
-    #[allow(clippy::too_many_arguments)]
     fn sample(
         &mut self,
         w: &Watch,
@@ -524,7 +523,6 @@ impl LiveSampler {
         sent: u64,
         screen: &ScreenCounters,
         sender: &SenderCounters,
-        _delay_us: u64,
     ) {
         let now = Instant::now();
         let received = screen.received.load(Ordering::Relaxed);

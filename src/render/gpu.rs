@@ -438,21 +438,30 @@ pub(super) fn upload_texture(
         view_formats: &[],
     });
     if img.width() > 0 && img.height() > 0 {
-        queue.write_texture(
-            wgpu::TexelCopyTextureInfo {
-                texture: &tex,
-                mip_level: 0,
-                origin: wgpu::Origin3d::ZERO,
-                aspect: wgpu::TextureAspect::All,
-            },
-            img.as_raw(),
-            wgpu::TexelCopyBufferLayout {
-                offset: 0,
-                bytes_per_row: Some(img.width() * 4),
-                rows_per_image: Some(img.height()),
-            },
-            size,
-        );
+        write_picture(queue, &tex, img);
     }
     tex
+}
+
+/// Replaces `texture`'s contents with `img` (same size, RGBA8).
+pub(super) fn write_picture(queue: &wgpu::Queue, texture: &wgpu::Texture, img: &RgbaImage) {
+    queue.write_texture(
+        wgpu::TexelCopyTextureInfo {
+            texture,
+            mip_level: 0,
+            origin: wgpu::Origin3d::ZERO,
+            aspect: wgpu::TextureAspect::All,
+        },
+        img.as_raw(),
+        wgpu::TexelCopyBufferLayout {
+            offset: 0,
+            bytes_per_row: Some(img.width() * 4),
+            rows_per_image: Some(img.height()),
+        },
+        wgpu::Extent3d {
+            width: img.width(),
+            height: img.height(),
+            depth_or_array_layers: 1,
+        },
+    );
 }

@@ -7,7 +7,7 @@
 use std::collections::HashMap;
 use std::sync::Arc;
 
-use super::gpu::{pipeline, sampler_entry, texture_entry, upload_texture};
+use super::gpu::{pipeline, sampler_entry, texture_entry, upload_texture, write_picture};
 use super::{FaceScene, MeshRenderer};
 use crate::gpu::{GpuContext, GpuError};
 
@@ -161,28 +161,6 @@ impl PaintResources {
         self.renderer
             .draw_pass(encoder, &draw, &scene.texture, &indices, &t.texture);
     }
-}
-
-fn write_picture(queue: &wgpu::Queue, texture: &wgpu::Texture, img: &image::RgbaImage) {
-    queue.write_texture(
-        wgpu::TexelCopyTextureInfo {
-            texture,
-            mip_level: 0,
-            origin: wgpu::Origin3d::ZERO,
-            aspect: wgpu::TextureAspect::All,
-        },
-        img.as_raw(),
-        wgpu::TexelCopyBufferLayout {
-            offset: 0,
-            bytes_per_row: Some(img.width() * 4),
-            rows_per_image: Some(img.height()),
-        },
-        wgpu::Extent3d {
-            width: img.width(),
-            height: img.height(),
-            depth_or_array_layers: 1,
-        },
-    );
 }
 
 /// A face view's paint callback: view `id` shows `scene`.

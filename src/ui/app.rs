@@ -90,7 +90,9 @@ enum Session {
 
 struct CallUi {
     call: AppCall,
-    listening: Option<(std::net::SocketAddr, String)>,
+    /// `CODE@IP:PORT` to give the other person, once listening (the outward address looked
+    /// up once).
+    listening: Option<String>,
     dialled: Option<String>,
     last_sample: f64,
     last_remote: Instant,
@@ -310,14 +312,7 @@ impl FacecallApp {
     /// The pairing target to give the other person while listening.
     pub fn listening_code(&self) -> Option<String> {
         match &self.session {
-            Session::Call(c) => c.listening.as_ref().map(|(addr, code)| {
-                let host = if addr.ip().is_unspecified() {
-                    crate::net::link::outward_ip().unwrap_or(addr.ip())
-                } else {
-                    addr.ip()
-                };
-                format!("{code}@{}", std::net::SocketAddr::new(host, addr.port()))
-            }),
+            Session::Call(c) => c.listening.clone(),
             _ => None,
         }
     }
@@ -518,7 +513,7 @@ impl FacecallApp {
             ),
             Session::Call(c) => (
                 c.call.events.try_iter().collect(),
-                c.call.seen.take(),
+                c.call.take_seen(),
                 c.call.remote.take(),
                 c.call.remote_scene.take(),
             ),
@@ -546,21 +541,25 @@ impl FacecallApp {
                             serde_json::json!({"listening": addr.to_string(), "code": code})
                         );
                     }
+                    let host = if addr.ip().is_unspecified() {
+                        crate::net::link::outward_ip().unwrap_or(addr.ip())
+                    } else {
+                        addr.ip()
+                    };
+                    let target = format!("{code}@{}", std::net::SocketAddr::new(host, addr.port()));
+                    eprintln!(
+                        "app: waiting for the other person. Give them: facecall call {target}"
+                    );
                     if let Session::Call(c) = &mut self.session {
-                        c.listening = Some((addr, code));
-                    }
-                    if let Some(t) = self.listening_code() {
-                        eprintln!(
-                            "app: waiting for the other person. Give them: facecall call {t}"
-                        );
+                        c.listening = Some(target);
                     }
                 }
-                Event::Ended(s) => ended = Some((s, false)),
-                Event::Failed(s) => ended = Some((s, true)),
+                Event::Ended(s) => ended = Some(Ok(Some(s))),
+                Event::Failed(s) => ended = Some(Err(s)),
                 Event::Enrolled(p) => {
                     self.load_model();
                     self.set_status(format!("enrolled: {}", p.display()), Level::Info);
-                    ended = Some(("enrolled".into(), false));
+                    ended = Some(Ok(None));
                 }
             }
         }
@@ -587,23 +586,30 @@ impl FacecallApp {
                 });
             }
         }
-        if let Some((msg, failed)) = ended {
+        // Ok(Some(how)): ended; Ok(None): enrolled (the status says so); Err(why): failed.
+        if let Some(end) = ended {
             let was_call = matches!(self.session, Session::Call(_));
-            let enrolled = msg == "enrolled";
-            let cancelled = msg.contains("cancelled");
-            if was_call {
-                self.last_call = Some(msg.clone());
-            }
+            let ok = end.is_ok();
             self.stop_session();
-            if failed {
-                self.alert = Some(msg.clone());
-                self.set_status(msg, Level::Error);
-            } else if !enrolled {
-                self.set_status(msg, Level::Info);
+            match end {
+                Ok(Some(msg)) => {
+                    if was_call {
+                        self.last_call = Some(msg.clone());
+                    }
+                    self.set_status(msg, Level::Info);
+                }
+                Ok(None) => {}
+                Err(msg) => {
+                    if was_call {
+                        self.last_call = Some(msg.clone());
+                    }
+                    self.alert = Some(msg.clone());
+                    self.set_status(msg, Level::Error);
+                }
             }
-            // Back to the self view after a call or an enrollment (a failed preview stays
-            // stopped: restarting would fail the same way).
-            if was_call || enrolled || (!failed && cancelled) {
+            // Back to the self view after a call or an enrollment (a failed preview or
+            // enrollment stays stopped: restarting would fail the same way).
+            if was_call || ok {
                 self.start_preview(false);
             }
         }
@@ -824,36 +830,34 @@ impl FacecallApp {
             self.set_kbps(kbps);
         }
         if matches!(self.session, Session::Preview(_)) && self.looped {
-            {
-                ui.separator();
-                ui.label("Network (simulated)");
-                let mut n = self.settings.network;
-                let mut loss = 100.0 * n.loss;
-                let mut changed = ui
-                    .add(
-                        egui::Slider::new(&mut loss, 0.0..=50.0)
-                            .suffix(" %")
-                            .text("loss"),
-                    )
-                    .changed();
-                n.loss = loss / 100.0;
-                changed |= ui
-                    .add(
-                        egui::Slider::new(&mut n.delay_ms, 0.0..=500.0)
-                            .suffix(" ms")
-                            .text("delay"),
-                    )
-                    .changed();
-                changed |= ui
-                    .add(
-                        egui::Slider::new(&mut n.jitter_ms, 0.0..=200.0)
-                            .suffix(" ms")
-                            .text("jitter"),
-                    )
-                    .changed();
-                if changed {
-                    self.set_network(n);
-                }
+            ui.separator();
+            ui.label("Network (simulated)");
+            let mut n = self.settings.network;
+            let mut loss = 100.0 * n.loss;
+            let mut changed = ui
+                .add(
+                    egui::Slider::new(&mut loss, 0.0..=50.0)
+                        .suffix(" %")
+                        .text("loss"),
+                )
+                .changed();
+            n.loss = loss / 100.0;
+            changed |= ui
+                .add(
+                    egui::Slider::new(&mut n.delay_ms, 0.0..=500.0)
+                        .suffix(" ms")
+                        .text("delay"),
+                )
+                .changed();
+            changed |= ui
+                .add(
+                    egui::Slider::new(&mut n.jitter_ms, 0.0..=200.0)
+                        .suffix(" ms")
+                        .text("jitter"),
+                )
+                .changed();
+            if changed {
+                self.set_network(n);
             }
         }
         ui.separator();

@@ -89,6 +89,9 @@ struct Summarised {
 impl eframe::App for Summarised {
     fn ui(&mut self, ui: &mut egui::Ui, frame: &mut eframe::Frame) {
         self.app.ui(ui, frame);
+    }
+
+    fn on_exit(&mut self) {
         if let Ok(mut s) = self.out.lock() {
             *s = Some(self.app.summary());
         }

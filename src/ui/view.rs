@@ -10,7 +10,7 @@ use crate::analysis::overlay::Marks;
 #[derive(Default)]
 pub struct Picture {
     tex: Option<TextureHandle>,
-    pub size: [usize; 2],
+    size: [usize; 2],
     /// Frames put so far.
     pub frames: u64,
 }
@@ -25,10 +25,6 @@ impl Picture {
         }
         self.size = size;
         self.frames += 1;
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.tex.is_none()
     }
 
     /// Draws the picture as large as fits `ui`, keeping its aspect; returns where it went
