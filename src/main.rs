@@ -19,6 +19,10 @@ use std::path::PathBuf;
 struct Cli {
     #[command(subcommand)]
     cmd: Option<Command>,
+    /// Where the face's points come from: "net" (the learned face-mesh regressor, default) or
+    /// "templates" (the thesis's deformable templates, §3.4).
+    #[arg(long, global = true, default_value = "net")]
+    tracker: facecall::analysis::LandmarkSource,
 }
 
 /// The desktop app's options (`facecall app`, `facecall preview`).
@@ -524,6 +528,7 @@ fn run() -> anyhow::Result<()> {
 }
 
 fn dispatch(cli: Cli) -> anyhow::Result<()> {
+    facecall::analysis::set_default_landmarks(cli.tracker);
     let Some(cmd) = cli.cmd else {
         #[derive(Parser)]
         struct Defaults {
@@ -872,6 +877,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
                 camera: camera.as_deref().map(parse_camera).transpose()?,
                 no_prior,
                 raw_points,
+                tracker: None,
                 progress: true,
                 model,
                 renderer,

@@ -6,6 +6,7 @@ use facecall::analysis::camera::{
 };
 use facecall::analysis::eval::{read_jsonl, score, score_landmarks, LandmarkScore};
 use facecall::analysis::run::{analyze_source, AnalyzeOptions};
+use facecall::analysis::LandmarkSource;
 use facecall::capture::open_source;
 use facecall::gpu::cpu::frame_diff::compensate;
 use facecall::gpu::cpu::CpuKernels;
@@ -43,7 +44,7 @@ fn run_clip_scores(
     clip: &str,
     frames: u64,
 ) -> (facecall::analysis::eval::ClipScore, LandmarkScore) {
-    let (s, lm, _) = run_clip_with(d, clip, frames, None);
+    let (s, lm, _) = run_clip_with(d, clip, frames, None, LandmarkSource::Net);
     (s, lm)
 }
 
@@ -54,6 +55,7 @@ fn run_clip_with(
     clip: &str,
     frames: u64,
     model: Option<facecall::model::FaceModel>,
+    tracker: LandmarkSource,
 ) -> (
     facecall::analysis::eval::ClipScore,
     LandmarkScore,
@@ -73,6 +75,7 @@ fn run_clip_with(
         json: Some(json.clone()),
         max_frames: Some(frames),
         model,
+        tracker: Some(tracker),
         ..Default::default()
     };
     analyze_source(&CpuKernels, src.as_mut(), &opts).expect("analysis runs");
@@ -102,7 +105,8 @@ fn adapted_mesh_keeps_the_template_accuracy_on_real_clips() {
             .expect("clip opens");
         let e = facecall::model::enroll::video::enroll_video(&CpuKernels, src.as_mut(), 10)
             .expect("the person enrolls from the first frames");
-        let (_, templates, mesh) = run_clip_with(&d, clip, frames, Some(e.model));
+        let (_, templates, mesh) =
+            run_clip_with(&d, clip, frames, Some(e.model), LandmarkSource::Net);
         let mesh = mesh.expect("mesh scored");
         eprintln!(
             "{clip}: templates NME {:.4}, mesh points {:.4} ({} of {} frames)",
@@ -119,18 +123,46 @@ fn adapted_mesh_keeps_the_template_accuracy_on_real_clips() {
 }
 
 #[test]
-fn landmarks_regress_on_real_clips() {
+fn template_landmarks_regress_on_real_clips() {
     let Some(d) = data() else { return };
     // Where the templates work (webcams, a close-up with glasses, a news reader): NME (error
     // over the reference eye-corner distance) and jitter against the reference tracks, each
-    // bound ~30 % above what `facecall eval` measured when this test was written.
-    for (clip, frames, all, eyes, jitter) in [
-        ("cap12_400x300", 60, 0.075, 0.055, 1.0),
-        ("d9_512x480", 45, 0.075, 0.045, 1.2),
-        ("single_face_640x360", 40, 0.085, 0.06, 2.5),
-        ("akiyo_cif", 40, 0.12, 0.09, 2.0),
-    ] {
-        let (_, lm) = run_clip_scores(&d, clip, frames);
+    // bound ~30 % above what `facecall eval --tracker templates` measured when this test was
+    // written.
+    landmarks_within(
+        &d,
+        LandmarkSource::Templates,
+        &[
+            ("cap12_400x300", 60, 0.075, 0.055, 1.0),
+            ("d9_512x480", 45, 0.075, 0.045, 1.2),
+            ("single_face_640x360", 40, 0.085, 0.06, 2.5),
+            ("akiyo_cif", 40, 0.12, 0.09, 2.0),
+        ],
+    );
+}
+
+#[test]
+fn net_landmarks_regress_on_real_clips() {
+    let Some(d) = data() else { return };
+    // The face-mesh net (the default): bounds ~30-50 % above `facecall eval` (whole clips)
+    // when this test was written; QCIF carphone is the net's weakest clip (0.080).
+    landmarks_within(
+        &d,
+        LandmarkSource::Net,
+        &[
+            ("cap12_400x300", 60, 0.03, 0.028, 0.5),
+            ("d9_512x480", 45, 0.025, 0.025, 0.5),
+            ("akiyo_cif", 40, 0.04, 0.035, 0.7),
+            ("carphone_qcif", 60, 0.11, 0.11, 0.5),
+        ],
+    );
+}
+
+type Bounds<'a> = &'a [(&'a str, u64, f64, f64, f64)];
+
+fn landmarks_within(d: &std::path::Path, tracker: LandmarkSource, bounds: Bounds) {
+    for &(clip, frames, all, eyes, jitter) in bounds {
+        let (_, lm, _) = run_clip_with(d, clip, frames, None, tracker);
         eprintln!("{clip}: {lm:?}");
         assert!(
             lm.scored_frames as f64 >= 0.95 * lm.ref_frames as f64,

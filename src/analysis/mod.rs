@@ -4,6 +4,7 @@ pub mod camera;
 pub mod detect;
 pub mod eval;
 pub mod head;
+pub mod landmark_net;
 pub mod locate;
 pub mod overlay;
 pub mod run;
@@ -12,6 +13,58 @@ pub mod templates;
 use crate::gpu::{ColorPlanes, Kernels, Rect};
 use head::{HeadConfig, HeadObservation, HeadTracker};
 use locate::{Localization, LocateConfig, Locator, OrganWindows};
+use std::collections::BTreeMap;
+
+/// Where the face's points come from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum LandmarkSource {
+    /// The learned face-mesh regressor (`landmark_net`): the default.
+    #[default]
+    Net,
+    /// The thesis's deformable templates (§3.4, `templates`).
+    Templates,
+}
+
+impl std::str::FromStr for LandmarkSource {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "net" => Ok(Self::Net),
+            "templates" => Ok(Self::Templates),
+            _ => Err(format!("landmarks: \"net\" or \"templates\", not {s:?}")),
+        }
+    }
+}
+
+static DEFAULT_SOURCE: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// The source every `Analyzer` made from now on starts with (the CLI's `--tracker`).
+pub fn set_default_landmarks(source: LandmarkSource) {
+    DEFAULT_SOURCE.store(
+        source == LandmarkSource::Templates,
+        std::sync::atomic::Ordering::Relaxed,
+    );
+}
+
+fn default_landmarks() -> LandmarkSource {
+    if DEFAULT_SOURCE.load(std::sync::atomic::Ordering::Relaxed) {
+        LandmarkSource::Templates
+    } else {
+        LandmarkSource::Net
+    }
+}
+
+/// A frame's points, whichever source measured them: what the mesh adaptation, the codec and
+/// the overlays use.
+#[derive(Clone, Debug)]
+pub struct Landmarks {
+    /// iBUG-68 index -> image position, after temporal smoothing.
+    pub points: BTreeMap<u32, (f32, f32)>,
+    /// The 27 fiducials of §5.2 in `templates::FIDUCIALS` order.
+    pub fiducials: Vec<Option<(f32, f32)>>,
+    /// The net's 468 vertices (smoothed like the points), when the net measured them.
+    pub mesh: Option<landmark_net::MeshFit>,
+}
 
 /// The per-frame record written by `facecall analyze --json` (DESIGN.md, "Contracts").
 #[derive(Clone, Debug, serde::Serialize)]
@@ -127,7 +180,9 @@ pub struct FrameAnalysis {
     pub planes: ColorPlanes,
     pub head: HeadObservation,
     pub loc: Option<Localization>,
+    /// The templates' fit (with `LandmarkSource::Templates`).
     pub features: Option<templates::FeatureSet>,
+    pub landmarks: Option<Landmarks>,
 }
 
 /// The colour planes the analysis works on, and the unfiltered luminance: §3.3 low-passes Y,
@@ -178,6 +233,9 @@ pub struct Analyzer {
     head: HeadTracker,
     locator: Locator,
     fitter: templates::FeatureFitter,
+    source: LandmarkSource,
+    mesh_tracker: landmark_net::MeshTracker,
+    net_smoother: templates::temporal::PointSmoother,
     since_confirmed: Option<u32>,
     last_angle: f32,
     size: (u32, u32),
@@ -198,6 +256,12 @@ impl Analyzer {
             head: HeadTracker::new(head),
             locator: Locator::new(loc),
             fitter: templates::FeatureFitter::default(),
+            source: default_landmarks(),
+            mesh_tracker: Default::default(),
+            net_smoother: templates::temporal::PointSmoother::new(
+                25.0,
+                templates::temporal::OneEuroParams::for_net(),
+            ),
             since_confirmed: None,
             last_angle: 0.0,
             size: (width, height),
@@ -207,11 +271,85 @@ impl Analyzer {
     /// The source's frame rate (for the temporal smoothing of the points).
     pub fn set_frame_rate(&mut self, fps: f32) {
         self.fitter.set_frame_rate(fps);
+        self.net_smoother = templates::temporal::PointSmoother::new(fps, self.net_smoother.params);
     }
 
     /// Smoothing of the reported points (`templates::temporal`).
     pub fn set_smoothing(&mut self, p: templates::temporal::OneEuroParams) {
         self.fitter.set_smoothing(p);
+        self.net_smoother.params = p;
+        self.net_smoother.reset();
+    }
+
+    pub fn set_landmarks(&mut self, source: LandmarkSource) {
+        self.source = source;
+    }
+
+    pub fn landmark_source(&self) -> LandmarkSource {
+        self.source
+    }
+
+    /// The net's fit of this frame, smoothed: the crop tracks the previous frame's points, the
+    /// head box (re)starts it.
+    fn net_landmarks(&mut self, rgba: &[u8], head: Option<(&Rect, f32)>) -> Option<Landmarks> {
+        let (w, h) = self.size;
+        let net = match landmark_net::FaceMeshNet::embedded() {
+            Ok(n) => n,
+            Err(e) => {
+                tracing::error!("{e:#}");
+                return None;
+            }
+        };
+        let mut fit = match self.mesh_tracker.step(net, rgba, w, h, head) {
+            Ok(Some(f)) => f,
+            Ok(None) => {
+                self.net_smoother.reset();
+                return None;
+            }
+            Err(e) => {
+                tracing::error!("face-mesh network: {e:#}");
+                return None;
+            }
+        };
+        let v = &fit.vertices;
+        let at = |i: u32| (v[i as usize][0], v[i as usize][1]);
+        let mut pts: BTreeMap<u32, (f32, f32)> = landmark_net::ibug_points(v)
+            .into_iter()
+            .enumerate()
+            .map(|(i, p)| (i as u32, p))
+            .collect();
+        for (i, &m) in crate::model::mesh::FIDUCIAL_TO_MEDIAPIPE.iter().enumerate() {
+            pts.insert(100 + i as u32, at(m));
+        }
+        // The vertices ride along in the smoother (ids from 1000) so the mesh and the points
+        // agree.
+        for (i, p) in v.iter().enumerate() {
+            pts.insert(1000 + i as u32, (p[0], p[1]));
+        }
+        let eye = |a: u32, b: u32| {
+            let (p, q) = (at(a), at(b));
+            (0.5 * (p.0 + q.0), 0.5 * (p.1 + q.1))
+        };
+        let (l, r) = (eye(33, 133), eye(362, 263));
+        let ipd = ((l.0 - r.0).powi(2) + (l.1 - r.1).powi(2)).sqrt();
+        if self.net_smoother.params.min_cutoff.is_finite() {
+            self.net_smoother.apply(&mut pts, ipd);
+        }
+        for (i, p) in fit.vertices.iter_mut().enumerate() {
+            if let Some(&(x, y)) = pts.get(&(1000 + i as u32)) {
+                p[0] = x;
+                p[1] = y;
+            }
+        }
+        let fiducials = (0..templates::FIDUCIALS.len() as u32)
+            .map(|i| pts.get(&(100 + i)).copied())
+            .collect();
+        pts.retain(|&i, _| i < 100);
+        Some(Landmarks {
+            points: pts,
+            fiducials,
+            mesh: Some(fit),
+        })
     }
 
     pub fn process(&mut self, k: &dyn Kernels, rgba: &[u8], index: u64) -> FrameAnalysis {
@@ -265,7 +403,19 @@ impl Analyzer {
             self.fitter.reset();
         }
         let t2 = std::time::Instant::now();
-        let features = match (head.filter(|_| face), loc.as_ref()) {
+        let net = match self.source {
+            LandmarkSource::Net => self.net_landmarks(
+                rgba,
+                head.filter(|_| face)
+                    .as_ref()
+                    .map(|hb| (hb, prior_angle.unwrap_or(0.0))),
+            ),
+            LandmarkSource::Templates => None,
+        };
+        let features = match (
+            head.filter(|_| face && self.source == LandmarkSource::Templates),
+            loc.as_ref(),
+        ) {
             (Some(hb), Some(l)) => {
                 let f = self.fitter.fit(
                     k,
@@ -283,6 +433,18 @@ impl Analyzer {
             _ => None,
         };
         let templates_ms = t2.elapsed().as_secs_f32() * 1e3;
+        let landmarks = net.or_else(|| {
+            features.as_ref().map(|f| Landmarks {
+                points: f.points.clone(),
+                fiducials: f.fiducial_points.clone(),
+                mesh: None,
+            })
+        });
+        // The net keeps a face the detector lost (turned, blurred) while its crop shows one.
+        let (face, head, source) = match (&landmarks, face) {
+            (Some(l), false) => (true, l.mesh.as_ref().map(|m| mesh_box(&m.vertices)), "mesh"),
+            _ => (face, head, source),
+        };
         let head = head.filter(|_| face);
         self.head.confirm_head(head);
         let record = FrameRecord {
@@ -302,10 +464,24 @@ impl Analyzer {
             symmetry: loc.as_ref().map_or(0.0, |l| l.symmetry),
             motion_head: obs.motion_head.map(|r| r.to_array()),
             camera: [obs.camera.alpha, obs.camera.gamma],
-            shapes: features.as_ref().map(templates::json::shapes),
-            points: features.as_ref().map(templates::json::points),
+            shapes: match (&features, &landmarks) {
+                (Some(f), _) => Some(templates::json::shapes(f)),
+                (None, Some(Landmarks { mesh: Some(m), .. })) => Some(serde_json::json!({
+                    "net": {
+                        "presence": (m.presence * 1000.0).round() / 1000.0,
+                        "roi": [m.roi.cx.round(), m.roi.cy.round(), m.roi.size.round(),
+                                (m.roi.angle * 1000.0).round() / 1000.0],
+                    }
+                })),
+                _ => None,
+            },
+            points: landmarks
+                .as_ref()
+                .map(|l| templates::json::point_map(&l.points)),
             iris: features.as_ref().map(templates::json::iris),
-            fiducials: features.as_ref().map(templates::json::fiducials),
+            fiducials: landmarks
+                .as_ref()
+                .map(|l| templates::json::fiducial_list(&l.fiducials)),
             mesh: None,
             mesh_points: None,
         };
@@ -325,6 +501,19 @@ impl Analyzer {
             head: obs,
             loc,
             features,
+            landmarks,
         }
     }
+}
+
+/// The head box a mesh spans (for frames only the net saw a face in).
+fn mesh_box(v: &[[f32; 3]]) -> Rect {
+    let (mut x0, mut y0, mut x1, mut y1) = (f32::MAX, f32::MAX, f32::MIN, f32::MIN);
+    for p in v {
+        x0 = x0.min(p[0]);
+        y0 = y0.min(p[1]);
+        x1 = x1.max(p[0]);
+        y1 = y1.max(p[1]);
+    }
+    Rect::new(x0 as i32, y0 as i32, x1 as i32, y1 as i32)
 }

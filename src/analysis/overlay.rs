@@ -150,8 +150,11 @@ pub fn compose(rgba: &[u8], a: &FrameAnalysis) -> RgbaImage {
     let mut p7 = frame_image(rgba, w, h, 1.0);
     let mut p9 = frame_image(rgba, w, h, 0.6);
     let mut p8 = black(w, h);
-    if let (Some(fs), Some([l, t, r, b])) = (&a.features, a.record.head) {
-        draw_features(&mut p7, fs, &|x, y| (x, y));
+    if let (Some(lm), Some([l, t, r, b])) = (&a.landmarks, a.record.head) {
+        let curves = frame_curves(a);
+        for c in &curves {
+            polyline(&mut p7, &c.points, &|x, y| (x, y), c.colour);
+        }
         // The face enlarged to the panel.
         let (cw, ch) = ((r - l + 1) as f32 * 0.8, (b - t + 1) as f32 * 0.85);
         let (cx, cy) = (0.5 * (l + r) as f32, 0.5 * (t + b) as f32 + 0.05 * ch);
@@ -167,12 +170,14 @@ pub fn compose(rgba: &[u8], a: &FrameAnalysis) -> RgbaImage {
             }
         });
         let tf = move |x: f32, y: f32| ((x - x0) * scale, (y - y0) * scale);
-        draw_features(&mut p8, fs, &tf);
-        for &p in fs.points.values() {
+        for c in &curves {
+            polyline(&mut p8, &c.points, &tf, c.colour);
+        }
+        for &p in lm.points.values() {
             let (x, y) = tf(p.0, p.1);
             dot(&mut p8, x, y, 1, [255, 40, 40]);
         }
-        for &p in fs.fiducial_points.iter().flatten() {
+        for &p in lm.fiducials.iter().flatten() {
             dot(&mut p9, p.0, p.1, 1, [60, 160, 255]);
         }
     }
@@ -292,16 +297,6 @@ fn polyline(
     }
 }
 
-fn draw_features(
-    img: &mut RgbaImage,
-    fs: &super::templates::FeatureSet,
-    tf: &dyn Fn(f32, f32) -> (f32, f32),
-) {
-    for c in feature_curves(fs) {
-        polyline(img, &c.points, tf, c.colour);
-    }
-}
-
 /// A fitted template's outline in image coordinates, in its overlay colour.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Curve {
@@ -365,6 +360,80 @@ pub fn feature_curves(fs: &super::templates::FeatureSet) -> Vec<Curve> {
     out
 }
 
+/// The net's mesh contours (MediaPipe's FACEMESH_CONTOURS, chained), each with the colour its
+/// template counterpart has.
+const NET_CONTOURS: [(&[u32], [u8; 3]); 12] = [
+    (
+        &[
+            10, 338, 297, 332, 284, 251, 389, 356, 454, 323, 361, 288, 397, 365, 379, 378, 400,
+            377, 152, 148, 176, 149, 150, 136, 172, 58, 132, 93, 234, 127, 162, 21, 54, 103, 67,
+            109, 10,
+        ],
+        [255, 255, 255],
+    ),
+    (
+        &[61, 146, 91, 181, 84, 17, 314, 405, 321, 375, 291],
+        [240, 60, 240],
+    ),
+    (
+        &[61, 185, 40, 39, 37, 0, 267, 269, 270, 409, 291],
+        [240, 60, 240],
+    ),
+    (
+        &[78, 95, 88, 178, 87, 14, 317, 402, 318, 324, 308],
+        [240, 60, 240],
+    ),
+    (
+        &[78, 191, 80, 81, 82, 13, 312, 311, 310, 415, 308],
+        [240, 60, 240],
+    ),
+    (&[33, 7, 163, 144, 145, 153, 154, 155, 133], GREEN),
+    (&[33, 246, 161, 160, 159, 158, 157, 173, 133], GREEN),
+    (&[263, 249, 390, 373, 374, 380, 381, 382, 362], GREEN),
+    (&[263, 466, 388, 387, 386, 385, 384, 398, 362], GREEN),
+    (
+        &[46, 53, 52, 65, 55, 107, 66, 105, 63, 70, 46],
+        [255, 150, 30],
+    ),
+    (
+        &[276, 283, 282, 295, 285, 336, 296, 334, 293, 300, 276],
+        [255, 150, 30],
+    ),
+    (
+        &[
+            168, 6, 197, 195, 5, 4, 1, 19, 94, 2, 326, 327, 294, 278, 344, 440, 275, 4, 45, 220,
+            115, 48, 64, 98, 97, 2,
+        ],
+        [40, 230, 230],
+    ),
+];
+
+/// The net's fitted mesh as curves: face oval, lips, eyes, brows, nose.
+pub fn mesh_curves(v: &[[f32; 3]]) -> Vec<Curve> {
+    NET_CONTOURS
+        .iter()
+        .map(|(idx, colour)| Curve {
+            points: idx
+                .iter()
+                .filter_map(|&i| v.get(i as usize).map(|p| (p[0], p[1])))
+                .collect(),
+            colour: *colour,
+        })
+        .collect()
+}
+
+/// A frame's curves: the templates', or the net's mesh contours.
+pub fn frame_curves(a: &FrameAnalysis) -> Vec<Curve> {
+    match (
+        &a.features,
+        a.landmarks.as_ref().and_then(|l| l.mesh.as_ref()),
+    ) {
+        (Some(fs), _) => feature_curves(fs),
+        (None, Some(m)) => mesh_curves(&m.vertices),
+        _ => Vec::new(),
+    }
+}
+
 /// A frame of this side's as analysed: what the self view shows.
 #[derive(Clone, Debug)]
 pub struct Seen {
@@ -406,11 +475,11 @@ impl Marks {
                     .collect()
             })
             .unwrap_or_default();
-        let (curves, points, fiducials) = match &a.features {
-            Some(fs) => (
-                feature_curves(fs),
-                fs.points.values().copied().collect(),
-                fs.fiducial_points.iter().flatten().copied().collect(),
+        let (curves, points, fiducials) = match &a.landmarks {
+            Some(l) => (
+                frame_curves(a),
+                l.points.values().copied().collect(),
+                l.fiducials.iter().flatten().copied().collect(),
             ),
             None => Default::default(),
         };

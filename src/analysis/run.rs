@@ -21,6 +21,8 @@ pub struct AnalyzeOptions {
     pub no_prior: bool,
     /// Points as fitted, without temporal smoothing.
     pub raw_points: bool,
+    /// Where the points come from (None: the process default, the CLI's `--tracker`).
+    pub tracker: Option<super::LandmarkSource>,
     /// Print progress lines on stderr.
     pub progress: bool,
     /// Adapt this face model to every face frame (thesis ch. 4).
@@ -63,6 +65,9 @@ pub fn analyze_source(
         let mut a = Analyzer::with_config(cfg, loc, info.width, info.height);
         if info.fps_num > 0 && info.fps_den > 0 {
             a.set_frame_rate(info.fps_num as f32 / info.fps_den as f32);
+        }
+        if let Some(t) = opts.tracker {
+            a.set_landmarks(t);
         }
         if opts.raw_points {
             a.set_smoothing(super::templates::temporal::OneEuroParams {
@@ -115,7 +120,7 @@ pub fn analyze_source(
             );
         }
         let mut a = analyzer.process(k, &frame.rgba, records.len() as u64);
-        let adapted = match (&adapter, &a.features) {
+        let adapted = match (&adapter, &a.landmarks) {
             (Some(ad), Some(f)) => ad.track(
                 k,
                 &a.planes.y,

@@ -187,7 +187,7 @@ impl Tracker {
         self.frames += 1;
         let a = self.analyzer.process(k, rgba, i as u64);
         self.marks = crate::analysis::overlay::Marks::of(&a);
-        let adapted = a.features.as_ref().and_then(|f| {
+        let adapted = a.landmarks.as_ref().and_then(|f| {
             self.adapter.track(
                 k,
                 &a.planes.y,

@@ -339,7 +339,7 @@ pub fn evaluate_with_templates(
     for t in 0..synth.frames {
         let f = synth.frame(t);
         let a = analyzer.process(k, f.image.as_raw(), t as u64);
-        let adapted = a.features.as_ref().and_then(|fs| {
+        let adapted = a.landmarks.as_ref().and_then(|fs| {
             adapter.track(k, &a.planes.y, Targets::Points(&fs.points), prev.as_ref())
         });
         if let Some(m) = &adapted {

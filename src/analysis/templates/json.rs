@@ -110,10 +110,10 @@ pub fn iris(s: &FeatureSet) -> Value {
 }
 
 pub fn fiducials(s: &FeatureSet) -> Value {
-    Value::Array(
-        s.fiducial_points
-            .iter()
-            .map(|p| p.map_or(Value::Null, pt))
-            .collect(),
-    )
+    fiducial_list(&s.fiducial_points)
+}
+
+/// `[[x, y] | null, ...]`.
+pub fn fiducial_list(points: &[Option<(f32, f32)>]) -> Value {
+    Value::Array(points.iter().map(|p| p.map_or(Value::Null, pt)).collect())
 }

@@ -26,6 +26,19 @@ impl Default for OneEuroParams {
     }
 }
 
+impl OneEuroParams {
+    /// For the face-mesh net, whose raw points already jitter less than the references' (0.51×
+    /// on the shared clips): a light filter that lags little (NME 0.0440 against 0.0436 raw,
+    /// jitter 0.38×; the templates' filter here gave 0.0523 from its lag).
+    pub fn for_net() -> Self {
+        Self {
+            min_cutoff: 3.0,
+            beta: 20.0,
+            d_cutoff: 1.0,
+        }
+    }
+}
+
 #[derive(Clone, Copy, Debug)]
 struct OneEuro {
     x: f32,

@@ -70,6 +70,7 @@ pub fn enroll_two_view_templates(
 ) -> Result<TwoViewResult> {
     let (w, h) = front.dimensions();
     let mut analyzer = crate::analysis::Analyzer::new(w, h);
+    analyzer.set_landmarks(crate::analysis::LandmarkSource::Templates);
     // A still photo: the tracker sees the same frame a few times, the fits settle on it.
     let mut points = None;
     for i in 0..3 {

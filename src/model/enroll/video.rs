@@ -62,7 +62,7 @@ pub fn enroll_video_watched(
         }
         let a = analyzer.process(k, &frame.rgba, i);
         watch(&frame, &a);
-        if let Some(f) = &a.features {
+        if let Some(f) = &a.landmarks {
             if NEEDED
                 .iter()
                 .all(|r| r.clone().all(|j| f.points.contains_key(&j)))
