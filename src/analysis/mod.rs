@@ -291,7 +291,13 @@ impl Analyzer {
 
     /// The net's fit of this frame, smoothed: the crop tracks the previous frame's points, the
     /// head box (re)starts it.
-    fn net_landmarks(&mut self, rgba: &[u8], head: Option<(&Rect, f32)>) -> Option<Landmarks> {
+    fn net_landmarks(
+        &mut self,
+        k: &dyn Kernels,
+        planes: &ColorPlanes,
+        rgba: &[u8],
+        head: Option<(&Rect, f32)>,
+    ) -> Option<Landmarks> {
         let (w, h) = self.size;
         let net = match landmark_net::FaceMeshNet::embedded() {
             Ok(n) => n,
@@ -345,6 +351,8 @@ impl Analyzer {
             .map(|i| pts.get(&(100 + i)).copied())
             .collect();
         pts.retain(|&i, _| i < 100);
+        fit.irises = landmark_net::iris::irises(k, planes, &fit.vertices)
+            .map(|i| i.map(|i| [i.x, i.y, i.r]));
         Some(Landmarks {
             points: pts,
             fiducials,
@@ -405,6 +413,8 @@ impl Analyzer {
         let t2 = std::time::Instant::now();
         let net = match self.source {
             LandmarkSource::Net => self.net_landmarks(
+                k,
+                &planes,
                 rgba,
                 head.filter(|_| face)
                     .as_ref()
@@ -478,7 +488,11 @@ impl Analyzer {
             points: landmarks
                 .as_ref()
                 .map(|l| templates::json::point_map(&l.points)),
-            iris: features.as_ref().map(templates::json::iris),
+            iris: match (&features, landmarks.as_ref().and_then(|l| l.mesh.as_ref())) {
+                (Some(f), _) => Some(templates::json::iris(f)),
+                (None, Some(m)) => templates::json::iris_pair(m.irises),
+                _ => None,
+            },
             fiducials: landmarks
                 .as_ref()
                 .map(|l| templates::json::fiducial_list(&l.fiducials)),

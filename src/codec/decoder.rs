@@ -28,6 +28,9 @@ pub struct Decoder {
     grid_nodes: usize,
     /// Half extents of the reference mesh about its centre (the head region's unit).
     reach: Vec2,
+    /// The mesh's outline vertices (edges of one triangle only): the head region around the
+    /// mesh follows their motion, so the mesh's edge is no seam.
+    outline: Vec<u32>,
     renderer: Option<Arc<MeshRenderer>>,
     last: RgbaImage,
     /// The output before `last` (what a gap before the newest frame holds).
@@ -83,10 +86,24 @@ impl Decoder {
             }
         }
         let grid_nodes = uvs.len();
+        let generic = crate::model::FaceMesh::generic();
+        let mut edges = std::collections::HashMap::new();
+        for t in &generic.triangles {
+            for (a, b) in [(t[0], t[1]), (t[1], t[2]), (t[2], t[0])] {
+                *edges.entry((a.min(b), a.max(b))).or_insert(0u32) += 1;
+            }
+        }
+        let mut outline: Vec<u32> = edges
+            .iter()
+            .filter(|(_, &n)| n == 1)
+            .flat_map(|(&(a, b), _)| [a, b])
+            .collect();
+        outline.sort_unstable();
+        outline.dedup();
         let m = &setup.motion;
         uvs.extend(m.reference.iter().map(|p| (*p + Vec2::splat(0.5)) / size));
         triangles.extend(
-            crate::model::FaceMesh::generic()
+            generic
                 .triangles
                 .iter()
                 .map(|t| t.map(|i| i + grid_nodes as u32)),
@@ -98,6 +115,7 @@ impl Decoder {
         Ok(Self {
             grid_nodes,
             reach,
+            outline,
             layout: setup.layout(),
             last: reference.clone(),
             before: reference.clone(),
@@ -217,7 +235,7 @@ impl Decoder {
             Cow::Owned(t) => Arc::new(t),
         };
         let far = -2.0 * face.iter().map(|v| v.z.abs()).fold(1.0, f32::max);
-        let mut positions = self.head_region(f, far);
+        let mut positions = self.head_region(f, &face, far);
         positions.extend_from_slice(&face);
         Ok(FaceScene {
             positions,
@@ -240,15 +258,27 @@ impl Decoder {
         Ok(rendered.image)
     }
 
-    /// The head around the mesh (hair, ears, neck) carried by the frame's pose, fading to the
+    /// The head around the mesh (hair, ears, neck) carried by the frame's motion, fading to the
     /// still background: the nodes of a grid over the frame (at depth `z`) moved by
-    /// w·(S(p) − p), w = 1 within 1.3 face radii of the face centre and 0 beyond 2.2. Without
-    /// it the mesh's edge is a seam between a moving face and a frozen head.
-    pub fn head_region(&self, f: &FaceParams, z: f32) -> Vec<Vec3> {
+    /// w·(S(p) − p + d(p)), w = 1 within 1.3 face radii of the face centre and 0 beyond 2.2.
+    /// S is the pose; d the outline vertices' motion beyond it (their depth under a turn, the
+    /// jaw), interpolated by inverse squared distance. Without the grid the mesh's edge is a
+    /// seam between a moving face and a frozen head; without d, a seam wherever the outline
+    /// moves otherwise than the pose.
+    pub fn head_region(&self, f: &FaceParams, face: &[Vec3], z: f32) -> Vec<Vec3> {
         let m = &self.setup.motion;
         let pose = m.pose(&f.pose);
         let (w, h) = (self.setup.width as f32, self.setup.height as f32);
         let c = m.centre;
+        let outline: Vec<(Vec2, Vec2)> = self
+            .outline
+            .iter()
+            .filter_map(|&i| {
+                let (r, v) = (m.reference.get(i as usize)?, face.get(i as usize)?);
+                Some((*r, v.truncate() - pose.apply(c, *r)))
+            })
+            .collect();
+        let unit = self.reach.min_element().max(1.0);
         self.uvs[..self.grid_nodes]
             .iter()
             .map(|uv| {
@@ -256,7 +286,17 @@ impl Decoder {
                 let r = ((p - c) / self.reach).length();
                 let t = ((2.2 - r) / (2.2 - 1.3)).clamp(0.0, 1.0);
                 let wgt = t * t * (3.0 - 2.0 * t);
-                (p + wgt * (pose.apply(c, p) - p)).extend(z)
+                if wgt == 0.0 {
+                    return p.extend(z);
+                }
+                let (mut sum, mut total) = (Vec2::ZERO, 0.0);
+                for (q, d) in &outline {
+                    let k = 1.0 / ((p - *q) / unit).length_squared().max(1e-4);
+                    sum += k * *d;
+                    total += k;
+                }
+                let d = if total > 0.0 { sum / total } else { Vec2::ZERO };
+                (p + wgt * (pose.apply(c, p) - p + d)).extend(z)
             })
             .collect()
     }

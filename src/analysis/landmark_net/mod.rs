@@ -10,6 +10,7 @@
 //! keeps the thesis's path measurable.
 
 pub mod graph;
+pub mod iris;
 
 use crate::gpu::Rect;
 use anyhow::{Context, Result};
@@ -131,6 +132,8 @@ pub struct MeshFit {
     pub vertices: Vec<[f32; 3]>,
     pub presence: f32,
     pub roi: Roi,
+    /// The irises (image left, right) as [x, y, r], when the Hough found them (`iris`).
+    pub irises: [Option<[f32; 3]>; 2],
 }
 
 pub struct FaceMeshNet {
@@ -188,6 +191,7 @@ impl FaceMeshNet {
             vertices,
             presence: 1.0 / (1.0 + (-logit).exp()),
             roi: *roi,
+            irises: [None, None],
         })
     }
 }

@@ -109,6 +109,14 @@ pub fn iris(s: &FeatureSet) -> Value {
     json!({"left": i(0), "right": i(1)})
 }
 
+/// `{"left": [x, y, r], "right": [x, y, r]}` from two irises found elsewhere (None unless both
+/// were).
+pub fn iris_pair(i: [Option<[f32; 3]>; 2]) -> Option<Value> {
+    let [Some(l), Some(r)] = i else { return None };
+    let v = |c: [f32; 3]| json!([r2(c[0]), r2(c[1]), r2(c[2])]);
+    Some(json!({"left": v(l), "right": v(r)}))
+}
+
 pub fn fiducials(s: &FeatureSet) -> Value {
     fiducial_list(&s.fiducial_points)
 }
