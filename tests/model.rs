@@ -389,12 +389,15 @@ fn enrolls_from_the_sample_clip() {
         .uvs
         .iter()
         .all(|t| (0.0..=1.0).contains(&t.x) && (0.0..=1.0).contains(&t.y)));
-    // Re-adapting the model to its own frame puts its landmark vertices on the template points.
+    // Re-adapting the model to its own frame puts its landmark vertices on the points (those
+    // the adaptation takes as targets: the upper jaw 0-3 / 13-16 and the nose ridge 27-30 follow
+    // the pose).
     let adapter = Adapter::new(e.model.clone(), EomOrder::Sequential);
     let a = adapter
         .adapt(&CpuKernels, &luma(&e.frame), Targets::Points(&e.points))
         .expect("adapts to its own frame");
-    for (i, p) in &e.points {
+    let posed = |i: u32| matches!(i, 0..=3 | 13..=16 | 27..=30);
+    for (i, p) in e.points.iter().filter(|(&i, _)| !posed(i)) {
         let q = a.mesh_points(&e.model)[i];
         assert!((q.0 - p.0).abs() < 1e-2 && (q.1 - p.1).abs() < 1e-2);
     }

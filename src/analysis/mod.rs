@@ -133,7 +133,8 @@ pub struct StageTimes {
     pub detect: f32,
     /// Organ localization (region growing, blobs, windows).
     pub locate: f32,
-    /// Deformable templates, fiducial points (§3.4, §5.2).
+    /// The points: the face-mesh net and its irises, or the deformable templates (§3.4), and
+    /// the fiducial points (§5.2).
     pub templates: f32,
     /// Model adaptation, global + DM + EOM (ch. 4), with `--model`.
     pub adapt: f32,
@@ -167,7 +168,7 @@ impl std::fmt::Display for StageTimes {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(
             f,
-            "planes {:.1} ms, motion {:.1} ms, skin {:.1} ms, detector {:.1} ms, localization {:.1} ms, templates {:.1} ms, adaptation {:.1} ms",
+            "planes {:.1} ms, motion {:.1} ms, skin {:.1} ms, detector {:.1} ms, localization {:.1} ms, points (net or templates) {:.1} ms, adaptation {:.1} ms",
             self.planes, self.motion, self.skin, self.detect, self.locate, self.templates, self.adapt
         )
     }
