@@ -75,6 +75,7 @@ fn codec(c: &mut Criterion) {
         &mut enlarged(&frames, &info),
         model,
         None,
+        0,
         false,
     )
     .expect("the sample clip analyses");

@@ -232,6 +232,9 @@ enum Command {
         /// (ch. 3) instead of the thesis's edge extremes.
         #[arg(long, requires = "front")]
         template_points: bool,
+        /// Two-view: take the front photo's shape from the face-mesh net (all 468 vertices).
+        #[arg(long, requires = "front", conflicts_with = "template_points")]
+        net_points: bool,
         /// Frames of the clip to look at.
         #[arg(long, default_value_t = 10)]
         frames: usize,
@@ -324,6 +327,10 @@ enum Command {
         /// default the thesis's 0.8, 0.85, 0.7, 0.5, 0.45, 0.35.
         #[arg(long, value_delimiter = ',')]
         thresholds: Vec<f32>,
+        /// The reference frame every frame is synthesised from: "typical" (the clip's most
+        /// typical face, default) or "first" (the first face, as the thesis).
+        #[arg(long, default_value = "typical")]
+        reference: String,
         #[command(flatten)]
         backend: Backend,
     },
@@ -401,6 +408,10 @@ enum Command {
         motion_coeffs: Option<usize>,
         #[arg(long)]
         motion_step: Option<f32>,
+        /// The reference frame every frame is synthesised from: "typical" (the clip's most
+        /// typical face, default) or "first" (the first face, as the thesis).
+        #[arg(long, default_value = "typical")]
+        reference: String,
         /// Where the streams and decoded clips go.
         #[arg(long, default_value = "target/bench-codec")]
         workdir: PathBuf,
@@ -548,13 +559,14 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
             front,
             side,
             template_points,
+            net_points,
             frames,
             output,
             overlay,
             backend,
         } => enroll(
             video,
-            (front, side, template_points),
+            (front, side, template_points, net_points),
             frames,
             &output,
             overlay,
@@ -596,6 +608,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
             motion_basis,
             thresholds,
             loopback,
+            reference,
             backend,
         } => {
             let k = kernels(backend)?;
@@ -623,9 +636,21 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
                 }
                 m => load_model(m)?,
             };
+            let from = facecall::codec::reference::reference_from(
+                k.as_ref(),
+                &input,
+                parse_reference(&reference)?,
+                frames,
+            )?;
             let mut src = capture::open_source(&input)?;
-            let an =
-                facecall::codec::encoder::analyse(k.as_ref(), src.as_mut(), model, frames, true)?;
+            let an = facecall::codec::encoder::analyse(
+                k.as_ref(),
+                src.as_mut(),
+                model,
+                frames,
+                from,
+                true,
+            )?;
             let mut cfg = facecall::codec::encoder::EncoderConfig::new(kbps);
             cfg.textures = mode;
             cfg.train_frames = train_frames;
@@ -776,6 +801,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
             motion_basis,
             motion_coeffs,
             motion_step,
+            reference,
             workdir,
             json,
             backend,
@@ -795,6 +821,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
                 motion_basis: parse_motion_basis(&motion_basis)?,
                 motion_coeffs,
                 motion_step,
+                typical_reference: parse_reference(&reference)?,
             };
             let rows = facecall::codec::bench::run(
                 k.as_ref(),
@@ -1078,6 +1105,14 @@ fn input_or_sample(input: Option<String>, what: &str) -> anyhow::Result<String> 
     Ok(sample.to_string_lossy().into_owned())
 }
 
+fn parse_reference(s: &str) -> anyhow::Result<bool> {
+    match s {
+        "typical" => Ok(true),
+        "first" => Ok(false),
+        _ => anyhow::bail!("--reference {s}: expected typical or first"),
+    }
+}
+
 fn parse_motion_basis(s: &str) -> anyhow::Result<facecall::codec::motion::MotionBasis> {
     match s {
         "au" => Ok(facecall::codec::motion::MotionBasis::ActionUnits),
@@ -1130,7 +1165,7 @@ fn eom_order(eom: Option<&str>, k: &dyn Kernels) -> anyhow::Result<EomOrder> {
 
 fn enroll(
     video: Option<String>,
-    (front, side, template_points): (Option<PathBuf>, Option<PathBuf>, bool),
+    (front, side, template_points, net_points): (Option<PathBuf>, Option<PathBuf>, bool, bool),
     frames: usize,
     output: &std::path::Path,
     overlay: Option<PathBuf>,
@@ -1145,8 +1180,11 @@ fn enroll(
                     .to_rgba8())
             };
             let (fi, si) = (load(&f)?, load(&s)?);
+            use facecall::model::enroll::two_view as tv;
             let r = if template_points {
-                facecall::model::enroll::two_view::enroll_two_view_templates(k.as_ref(), &fi, &si)?
+                tv::enroll_two_view_templates(k.as_ref(), &fi, &si)?
+            } else if net_points {
+                tv::enroll_two_view_net(k.as_ref(), &fi, &si)?
             } else {
                 facecall::model::enroll::two_view::enroll_two_view(&fi, &si)?
             };

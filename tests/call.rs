@@ -152,6 +152,7 @@ fn a_coded_stream_arrives_as_decoded_locally() {
         src.as_mut(),
         facecall::model::FaceModel::generic(),
         Some(16),
+        0,
         false,
     )
     .unwrap();

@@ -27,7 +27,7 @@ fn analysis() -> &'static Analysis {
             .unwrap()
             .model;
         let mut src = open_source(&spec).unwrap();
-        encoder::analyse(&CpuKernels, src.as_mut(), model, Some(FRAMES), false).unwrap()
+        encoder::analyse(&CpuKernels, src.as_mut(), model, Some(FRAMES), 0, false).unwrap()
     })
 }
 
@@ -228,4 +228,37 @@ fn analysis_by_synthesis_finds_a_known_shift() {
     );
     // No scale, roll or turn was applied.
     assert!(theta[2..6].iter().all(|v| v.abs() < 0.02), "{theta:?}");
+}
+
+#[test]
+fn the_reference_is_the_most_typical_face_both_ways() {
+    // A file's pre-scan (`reference::typical_frame`) and a call's kept window
+    // (`Tracker::typical_in_window`) choose the same frame of the same clip.
+    let spec = clip().to_string_lossy().into_owned();
+    let n = 24;
+    let mut src = open_source(&spec).unwrap();
+    let scanned = facecall::codec::reference::typical_frame(&CpuKernels, src.as_mut(), Some(n))
+        .unwrap()
+        .expect("the sample has faces");
+    let mut src = open_source(&spec).unwrap();
+    let info = src.info().clone();
+    let mut t =
+        encoder::Tracker::new(&CpuKernels, &info, facecall::model::FaceModel::generic()).unwrap();
+    t.typical_in_window();
+    for _ in 0..n {
+        let f = src.next_frame().unwrap().unwrap();
+        t.track(&CpuKernels, &f.rgba).unwrap();
+    }
+    let an = t.take_analysis().unwrap();
+    eprintln!("reference: frame {scanned} of {n}");
+    assert_eq!(an.reference_index, scanned);
+    // Every kept face has its textures through the moved reference's placements.
+    for i in 0..an.frames {
+        assert_eq!(
+            an.meshes[i].is_some(),
+            an.textures[i].is_some(),
+            "frame {i}"
+        );
+    }
+    assert!(an.textures[an.reference_index].is_some());
 }

@@ -175,6 +175,14 @@ fn similarity_align(a: &[Vec3], b: &[Vec3]) -> Vec<Vec3> {
     a.iter().map(|&p| f(p)).collect()
 }
 
+/// Where the front view's interior points come from.
+#[derive(Clone, Copy, PartialEq)]
+enum Front {
+    Thesis,
+    Templates,
+    Net,
+}
+
 #[test]
 fn james_two_view_enrollment_error() {
     let Some(head) = load_james() else { return };
@@ -217,21 +225,21 @@ fn james_two_view_enrollment_error() {
     // Ground truth in the posed frame; face width: the jaw's ends at the eye line (0, 16).
     let face_width = posed[0].distance(posed[16]);
     let cases = [
-        ("facing right", &side_r, false),
-        ("facing left", &side_l, false),
-        ("facing right, template points", &side_r, true),
-        ("facing left, template points", &side_l, true),
+        ("facing right", &side_r, Front::Thesis),
+        ("facing left", &side_l, Front::Thesis),
+        ("facing right, template points", &side_r, Front::Templates),
+        ("facing left, template points", &side_l, Front::Templates),
+        ("facing right, net", &side_r, Front::Net),
+        ("facing left, net", &side_l, Front::Net),
     ];
-    for (name, side, templates) in cases {
+    for (name, side, kind) in cases {
         let t0 = Instant::now();
-        let res = if templates {
-            facecall::model::enroll::two_view::enroll_two_view_templates(
-                &facecall::gpu::cpu::CpuKernels,
-                &front,
-                side,
-            )
-        } else {
-            enroll_two_view(&front, side)
+        let k = &facecall::gpu::cpu::CpuKernels;
+        use facecall::model::enroll::two_view as tv;
+        let res = match kind {
+            Front::Templates => tv::enroll_two_view_templates(k, &front, side),
+            Front::Net => tv::enroll_two_view_net(k, &front, side),
+            Front::Thesis => enroll_two_view(&front, side),
         };
         let res = match res {
             Ok(r) => r,

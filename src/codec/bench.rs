@@ -158,6 +158,8 @@ pub struct BenchOptions {
     pub motion_basis: super::motion::MotionBasis,
     pub motion_coeffs: Option<usize>,
     pub motion_step: Option<f32>,
+    /// Reference at the clip's most typical face (`reference::typical_frame`), not the first.
+    pub typical_reference: bool,
 }
 
 fn decode_scored(
@@ -195,8 +197,9 @@ pub fn run(
             }
         }
     };
+    let from = super::reference::reference_from(k, &spec, opts.typical_reference, opts.frames)?;
     let mut src = crate::capture::open_source(&spec)?;
-    let an = encoder::analyse(k, src.as_mut(), model, opts.frames, true)?;
+    let an = encoder::analyse(k, src.as_mut(), model, opts.frames, from, true)?;
     let masks = face_masks(&an, opts.landmarks.as_deref())?;
     // The baselines code the same first frames; the scorer stops with the decoded clip.
     let clip = input.to_path_buf();

@@ -112,8 +112,17 @@ pub struct Tracker {
     frames: usize,
     start: Instant,
     marks: crate::analysis::overlay::Marks,
+    /// The first frame that may become the reference (`reference::typical_frame`); earlier
+    /// frames keep their meshes and have no textures.
+    reference_from: usize,
+    /// Live sessions: what `take_analysis` needs to move the reference to the most typical of
+    /// the kept frames (frame pixels, depth, iBUG points; by frame index). None: keep the first.
+    window: Option<Vec<Option<Kept>>>,
     pub keep: bool,
 }
+
+/// A kept frame's pixels, mesh depth and 68 points (`Tracker::typical_in_window`).
+type Kept = (Vec<u8>, Vec<f32>, Vec<Vec2>);
 
 // (frame index, pixels, depth, placements, warp table) of the reference frame.
 type Reference = (usize, Vec<u8>, Vec<f32>, Vec<Placement>, Vec<WarpSample>);
@@ -146,8 +155,23 @@ impl Tracker {
             frames: 0,
             start: Instant::now(),
             marks: Default::default(),
+            reference_from: 0,
+            window: None,
             keep: true,
         })
+    }
+
+    /// Takes the reference at frame `i` (or the first good face after it) instead of the first
+    /// face: before any frame is tracked.
+    pub fn set_reference_from(&mut self, i: usize) {
+        self.reference_from = i;
+    }
+
+    /// Live sessions: when the kept frames are handed over (`take_analysis`), move the
+    /// reference to the most typical face among them (`reference::most_typical`) rather than the
+    /// first. Holds the kept frames' pixels until then (a call keeps its first ~40).
+    pub fn typical_in_window(&mut self) {
+        self.window = Some(Vec::new());
     }
 
     /// Frames tracked so far.
@@ -197,7 +221,7 @@ impl Tracker {
         });
         self.prev = adapted.clone();
         let mesh = adapted.as_ref().map(|m| m.fine.clone());
-        if self.reference.is_none() {
+        if self.reference.is_none() && i >= self.reference_from {
             if let Some(m) = &adapted {
                 let top = m.fine.iter().map(|p| p.y).fold(f32::INFINITY, f32::min);
                 let lm = &self.adapter.model.mesh.landmarks;
@@ -209,7 +233,11 @@ impl Tracker {
                 }
             }
         }
-        let mesh = if self.reference.is_some() { mesh } else { None };
+        let mesh = if self.reference.is_some() || self.reference_from > 0 {
+            mesh
+        } else {
+            None
+        };
         if self.keep {
             let tex = match (&self.reference, &mesh) {
                 (Some((_, _, _, pl, table)), Some(m)) => {
@@ -226,6 +254,18 @@ impl Tracker {
                 }
                 _ => None,
             };
+            if let Some(w) = self.window.as_mut() {
+                let kept = match (&adapted, &a.landmarks, &mesh) {
+                    (Some(m), Some(l), Some(_)) if l.points.len() == 68 => Some((
+                        rgba.to_vec(),
+                        m.vertices.iter().map(|v| v.z).collect(),
+                        l.points.values().map(|p| Vec2::new(p.0, p.1)).collect(),
+                    )),
+                    _ => None,
+                };
+                w.resize(i, None);
+                w.push(kept);
+            }
             self.meshes.push(mesh.clone());
             self.textures.push(tex);
         }
@@ -235,6 +275,9 @@ impl Tracker {
     /// What was kept, as an analysis to prepare a coder from; stops keeping.
     pub fn take_analysis(&mut self) -> Result<Analysis> {
         self.keep = false;
+        if let Some(window) = self.window.take() {
+            self.move_reference(window);
+        }
         let Some((reference_index, reference_rgba, reference_depth, placements, table)) =
             self.reference.clone()
         else {
@@ -259,16 +302,60 @@ impl Tracker {
     }
 }
 
+impl Tracker {
+    /// The reference moved to the most typical of the kept frames, their textures taken again
+    /// through the new placements.
+    fn move_reference(&mut self, window: Vec<Option<Kept>>) {
+        let cands: Vec<usize> = (0..window.len())
+            .filter(|&i| window[i].is_some() && self.meshes.get(i).is_some_and(|m| m.is_some()))
+            .collect();
+        let shapes: Vec<Vec<Vec2>> = cands
+            .iter()
+            .filter_map(|&i| window[i].as_ref().map(|k| k.2.clone()))
+            .collect();
+        let Some(r) = super::reference::most_typical(&shapes).map(|j| cands[j]) else {
+            return;
+        };
+        if self.reference.as_ref().is_some_and(|f| f.0 == r) {
+            return;
+        }
+        let (Some(m), Some((rgba, depth, _))) = (self.meshes[r].clone(), window[r].as_ref()) else {
+            return;
+        };
+        let top = m.iter().map(|p| p.y).fold(f32::INFINITY, f32::min);
+        let lm = &self.adapter.model.mesh.landmarks;
+        let Some(pl) = toi::place(&|j: usize| m[lm[j] as usize], top) else {
+            return;
+        };
+        let table = toi::warp_table(&pl, &m, &self.triangles);
+        let (w, h) = (self.info.width, self.info.height);
+        let cpu = crate::gpu::cpu::CpuKernels;
+        for (i, tex) in self.textures.iter_mut().enumerate() {
+            *tex = match (window.get(i).and_then(|k| k.as_ref()), &self.meshes[i]) {
+                (Some((px, _, _)), Some(mi)) => {
+                    let v: Vec<[f32; 2]> = mi.iter().map(|p| [p.x, p.y]).collect();
+                    Some(toi::extract(&cpu, &pl, &table, px, w, h, &v))
+                }
+                _ => None,
+            };
+        }
+        tracing::debug!("reference moved to frame {r}, the most typical kept face");
+        self.reference = Some((r, rgba.clone(), depth.clone(), pl, table));
+    }
+}
+
 /// Reads `src` once through a [`Tracker`].
 pub fn analyse(
     k: &dyn Kernels,
     src: &mut dyn FrameSource,
     model: FaceModel,
     max_frames: Option<usize>,
+    reference_from: usize,
     progress: bool,
 ) -> Result<Analysis> {
     let info = src.info().clone();
     let mut tracker = Tracker::new(k, &info, model)?;
+    tracker.set_reference_from(reference_from);
     let mut last = Instant::now();
     while max_frames.is_none_or(|m| tracker.frames() < m) {
         let Some(frame) = src.next_frame()? else {

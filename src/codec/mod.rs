@@ -12,6 +12,7 @@ pub mod motion;
 pub mod packet;
 pub mod pca;
 pub mod quality;
+pub mod reference;
 pub mod refine;
 pub mod setup;
 pub mod stream;

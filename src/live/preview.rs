@@ -173,6 +173,7 @@ fn run_source(
     let clip_fps = info.fps_num.max(1) as f64 / info.fps_den.max(1) as f64;
     let cap = spawn_capture(src, 2, true);
     let mut tracker = Tracker::new(k.as_ref(), &info, cfg.side.model.clone())?;
+    tracker.typical_in_window();
     // The self view alone keeps nothing for the bases.
     tracker.keep = cfg.code;
     let triangles = cfg.side.model.mesh.triangles.clone();

@@ -118,6 +118,7 @@ pub(super) fn sender_pipeline(
     let cap = spawn_capture(source, 2, true);
     let dropped = cap.dropped_counter();
     let mut tracker = Tracker::new(k.as_ref(), &info, model)?;
+    tracker.typical_in_window();
     let mut coder: Option<FrameCoder> = None;
     let mut first: Option<(Instant, u64)> = None;
     let mut coded = 0usize;

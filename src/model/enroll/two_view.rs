@@ -79,30 +79,68 @@ pub fn enroll_two_view_templates(
         }
     }
     let points = points.context("front view: the templates found no face")?;
-    enroll(front, side, Some(&points))
+    let targets: Vec<(u32, Vec2)> = points
+        .iter()
+        .map(|(&i, &(x, y))| {
+            (
+                crate::model::mesh::IBUG_TO_MEDIAPIPE[i as usize],
+                Vec2::new(x, y),
+            )
+        })
+        .collect();
+    enroll(front, side, Some((&targets, &points)))
 }
+
+/// `enroll_two_view` with the front view's shape taken from the face-mesh net
+/// (`analysis::landmark_net`): all 468 of its vertices are the front targets, since the generic
+/// mesh is the one it regresses. The profile and the side view are the thesis's.
+pub fn enroll_two_view_net(
+    k: &dyn crate::gpu::Kernels,
+    front: &RgbaImage,
+    side: &RgbaImage,
+) -> Result<TwoViewResult> {
+    let (w, h) = front.dimensions();
+    let mut analyzer = crate::analysis::Analyzer::new(w, h);
+    analyzer.set_landmarks(crate::analysis::LandmarkSource::Net);
+    let mut found = None;
+    for i in 0..3 {
+        if let Some(l) = analyzer.process(k, front.as_raw(), i).landmarks {
+            found = Some(l);
+        }
+    }
+    let l = found.context("front view: the face-mesh net found no face")?;
+    let mesh = l.mesh.context("front view: no mesh from the net")?;
+    let targets: Vec<(u32, Vec2)> = mesh
+        .vertices
+        .iter()
+        .enumerate()
+        .map(|(i, p)| (i as u32, Vec2::new(p[0], p[1])))
+        .collect();
+    enroll(front, side, Some((&targets, &l.points)))
+}
+
+/// Front targets (mesh vertex, image point) replacing the thesis's, and the iBUG points to
+/// report.
+type FrontTargets<'a> = (
+    &'a [(u32, Vec2)],
+    &'a std::collections::BTreeMap<u32, (f32, f32)>,
+);
 
 fn enroll(
     front: &RgbaImage,
     side: &RgbaImage,
-    templates: Option<&std::collections::BTreeMap<u32, (f32, f32)>>,
+    templates: Option<FrontTargets>,
 ) -> Result<TwoViewResult> {
     let fmask = segment(front).context("front view")?;
     let smask = segment(side).context("side view")?;
     let side_a = analyse_side(&smask).context("side view")?;
     let mesh = FaceMesh::generic();
     let mut front_a = analyse_front(front, &fmask, &side_a, &mesh).context("front view")?;
-    if let Some(points) = templates {
-        // Every front target comes from the templates: the head silhouette's sides are ears and
-        // hair, not the face outline (the chin template, iBUG 4–12, gives the lower outline;
-        // the rest follows by eqs. 2.5–2.7).
-        front_a.features.targets.clear();
-        for (&i, &(x, y)) in points {
-            front_a
-                .features
-                .targets
-                .push((mesh.landmarks[i as usize], Vec2::new(x, y)));
-        }
+    if let Some((targets, points)) = templates {
+        // Every front target comes from the templates (or the net): the head silhouette's sides
+        // are ears and hair, not the face outline (the chin template, iBUG 4–12, gives the
+        // lower outline; the rest follows by eqs. 2.5–2.7).
+        front_a.features.targets = targets.to_vec();
         front_a.points = points
             .iter()
             .map(|(i, &(x, y))| (format!("ibug{i}"), [x, y]))

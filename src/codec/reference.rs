@@ -1,0 +1,148 @@
+//! Which frame the codec takes as its reference (the texture every frame is synthesised from).
+//! The thesis takes the first; a talker's first frame may laugh (franck's does) and then every
+//! later frame pays for it. `typical_frame` takes the clip's most typical face instead: the one
+//! whose 68 points, aligned by a similarity, lie nearest the clip's mean shape.
+
+use anyhow::{bail, Result};
+use glam::Vec2;
+
+use crate::analysis::Analyzer;
+use crate::capture::FrameSource;
+use crate::gpu::kernels::Kernels;
+
+/// Points centred, scaled to unit norm (None: degenerate).
+fn normalise(p: &[Vec2]) -> Option<Vec<Vec2>> {
+    let c = p.iter().copied().sum::<Vec2>() / p.len() as f32;
+    let q: Vec<Vec2> = p.iter().map(|v| *v - c).collect();
+    let n = q.iter().map(|v| v.length_squared()).sum::<f32>().sqrt();
+    (n > 1e-6).then(|| q.into_iter().map(|v| v / n).collect())
+}
+
+/// `p` rotated onto `m` (both normalised): the orthogonal Procrustes rotation in 2-D.
+fn rotate_onto(p: &[Vec2], m: &[Vec2]) -> Vec<Vec2> {
+    let (mut a, mut b) = (0f32, 0f32);
+    for (u, v) in p.iter().zip(m) {
+        a += u.dot(*v);
+        b += u.perp_dot(*v);
+    }
+    let r = Vec2::from_angle(b.atan2(a));
+    p.iter().map(|u| r.rotate(*u)).collect()
+}
+
+/// Index of the shape nearest the mean of all of them after generalised Procrustes alignment
+/// (three rounds); None for no shapes.
+pub fn most_typical(shapes: &[Vec<Vec2>]) -> Option<usize> {
+    let norm: Vec<Vec<Vec2>> = shapes.iter().filter_map(|s| normalise(s)).collect();
+    if norm.len() != shapes.len() || norm.is_empty() {
+        return None;
+    }
+    let mut mean = norm[0].clone();
+    let mut aligned = norm.clone();
+    for _ in 0..3 {
+        aligned = norm.iter().map(|s| rotate_onto(s, &mean)).collect();
+        let mut m = vec![Vec2::ZERO; mean.len()];
+        for s in &aligned {
+            for (a, v) in m.iter_mut().zip(s) {
+                *a += *v;
+            }
+        }
+        mean = normalise(&m)?;
+    }
+    let dist = |s: &[Vec2]| -> f32 {
+        s.iter()
+            .zip(&mean)
+            .map(|(a, b)| a.distance_squared(*b))
+            .sum()
+    };
+    (0..aligned.len()).min_by(|&a, &b| dist(&aligned[a]).total_cmp(&dist(&aligned[b])))
+}
+
+/// Reads up to `max_frames` of `src` through the analysis alone and returns the most typical
+/// face frame (None: no frame with all 68 points).
+pub fn typical_frame(
+    k: &dyn Kernels,
+    src: &mut dyn FrameSource,
+    max_frames: Option<usize>,
+) -> Result<Option<usize>> {
+    let info = src.info().clone();
+    let mut analyzer = Analyzer::new(info.width, info.height);
+    if info.fps_num > 0 && info.fps_den > 0 {
+        analyzer.set_frame_rate(info.fps_num as f32 / info.fps_den as f32);
+    }
+    let (mut shapes, mut index) = (Vec::new(), Vec::new());
+    let mut i = 0usize;
+    while max_frames.is_none_or(|m| i < m) {
+        let Some(frame) = src.next_frame()? else {
+            break;
+        };
+        if frame.width != info.width || frame.height != info.height {
+            bail!("{}: frame {i} changes size", info.description);
+        }
+        let a = analyzer.process(k, &frame.rgba, i as u64);
+        if let Some(l) = &a.landmarks {
+            if l.points.len() == 68 {
+                shapes.push(l.points.values().map(|p| Vec2::new(p.0, p.1)).collect());
+                index.push(i);
+            }
+        }
+        i += 1;
+    }
+    Ok(most_typical(&shapes).map(|j| index[j]))
+}
+
+/// Where `encode` lets the reference start: 0, or (with `typical`) the most typical face
+/// frame of the clip's first `frames`, said on stderr.
+pub fn reference_from(
+    k: &dyn Kernels,
+    spec: &str,
+    typical: bool,
+    frames: Option<usize>,
+) -> Result<usize> {
+    if !typical {
+        return Ok(0);
+    }
+    let mut src = crate::capture::open_source(spec)?;
+    let i = typical_frame(k, src.as_mut(), frames)?;
+    match i {
+        Some(i) => eprintln!("encode: reference frame {i} (the clip's most typical face)"),
+        None => eprintln!("encode: no frame with all 68 points; the reference is the first face"),
+    }
+    Ok(i.unwrap_or(0))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_shape_nearest_the_mean_is_picked_whatever_its_pose() {
+        // Three "neutral" squares and one stretched, each moved, scaled and turned: a neutral
+        // one is picked.
+        let base = [
+            Vec2::new(0.0, 0.0),
+            Vec2::new(1.0, 0.0),
+            Vec2::new(1.0, 1.0),
+            Vec2::new(0.0, 1.0),
+        ];
+        let pose = |s: f32, a: f32, t: Vec2, stretch: f32| -> Vec<Vec2> {
+            let r = Vec2::from_angle(a);
+            base.iter()
+                .map(|p| t + s * r.rotate(Vec2::new(p.x * stretch, p.y)))
+                .collect()
+        };
+        let shapes = vec![
+            pose(1.0, 0.0, Vec2::ZERO, 2.0),
+            pose(3.0, 0.4, Vec2::new(5.0, 2.0), 1.0),
+            pose(0.5, -0.3, Vec2::new(-2.0, 7.0), 1.0),
+            pose(2.0, 1.2, Vec2::new(1.0, 1.0), 1.0),
+        ];
+        assert!(matches!(most_typical(&shapes), Some(1..=3)));
+        let mut shapes = shapes;
+        shapes[2] = pose(0.5, -0.3, Vec2::new(-2.0, 7.0), 1.3);
+        shapes[3] = pose(2.0, 1.2, Vec2::new(1.0, 1.0), 1.4);
+        // Stretches 2.0, 1.0, 1.3, 1.4: the 1.3 lies nearest their mean.
+        assert_eq!(most_typical(&shapes), Some(2));
+        assert_eq!(most_typical(&[]), None);
+        assert_eq!(most_typical(&[vec![Vec2::ONE; 4]]), None);
+    }
+}
