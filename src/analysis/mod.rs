@@ -523,12 +523,6 @@ impl Analyzer {
 
 /// The head box a mesh spans (for frames only the net saw a face in).
 fn mesh_box(v: &[[f32; 3]]) -> Rect {
-    let (mut x0, mut y0, mut x1, mut y1) = (f32::MAX, f32::MAX, f32::MIN, f32::MIN);
-    for p in v {
-        x0 = x0.min(p[0]);
-        y0 = y0.min(p[1]);
-        x1 = x1.max(p[0]);
-        y1 = y1.max(p[1]);
-    }
+    let [x0, y0, x1, y1] = landmark_net::bounds(v.iter().map(|p| (p[0], p[1])));
     Rect::new(x0 as i32, y0 as i32, x1 as i32, y1 as i32)
 }

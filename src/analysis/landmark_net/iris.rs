@@ -30,14 +30,7 @@ pub fn irises(k: &dyn Kernels, planes: &ColorPlanes, v: &[[f32; 3]]) -> [Option<
         ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
     };
     let boxes = [0, 1].map(|e| {
-        let (mut x0, mut y0, mut x1, mut y1) = (f32::MAX, f32::MAX, f32::MIN, f32::MIN);
-        for &i in &EYES[e] {
-            let p = at(i);
-            x0 = x0.min(p[0]);
-            y0 = y0.min(p[1]);
-            x1 = x1.max(p[0]);
-            y1 = y1.max(p[1]);
-        }
+        let [x0, y0, x1, y1] = super::bounds(EYES[e].iter().map(|&i| (at(i)[0], at(i)[1])));
         (x0, y0, x1, y1)
     });
     let ew = 0.5 * (width(0) + width(1));

@@ -77,6 +77,13 @@ pub fn ibug_points(v: &[[f32; 3]]) -> Vec<(f32, f32)> {
         .collect()
 }
 
+/// The bounding box [x0, y0, x1, y1] of some points.
+pub fn bounds(p: impl Iterator<Item = (f32, f32)>) -> [f32; 4] {
+    p.fold([f32::MAX, f32::MAX, f32::MIN, f32::MIN], |b, (x, y)| {
+        [b[0].min(x), b[1].min(y), b[2].max(x), b[3].max(y)]
+    })
+}
+
 /// A square crop of the image: centre, side and the rotation of its x axis (radians).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Roi {
@@ -99,13 +106,7 @@ impl Roi {
 
     /// From a frame's fitted vertices, for the next frame.
     pub fn from_points(p: &[[f32; 3]]) -> Roi {
-        let (mut x0, mut y0, mut x1, mut y1) = (f32::MAX, f32::MAX, f32::MIN, f32::MIN);
-        for q in p {
-            x0 = x0.min(q[0]);
-            y0 = y0.min(q[1]);
-            x1 = x1.max(q[0]);
-            y1 = y1.max(q[1]);
-        }
+        let [x0, y0, x1, y1] = bounds(p.iter().map(|q| (q[0], q[1])));
         let (a, b) = (p[EYE_R], p[EYE_L]);
         Roi {
             cx: 0.5 * (x0 + x1),

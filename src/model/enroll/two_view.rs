@@ -59,6 +59,25 @@ pub fn enroll_two_view(front: &RgbaImage, side: &RgbaImage) -> Result<TwoViewRes
     enroll(front, side, None)
 }
 
+/// The front photo's points. A still photo: the tracker sees the same frame a few times, the
+/// fits settle on it.
+fn front_landmarks(
+    k: &dyn crate::gpu::Kernels,
+    front: &RgbaImage,
+    source: crate::analysis::LandmarkSource,
+) -> Option<crate::analysis::Landmarks> {
+    let (w, h) = front.dimensions();
+    let mut analyzer = crate::analysis::Analyzer::new(w, h);
+    analyzer.set_landmarks(source);
+    let mut found = None;
+    for i in 0..3 {
+        if let Some(l) = analyzer.process(k, front.as_raw(), i).landmarks {
+            found = Some(l);
+        }
+    }
+    found
+}
+
 /// `enroll_two_view` with the front view's interior feature points taken from the deformable
 /// templates of ch. 3 (the analysis run on the photo) instead of the thesis's Sobel-edge
 /// extremes in search windows: the profile (LMCT, s1–s8), the outline and the side view are
@@ -68,17 +87,9 @@ pub fn enroll_two_view_templates(
     front: &RgbaImage,
     side: &RgbaImage,
 ) -> Result<TwoViewResult> {
-    let (w, h) = front.dimensions();
-    let mut analyzer = crate::analysis::Analyzer::new(w, h);
-    analyzer.set_landmarks(crate::analysis::LandmarkSource::Templates);
-    // A still photo: the tracker sees the same frame a few times, the fits settle on it.
-    let mut points = None;
-    for i in 0..3 {
-        if let Some(f) = analyzer.process(k, front.as_raw(), i).features {
-            points = Some(f.points);
-        }
-    }
-    let points = points.context("front view: the templates found no face")?;
+    let points = front_landmarks(k, front, crate::analysis::LandmarkSource::Templates)
+        .context("front view: the templates found no face")?
+        .points;
     let targets: Vec<(u32, Vec2)> = points
         .iter()
         .map(|(&i, &(x, y))| {
@@ -99,16 +110,8 @@ pub fn enroll_two_view_net(
     front: &RgbaImage,
     side: &RgbaImage,
 ) -> Result<TwoViewResult> {
-    let (w, h) = front.dimensions();
-    let mut analyzer = crate::analysis::Analyzer::new(w, h);
-    analyzer.set_landmarks(crate::analysis::LandmarkSource::Net);
-    let mut found = None;
-    for i in 0..3 {
-        if let Some(l) = analyzer.process(k, front.as_raw(), i).landmarks {
-            found = Some(l);
-        }
-    }
-    let l = found.context("front view: the face-mesh net found no face")?;
+    let l = front_landmarks(k, front, crate::analysis::LandmarkSource::Net)
+        .context("front view: the face-mesh net found no face")?;
     let mesh = l.mesh.context("front view: no mesh from the net")?;
     let targets: Vec<(u32, Vec2)> = mesh
         .vertices
