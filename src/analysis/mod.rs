@@ -453,7 +453,13 @@ impl Analyzer {
         });
         // The net keeps a face the detector lost (turned, blurred) while its crop shows one.
         let (face, head, source) = match (&landmarks, face) {
-            (Some(l), false) => (true, l.mesh.as_ref().map(|m| mesh_box(&m.vertices)), "mesh"),
+            (Some(l), false) => (
+                true,
+                l.mesh
+                    .as_ref()
+                    .map(|m| mesh_box(&m.vertices).clamp_to(w, h)),
+                "mesh",
+            ),
             _ => (face, head, source),
         };
         let head = head.filter(|_| face);

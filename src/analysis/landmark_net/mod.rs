@@ -178,6 +178,18 @@ impl FaceMeshNet {
 
     /// Fits the mesh in `roi` of an RGBA frame.
     pub fn fit(&self, rgba: &[u8], w: u32, h: u32, roi: &Roi) -> Result<MeshFit> {
+        anyhow::ensure!(
+            w > 0 && h > 0 && rgba.len() == (w as usize) * (h as usize) * 4,
+            "face-mesh net: a {w}x{h} frame of {} bytes",
+            rgba.len()
+        );
+        anyhow::ensure!(
+            [roi.cx, roi.cy, roi.size, roi.angle]
+                .iter()
+                .all(|v| v.is_finite())
+                && roi.size > 0.0,
+            "face-mesh net: crop {roi:?}"
+        );
         let input = crop(rgba, w, h, roi);
         let (lm, logit) = self.infer(&input)?;
         let s = roi.size / INPUT as f32;
@@ -202,6 +214,10 @@ impl FaceMeshNet {
 pub fn crop(rgba: &[u8], w: u32, h: u32, roi: &Roi) -> Vec<f32> {
     let (w, h) = (w as usize, h as usize);
     let mut out = Vec::with_capacity(INPUT * INPUT * 3);
+    if w == 0 || h == 0 || rgba.len() < w * h * 4 {
+        out.resize(INPUT * INPUT * 3, 0.0);
+        return out;
+    }
     let px = |x: usize, y: usize, c: usize| rgba[(y * w + x) * 4 + c] as f32;
     for v in 0..INPUT {
         for u in 0..INPUT {
