@@ -121,6 +121,10 @@ pub struct Tracker {
     pub keep: bool,
 }
 
+/// Frames `Tracker::typical_in_window` holds at most (~440 MB at 1280×720); a longer training
+/// window keeps the first face as its reference.
+const MAX_WINDOW: usize = 120;
+
 /// A kept frame's pixels, mesh depth and 68 points (`Tracker::typical_in_window`).
 type Kept = (Vec<u8>, Vec<f32>, Vec<Vec2>);
 
@@ -255,8 +259,9 @@ impl Tracker {
                 _ => None,
             };
             if let Some(w) = self.window.as_mut() {
+                let room = w.iter().flatten().count() < MAX_WINDOW;
                 let kept = match (&adapted, &a.landmarks, &mesh) {
-                    (Some(m), Some(l), Some(_)) if l.points.len() == 68 => Some((
+                    (Some(m), Some(l), Some(_)) if room && l.points.len() == 68 => Some((
                         rgba.to_vec(),
                         m.vertices.iter().map(|v| v.z).collect(),
                         l.points.values().map(|p| Vec2::new(p.0, p.1)).collect(),
@@ -306,6 +311,12 @@ impl Tracker {
     /// The reference moved to the most typical of the kept frames, their textures taken again
     /// through the new placements.
     fn move_reference(&mut self, window: Vec<Option<Kept>>) {
+        // Every kept face must be held, or its textures could not be taken again (a window
+        // longer than MAX_WINDOW, or faces without all 68 points, keep the first reference).
+        let held = |i: usize| window.get(i).is_some_and(|k| k.is_some());
+        if (0..self.meshes.len()).any(|i| self.meshes[i].is_some() && !held(i)) {
+            return;
+        }
         let cands: Vec<usize> = (0..window.len())
             .filter(|&i| window[i].is_some() && self.meshes.get(i).is_some_and(|m| m.is_some()))
             .collect();
