@@ -286,10 +286,6 @@ impl Analyzer {
         self.source = source;
     }
 
-    pub fn landmark_source(&self) -> LandmarkSource {
-        self.source
-    }
-
     /// The net's fit of this frame, smoothed: the crop tracks the previous frame's points, the
     /// head box (re)starts it.
     fn net_landmarks(

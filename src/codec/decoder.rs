@@ -28,8 +28,8 @@ pub struct Decoder {
     grid_nodes: usize,
     /// Half extents of the reference mesh about its centre (the head region's unit).
     reach: Vec2,
-    /// The mesh's outline vertices (edges of one triangle only): the head region around the
-    /// mesh follows their motion, so the mesh's edge is no seam.
+    /// The mesh's outline vertices (`FaceMesh::oval`): the head region around the mesh follows
+    /// their motion, so the mesh's edge is no seam.
     outline: Vec<u32>,
     renderer: Option<Arc<MeshRenderer>>,
     last: RgbaImage,
@@ -87,19 +87,7 @@ impl Decoder {
         }
         let grid_nodes = uvs.len();
         let generic = crate::model::FaceMesh::generic();
-        let mut edges = std::collections::HashMap::new();
-        for t in &generic.triangles {
-            for (a, b) in [(t[0], t[1]), (t[1], t[2]), (t[2], t[0])] {
-                *edges.entry((a.min(b), a.max(b))).or_insert(0u32) += 1;
-            }
-        }
-        let mut outline: Vec<u32> = edges
-            .iter()
-            .filter(|(_, &n)| n == 1)
-            .flat_map(|(&(a, b), _)| [a, b])
-            .collect();
-        outline.sort_unstable();
-        outline.dedup();
+        let outline = generic.oval.clone();
         let m = &setup.motion;
         uvs.extend(m.reference.iter().map(|p| (*p + Vec2::splat(0.5)) / size));
         triangles.extend(

@@ -469,8 +469,10 @@ fn tap(o: usize, t: usize, stride: usize, pad: usize, n: usize) -> Option<usize>
     (o * stride + t).checked_sub(pad).filter(|&i| i < n)
 }
 
+/// The loop both convolutions share: each output pixel starts at the bias, then `mac` adds
+/// every in-bounds kernel tap (the input pixel, the tap's `per_tap` weights).
 #[allow(clippy::too_many_arguments)]
-fn conv(
+fn convolve(
     x: &[f32],
     si: Shape,
     so: Shape,
@@ -479,6 +481,8 @@ fn conv(
     k: usize,
     stride: usize,
     pad: (usize, usize),
+    per_tap: usize,
+    mac: impl Fn(&mut [f32], &[f32], &[f32]),
 ) -> Vec<f32> {
     let mut y = vec![0f32; so.len()];
     for oy in 0..so.h {
@@ -494,17 +498,33 @@ fn conv(
                         continue;
                     };
                     let px = &x[(iy * si.w + ix) * si.c..][..si.c];
-                    let wk = &w[(ky * k + kx) * si.c * so.c..][..si.c * so.c];
-                    for (&v, row) in px.iter().zip(wk.chunks_exact(so.c)) {
-                        for (a, &wv) in acc.iter_mut().zip(row) {
-                            *a += v * wv;
-                        }
-                    }
+                    mac(acc, px, &w[(ky * k + kx) * per_tap..][..per_tap]);
                 }
             }
         }
     }
     y
+}
+
+#[allow(clippy::too_many_arguments)]
+fn conv(
+    x: &[f32],
+    si: Shape,
+    so: Shape,
+    w: &[f32],
+    b: &[f32],
+    k: usize,
+    stride: usize,
+    pad: (usize, usize),
+) -> Vec<f32> {
+    let n = so.c;
+    convolve(x, si, so, w, b, k, stride, pad, si.c * n, |acc, px, wk| {
+        for (&v, row) in px.iter().zip(wk.chunks_exact(n)) {
+            for (a, &wv) in acc.iter_mut().zip(row) {
+                *a += v * wv;
+            }
+        }
+    })
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -518,30 +538,11 @@ fn dwconv(
     stride: usize,
     pad: (usize, usize),
 ) -> Vec<f32> {
-    let c = si.c;
-    let mut y = vec![0f32; so.len()];
-    for oy in 0..so.h {
-        for ox in 0..so.w {
-            let acc = &mut y[(oy * so.w + ox) * c..][..c];
-            acc.copy_from_slice(b);
-            for ky in 0..k {
-                let Some(iy) = tap(oy, ky, stride, pad.0, si.h) else {
-                    continue;
-                };
-                for kx in 0..k {
-                    let Some(ix) = tap(ox, kx, stride, pad.1, si.w) else {
-                        continue;
-                    };
-                    let px = &x[(iy * si.w + ix) * c..][..c];
-                    let wk = &w[(ky * k + kx) * c..][..c];
-                    for ((a, &v), &wv) in acc.iter_mut().zip(px).zip(wk) {
-                        *a += v * wv;
-                    }
-                }
-            }
+    convolve(x, si, so, w, b, k, stride, pad, si.c, |acc, px, wk| {
+        for ((a, &v), &wv) in acc.iter_mut().zip(px).zip(wk) {
+            *a += v * wv;
         }
-    }
-    y
+    })
 }
 
 fn maxpool(x: &[f32], si: Shape, so: Shape, k: usize, stride: usize) -> Vec<f32> {

@@ -164,15 +164,14 @@ impl FaceMeshNet {
     /// (crop pixels) and the presence logit.
     pub fn infer(&self, input: &[f32]) -> Result<(Vec<f32>, f32)> {
         let out = self.graph.run(input)?;
-        let lm = out
-            .iter()
-            .find(|o| o.len() == 3 * VERTICES)
-            .context("the network has no 1404-value output")?
-            .clone();
         let logit = out
             .iter()
             .find(|o| o.len() == 1)
             .context("the network has no presence output")?[0];
+        let lm = out
+            .into_iter()
+            .find(|o| o.len() == 3 * VERTICES)
+            .context("the network has no 1404-value output")?;
         Ok((lm, logit))
     }
 
