@@ -293,8 +293,9 @@ enum Command {
         /// enroll from the clip's first frames).
         #[arg(long)]
         model: Option<String>,
-        /// Texture update: "blend" (the thesis, default), "hard" (no blending), "off".
-        #[arg(long, default_value = "blend")]
+        /// Texture update: "seam" (the patches met at their edges, default), "blend" (the
+        /// thesis's Gaussian band and low-pass), "hard" (no blending), "off".
+        #[arg(long, default_value = "seam")]
         textures: String,
         /// Train the eigen textures and the motion basis on the first N frames only.
         #[arg(long)]
@@ -327,6 +328,10 @@ enum Command {
         /// default the thesis's 0.8, 0.85, 0.7, 0.5, 0.45, 0.35.
         #[arg(long, value_delimiter = ',')]
         thresholds: Vec<f32>,
+        /// Send only the active areas (the thesis); by default the bits they leave go to the
+        /// other areas with a basis, most error removed per bit first.
+        #[arg(long)]
+        no_fill: bool,
         /// The reference frame every frame is synthesised from: "typical" (the clip's most
         /// typical face, default) or "first" (the first face, as the thesis).
         #[arg(long, default_value = "typical")]
@@ -401,6 +406,9 @@ enum Command {
         /// Active-texture thresholds, as for `encode`.
         #[arg(long, value_delimiter = ',')]
         thresholds: Vec<f32>,
+        /// Send only the active areas, as for `encode`.
+        #[arg(long)]
+        no_fill: bool,
         /// Motion basis, coefficients and step, as for `encode`.
         #[arg(long, default_value = "au")]
         motion_basis: String,
@@ -607,6 +615,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
             no_refine,
             motion_basis,
             thresholds,
+            no_fill,
             loopback,
             reference,
             backend,
@@ -618,9 +627,10 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
             }
             let mode = match textures.as_str() {
                 "blend" => facecall::codec::encoder::TextureMode::Blend,
+                "seam" => facecall::codec::encoder::TextureMode::Seam,
                 "hard" => facecall::codec::encoder::TextureMode::Hard,
                 "off" => facecall::codec::encoder::TextureMode::Off,
-                t => anyhow::bail!("--textures {t}: expected blend, hard or off"),
+                t => anyhow::bail!("--textures {t}: expected seam, blend, hard or off"),
             };
             let model = match model.as_deref().unwrap_or("auto") {
                 "auto" => {
@@ -660,6 +670,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
             cfg.refine = !no_refine;
             cfg.motion_basis = parse_motion_basis(&motion_basis)?;
             cfg.thresholds = parse_thresholds(&thresholds)?.unwrap_or(cfg.thresholds);
+            cfg.fill = !no_fill;
             let mut src = capture::open_source(&input)?;
             let enc = facecall::codec::encoder::encode(k.as_ref(), &an, src.as_mut(), &cfg, true)?;
             let mut file = Vec::new();
@@ -798,6 +809,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
             train_frames,
             no_refine,
             thresholds,
+            no_fill,
             motion_basis,
             motion_coeffs,
             motion_step,
@@ -818,6 +830,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
                 train_frames,
                 no_refine,
                 thresholds: parse_thresholds(&thresholds)?,
+                fill: !no_fill,
                 motion_basis: parse_motion_basis(&motion_basis)?,
                 motion_coeffs,
                 motion_step,

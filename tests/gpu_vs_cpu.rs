@@ -1216,6 +1216,23 @@ fn blend_patches_matches() {
                 ..Default::default()
             },
         ),
+        (
+            "hard+spread",
+            BlendParams {
+                gaussian: false,
+                smooth_border: false,
+                spread: 3.0,
+                ..Default::default()
+            },
+        ),
+        ("seam (the codec's default)", BlendParams::seam()),
+        (
+            "gaussian+smooth+spread",
+            BlendParams {
+                spread: 1.5,
+                ..Default::default()
+            },
+        ),
     ];
     let mut worst = 0u8;
     for (what, params) in &modes {

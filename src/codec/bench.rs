@@ -155,6 +155,8 @@ pub struct BenchOptions {
     pub train_frames: Option<usize>,
     pub no_refine: bool,
     pub thresholds: Option<[f32; 9]>,
+    /// `EncoderConfig::fill`.
+    pub fill: bool,
     pub motion_basis: super::motion::MotionBasis,
     pub motion_coeffs: Option<usize>,
     pub motion_step: Option<f32>,
@@ -215,10 +217,11 @@ pub fn run(
             &[
                 (TextureMode::Off, "facecall, no texture update"),
                 (TextureMode::Hard, "facecall, update, no blending"),
-                (TextureMode::Blend, "facecall"),
+                (TextureMode::Blend, "facecall, update, thesis blending"),
+                (TextureMode::Seam, "facecall"),
             ]
         } else {
-            &[(TextureMode::Blend, "facecall")]
+            &[(TextureMode::Seam, "facecall")]
         };
         let mut total_bytes = 0u64;
         for &(mode, name) in modes {
@@ -232,6 +235,7 @@ pub fn run(
             if let Some(t) = opts.thresholds {
                 cfg.thresholds = t;
             }
+            cfg.fill = opts.fill;
             let mut src = crate::capture::open_source(&spec)?;
             let enc = encoder::encode(k, &an, src.as_mut(), &cfg, false)?;
             let mut file = Vec::new();
@@ -258,7 +262,7 @@ pub fn run(
                 enc.report.peak_kbps_1s
             );
             emit(row, &mut rows);
-            if mode == TextureMode::Blend {
+            if mode == TextureMode::Seam {
                 total_bytes = file.len() as u64;
                 if let Some(p) = opts.loss {
                     let lossy = super::fcv::Stream {

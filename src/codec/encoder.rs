@@ -32,6 +32,10 @@ pub enum TextureMode {
     Hard,
     /// Active textures with the Gaussian transition and the border low-pass (the thesis).
     Blend,
+    /// Active textures met at their edge from both sides (`BlendParams::seam`, default): the
+    /// thesis's Gaussian over a narrower band, no low-pass, and the change at the edge spread
+    /// outward.
+    Seam,
 }
 
 #[derive(Clone, Debug)]
@@ -50,6 +54,10 @@ pub struct EncoderConfig {
     pub train_frames: Option<usize>,
     /// Correlation thresholds per area (default: the thesis's).
     pub thresholds: [f32; 9],
+    /// Bits the active areas leave may go to areas above their threshold that have a basis,
+    /// the most error removed per bit first (default); off: only active areas are sent, as
+    /// the thesis, and a quiet clip leaves its rate unspent.
+    pub fill: bool,
     /// Polish the motion by analysis by synthesis (`codec::refine`); off: code the tracker's
     /// mesh as it is.
     pub refine: bool,
@@ -62,13 +70,14 @@ impl EncoderConfig {
     pub fn new(kbps: f32) -> Self {
         Self {
             kbps,
-            textures: TextureMode::Blend,
+            textures: TextureMode::Seam,
             bases: None,
             motion_coeffs: None,
             motion_step: None,
             jpeg_quality: 85,
             train_frames: None,
             thresholds: AREAS.map(|a| a.threshold()),
+            fill: true,
             refine: true,
             motion_basis: MotionBasis::ActionUnits,
         }
@@ -559,7 +568,8 @@ pub fn prepare(k: &dyn Kernels, an: &Analysis, cfg: &EncoderConfig) -> Result<Fr
             smooth_border: false,
             ..Default::default()
         },
-        _ => BlendParams::default(),
+        TextureMode::Seam => BlendParams::seam(),
+        TextureMode::Blend | TextureMode::Off => BlendParams::default(),
     };
     let setup = Setup {
         width: w,
@@ -823,7 +833,8 @@ impl FrameCoder {
 
 /// The rate control's texture choice for one frame: among the active areas, the coefficient
 /// counts that remove the most squared error (weighted by the pixels an area covers) per bit,
-/// greedily along each area's gain-per-bit hull, within `room` bits.
+/// greedily along each area's gain-per-bit hull, within `room` bits; then, with `cfg.fill`,
+/// the same over every area with a basis for the bits left.
 fn choose_textures(
     setup: &Setup,
     tex: &[Vec<f32>],
@@ -837,12 +848,14 @@ fn choose_textures(
     // gains[a][j]: error removed by j coefficients; levels[a]: the quantized coefficients.
     let mut gains: Vec<Vec<f64>> = vec![vec![0.0]; na];
     let mut levels: Vec<Vec<u8>> = vec![Vec::new(); na];
+    let mut active = vec![false; na];
     for a in 0..na {
         let pl = &setup.areas[a].placement;
-        if toi::correlation(pl, &x_ref_orig[a], &tex[a]) >= cfg.thresholds[a] {
+        active[a] = toi::correlation(pl, &x_ref_orig[a], &tex[a]) < cfg.thresholds[a];
+        if !(active[a] || cfg.fill) {
             continue;
         }
-        report.active[a] += 1;
+        report.active[a] += active[a] as usize;
         let Some((basis, mirrored)) = setup.basis_of(a) else {
             continue;
         };
@@ -892,9 +905,10 @@ fn choose_textures(
     };
     let mut chosen = vec![0usize; na];
     let mut left = room;
+    let mut only_active = true;
     loop {
         let mut best: Option<(f64, usize, usize)> = None;
-        for a in 0..na {
+        for a in (0..na).filter(|&a| active[a] || !only_active) {
             let j0 = chosen[a];
             for j in j0 + 1..gains[a].len() {
                 let dc = cost(j) - cost(j0);
@@ -908,6 +922,10 @@ fn choose_textures(
             }
         }
         let Some((_, a, j)) = best else {
+            if only_active && cfg.fill {
+                only_active = false;
+                continue;
+            }
             break;
         };
         left -= cost(j) - cost(chosen[a]);

@@ -137,6 +137,7 @@ impl Setup {
         b.f32(self.blend.c);
         b.f32(self.blend.band);
         b.u8(self.blend.smooth_border as u8);
+        b.f32(self.blend.spread);
         b
     }
 
@@ -278,7 +279,12 @@ impl Setup {
             c: r.f32()?,
             band: r.f32()?,
             smooth_border: r.u8()? != 0,
+            // Streams from before the spread ended here.
+            spread: if r.remaining() >= 4 { r.f32()? } else { 0.0 },
         };
+        if !(blend.spread.is_finite() && (0.0..=64.0).contains(&blend.spread)) {
+            bail!("setup: a blend spread of {} pixels", blend.spread);
+        }
         if r.remaining() != 0 {
             bail!("setup: {} bytes past its end", r.remaining());
         }

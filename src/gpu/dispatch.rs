@@ -1200,7 +1200,7 @@ impl Kernels for GpuKernels {
                     params.sigma.to_bits(),
                     params.c.to_bits(),
                     params.band.to_bits(),
-                    0,
+                    params.spread.to_bits(),
                 ])?;
                 let prog = &self.programs.blend;
                 let bind = job.bind(prog, &[&u, &src, &head, &tex, &mid, &band, &out]);

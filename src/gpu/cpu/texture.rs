@@ -113,6 +113,11 @@ pub struct BlendParams {
     pub band: f32,
     /// The 3×3 low-pass over the transition band (with `gaussian`).
     pub smooth_border: bool,
+    /// σ, in texels, of the change spread outside the patches (0: none, the thesis). A pixel
+    /// outside every patch within 3σ of one gets that patch's change at its nearest edge texel
+    /// (patch − base there), weighted by a Gaussian of the distance: the hard edge a patch
+    /// leaves where the face's change runs on past its rectangle fades out instead.
+    pub spread: f32,
 }
 
 impl Default for BlendParams {
@@ -123,6 +128,25 @@ impl Default for BlendParams {
             c: 0.0,
             band: 3.0,
             smooth_border: true,
+            spread: 0.0,
+        }
+    }
+}
+
+impl BlendParams {
+    /// The codec's default: eq. 5.11 (σ = 1, c = 0) over a 1.5-texel band inside the edge,
+    /// no 3×3 low-pass, and the edge's change spread outside with σ = 1 texel. The patch and
+    /// its surround meet halfway instead of the patch fading out over 3 texels: on franck,
+    /// cap12 and single_face (every area a candidate) it beat a hard paste on all three, where
+    /// the thesis's band lost up to 0.38 dB (see the codec issue's note).
+    pub fn seam() -> Self {
+        Self {
+            gaussian: true,
+            sigma: 1.0,
+            c: 0.0,
+            band: 1.5,
+            smooth_border: false,
+            spread: 1.0,
         }
     }
 }
@@ -193,6 +217,57 @@ pub fn level(x: f32) -> u8 {
     (x + 0.5).floor().clamp(0.0, 255.0) as u8
 }
 
+/// The change to add at pixel (x, y), outside every patch, from the patches within 3σ
+/// (`params.spread`, in each patch's texels, as eq. 5.11's σ): each gives its change at the
+/// nearest texel centre q of its grid, patch(q) − base(q), weighted by exp(−d²/2σ²), d the
+/// pixel's distance to q in texels; weights summing past 1 are normalised. None: no patch near,
+/// or no spread.
+pub fn spread_change(
+    base: &[u8],
+    width: u32,
+    height: u32,
+    patches: &[&Patch],
+    x: u32,
+    y: u32,
+    params: &BlendParams,
+) -> Option<[f32; 3]> {
+    let s = params.spread;
+    if !(s > 0.0) {
+        return None;
+    }
+    let (x, y) = (x as f32, y as f32);
+    let reach = 3.0 * s;
+    let mut acc = [0.0f32; 3];
+    let mut wsum = 0.0f32;
+    for p in patches {
+        let [x0, y0, x1, y1] = p.rect;
+        let (gw, gh) = (p.size[0] as f32, p.size[1] as f32);
+        let u = (x - x0) / (x1 - x0) * gw - 0.5;
+        let v = (y - y0) / (y1 - y0) * gh - 0.5;
+        // max/min, not clamp: a rectangle from a hostile stream must not panic.
+        let uc = u.max(0.0).min(gw - 1.0);
+        let vc = v.max(0.0).min(gh - 1.0);
+        let d2 = (u - uc) * (u - uc) + (v - vc) * (v - vc);
+        if !(d2 <= reach * reach) {
+            continue;
+        }
+        let g = (-d2 / (2.0 * s * s)).exp();
+        let f = patch_sample(p, uc, vc);
+        let qx = x0 + (uc + 0.5) / gw * (x1 - x0);
+        let qy = y0 + (vc + 0.5) / gh * (y1 - y0);
+        let b = sample_rgb(base, width, height, qx, qy);
+        for c in 0..3 {
+            acc[c] += g * (f[c] - b[c]);
+        }
+        wsum += g;
+    }
+    if wsum == 0.0 {
+        return None;
+    }
+    let norm = wsum.max(1.0);
+    Some(acc.map(|a| a / norm))
+}
+
 /// Eq. 5.10 for every pixel of `base` (RGBA8) under each patch, in order: b = (1 − w)·f₁ +
 /// w·f_k, f₁ the texture so far and f_k the patch; then, with `smooth_border`, the 3×3 mean of
 /// the blended image (clamp-to-edge) on the pixels of a transition band. Alpha is kept.
@@ -235,6 +310,10 @@ pub fn blend_patches(
             if touched {
                 for c in 0..3 {
                     out[i * 4 + c] = level(px[c]);
+                }
+            } else if let Some(d) = spread_change(base, width, height, &valid, x, y, params) {
+                for c in 0..3 {
+                    out[i * 4 + c] = level(px[c] + d[c]);
                 }
             }
         }
@@ -323,6 +402,44 @@ mod tests {
         assert_eq!(at(20, 20), 255, "centre keeps the patch");
         assert!(at(0, 20) < 20, "edge keeps the first frame");
         assert!(at(1, 20) > 0 && at(1, 20) < at(2, 20) && at(2, 20) < 255);
+    }
+
+    #[test]
+    fn the_spread_carries_the_edge_change_outward_and_fades() {
+        let (w, h) = (60u32, 20u32);
+        let base = vec![100u8; (w * h * 4) as usize];
+        // A patch over x in [10, 30) that is base + 40 everywhere.
+        let patch = || Patch {
+            rect: [10.0, 0.0, 30.0, 20.0],
+            size: [20, 20],
+            rgb: vec![[140.0; 3]; 400],
+        };
+        let p = BlendParams {
+            gaussian: false,
+            smooth_border: false,
+            spread: 4.0,
+            ..Default::default()
+        };
+        let out = blend_patches(&base, w, h, &[patch()], &p);
+        let at = |x: u32| out[((10 * w + x) * 4) as usize] as f32;
+        assert_eq!(at(20), 140.0, "inside keeps the patch");
+        // x = 30 is 0.5 px from the last texel centre (29.5), x = 34 is 4.5 px.
+        for x in [30u32, 34, 38, 41] {
+            let d = x as f32 - 29.5;
+            let want = 100.0 + 40.0 * (-d * d / 32.0).exp();
+            assert!((at(x) - want).abs() <= 0.5, "x {x}: {} want {want}", at(x));
+        }
+        assert_eq!(at(45), 100.0, "past 3σ the base is untouched");
+        // The other side: x = 9 is 1.5 texels from the first texel centre (10.5).
+        let want = 100.0 + 40.0 * (-2.25f32 / 32.0).exp();
+        assert!((at(9) - want).abs() <= 0.5, "x 9: {} want {want}", at(9));
+        let hard = BlendParams { spread: 0.0, ..p };
+        let plain = blend_patches(&base, w, h, &[patch()], &hard);
+        assert_eq!(
+            plain[((10 * w + 31) * 4) as usize],
+            100,
+            "no spread, no change outside"
+        );
     }
 
     /// Eqs. 5.1–5.4 on a known answer: a pattern drawn in texture space, put into the frame

@@ -6,7 +6,10 @@
 // texel coordinates and w eq. 5.11's weight (1 in the central area, a Gaussian of the distance
 // to it in the transition band). Touched pixels get the blended RGB rounded as the twin,
 // floor(x + ½) clamped to 0..255 (WGSL's `round` is half-to-even); alpha and untouched pixels
-// keep the base. The band flag marks pixels inside some patch's transition band.
+// keep the base. The band flag marks pixels inside some patch's transition band. With
+// `spread` > 0 a pixel outside every patch adds the change (patch − base) at the nearest texel
+// centre of each patch within 3·spread texels, weighted by a Gaussian of the distance, the weights
+// normalised where they sum past 1 (twin: `spread_change`).
 // `smooth_band`, one invocation per pixel: the 3×3 mean (clamp-to-edge) of the blended image
 // on band pixels, a copy elsewhere (dispatched only with gaussian && smooth_border).
 
@@ -18,7 +21,7 @@ struct Params {
     sigma: f32,
     c: f32,
     band: f32,
-    _pad: u32,
+    spread: f32,
 }
 
 // A patch's rectangle [x0, y0, x1, y1), grid size and first texel in `texels`.
@@ -77,6 +80,51 @@ fn patch_sample(h: Header, us: f32, vs: f32) -> vec3<f32> {
     return top * (1.0 - fv) + bottom * fv;
 }
 
+// Bilinear RGB of the base at (x, y), pixel centres at integers, clamp-to-edge.
+fn base_sample(xs: f32, ys: f32) -> vec3<f32> {
+    let w = i32(prm.width);
+    let h = i32(prm.height);
+    let x = clamp(xs, 0.0, f32(w - 1));
+    let y = clamp(ys, 0.0, f32(h - 1));
+    let x0 = i32(floor(x));
+    let y0 = i32(floor(y));
+    let x1 = min(x0 + 1, w - 1);
+    let y1 = min(y0 + 1, h - 1);
+    let fx = x - f32(x0);
+    let fy = y - f32(y0);
+    let top = unpack(base[u32(y0 * w + x0)]) * (1.0 - fx) + unpack(base[u32(y0 * w + x1)]) * fx;
+    let bottom = unpack(base[u32(y1 * w + x0)]) * (1.0 - fx) + unpack(base[u32(y1 * w + x1)]) * fx;
+    return top * (1.0 - fy) + bottom * fy;
+}
+
+// The change spread to a pixel outside every patch (distances in each patch's texels); w = 0
+// when no patch is near.
+fn spread_change(x: f32, y: f32) -> vec4<f32> {
+    let s = prm.spread;
+    let reach = 3.0 * s;
+    var acc = vec3<f32>(0.0, 0.0, 0.0);
+    var wsum = 0.0;
+    for (var k = 0u; k < prm.patches; k = k + 1u) {
+        let h = headers[k];
+        let gw = f32(h.gw);
+        let gh = f32(h.gh);
+        let u = (x - h.x0) / (h.x1 - h.x0) * gw - 0.5;
+        let v = (y - h.y0) / (h.y1 - h.y0) * gh - 0.5;
+        let uc = min(max(u, 0.0), gw - 1.0);
+        let vc = min(max(v, 0.0), gh - 1.0);
+        let d2 = (u - uc) * (u - uc) + (v - vc) * (v - vc);
+        if (!(d2 <= reach * reach)) {
+            continue;
+        }
+        let g = exp(-d2 / (2.0 * s * s));
+        let qx = h.x0 + (uc + 0.5) / gw * (h.x1 - h.x0);
+        let qy = h.y0 + (vc + 0.5) / gh * (h.y1 - h.y0);
+        acc = acc + g * (patch_sample(h, uc, vc) - base_sample(qx, qy));
+        wsum = wsum + g;
+    }
+    return vec4<f32>(acc / max(wsum, 1.0), wsum);
+}
+
 @compute @workgroup_size(16, 16)
 fn blend_main(@builtin(global_invocation_id) gid: vec3<u32>) {
     if (gid.x >= prm.width || gid.y >= prm.height) {
@@ -119,6 +167,11 @@ fn blend_main(@builtin(global_invocation_id) gid: vec3<u32>) {
     var o = b;
     if (touched) {
         o = pack(px, b);
+    } else if (prm.spread > 0.0) {
+        let d = spread_change(x, y);
+        if (d.w > 0.0) {
+            o = pack(px + d.xyz, b);
+        }
     }
     blended[i] = o;
     band_flag[i] = u32(in_band);
