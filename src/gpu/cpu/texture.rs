@@ -442,6 +442,65 @@ mod tests {
         );
     }
 
+    /// Why the seam blend is the default: where the face's change runs on past a patch's
+    /// rectangle and the patch carries it with some coding noise, meeting at the edge from both
+    /// sides leaves less error than the hard paste, and the thesis's 3-texel fade more.
+    #[test]
+    fn the_seam_blend_beats_a_hard_paste_on_a_change_that_runs_past_the_patch() {
+        let (w, h) = (64u32, 48u32);
+        let base: Vec<u8> = (0..w * h)
+            .flat_map(|i| {
+                let v = (90 + (i % w) + (i / w) / 2) as u8;
+                [v, v, v, 255]
+            })
+            .collect();
+        // The truth: the base plus a broad bump centred on the patch.
+        let change =
+            |x: f32, y: f32| 30.0 * (-((x - 32.0).powi(2) + (y - 24.0).powi(2)) / 300.0).exp();
+        let truth =
+            |x: u32, y: u32| base[((y * w + x) * 4) as usize] as f32 + change(x as f32, y as f32);
+        let (x0, y0) = (20.0, 14.0);
+        let mut noise = 0x2545f491u32;
+        let rgb: Vec<[f32; 3]> = (0..24 * 20)
+            .map(|t| {
+                let (i, j) = ((t % 24) as f32, (t / 24) as f32);
+                noise = noise.wrapping_mul(1664525).wrapping_add(1013904223);
+                let n = ((noise >> 8) as f32 / (1u32 << 24) as f32 - 0.5) * 6.0;
+                let (x, y) = (x0 + i + 0.5, y0 + j + 0.5);
+                let b = sample_rgb(&base, w, h, x, y)[0];
+                [b + change(x, y) + n; 3]
+            })
+            .collect();
+        let patch = Patch {
+            rect: [x0, y0, x0 + 24.0, y0 + 20.0],
+            size: [24, 20],
+            rgb,
+        };
+        let sse = |params: &BlendParams| -> f64 {
+            let out = blend_patches(&base, w, h, std::slice::from_ref(&patch), params);
+            let mut e = 0.0;
+            for y in 0..h {
+                for x in 0..w {
+                    let d = out[((y * w + x) * 4) as usize] as f32 - truth(x, y);
+                    e += (d * d) as f64;
+                }
+            }
+            e
+        };
+        let hard = sse(&BlendParams {
+            gaussian: false,
+            smooth_border: false,
+            ..Default::default()
+        });
+        let seam = sse(&BlendParams::seam());
+        let thesis = sse(&BlendParams::default());
+        assert!(seam < 0.95 * hard, "seam {seam:.0} against hard {hard:.0}");
+        assert!(
+            hard < thesis,
+            "hard {hard:.0} against the thesis's {thesis:.0}"
+        );
+    }
+
     /// Eqs. 5.1–5.4 on a known answer: a pattern drawn in texture space, put into the frame
     /// by a known affine map A, is recovered by warping through a 2-triangle mesh whose
     /// frame-k vertices are A of the first-frame ones (texels just outside the mesh too, by
