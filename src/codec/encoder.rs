@@ -547,6 +547,22 @@ pub fn prepare(k: &dyn Kernels, an: &Analysis, cfg: &EncoderConfig) -> Result<Fr
             if samples.len() < 4 {
                 continue;
             }
+            if cfg.fill {
+                // Filling sends this area on quiet frames too: a basis of the active textures
+                // alone, centred on them, codes a quiet texture worse than none at all.
+                let mut quiet = Vec::new();
+                for i in 0..train_end {
+                    if let Some(t) = &an.textures[i] {
+                        if !active(i, a) {
+                            quiet.push(t[a].clone());
+                        }
+                        if let Some(b) = partner.filter(|&b| !active(i, b)) {
+                            quiet.push(toi::mirror(&pls[b], &t[b]));
+                        }
+                    }
+                }
+                samples.extend(even_pick(&quiet, 200));
+            }
             let cap = cfg
                 .bases
                 .unwrap_or((area.bases() as f32 * f).round() as usize)
