@@ -1363,7 +1363,7 @@ fn synth(
         "region", "coarse px", "fine px", "vertex-frames"
     );
     for (label, c, f, n) in errors.table() {
-        println!("{label:<14} {c:>10.3} {f:>10.3} {n:>10}");
+        println!("{label:<14} {c:>10.4} {f:>10.4} {n:>10}");
     }
     let n = stats.len().max(1) as f32;
     let mean = |f: &dyn Fn(&facecall::model::adapt::AdaptStats) -> f32| {
@@ -1391,7 +1391,7 @@ fn synth(
             "region", "coarse px", "fine px", "vertex-frames"
         );
         for (label, c, f, n) in errors.table() {
-            println!("{label:<14} {c:>10.3} {f:>10.3} {n:>10}");
+            println!("{label:<14} {c:>10.4} {f:>10.4} {n:>10}");
         }
     }
     Ok(())

@@ -232,7 +232,7 @@ pub fn spread_change(
     params: &BlendParams,
 ) -> Option<[f32; 3]> {
     let s = params.spread;
-    if !(s > 0.0) {
+    if s.is_nan() || s <= 0.0 {
         return None;
     }
     let (x, y) = (x as f32, y as f32);
@@ -248,7 +248,7 @@ pub fn spread_change(
         let uc = u.max(0.0).min(gw - 1.0);
         let vc = v.max(0.0).min(gh - 1.0);
         let d2 = (u - uc) * (u - uc) + (v - vc) * (v - vc);
-        if !(d2 <= reach * reach) {
+        if d2.is_nan() || d2 > reach * reach {
             continue;
         }
         let g = (-d2 / (2.0 * s * s)).exp();
