@@ -217,6 +217,60 @@ pub fn level(x: f32) -> u8 {
     (x + 0.5).floor().clamp(0.0, 255.0) as u8
 }
 
+/// The pixel columns and rows a blend may touch: the patches' rectangles, grown by the
+/// spread's reach (3σ texels) on each side, within the image.
+fn reach_box(
+    patches: &[&Patch],
+    width: u32,
+    height: u32,
+    params: &BlendParams,
+) -> (std::ops::Range<u32>, std::ops::Range<u32>) {
+    let reach = if params.spread > 0.0 {
+        3.0 * params.spread
+    } else {
+        0.0
+    };
+    let mut b = [
+        f32::INFINITY,
+        f32::INFINITY,
+        f32::NEG_INFINITY,
+        f32::NEG_INFINITY,
+    ];
+    for p in patches {
+        let [x0, y0, x1, y1] = p.rect;
+        let gx = reach * (x1 - x0).abs() / p.size[0] as f32 + 1.0;
+        let gy = reach * (y1 - y0).abs() / p.size[1] as f32 + 1.0;
+        b = [
+            b[0].min(x0 - gx),
+            b[1].min(y0 - gy),
+            b[2].max(x1 + gx),
+            b[3].max(y1 + gy),
+        ];
+    }
+    // An infinite edge (a hostile rectangle) reaches the image border; a NaN one touches nothing.
+    let lo = |v: f32| {
+        if v.is_finite() {
+            v.floor().max(0.0) as u32
+        } else {
+            0
+        }
+    };
+    let hi = |v: f32, n: u32| {
+        if v.is_finite() {
+            (v.ceil().max(0.0) as u32).min(n)
+        } else {
+            n
+        }
+    };
+    if patches.is_empty() {
+        return (0..0, 0..0);
+    }
+    (
+        lo(b[0]).min(width)..hi(b[2], width),
+        lo(b[1]).min(height)..hi(b[3], height),
+    )
+}
+
 /// The change to add at pixel (x, y), outside every patch, from the patches within 3σ
 /// (`params.spread`, in each patch's texels, as eq. 5.11's σ): each gives its change at the
 /// nearest texel centre q of its grid, patch(q) − base(q), weighted by exp(−d²/2σ²), d the
@@ -286,8 +340,10 @@ pub fn blend_patches(
     }
     let valid: Vec<&Patch> = patches.iter().filter(|p| patch_is_valid(p)).collect();
     let mut band = vec![false; n];
-    for y in 0..height {
-        for x in 0..width {
+    // Only pixels within the patches' reach can change: the face, not the whole frame.
+    let (xs, ys) = reach_box(&valid, width, height, params);
+    for y in ys {
+        for x in xs.clone() {
             let i = (y * width + x) as usize;
             let mut px = [
                 base[i * 4] as f32,
