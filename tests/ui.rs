@@ -121,7 +121,7 @@ fn still_screens_match_their_snapshots() {
     // The overlays toggle off through the menu.
     h.get_by_label("Overlays").click();
     h.run_steps(2);
-    h.get_by_label("Fitted templates").click();
+    h.get_by_label("Feature contours").click();
     h.run_steps(2);
     assert!(
         !h.state().settings.overlays.templates,

@@ -750,7 +750,7 @@ impl FacecallApp {
             ui.menu_button("Overlays", |ui| {
                 let o = &mut self.settings.overlays;
                 ui.checkbox(&mut o.windows, "Head box and organ windows");
-                ui.checkbox(&mut o.templates, "Fitted templates");
+                ui.checkbox(&mut o.templates, "Feature contours");
                 ui.checkbox(&mut o.fiducials, "Fiducial points");
                 ui.checkbox(&mut o.mesh, "Adapted mesh");
             });
