@@ -530,14 +530,23 @@ pub fn prepare(k: &dyn Kernels, an: &Analysis, cfg: &EncoderConfig) -> Result<Fr
             let partner = AREAS.iter().position(|b| b.mirror_of() == Some(*area));
             let mut own = Vec::new();
             let mut mirrored = Vec::new();
+            // Frames where this area (or its mirrored partner, `Some(b)`) is quiet: filling
+            // sends the area on those too, and a basis of the active textures alone, centred on
+            // them, codes a quiet texture worse than none at all. Only the picked ones are
+            // taken out.
+            let mut quiet: Vec<(usize, Option<usize>)> = Vec::new();
             for i in 0..train_end {
                 if let Some(t) = &an.textures[i] {
                     if active(i, a) {
                         own.push(t[a].clone());
+                    } else {
+                        quiet.push((i, None));
                     }
                     if let Some(b) = partner {
                         if active(i, b) {
                             mirrored.push(toi::mirror(&pls[b], &t[b]));
+                        } else {
+                            quiet.push((i, Some(b)));
                         }
                     }
                 }
@@ -548,20 +557,13 @@ pub fn prepare(k: &dyn Kernels, an: &Analysis, cfg: &EncoderConfig) -> Result<Fr
                 continue;
             }
             if cfg.fill {
-                // Filling sends this area on quiet frames too: a basis of the active textures
-                // alone, centred on them, codes a quiet texture worse than none at all.
-                let mut quiet = Vec::new();
-                for i in 0..train_end {
-                    if let Some(t) = &an.textures[i] {
-                        if !active(i, a) {
-                            quiet.push(t[a].clone());
-                        }
-                        if let Some(b) = partner.filter(|&b| !active(i, b)) {
-                            quiet.push(toi::mirror(&pls[b], &t[b]));
-                        }
-                    }
-                }
-                samples.extend(even_pick(&quiet, 200));
+                samples.extend(even_pick(&quiet, 200).into_iter().filter_map(|(i, b)| {
+                    let t = an.textures[i].as_ref()?;
+                    Some(match b {
+                        None => t[a].clone(),
+                        Some(b) => toi::mirror(&pls[b], &t[b]),
+                    })
+                }));
             }
             let cap = cfg
                 .bases

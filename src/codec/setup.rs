@@ -283,7 +283,7 @@ impl Setup {
             spread: if r.remaining() >= 4 { r.f32()? } else { 0.0 },
         };
         if !(blend.spread.is_finite() && (0.0..=64.0).contains(&blend.spread)) {
-            bail!("setup: a blend spread of {} pixels", blend.spread);
+            bail!("setup: a blend spread of {} texels", blend.spread);
         }
         if r.remaining() != 0 {
             bail!("setup: {} bytes past its end", r.remaining());

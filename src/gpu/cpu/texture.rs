@@ -225,6 +225,9 @@ fn reach_box(
     height: u32,
     params: &BlendParams,
 ) -> (std::ops::Range<u32>, std::ops::Range<u32>) {
+    if patches.is_empty() {
+        return (0..0, 0..0);
+    }
     let reach = if params.spread > 0.0 {
         3.0 * params.spread
     } else {
@@ -262,9 +265,6 @@ fn reach_box(
             n
         }
     };
-    if patches.is_empty() {
-        return (0..0, 0..0);
-    }
     (
         lo(b[0]).min(width)..hi(b[2], width),
         lo(b[1]).min(height)..hi(b[3], height),
