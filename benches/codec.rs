@@ -109,7 +109,7 @@ fn codec(c: &mut Criterion) {
     let mut group = c.benchmark_group("codec 640x480");
     group.sample_size(10);
     for (name, k, renderer) in &backends {
-        let mut coder = encoder::prepare(k.as_ref(), &an, &cfg).expect("setup");
+        let mut coder = encoder::prepare(&an, &cfg).expect("setup");
         let packet = coder
             .code(k.as_ref(), i, &frames[i].rgba, mesh.as_deref())
             .expect("a frame codes");

@@ -329,9 +329,13 @@ enum Command {
         #[arg(long, value_delimiter = ',')]
         thresholds: Vec<f32>,
         /// Send only the active areas (the thesis); by default the bits they leave go to the
-        /// other areas with a basis, most error removed per bit first.
+        /// other areas, most error removed per bit first.
         #[arg(long)]
         no_fill: bool,
+        /// Eigen textures only (the thesis); by default an area may also go as a DCT residual
+        /// against the reference, which needs no basis.
+        #[arg(long)]
+        no_residual: bool,
         /// The reference frame every frame is synthesised from: "typical" (the clip's most
         /// typical face, default) or "first" (the first face, as the thesis).
         #[arg(long, default_value = "typical")]
@@ -409,6 +413,9 @@ enum Command {
         /// Send only the active areas, as for `encode`.
         #[arg(long)]
         no_fill: bool,
+        /// Eigen textures only, as for `encode`.
+        #[arg(long)]
+        no_residual: bool,
         /// Motion basis, coefficients and step, as for `encode`.
         #[arg(long, default_value = "au")]
         motion_basis: String,
@@ -616,6 +623,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
             motion_basis,
             thresholds,
             no_fill,
+            no_residual,
             loopback,
             reference,
             backend,
@@ -671,6 +679,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
             cfg.motion_basis = parse_motion_basis(&motion_basis)?;
             cfg.thresholds = parse_thresholds(&thresholds)?.unwrap_or(cfg.thresholds);
             cfg.fill = !no_fill;
+            cfg.residual = !no_residual;
             let mut src = capture::open_source(&input)?;
             let enc = facecall::codec::encoder::encode(k.as_ref(), &an, src.as_mut(), &cfg, true)?;
             let mut file = Vec::new();
@@ -810,6 +819,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
             no_refine,
             thresholds,
             no_fill,
+            no_residual,
             motion_basis,
             motion_coeffs,
             motion_step,
@@ -831,6 +841,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
                 no_refine,
                 thresholds: parse_thresholds(&thresholds)?,
                 fill: !no_fill,
+                residual: !no_residual,
                 motion_basis: parse_motion_basis(&motion_basis)?,
                 motion_coeffs,
                 motion_step,

@@ -113,6 +113,30 @@ fn texture_updates_help_on_the_sample_clip() {
 }
 
 #[test]
+fn residuals_spend_the_rate_and_help_where_the_thesis_sends_nothing() {
+    // The sample clip is calm: the thesis's thresholds find little active, and only the
+    // active areas get eigen textures. Residuals need no basis.
+    let (file_on, on) = stream_8k();
+    let mut cfg = EncoderConfig::new(8.0);
+    cfg.residual = false;
+    let (file_off, off) = encoded(&cfg);
+    let kbps = |e: &encoder::Encoded| {
+        let bits: usize = e.frames.iter().map(|f| 8 * fcv::record_len(f)).sum();
+        bits as f64 / (FRAMES as f64 / 25.0) / 1000.0
+    };
+    let (k_on, k_off) = (kbps(on), kbps(&off));
+    assert!(on.report.residual_sent.iter().sum::<usize>() > 0);
+    assert_eq!(off.report.residual_sent.iter().sum::<usize>(), 0);
+    assert!(k_on >= 8.0 * 0.85, "{k_on:.2} kbit/s for 8 with residuals");
+    let s_on = face_ssim(&decode(&fcv::parse(file_on).unwrap()).0);
+    let s_off = face_ssim(&decode(&fcv::parse(&file_off).unwrap()).0);
+    println!(
+        "8 kbit/s: residuals {k_on:.2} kbit/s SSIM {s_on:.4}, eigen only {k_off:.2} / {s_off:.4}"
+    );
+    assert!(s_on > s_off, "residuals {s_on:.4} <= eigen only {s_off:.4}");
+}
+
+#[test]
 fn lost_and_damaged_packets_are_concealed_without_losing_frames() {
     let (file, _) = stream_8k();
     let s = fcv::parse(file).unwrap();

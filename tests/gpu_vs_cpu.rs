@@ -1235,9 +1235,20 @@ fn blend_patches_matches() {
         ),
     ];
     let mut worst = 0u8;
-    for (what, params) in &modes {
-        let g = k.blend_patches(&base, w, h, &patches, params);
-        let c = CpuKernels.blend_patches(&base, w, h, &patches, params);
+    // Also one small patch inside the frame: the GPU then runs over its reach box only.
+    let small = vec![patch([30.6, 22.3, 47.9, 36.1], [10, 8], 80)];
+    let cases = modes
+        .iter()
+        .map(|(what, p)| (what.to_string(), p, &patches))
+        .chain(
+            modes
+                .iter()
+                .map(|(what, p)| (format!("{what}, small patch"), p, &small)),
+        );
+    for (what, params, patches) in cases {
+        let what = what.as_str();
+        let g = k.blend_patches(&base, w, h, patches, params);
+        let c = CpuKernels.blend_patches(&base, w, h, patches, params);
         assert_eq!(g.len(), c.len(), "{what}");
         let alpha_same = g.iter().zip(&c).step_by(4).all(|(a, b)| a == b);
         assert!(alpha_same, "{what}: alpha changed");

@@ -3,7 +3,8 @@
 //! small grids and 2-row texture bases for the image-left areas).
 
 use facecall::codec::motion::{MotionBasis, MotionCoder, POSE};
-use facecall::codec::packet::{self, FaceParams, FrameParams};
+use facecall::codec::packet::{self, FaceParams, FrameParams, TextureCode};
+use facecall::codec::residual::Residual;
 use facecall::codec::pca::Basis;
 use facecall::codec::setup::{quantize_vertex, AreaCoder, Setup};
 use facecall::codec::toi::{self, Area, Placement, AREAS};
@@ -174,6 +175,7 @@ pub fn setup_with(kind: MotionBasis) -> (Setup, bool) {
         motion,
         areas,
         blend: BlendParams::default(),
+        residual: true,
     };
     (setup, from_place)
 }
@@ -202,13 +204,23 @@ pub fn frames(layout: &packet::FrameLayout) -> Vec<Vec<u8>> {
             .iter()
             .enumerate()
             .map(|(a, &c)| {
-                (c > 0 && (a + which) % 2 == 0).then(|| {
-                    (0..c.min(1 + which as u8))
-                        .map(|k| 16 + k * 5 + which as u8)
-                        .collect()
-                })
+                if c > 0 && (a + which) % 2 == 0 {
+                    Some(TextureCode::Eigen(
+                        (0..c.min(1 + which as u8))
+                            .map(|k| 16 + k * 5 + which as u8)
+                            .collect(),
+                    ))
+                } else if layout.residual && (a + which) % 3 == 0 {
+                    // A few low-frequency residual levels (the scan's first positions).
+                    Some(TextureCode::Residual(Residual {
+                        step: which as u8,
+                        coeffs: vec![(0, 3), (2, -1), (5 + a as u32, 1)],
+                    }))
+                } else {
+                    None
+                }
             })
-            .collect::<Vec<Option<Vec<u8>>>>();
+            .collect::<Vec<Option<TextureCode>>>();
         debug_assert_eq!(textures.len(), n_areas);
         let motion = (0..layout.motion_k.len())
             .map(|k| m * (k as i32 + 1))

@@ -157,6 +157,8 @@ pub struct BenchOptions {
     pub thresholds: Option<[f32; 9]>,
     /// `EncoderConfig::fill`.
     pub fill: bool,
+    /// `EncoderConfig::residual`.
+    pub residual: bool,
     pub motion_basis: super::motion::MotionBasis,
     pub motion_coeffs: Option<usize>,
     pub motion_step: Option<f32>,
@@ -236,6 +238,7 @@ pub fn run(
                 cfg.thresholds = t;
             }
             cfg.fill = opts.fill;
+            cfg.residual = opts.residual;
             let mut src = crate::capture::open_source(&spec)?;
             let enc = encoder::encode(k, &an, src.as_mut(), &cfg, false)?;
             let mut file = Vec::new();

@@ -10,8 +10,9 @@ use anyhow::{anyhow, bail, Result};
 use glam::{Vec2, Vec3};
 use image::RgbaImage;
 
-use super::packet::{open_setup, FaceParams, FrameLayout, FrameParams};
+use super::packet::{open_setup, FaceParams, FrameLayout, FrameParams, TextureCode};
 use super::pca::dequantize;
+use super::residual;
 use super::setup::{Setup, MAX_SIDE};
 use super::toi;
 use crate::gpu::kernels::{Kernels, Patch};
@@ -32,6 +33,8 @@ pub struct Decoder {
     /// their motion, so the mesh's edge is no seam.
     outline: Vec<u32>,
     renderer: Option<Arc<MeshRenderer>>,
+    /// Per area, with residuals: the reference texture and the residual scan.
+    residual_base: Vec<(Vec<f32>, Vec<u32>)>,
     last: RgbaImage,
     /// The output before `last` (what a gap before the newest frame holds).
     before: RgbaImage,
@@ -100,7 +103,18 @@ impl Decoder {
             .reference
             .iter()
             .fold(Vec2::splat(1.0), |a, p| a.max((*p - m.centre).abs()));
+        let residual_base = if setup.residual {
+            setup
+                .reference_textures(reference.as_raw())
+                .into_iter()
+                .zip(&setup.areas)
+                .map(|(x, a)| (x, residual::scan(&a.placement)))
+                .collect()
+        } else {
+            Vec::new()
+        };
         Ok(Self {
+            residual_base,
             grid_nodes,
             reach,
             outline,
@@ -158,20 +172,36 @@ impl Decoder {
     /// The decoded active textures of a frame as patches on the reference image.
     pub fn patches(&self, f: &FaceParams) -> Vec<Patch> {
         let mut out = Vec::new();
-        for (a, levels) in f.textures.iter().enumerate() {
-            let (Some(levels), Some((basis, mirrored))) = (levels, self.setup.basis_of(a)) else {
+        for (a, code) in f.textures.iter().enumerate() {
+            let Some(pl) = self.setup.areas.get(a).map(|c| &c.placement) else {
                 continue;
             };
-            let y: Vec<f32> = levels
-                .iter()
-                .zip(&basis.sigma)
-                .map(|(&l, &s)| dequantize(l as u32, s))
-                .collect();
-            let pl = &self.setup.areas[a].placement;
-            let mut x = basis.reconstruct(&y);
-            if mirrored {
-                x = toi::mirror(pl, &x);
-            }
+            let x = match code {
+                None => continue,
+                Some(TextureCode::Eigen(levels)) => {
+                    let Some((basis, mirrored)) = self.setup.basis_of(a) else {
+                        continue;
+                    };
+                    let y: Vec<f32> = levels
+                        .iter()
+                        .zip(&basis.sigma)
+                        .map(|(&l, &s)| dequantize(l as u32, s))
+                        .collect();
+                    let x = basis.reconstruct(&y);
+                    if mirrored {
+                        toi::mirror(pl, &x)
+                    } else {
+                        x
+                    }
+                }
+                Some(TextureCode::Residual(r)) => {
+                    let Some((base, scan)) = self.residual_base.get(a) else {
+                        continue;
+                    };
+                    let d = residual::inverse(pl, &residual::dequantize(r, scan, base.len()));
+                    base.iter().zip(d).map(|(b, d)| b + d).collect()
+                }
+            };
             out.push(Patch {
                 rect: pl.rect,
                 size: pl.size,

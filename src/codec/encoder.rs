@@ -13,8 +13,9 @@ use anyhow::{bail, Context, Result};
 use glam::Vec2;
 
 use super::motion::{MotionBasis, MotionCoder};
-use super::packet::{seal_setup, FaceParams, FrameParams, FRAME_OVERHEAD};
+use super::packet::{seal_setup, FaceParams, FrameParams, TextureCode, FRAME_OVERHEAD};
 use super::pca::{dequantize, quantize, Basis, COEFF_BITS};
+use super::residual;
 use super::setup::{quantize_vertex, AreaCoder, Setup};
 use super::toi::{self, Placement, AREAS};
 use crate::analysis::Analyzer;
@@ -58,6 +59,9 @@ pub struct EncoderConfig {
     /// the most error removed per bit first (default); off: only active areas are sent, as
     /// the thesis, and a quiet clip leaves its rate unspent.
     pub fill: bool,
+    /// Areas may also be sent as a DCT residual against the reference (`codec::residual`),
+    /// which needs no basis (default); off: eigen textures only, as the thesis.
+    pub residual: bool,
     /// Polish the motion by analysis by synthesis (`codec::refine`); off: code the tracker's
     /// mesh as it is.
     pub refine: bool,
@@ -78,6 +82,7 @@ impl EncoderConfig {
             train_frames: None,
             thresholds: AREAS.map(|a| a.threshold()),
             fill: true,
+            residual: true,
             refine: true,
             motion_basis: MotionBasis::ActionUnits,
         }
@@ -430,6 +435,8 @@ pub struct Report {
     /// Per area: frames detected active, and frames it was sent.
     pub active: Vec<usize>,
     pub sent: Vec<usize>,
+    /// Per area: frames it was sent as a residual (of `sent`).
+    pub residual_sent: Vec<usize>,
     /// Highest frame-packet rate over any one-second window, kbit/s.
     pub peak_kbps_1s: f64,
     pub setup_reference_bytes: usize,
@@ -457,7 +464,7 @@ fn even_pick<T: Clone>(v: &[T], n: usize) -> Vec<T> {
 
 /// The setup of an analysed clip (reference frame, meshes, bases trained on its frames) and
 /// the coder of its frames.
-pub fn prepare(k: &dyn Kernels, an: &Analysis, cfg: &EncoderConfig) -> Result<FrameCoder> {
+pub fn prepare(an: &Analysis, cfg: &EncoderConfig) -> Result<FrameCoder> {
     let (w, h) = (an.info.width, an.info.height);
     let fps = if an.info.fps_num > 0 && an.info.fps_den > 0 {
         an.info.fps_num as f64 / an.info.fps_den as f64
@@ -493,20 +500,9 @@ pub fn prepare(k: &dyn Kernels, an: &Analysis, cfg: &EncoderConfig) -> Result<Fr
     // (what a frame without an update shows).
     let reference_jpeg = jpeg(&an.reference_rgba, w, h, cfg.jpeg_quality)?;
     let decoded_ref = super::decoder::decode_reference(&reference_jpeg, w, h)?;
-    let ref_v: Vec<[f32; 2]> = reference_mesh.iter().map(|p| [p.x, p.y]).collect();
     let x_ref_orig = an.textures[an.reference_index]
         .clone()
         .context("reference frame lost its textures")?;
-    let x_ref_dec = toi::extract(
-        k,
-        &an.placements,
-        &an.table,
-        decoded_ref.as_raw(),
-        w,
-        h,
-        &ref_v,
-    );
-
     let pls = &an.placements;
     let active = |i: usize, a: usize| -> bool {
         an.textures[i]
@@ -608,12 +604,23 @@ pub fn prepare(k: &dyn Kernels, an: &Analysis, cfg: &EncoderConfig) -> Result<Fr
         motion,
         areas,
         blend,
+        residual: cfg.residual && cfg.textures != TextureMode::Off,
     };
     let body = setup.to_bytes();
     let setup_packet = seal_setup(&body);
     // Code with exactly what the decoder will read.
     let setup = Setup::from_bytes(&body)?;
     let layout = setup.layout();
+    let x_ref_dec = setup.reference_textures(decoded_ref.as_raw());
+    let scans = if setup.residual {
+        setup
+            .areas
+            .iter()
+            .map(|a| super::residual::scan(&a.placement))
+            .collect()
+    } else {
+        Vec::new()
+    };
 
     let budget = cfg.kbps as f64 * 1000.0 / fps;
     let fitter = cfg.refine.then(|| {
@@ -630,6 +637,7 @@ pub fn prepare(k: &dyn Kernels, an: &Analysis, cfg: &EncoderConfig) -> Result<Fr
         frames: an.frames,
         active: vec![0; 9],
         sent: vec![0; 9],
+        residual_sent: vec![0; 9],
         setup_reference_bytes: setup.reference_jpeg.len(),
         setup_bases_bytes: setup
             .areas
@@ -647,6 +655,7 @@ pub fn prepare(k: &dyn Kernels, an: &Analysis, cfg: &EncoderConfig) -> Result<Fr
         table: an.table.clone(),
         x_ref_dec,
         x_ref_orig,
+        scans,
         fitter,
         cfg: cfg.clone(),
         fps,
@@ -667,7 +676,7 @@ pub fn encode(
     cfg: &EncoderConfig,
     progress: bool,
 ) -> Result<Encoded> {
-    let mut coder = prepare(k, an, cfg)?;
+    let mut coder = prepare(an, cfg)?;
     let (w, h) = (an.info.width, an.info.height);
     let mut frames = Vec::with_capacity(an.frames);
     let start = Instant::now();
@@ -708,6 +717,8 @@ pub struct FrameCoder {
     table: Vec<WarpSample>,
     x_ref_dec: Vec<Vec<f32>>,
     x_ref_orig: Vec<Vec<f32>>,
+    /// Per area, with residuals: its scan.
+    scans: Vec<Vec<u32>>,
     fitter: Option<super::refine::Fitter>,
     cfg: EncoderConfig,
     fps: f64,
@@ -797,11 +808,14 @@ impl FrameCoder {
                     .map(|(&v, &kk)| se(v, kk as u32)),
             )
             .sum();
-        let flags = layout.area_coeffs.iter().filter(|&&n| n > 0).count();
+        let flags = (0..layout.area_coeffs.len())
+            .filter(|&a| layout.sendable(a))
+            .count();
         let mandatory = (fixed_bits + motion_bits as usize + flags) as f64;
         let room = (self.credit - mandatory).max(0.0);
         let textures = choose_textures(
             &self.setup,
+            &self.scans,
             &tex,
             &self.x_ref_dec,
             &self.cfg,
@@ -849,24 +863,27 @@ impl FrameCoder {
     }
 }
 
-/// The rate control's texture choice for one frame: among the active areas, the coefficient
-/// counts that remove the most squared error (weighted by the pixels an area covers) per bit,
-/// greedily along each area's gain-per-bit hull, within `room` bits; then, with `cfg.fill`,
-/// the same over every area with a basis for the bits left.
+/// The rate control's texture choice for one frame. Each area offers options, a cost in bits
+/// and the squared error it removes (weighted by the pixels the area covers): its first j
+/// eigen coefficients, and its residual at each quantizer step. Greedily, within `room` bits,
+/// the change of one area's option that removes the most error per added bit is taken, first
+/// among the active areas, then, with `cfg.fill`, among all.
+#[allow(clippy::too_many_arguments)]
 fn choose_textures(
     setup: &Setup,
+    scans: &[Vec<u32>],
     tex: &[Vec<f32>],
     x_ref: &[Vec<f32>],
     cfg: &EncoderConfig,
     x_ref_orig: &[Vec<f32>],
     room: f64,
     report: &mut Report,
-) -> Vec<Option<Vec<u8>>> {
+) -> Vec<Option<TextureCode>> {
     let na = setup.areas.len();
-    // gains[a][j]: error removed by j coefficients; levels[a]: the quantized coefficients.
-    let mut gains: Vec<Vec<f64>> = vec![vec![0.0]; na];
-    let mut levels: Vec<Vec<u8>> = vec![Vec::new(); na];
+    // options[a]: (bits, error removed, code); the first is sending nothing.
+    let mut options: Vec<Vec<(f64, f64, Option<TextureCode>)>> = vec![vec![(0.0, 0.0, None)]; na];
     let mut active = vec![false; na];
+    let mode_bit = setup.residual as usize as f64;
     for a in 0..na {
         let pl = &setup.areas[a].placement;
         active[a] = toi::correlation(pl, &x_ref_orig[a], &tex[a]) < cfg.thresholds[a];
@@ -874,87 +891,103 @@ fn choose_textures(
             continue;
         }
         report.active[a] += active[a] as usize;
-        let Some((basis, mirrored)) = setup.basis_of(a) else {
-            continue;
-        };
-        let n = setup.areas[a].coeffs as usize;
-        let x = if mirrored {
-            toi::mirror(pl, &tex[a])
-        } else {
-            tex[a].clone()
-        };
-        let xr = if mirrored {
-            toi::mirror(pl, &x_ref[a])
-        } else {
-            x_ref[a].clone()
-        };
         let weight = pl.pixels() as f64 / pl.dim() as f64;
-        let err = |v: &[f32]| -> f64 {
-            v.iter()
-                .zip(&x)
-                .map(|(p, q)| ((p - q) as f64).powi(2))
-                .sum()
-        };
-        let e_none = err(&xr);
-        let y = basis.project(&x, n);
-        let lv: Vec<u8> = y
-            .iter()
-            .zip(&basis.sigma)
-            .map(|(&v, &s)| quantize(v, s) as u8)
-            .collect();
-        let mut r = basis.mean.clone();
-        let mut g = vec![0.0];
-        for (j, &l) in lv.iter().enumerate() {
-            let c = dequantize(l as u32, basis.sigma[j]);
-            for (v, b) in r.iter_mut().zip(&basis.rows[j]) {
-                *v += c * b;
+        let eigen = setup.basis_of(a);
+        if let Some((basis, mirrored)) = eigen {
+            let n = setup.areas[a].coeffs as usize;
+            let x = if mirrored {
+                toi::mirror(pl, &tex[a])
+            } else {
+                tex[a].clone()
+            };
+            let xr = if mirrored {
+                toi::mirror(pl, &x_ref[a])
+            } else {
+                x_ref[a].clone()
+            };
+            let err = |v: &[f32]| -> f64 {
+                v.iter()
+                    .zip(&x)
+                    .map(|(p, q)| ((p - q) as f64).powi(2))
+                    .sum()
+            };
+            let e_none = err(&xr);
+            let y = basis.project(&x, n);
+            let lv: Vec<u8> = y
+                .iter()
+                .zip(&basis.sigma)
+                .map(|(&v, &s)| quantize(v, s) as u8)
+                .collect();
+            let mut r = basis.mean.clone();
+            for (j, &l) in lv.iter().enumerate() {
+                let c = dequantize(l as u32, basis.sigma[j]);
+                for (v, b) in r.iter_mut().zip(&basis.rows[j]) {
+                    *v += c * b;
+                }
+                options[a].push((
+                    mode_bit + (5 + COEFF_BITS as usize * (j + 1)) as f64,
+                    weight * (e_none - err(&r)),
+                    Some(TextureCode::Eigen(lv[..=j].to_vec())),
+                ));
             }
-            g.push(weight * (e_none - err(&r)));
         }
-        gains[a] = g;
-        levels[a] = lv;
+        if let Some(scan) = scans.get(a) {
+            let d: Vec<f32> = tex[a].iter().zip(&x_ref[a]).map(|(x, r)| x - r).collect();
+            let c = residual::forward(pl, &d);
+            let total: f64 = c.iter().map(|v| (*v as f64).powi(2)).sum();
+            for step in 0..residual::STEPS.len() as u8 {
+                let q = residual::quantize(&c, scan, step);
+                if q.coeffs.is_empty() {
+                    continue;
+                }
+                options[a].push((
+                    eigen.is_some() as usize as f64 + residual::bits(&q) as f64,
+                    weight * (total - residual::error(&q, &c, scan, total)),
+                    Some(TextureCode::Residual(q)),
+                ));
+            }
+        }
     }
-    let cost = |j: usize| {
-        if j == 0 {
-            0.0
-        } else {
-            (5 + COEFF_BITS as usize * j) as f64
-        }
-    };
     let mut chosen = vec![0usize; na];
     let mut left = room;
     let mut only_active = true;
     loop {
         let mut best: Option<(f64, usize, usize)> = None;
         for a in (0..na).filter(|&a| active[a] || !only_active) {
-            let j0 = chosen[a];
-            for j in j0 + 1..gains[a].len() {
-                let dc = cost(j) - cost(j0);
-                if dc > left {
-                    break;
+            let (c0, g0, _) = options[a][chosen[a]];
+            for (o, &(c, g, _)) in options[a].iter().enumerate() {
+                let (dc, dg) = (c - c0, g - g0);
+                if dc > left || dg <= 0.0 {
+                    continue;
                 }
-                let ratio = (gains[a][j] - gains[a][j0]) / dc;
-                if ratio > 0.0 && best.is_none_or(|b| ratio > b.0) {
-                    best = Some((ratio, a, j));
+                // Less error for no more bits beats any trade.
+                let ratio = if dc <= 0.0 { f64::INFINITY } else { dg / dc };
+                if best.is_none_or(|b| ratio > b.0) {
+                    best = Some((ratio, a, o));
                 }
             }
         }
-        let Some((_, a, j)) = best else {
+        let Some((_, a, o)) = best else {
             if only_active && cfg.fill {
                 only_active = false;
                 continue;
             }
             break;
         };
-        left -= cost(j) - cost(chosen[a]);
-        chosen[a] = j;
+        left -= options[a][o].0 - options[a][chosen[a]].0;
+        chosen[a] = o;
     }
-    (0..na)
-        .map(|a| {
-            (chosen[a] > 0).then(|| {
+    options
+        .into_iter()
+        .zip(chosen)
+        .enumerate()
+        .map(|(a, (mut opts, o))| {
+            let code = opts.swap_remove(o).2;
+            if let Some(c) = &code {
                 report.sent[a] += 1;
-                levels[a][..chosen[a]].to_vec()
-            })
+                report.residual_sent[a] += matches!(c, TextureCode::Residual(_)) as usize;
+            }
+            code
         })
         .collect()
 }

@@ -14,6 +14,7 @@ pub mod pca;
 pub mod quality;
 pub mod reference;
 pub mod refine;
+pub mod residual;
 pub mod setup;
 pub mod stream;
 pub mod toi;

@@ -15,6 +15,7 @@ use std::io::Read;
 use anyhow::{anyhow, bail, Result};
 
 use super::bits::{BitReader, BitWriter};
+use super::residual::{self, Residual};
 
 pub const VERSION: u8 = 1;
 pub const KIND_SETUP: u8 = 1;
@@ -196,17 +197,36 @@ pub struct FaceParams {
     pub pose: [i32; super::motion::POSE],
     /// Deformation coefficients, in the setup's step.
     pub motion: Vec<i32>,
-    /// Per area: the 5-bit levels of its first coefficients, or None (the reference texture).
-    pub textures: Vec<Option<Vec<u8>>>,
+    /// Per area: what updates its texture, or None (the reference texture).
+    pub textures: Vec<Option<TextureCode>>,
+}
+
+/// How one area's texture is sent.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum TextureCode {
+    /// The 5-bit levels of its first eigen-texture coefficients (§5.4).
+    Eigen(Vec<u8>),
+    /// Its change against the reference texture (`codec::residual`).
+    Residual(Residual),
 }
 
 /// The shape of the fields, from the setup: Exp-Golomb orders of the pose and of each motion
-/// coefficient, and how many coefficients each area may carry (0: never updated).
+/// coefficient, how many eigen coefficients each area may carry (0: no basis), and whether
+/// residuals may be sent (then every area has a flag, and the length of its vector bounds them).
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct FrameLayout {
     pub pose_k: [u8; super::motion::POSE],
     pub motion_k: Vec<u8>,
     pub area_coeffs: Vec<u8>,
+    pub residual: bool,
+    pub area_dims: Vec<u32>,
+}
+
+impl FrameLayout {
+    /// Whether area `a` has a flag in a frame packet.
+    pub fn sendable(&self, a: usize) -> bool {
+        self.residual || self.area_coeffs.get(a).is_some_and(|&n| n > 0)
+    }
 }
 
 /// Bytes of a frame packet around its bits: kind, sequence, checksum.
@@ -228,21 +248,43 @@ impl FrameParams {
             for (v, &k) in f.motion.iter().zip(&layout.motion_k) {
                 w.put_se(*v, k as u32);
             }
-            for (t, &n) in f.textures.iter().zip(&layout.area_coeffs) {
-                if n == 0 {
+            if layout.residual && layout.area_dims.len() != layout.area_coeffs.len() {
+                bail!("layout without the areas' sizes");
+            }
+            for (a, (t, &n)) in f.textures.iter().zip(&layout.area_coeffs).enumerate() {
+                if !layout.sendable(a) {
                     if t.is_some() {
                         bail!("texture for an area the setup gives no basis");
                     }
                     continue;
                 }
                 w.put_bool(t.is_some());
-                if let Some(levels) = t {
-                    if levels.is_empty() || levels.len() > n as usize || levels.len() > 32 {
-                        bail!("{} coefficients for an area of {n}", levels.len());
+                match t {
+                    None => {}
+                    Some(TextureCode::Eigen(levels)) => {
+                        if n == 0 {
+                            bail!("eigen texture for an area the setup gives no basis");
+                        }
+                        if layout.residual {
+                            w.put_bool(false);
+                        }
+                        if levels.is_empty() || levels.len() > n as usize || levels.len() > 32 {
+                            bail!("{} coefficients for an area of {n}", levels.len());
+                        }
+                        w.put(levels.len() as u32 - 1, 5);
+                        for &l in levels {
+                            w.put(l as u32 & 31, 5);
+                        }
                     }
-                    w.put(levels.len() as u32 - 1, 5);
-                    for &l in levels {
-                        w.put(l as u32 & 31, 5);
+                    Some(TextureCode::Residual(r)) => {
+                        if !layout.residual {
+                            bail!("residual texture in a stream without residuals");
+                        }
+                        if n > 0 {
+                            w.put_bool(true);
+                        }
+                        residual::check(r, layout.area_dims[a] as usize)?;
+                        residual::write(&mut w, r);
                     }
                 }
             }
@@ -276,10 +318,18 @@ impl FrameParams {
             for &k in &layout.motion_k {
                 motion.push(r.get_se(k as u32)?);
             }
+            if layout.residual && layout.area_dims.len() != layout.area_coeffs.len() {
+                bail!("layout without the areas' sizes");
+            }
             let mut textures = Vec::with_capacity(layout.area_coeffs.len());
-            for &n in &layout.area_coeffs {
-                if n == 0 || !r.get_bool()? {
+            for (a, &n) in layout.area_coeffs.iter().enumerate() {
+                if !layout.sendable(a) || !r.get_bool()? {
                     textures.push(None);
+                    continue;
+                }
+                if layout.residual && (n == 0 || r.get_bool()?) {
+                    let res = residual::read(&mut r, layout.area_dims[a] as usize)?;
+                    textures.push(Some(TextureCode::Residual(res)));
                     continue;
                 }
                 let count = r.get(5)? as usize + 1;
@@ -290,7 +340,7 @@ impl FrameParams {
                 for _ in 0..count {
                     levels.push(r.get(5)? as u8);
                 }
-                textures.push(Some(levels));
+                textures.push(Some(TextureCode::Eigen(levels)));
             }
             Some(FaceParams {
                 pose,
@@ -313,7 +363,51 @@ mod tests {
             pose_k: [2, 2, 1, 1, 0, 3],
             motion_k: vec![3, 2, 0],
             area_coeffs: vec![25, 0, 12],
+            residual: false,
+            area_dims: vec![600, 150, 96],
         }
+    }
+
+    #[test]
+    fn residual_textures_round_trip_beside_eigen_ones() {
+        let mut l = layout();
+        let r = Residual {
+            step: 3,
+            coeffs: vec![(0, 4), (1, -1), (149, 2)],
+        };
+        let f = FrameParams {
+            seq: 7,
+            face: Some(FaceParams {
+                pose: [0; super::super::motion::POSE],
+                motion: vec![0, 1, -1],
+                textures: vec![
+                    Some(TextureCode::Eigen(vec![3])),
+                    Some(TextureCode::Residual(r)),
+                    Some(TextureCode::Residual(Residual {
+                        step: 7,
+                        coeffs: vec![(0, -4), (95, 3)],
+                    })),
+                ],
+            }),
+        };
+        // Without residuals in the setup they are refused, and the area without a basis has
+        // no flag.
+        assert!(f.write(&l).is_err());
+        l.residual = true;
+        let bytes = f.write(&l).unwrap();
+        assert_eq!(FrameParams::read(&bytes, &l).unwrap(), f);
+        // A level past the area's vector is refused on both sides.
+        let mut bad = f.clone();
+        if let Some(face) = &mut bad.face {
+            face.textures[2] = Some(TextureCode::Residual(Residual {
+                step: 0,
+                coeffs: vec![(96, 1)],
+            }));
+        }
+        assert!(bad.write(&l).is_err());
+        let mut small = l.clone();
+        small.area_dims[1] = 100;
+        assert!(FrameParams::read(&bytes, &small).is_err());
     }
 
     #[test]
@@ -323,7 +417,7 @@ mod tests {
             face: Some(FaceParams {
                 pose: [-40, 3, 0, -1, 7, 0],
                 motion: vec![17, -2, 0],
-                textures: vec![Some(vec![16, 31, 0]), None, None],
+                textures: vec![Some(TextureCode::Eigen(vec![16, 31, 0])), None, None],
             }),
         };
         let bytes = f.write(&layout()).unwrap();

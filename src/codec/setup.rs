@@ -40,6 +40,9 @@ pub struct Setup {
     pub motion: MotionCoder,
     pub areas: Vec<AreaCoder>,
     pub blend: BlendParams,
+    /// Frames may send any area's texture as a residual against the reference
+    /// (`codec::residual`); streams written before residuals have none.
+    pub residual: bool,
 }
 
 /// Eigen-texture rows travel on ±15 steps of their own scale (5 bits): their rounding moves
@@ -81,7 +84,35 @@ impl Setup {
             pose_k,
             motion_k,
             area_coeffs: self.areas.iter().map(|a| a.coeffs).collect(),
+            residual: self.residual,
+            area_dims: self
+                .areas
+                .iter()
+                .map(|a| a.placement.dim() as u32)
+                .collect(),
         }
+    }
+
+    /// Each area's texture in the decoded reference frame (RGBA): what a frame shows where
+    /// nothing is sent, and what a residual adds to. Both ends take it through the CPU
+    /// kernels from the quantized reference mesh, so they hold the same numbers.
+    pub fn reference_textures(&self, reference: &[u8]) -> Vec<Vec<f32>> {
+        let pls: Vec<Placement> = self.areas.iter().map(|a| a.placement.clone()).collect();
+        let table = super::toi::warp_table(
+            &pls,
+            &self.motion.reference,
+            &crate::model::FaceMesh::generic().triangles,
+        );
+        let v: Vec<[f32; 2]> = self.motion.reference.iter().map(|p| [p.x, p.y]).collect();
+        super::toi::extract(
+            &crate::gpu::cpu::CpuKernels,
+            &pls,
+            &table,
+            reference,
+            self.width,
+            self.height,
+            &v,
+        )
     }
 
     pub fn to_bytes(&self) -> Vec<u8> {
@@ -138,6 +169,7 @@ impl Setup {
         b.f32(self.blend.band);
         b.u8(self.blend.smooth_border as u8);
         b.f32(self.blend.spread);
+        b.u8(self.residual as u8);
         b
     }
 
@@ -285,6 +317,15 @@ impl Setup {
         if !(blend.spread.is_finite() && (0.0..=64.0).contains(&blend.spread)) {
             bail!("setup: a blend spread of {} texels", blend.spread);
         }
+        // Streams from before residuals ended here.
+        let residual = match r.remaining() {
+            0 => false,
+            _ => match r.u8()? {
+                0 => false,
+                1 => true,
+                v => bail!("setup: residual flag {v}"),
+            },
+        };
         if r.remaining() != 0 {
             bail!("setup: {} bytes past its end", r.remaining());
         }
@@ -299,6 +340,7 @@ impl Setup {
             motion,
             areas,
             blend,
+            residual,
         })
     }
 }

@@ -1160,10 +1160,11 @@ impl Kernels for GpuKernels {
         let texel_count: u64 = valid.iter().map(|p| p.rgb.len() as u64).sum();
         // A mismatched base comes back as is, and without a valid patch nothing is touched:
         // the twin answers those without a dispatch.
-        let Some(n) = pixels(width, height, base.len() / 4) else {
-            return fallback();
-        };
-        if !base.len().is_multiple_of(4) || valid.is_empty() || texel_count * 3 >= u32::MAX as u64 {
+        if pixels(width, height, base.len() / 4).is_none()
+            || !base.len().is_multiple_of(4)
+            || valid.is_empty()
+            || texel_count * 3 >= u32::MAX as u64
+        {
             return fallback();
         }
         let mut headers = Vec::with_capacity(valid.len() * 8);
@@ -1174,6 +1175,13 @@ impl Kernels for GpuKernels {
             offset += p.rgb.len() as u32;
         }
         let smooth = params.gaussian && params.smooth_border;
+        // Only the patches' reach can change (as in the twin): dispatch and read back that.
+        let (xs, ys) = cpu::texture::reach_box(&valid, width, height, params);
+        let (bw, bh) = (xs.len() as u32, ys.len() as u32);
+        if bw == 0 || bh == 0 {
+            return fallback();
+        }
+        let nb = bw as u64 * bh as u64;
         self.run(
             "blend_patches",
             |job| {
@@ -1184,11 +1192,11 @@ impl Kernels for GpuKernels {
                     .map(|p| bytemuck::cast_slice(&p.rgb[..]))
                     .collect();
                 let tex = job.upload("blend_texels", &parts)?;
-                let mid = job.storage("blend_mid", n * 4)?;
-                let band = job.storage("blend_band", n * 4)?;
+                let mid = job.storage("blend_mid", nb * 4)?;
+                let band = job.storage("blend_band", nb * 4)?;
                 // Written only by the smoothing pass; a placeholder binding without it.
                 let out = if smooth {
-                    job.storage("blend_out", n * 4)?
+                    job.storage("blend_out", nb * 4)?
                 } else {
                     job.storage("blend_out_none", 4)?
                 };
@@ -1201,10 +1209,14 @@ impl Kernels for GpuKernels {
                     params.c.to_bits(),
                     params.band.to_bits(),
                     params.spread.to_bits(),
+                    xs.start,
+                    ys.start,
+                    bw,
+                    bh,
                 ])?;
                 let prog = &self.programs.blend;
                 let bind = job.bind(prog, &[&u, &src, &head, &tex, &mid, &band, &out]);
-                let groups = job.groups_2d(width, height)?;
+                let groups = job.groups_2d(bw, bh)?;
                 job.dispatch(prog.pipeline("blend_main")?, &bind, groups);
                 let result = if smooth {
                     job.dispatch(prog.pipeline("smooth_band")?, &bind, groups);
@@ -1212,8 +1224,15 @@ impl Kernels for GpuKernels {
                 } else {
                     &mid
                 };
-                let words = job.read(&[(result, n)])?.swap_remove(0);
-                Ok(bytemuck::cast_slice::<u32, u8>(&words).to_vec())
+                let words = job.read(&[(result, nb)])?.swap_remove(0);
+                let boxed: &[u8] = bytemuck::cast_slice::<u32, u8>(&words);
+                let mut px = base.to_vec();
+                let row = bw as usize * 4;
+                for (j, y) in ys.clone().enumerate() {
+                    let at = (y as usize * width as usize + xs.start as usize) * 4;
+                    px[at..at + row].copy_from_slice(&boxed[j * row..(j + 1) * row]);
+                }
+                Ok(px)
             },
             fallback,
         )

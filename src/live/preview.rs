@@ -257,7 +257,6 @@ fn run_source(
             }
             let an = tracker.take_analysis()?;
             let c = prepare(
-                k.as_ref(),
                 &an,
                 &EncoderConfig::new(f32::from_bits(kbps.load(Ordering::Relaxed))),
             )?;

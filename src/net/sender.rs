@@ -174,7 +174,7 @@ pub(super) fn sender_pipeline(
                     continue;
                 }
                 let an = tracker.take_analysis()?;
-                let c = prepare(k.as_ref(), &an, &opts.encoder)?;
+                let c = prepare(&an, &opts.encoder)?;
                 if net
                     .tx
                     .blocking_send(Outgoing::Setup(c.setup_packet.clone()))

@@ -219,7 +219,7 @@ pub fn level(x: f32) -> u8 {
 
 /// The pixel columns and rows a blend may touch: the patches' rectangles, grown by the
 /// spread's reach (3σ texels) on each side, within the image.
-fn reach_box(
+pub fn reach_box(
     patches: &[&Patch],
     width: u32,
     height: u32,

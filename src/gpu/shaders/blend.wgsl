@@ -1,6 +1,8 @@
 // Active textures put back on the first-frame texture (thesis §5.5, eqs. 5.10–5.11). Twin:
 // gpu/cpu/texture.rs `blend_patches`.
 //
+// Both passes run over the patches' reach box only (twin: `reach_box`; the host puts the box
+// back into the base), indexing `blended`, `band_flag` and `out` by box pixel.
 // `blend_main`, one invocation per pixel: every (valid) patch in order whose rectangle holds
 // the pixel gives b = (1 − w)·f₁ + w·f_k, f_k the patch sampled bilinearly at the pixel's
 // texel coordinates and w eq. 5.11's weight (1 in the central area, a Gaussian of the distance
@@ -22,6 +24,11 @@ struct Params {
     c: f32,
     band: f32,
     spread: f32,
+    // The box: its first column and row, its width and height.
+    bx: u32,
+    by: u32,
+    bw: u32,
+    bh: u32,
 }
 
 // A patch's rectangle [x0, y0, x1, y1), grid size and first texel in `texels`.
@@ -127,14 +134,16 @@ fn spread_change(x: f32, y: f32) -> vec4<f32> {
 
 @compute @workgroup_size(16, 16)
 fn blend_main(@builtin(global_invocation_id) gid: vec3<u32>) {
-    if (gid.x >= prm.width || gid.y >= prm.height) {
+    if (gid.x >= prm.bw || gid.y >= prm.bh) {
         return;
     }
-    let i = gid.y * prm.width + gid.x;
-    let b = base[i];
+    let gx = prm.bx + gid.x;
+    let gy = prm.by + gid.y;
+    let i = gid.y * prm.bw + gid.x;
+    let b = base[gy * prm.width + gx];
     var px = unpack(b);
-    let x = f32(gid.x);
-    let y = f32(gid.y);
+    let x = f32(gx);
+    let y = f32(gy);
     var touched = false;
     var in_band = false;
     for (var k = 0u; k < prm.patches; k = k + 1u) {
@@ -179,10 +188,10 @@ fn blend_main(@builtin(global_invocation_id) gid: vec3<u32>) {
 
 @compute @workgroup_size(16, 16)
 fn smooth_band(@builtin(global_invocation_id) gid: vec3<u32>) {
-    if (gid.x >= prm.width || gid.y >= prm.height) {
+    if (gid.x >= prm.bw || gid.y >= prm.bh) {
         return;
     }
-    let i = gid.y * prm.width + gid.x;
+    let i = gid.y * prm.bw + gid.x;
     let b = blended[i];
     if (band_flag[i] == 0u) {
         out[i] = b;
@@ -190,14 +199,21 @@ fn smooth_band(@builtin(global_invocation_id) gid: vec3<u32>) {
     }
     let w = i32(prm.width);
     let h = i32(prm.height);
-    let x = i32(gid.x);
-    let y = i32(gid.y);
+    let x = i32(prm.bx + gid.x);
+    let y = i32(prm.by + gid.y);
     var s = vec3<f32>(0.0, 0.0, 0.0);
     for (var dy = -1; dy <= 1; dy = dy + 1) {
         for (var dx = -1; dx <= 1; dx = dx + 1) {
             let xx = clamp(x + dx, 0, w - 1);
             let yy = clamp(y + dy, 0, h - 1);
-            s = s + unpack(blended[u32(yy * w + xx)]);
+            // Outside the box nothing was blended: the base.
+            let lx = xx - i32(prm.bx);
+            let ly = yy - i32(prm.by);
+            if (lx >= 0 && ly >= 0 && lx < i32(prm.bw) && ly < i32(prm.bh)) {
+                s = s + unpack(blended[u32(ly * i32(prm.bw) + lx)]);
+            } else {
+                s = s + unpack(base[u32(yy * w + xx)]);
+            }
         }
     }
     out[i] = pack(s / 9.0, b);
