@@ -272,6 +272,9 @@ enum Command {
         /// Stiffness of the nodes' ties to the rigid head (0: the thesis's mesh).
         #[arg(long)]
         anchor: Option<f32>,
+        /// Stiffness added to the nose's nodes' ties (0: the thesis's mesh).
+        #[arg(long)]
+        nose_anchor: Option<f32>,
         /// Also run the whole pipeline on the rendered frames (templates find the features,
         /// nothing known) and print its errors over every vertex.
         #[arg(long)]
@@ -595,6 +598,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
             scale,
             dm_threshold,
             anchor,
+            nose_anchor,
             templates,
             backend,
         } => synth(
@@ -604,7 +608,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
             eom,
             scale,
             dm_threshold,
-            anchor,
+            (anchor, nose_anchor),
             templates,
             backend,
         )?,
@@ -1265,7 +1269,7 @@ fn synth(
     eom: Option<String>,
     scale: u32,
     dm_threshold: Option<f32>,
-    anchor: Option<f32>,
+    (anchor, nose_anchor): (Option<f32>, Option<f32>),
     templates: bool,
     backend: Backend,
 ) -> anyhow::Result<()> {
@@ -1319,6 +1323,9 @@ fn synth(
     }
     if let Some(a) = anchor {
         adapter.anchor = a;
+    }
+    if let Some(a) = nose_anchor {
+        adapter.nose_anchor = a;
     }
     let mut writers = match &out {
         Some(dir) => {

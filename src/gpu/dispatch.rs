@@ -1251,7 +1251,6 @@ fn relax_uniform(mesh: &SpringMesh, k1: f32, k2: f32, rounds: u32, colours: u32)
     u[6] = k1.to_bits();
     u[7] = k2.to_bits();
     u[15] = colours;
-    u[16] = mesh.anchor_stiffness.to_bits();
     u
 }
 
@@ -1283,7 +1282,14 @@ impl GpuKernels {
         let field = job.upload_f32("relax_field", &[&mesh.field.data])?;
         let colour = job.upload_u32("relax_colours", list)?;
         let st = job.upload_u32("relax_stats", &[0, 0])?;
-        let anchors = job.upload("relax_anchors", &[bytemuck::cast_slice(&mesh.anchors)])?;
+        // x, y, stiffness, padding: a vec4 a node.
+        let anchors: Vec<f32> = mesh
+            .anchors
+            .iter()
+            .zip(&mesh.anchor_stiffness)
+            .flat_map(|(a, &k)| [a[0], a[1], k, 0.0])
+            .collect();
+        let anchors = job.upload_f32("relax_anchors", &[&anchors])?;
         let bind = job.bind(
             prog,
             &[

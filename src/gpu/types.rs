@@ -326,10 +326,11 @@ pub struct SpringMesh {
     pub field: Plane,
     /// Image position of the field's pixel (0, 0) (the field is a crop around the face).
     pub field_origin: [f32; 2],
-    /// Where each node's skin sits on the rigid head (the global pose's position), and the
-    /// stiffness of the spring tying it there (0: the thesis's mesh, springs between nodes only).
+    /// Where each node's skin sits on the rigid head (the global pose's position), and per
+    /// node the stiffness of the spring tying it there (0: the thesis's mesh, springs between
+    /// nodes only).
     pub anchors: Vec<[f32; 2]>,
-    pub anchor_stiffness: f32,
+    pub anchor_stiffness: Vec<f32>,
 }
 
 impl SpringMesh {
@@ -352,8 +353,11 @@ impl SpringMesh {
                 .is_some_and(|&e| e as usize == self.neighbours.len())
             && self.rest.len() == self.neighbours.len()
             && self.anchors.len() == n
-            && self.anchor_stiffness.is_finite()
-            && self.anchor_stiffness >= 0.0
+            && self.anchor_stiffness.len() == n
+            && self
+                .anchor_stiffness
+                .iter()
+                .all(|k| k.is_finite() && *k >= 0.0)
             && self.neighbours.iter().all(|&j| (j as usize) < n)
             && self.field.width > 0
             && self.field.height > 0

@@ -81,7 +81,7 @@ pub fn force_energy(
         }
     }
     // The tie to the head (zero-length spring to the anchor), where the mesh has one.
-    let ka = mesh.anchor_stiffness;
+    let ka = mesh.anchor_stiffness[i];
     if ka > 0.0 {
         let (ax, ay) = (mesh.anchors[i][0] - p[0], mesh.anchors[i][1] - p[1]);
         fx += ka * ax;
@@ -168,7 +168,7 @@ pub fn eom_move(
 
 fn stiffness_sum(mesh: &SpringMesh, positions: &[[f32; 2]], i: usize, p: &EomParams) -> f32 {
     let s_i = node_value(mesh, positions[i]);
-    mesh.anchor_stiffness
+    mesh.anchor_stiffness[i]
         + (mesh.offsets[i] as usize..mesh.offsets[i + 1] as usize)
             .map(|s| {
                 let j = mesh.neighbours[s] as usize;

@@ -19,7 +19,7 @@ struct Params {
     force_threshold: f32,
     max_step: f32,
     colours: u32,
-    anchor_k: f32,
+    _pad3: u32,
     _pad0: u32,
     _pad1: u32,
     _pad2: u32,
@@ -39,7 +39,8 @@ struct Params {
 @group(0) @binding(10) var<storage, read> colour_list: array<u32>;
 // [iterations, moves]
 @group(0) @binding(11) var<storage, read_write> stats: array<u32>;
-@group(0) @binding(12) var<storage, read> anchors: array<vec2<f32>>;
+// Per node: where the rigid head puts it (xy) and the stiffness of its tie there (z).
+@group(0) @binding(12) var<storage, read> anchors: array<vec4<f32>>;
 
 const WG: u32 = 256u;
 
@@ -110,11 +111,12 @@ fn force_energy(i: u32, p: vec2<f32>) -> FE {
             out.f += k * stretch * r / len;
         }
     }
-    if (P.anchor_k > 0.0) {
-        let a = anchors[i] - p;
-        out.f += P.anchor_k * a;
-        out.e += P.anchor_k * (a.x * a.x + a.y * a.y);
-        out.k += P.anchor_k;
+    let an = anchors[i];
+    if (an.z > 0.0) {
+        let a = an.xy - p;
+        out.f += an.z * a;
+        out.e += an.z * (a.x * a.x + a.y * a.y);
+        out.k += an.z;
     }
     return out;
 }

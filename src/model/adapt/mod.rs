@@ -14,6 +14,7 @@ use glam::{Vec2, Vec3};
 
 use super::displacement;
 use super::individual::FaceModel;
+use super::mesh::Region;
 use crate::gpu::cpu::relax;
 use crate::gpu::{ColourSets, DmParams, EomParams, Kernels, Plane, Rect, SpringMesh};
 pub use global::Pose;
@@ -50,6 +51,11 @@ pub const EOM: EomParams = EomParams {
 /// face (a mouth opening drags the nose); with it the motion dies out over a few springs.
 /// 0 gives the thesis's mesh (`facecall synth --anchor 0`).
 pub const ANCHOR: f32 = 0.0;
+
+/// The nose alone tied to the rigid head: it is cartilage on bone and moves with the skull,
+/// and it has too little texture to hold the energy-oriented mesh, whose many small moves
+/// otherwise drift it frame after frame (`facecall synth --nose-anchor 0`: the thesis's mesh).
+pub const NOSE_ANCHOR: f32 = 0.2;
 
 /// How the fine pass orders its moves.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -123,6 +129,8 @@ pub struct Adapter {
     pub order: EomOrder,
     /// Stiffness of each node's tie to the rigid head (`SpringMesh::anchor_stiffness`).
     pub anchor: f32,
+    /// Added to the nose's nodes (`NOSE_ANCHOR`).
+    pub nose_anchor: f32,
     fixed: Vec<bool>,
     colours: Vec<u32>,
     fractions: Vec<Vec<(usize, usize, f32)>>,
@@ -189,6 +197,7 @@ impl Adapter {
             eom: EOM,
             order,
             anchor: ANCHOR,
+            nose_anchor: NOSE_ANCHOR,
             fixed,
             colours,
             fractions,
@@ -464,7 +473,12 @@ impl Adapter {
             field,
             field_origin: [x0 as f32, y0 as f32],
             anchors: global.iter().map(|p| [p.x, p.y]).collect(),
-            anchor_stiffness: self.anchor,
+            anchor_stiffness: (0..global.len())
+                .map(|i| {
+                    let nose = self.model.mesh.regions.get(i) == Some(&Region::Nose);
+                    self.anchor + if nose { self.nose_anchor } else { 0.0 }
+                })
+                .collect(),
         })
     }
 }
