@@ -704,10 +704,11 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
             );
             for (i, a) in facecall::codec::toi::AREAS.iter().enumerate() {
                 eprintln!(
-                    "encode:   {:<13} active in {:>4} frames, updated in {:>4}",
+                    "encode:   {:<13} active in {:>4} frames, updated in {:>4} ({} as residuals)",
                     a.name(),
                     r.active[i],
-                    r.sent[i]
+                    r.sent[i],
+                    r.residual_sent[i]
                 );
             }
             if let Some(dir) = &loopback {

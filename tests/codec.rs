@@ -179,6 +179,39 @@ fn damaged_streams_are_errors_or_concealed_never_panics() {
             "flip at {i}"
         );
     }
+    // Damage behind a valid checksum reaches the bit parser (residual levels included): an
+    // error or a frame of the stream's size, never a panic.
+    let mut dec = dec;
+    let mut seed = 0x9e37_79b9_u32;
+    let mut next = move || {
+        seed ^= seed << 13;
+        seed ^= seed >> 17;
+        seed ^= seed << 5;
+        seed
+    };
+    let (mut ok, mut refused) = (0, 0);
+    for _ in 0..300 {
+        let p = &s.frames[next() as usize % s.frames.len()];
+        let mut bits = facecall::codec::packet::frame_bits(p).unwrap().to_vec();
+        match next() % 3 {
+            0 if !bits.is_empty() => {
+                let n = bits.len();
+                bits[next() as usize % n] ^= 1 << (next() % 8);
+            }
+            1 => bits.truncate(next() as usize % (bits.len() + 1)),
+            _ => bits.extend((0..next() % 40).map(|_| next() as u8)),
+        }
+        let bad = facecall::codec::packet::frame_from_bits(p[1], &bits);
+        match dec.frame(&CpuKernels, &bad) {
+            Ok((_, img)) => {
+                assert_eq!(img.dimensions(), (400, 300));
+                ok += 1;
+            }
+            Err(_) => refused += 1,
+        }
+    }
+    println!("damaged frame packets behind a valid CRC: {ok} decoded, {refused} refused");
+    assert!(refused > 0);
     // Truncated and garbage setups are refused with a reason.
     for cut in [0, 1, 9, s.setup.len() / 2, s.setup.len() - 1] {
         assert!(facecall::codec::decoder::Decoder::new(&s.setup[..cut], None).is_err());
