@@ -10,6 +10,7 @@ use facecall::codec::fcv;
 use facecall::codec::packet::{open_setup, FrameParams};
 use facecall::codec::setup::Setup;
 use facecall::codec::stream::{decode_stream, drop_packets};
+use facecall::codec::toi;
 use facecall::gpu::cpu::CpuKernels;
 
 const FRAMES: usize = 14;
@@ -134,6 +135,45 @@ fn residuals_spend_the_rate_and_help_where_the_thesis_sends_nothing() {
         "8 kbit/s: residuals {k_on:.2} kbit/s SSIM {s_on:.4}, eigen only {k_off:.2} / {s_off:.4}"
     );
     assert!(s_on > s_off, "residuals {s_on:.4} <= eigen only {s_off:.4}");
+}
+
+#[test]
+fn the_residuals_base_is_the_reference_warped_through_its_own_mesh() {
+    // Both ends sample the reference at the texel centres; the encoder's textures come through
+    // the mesh. On the reference frame the two must agree.
+    let (file, _) = stream_8k();
+    let s = fcv::parse(file).unwrap();
+    let setup = Setup::from_bytes(&open_setup(&s.setup).unwrap()).unwrap();
+    let reference = facecall::codec::decoder::decode_reference(
+        &setup.reference_jpeg,
+        setup.width,
+        setup.height,
+    )
+    .unwrap();
+    let base = setup.reference_textures(reference.as_raw());
+    let pls: Vec<_> = setup.areas.iter().map(|a| a.placement.clone()).collect();
+    let mesh = &setup.motion.reference;
+    let table = toi::warp_table(&pls, mesh, &facecall::model::FaceMesh::generic().triangles);
+    let v: Vec<[f32; 2]> = mesh.iter().map(|p| [p.x, p.y]).collect();
+    let warped = toi::extract(
+        &CpuKernels,
+        &pls,
+        &table,
+        reference.as_raw(),
+        setup.width,
+        setup.height,
+        &v,
+    );
+    let worst = base
+        .iter()
+        .flatten()
+        .zip(warped.iter().flatten())
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f32::max);
+    assert!(
+        worst < 0.05,
+        "sampled and warped differ by {worst} grey levels"
+    );
 }
 
 #[test]

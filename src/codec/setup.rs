@@ -10,7 +10,7 @@ use super::motion::{MotionBasis, MotionCoder};
 use super::packet::{FrameLayout, Put, Reader};
 use super::pca::Basis;
 use super::toi::{Placement, AREAS};
-use crate::gpu::kernels::BlendParams;
+use crate::gpu::kernels::{BlendParams, WarpSample};
 
 /// Largest frame side the decoder accepts.
 pub const MAX_SIDE: u32 = 4096;
@@ -94,24 +94,39 @@ impl Setup {
     }
 
     /// Each area's texture in the decoded reference frame (RGBA): what a frame shows where
-    /// nothing is sent, and what a residual adds to. Both ends take it through the CPU
-    /// kernels from the quantized reference mesh, so they hold the same numbers.
+    /// nothing is sent, and what a residual adds to. The areas are placed on the reference
+    /// frame, so warping it through its own mesh samples it at the texel centres: both ends
+    /// sample there directly, with the CPU kernel, and hold the same numbers.
     pub fn reference_textures(&self, reference: &[u8]) -> Vec<Vec<f32>> {
         let pls: Vec<Placement> = self.areas.iter().map(|a| a.placement.clone()).collect();
-        let table = super::toi::warp_table(
+        let mut centres = Vec::new();
+        for pl in &pls {
+            let [x0, y0, x1, y1] = pl.rect;
+            let (gw, gh) = (pl.size[0], pl.size[1]);
+            for j in 0..gh {
+                for i in 0..gw {
+                    centres.push([
+                        x0 + (i as f32 + 0.5) * (x1 - x0) / gw as f32,
+                        y0 + (j as f32 + 0.5) * (y1 - y0) / gh as f32,
+                    ]);
+                }
+            }
+        }
+        let table: Vec<WarpSample> = (0..centres.len() as u32)
+            .map(|i| WarpSample {
+                v: [i; 3],
+                w: [1.0, 0.0, 0.0],
+            })
+            .collect();
+        super::toi::vectors(
             &pls,
-            &self.motion.reference,
-            &crate::model::FaceMesh::generic().triangles,
-        );
-        let v: Vec<[f32; 2]> = self.motion.reference.iter().map(|p| [p.x, p.y]).collect();
-        super::toi::extract(
-            &crate::gpu::cpu::CpuKernels,
-            &pls,
-            &table,
-            reference,
-            self.width,
-            self.height,
-            &v,
+            &crate::gpu::cpu::texture::warp_texture(
+                reference,
+                self.width,
+                self.height,
+                &centres,
+                &table,
+            ),
         )
     }
 
