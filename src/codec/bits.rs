@@ -63,6 +63,13 @@ impl BitWriter {
         self.put_ue(m, k);
     }
 
+    /// Bits an unsigned Exp-Golomb value of order k takes.
+    pub fn ue_len(value: u64, k: u32) -> u32 {
+        let v = value + (1u64 << k);
+        let len = 64 - v.leading_zeros();
+        2 * len - 1 - k
+    }
+
     /// Bits a signed Exp-Golomb value of order k takes.
     pub fn se_len(value: i32, k: u32) -> u32 {
         let m = if value > 0 {
@@ -70,9 +77,7 @@ impl BitWriter {
         } else {
             value.unsigned_abs() as u64 * 2
         };
-        let v = m + (1u64 << k);
-        let len = 64 - v.leading_zeros();
-        2 * len - 1 - k
+        Self::ue_len(m, k)
     }
 
     pub fn finish(self) -> Vec<u8> {

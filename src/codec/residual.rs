@@ -185,9 +185,7 @@ pub fn bits(r: &Residual) -> usize {
 }
 
 fn ue_len(v: u32, k: u32) -> usize {
-    let v = v as u64 + (1u64 << k);
-    let len = 64 - v.leading_zeros() as usize;
-    2 * len - 1 - k as usize
+    BitWriter::ue_len(v as u64, k) as usize
 }
 
 /// Errors unless `r` is what `read` could return for an area of `len` positions.

@@ -99,19 +99,11 @@ impl Setup {
     /// sample there directly, with the CPU kernel, and hold the same numbers.
     pub fn reference_textures(&self, reference: &[u8]) -> Vec<Vec<f32>> {
         let pls: Vec<Placement> = self.areas.iter().map(|a| a.placement.clone()).collect();
-        let mut centres = Vec::new();
-        for pl in &pls {
-            let [x0, y0, x1, y1] = pl.rect;
-            let (gw, gh) = (pl.size[0], pl.size[1]);
-            for j in 0..gh {
-                for i in 0..gw {
-                    centres.push([
-                        x0 + (i as f32 + 0.5) * (x1 - x0) / gw as f32,
-                        y0 + (j as f32 + 0.5) * (y1 - y0) / gh as f32,
-                    ]);
-                }
-            }
-        }
+        let centres: Vec<[f32; 2]> = pls
+            .iter()
+            .flat_map(|pl| pl.texel_centres())
+            .map(|q| [q.x, q.y])
+            .collect();
         let table: Vec<WarpSample> = (0..centres.len() as u32)
             .map(|i| WarpSample {
                 v: [i; 3],

@@ -118,6 +118,19 @@ impl Placement {
     pub fn pixels(&self) -> f32 {
         (self.rect[2] - self.rect[0]) * (self.rect[3] - self.rect[1])
     }
+    /// Where each texel's centre lies on the reference frame, row by row.
+    pub fn texel_centres(&self) -> impl Iterator<Item = Vec2> + '_ {
+        let [x0, y0, x1, y1] = self.rect;
+        let (gw, gh) = (self.size[0], self.size[1]);
+        (0..gh).flat_map(move |j| {
+            (0..gw).map(move |i| {
+                Vec2::new(
+                    x0 + (i as f32 + 0.5) * (x1 - x0) / gw as f32,
+                    y0 + (j as f32 + 0.5) * (y1 - y0) / gh as f32,
+                )
+            })
+        })
+    }
 }
 
 fn even(v: f32) -> u32 {
@@ -253,37 +266,27 @@ pub fn warp_table(
         })
         .collect();
     let mut out = Vec::new();
-    for pl in placements {
-        let [x0, y0, x1, y1] = pl.rect;
-        let (gw, gh) = (pl.size[0], pl.size[1]);
-        for j in 0..gh {
-            for i in 0..gw {
-                let q = Vec2::new(
-                    x0 + (i as f32 + 0.5) * (x1 - x0) / gw as f32,
-                    y0 + (j as f32 + 0.5) * (y1 - y0) / gh as f32,
+    for q in placements.iter().flat_map(|pl| pl.texel_centres()) {
+        let mut best = (f32::NEG_INFINITY, WarpSample::default());
+        for (t, v, area) in &tris {
+            let w1 = (q - v[0]).perp_dot(v[2] - v[0]) / area;
+            let w2 = (v[1] - v[0]).perp_dot(q - v[0]) / area;
+            let w0 = 1.0 - w1 - w2;
+            let worst = w0.min(w1).min(w2);
+            if worst > best.0 {
+                best = (
+                    worst,
+                    WarpSample {
+                        v: *t,
+                        w: [w0, w1, w2],
+                    },
                 );
-                let mut best = (f32::NEG_INFINITY, WarpSample::default());
-                for (t, v, area) in &tris {
-                    let w1 = (q - v[0]).perp_dot(v[2] - v[0]) / area;
-                    let w2 = (v[1] - v[0]).perp_dot(q - v[0]) / area;
-                    let w0 = 1.0 - w1 - w2;
-                    let worst = w0.min(w1).min(w2);
-                    if worst > best.0 {
-                        best = (
-                            worst,
-                            WarpSample {
-                                v: *t,
-                                w: [w0, w1, w2],
-                            },
-                        );
-                        if worst >= 0.0 {
-                            break;
-                        }
-                    }
+                if worst >= 0.0 {
+                    break;
                 }
-                out.push(best.1);
             }
         }
+        out.push(best.1);
     }
     out
 }
