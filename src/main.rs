@@ -228,13 +228,11 @@ enum Command {
         front: Option<PathBuf>,
         #[arg(long, requires = "front")]
         side: Option<PathBuf>,
-        /// Two-view: take the front photo's interior points from the deformable templates
-        /// (ch. 3) instead of the thesis's edge extremes.
-        #[arg(long, requires = "front")]
-        template_points: bool,
-        /// Two-view: take the front photo's shape from the face-mesh net (all 468 vertices).
-        #[arg(long, requires = "front", conflicts_with = "template_points")]
-        net_points: bool,
+        /// Two-view: where the front photo's points come from: the face-mesh net's 468
+        /// vertices (default), the deformable templates of ch. 3, or the thesis's Sobel-edge
+        /// extremes in search windows.
+        #[arg(long, value_enum, default_value_t = FrontPoints::Net, requires = "front")]
+        points: FrontPoints,
         /// Frames of the clip to look at.
         #[arg(long, default_value_t = 10)]
         frames: usize,
@@ -576,15 +574,14 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
             video,
             front,
             side,
-            template_points,
-            net_points,
+            points,
             frames,
             output,
             overlay,
             backend,
         } => enroll(
             video,
-            (front, side, template_points, net_points),
+            (front, side, points),
             frames,
             &output,
             overlay,
@@ -1192,9 +1189,49 @@ fn eom_order(eom: Option<&str>, k: &dyn Kernels) -> anyhow::Result<EomOrder> {
     }
 }
 
+/// The two photos side by side, each with the built model's wireframe (green) and the
+/// points found in it (red).
+fn two_view_overlay(
+    front: &image::RgbaImage,
+    side: &image::RgbaImage,
+    r: &facecall::model::enroll::two_view::TwoViewResult,
+) -> image::RgbaImage {
+    let mut out = image::RgbaImage::new(
+        front.width() + side.width(),
+        front.height().max(side.height()),
+    );
+    image::imageops::replace(&mut out, front, 0, 0);
+    image::imageops::replace(&mut out, side, front.width() as i64, 0);
+    let edges = &r.model.mesh.edges;
+    let dx = glam::Vec2::new(front.width() as f32, 0.0);
+    let side_mesh: Vec<glam::Vec2> = r.side_mesh.iter().map(|&p| p + dx).collect();
+    use facecall::render::overlay::{line, wireframe};
+    wireframe(&mut out, &r.front_mesh, edges, [0, 255, 0, 255]);
+    wireframe(&mut out, &side_mesh, edges, [0, 255, 0, 255]);
+    let pts = r
+        .front_points
+        .iter()
+        .map(|(_, p)| glam::Vec2::from(*p))
+        .chain(r.side_points.iter().map(|(_, p)| glam::Vec2::from(*p) + dx));
+    for p in pts {
+        for d in [glam::Vec2::new(3.0, 0.0), glam::Vec2::new(0.0, 3.0)] {
+            line(&mut out, p - d, p + d, [255, 0, 0, 255]);
+        }
+    }
+    out
+}
+
+/// The two-view enrollment's front points (`enroll --points`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+enum FrontPoints {
+    Net,
+    Templates,
+    Thesis,
+}
+
 fn enroll(
     video: Option<String>,
-    (front, side, template_points, net_points): (Option<PathBuf>, Option<PathBuf>, bool, bool),
+    (front, side, points): (Option<PathBuf>, Option<PathBuf>, FrontPoints),
     frames: usize,
     output: &std::path::Path,
     overlay: Option<PathBuf>,
@@ -1210,18 +1247,21 @@ fn enroll(
             };
             let (fi, si) = (load(&f)?, load(&s)?);
             use facecall::model::enroll::two_view as tv;
-            let r = if template_points {
-                tv::enroll_two_view_templates(k.as_ref(), &fi, &si)?
-            } else if net_points {
-                tv::enroll_two_view_net(k.as_ref(), &fi, &si)?
-            } else {
-                facecall::model::enroll::two_view::enroll_two_view(&fi, &si)?
+            let r = match points {
+                FrontPoints::Net => tv::enroll_two_view_net(k.as_ref(), &fi, &si)?,
+                FrontPoints::Templates => tv::enroll_two_view_templates(k.as_ref(), &fi, &si)?,
+                FrontPoints::Thesis => tv::enroll_two_view(&fi, &si)?,
             };
             eprintln!(
                 "enroll: two-view model from {} and {}",
                 f.display(),
                 s.display()
             );
+            if let Some(o) = &overlay {
+                two_view_overlay(&fi, &si, &r)
+                    .save(o)
+                    .with_context(|| format!("writing {}", o.display()))?;
+            }
             r.model
         }
         _ => {

@@ -183,39 +183,122 @@ enum Front {
     Net,
 }
 
-#[test]
-fn james_two_view_enrollment_error() {
-    let Some(head) = load_james() else { return };
+/// james posed upright and rendered from the front and from either side.
+struct Scene {
+    rot: Mat3,
+    centre: Vec3,
+    scale: f32,
+    w: u32,
+    h: u32,
+    front: RgbaImage,
+    side_r: RgbaImage,
+    side_l: RgbaImage,
+}
+
+fn scene(head: &Head) -> Scene {
     let (rot, centre) = frontal_frame(&head.landmarks);
     // The scan (hair to collar) fills ~80 % of the image height, centred.
-    let surface: Vec<Vec3> = head.surface.iter().map(|&p| rot * (p - centre)).collect();
-    let (lo, hi) = surface
+    let (lo, hi) = head
+        .surface
         .iter()
-        .fold((Vec3::MAX, Vec3::MIN), |(a, b), &p| (a.min(p), b.max(p)));
+        .map(|&p| rot * (p - centre))
+        .fold((Vec3::MAX, Vec3::MIN), |(a, b), p| (a.min(p), b.max(p)));
     let (w, h) = (560, 600);
     let scale = 0.8 * h as f32 / (hi.y - lo.y);
     let centre = centre + rot.transpose() * Vec3::new(0.0, (lo.y + hi.y) * 0.5, 0.0);
-    let posed: Vec<Vec3> = head.landmarks.iter().map(|&p| rot * (p - centre)).collect();
-    let surface: Vec<Vec3> = head.surface.iter().map(|&p| rot * (p - centre)).collect();
-    let front = render(&head, rot, centre, scale, w, h);
     // Side views: the head turned 90 degrees about the vertical, facing right, then left.
     let turn = |a: f32| Mat3::from_rotation_y(a) * rot;
-    let side_r = render(
-        &head,
-        turn(std::f32::consts::FRAC_PI_2),
+    let quarter = std::f32::consts::FRAC_PI_2;
+    Scene {
+        rot,
         centre,
         scale,
         w,
         h,
+        front: render(head, rot, centre, scale, w, h),
+        side_r: render(head, turn(quarter), centre, scale, w, h),
+        side_l: render(head, turn(-quarter), centre, scale, w, h),
+    }
+}
+
+/// `facecall enroll --front --side` as a user runs it: a model file that loads, and the
+/// overlay of both photos; a damaged photo is a one-line error.
+#[test]
+fn enroll_cli_builds_a_model_from_two_photos() {
+    let Some(head) = load_james() else { return };
+    let sc = scene(&head);
+    let dir = std::env::temp_dir().join(format!("facecall_two_view_cli_{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let (f, s) = (dir.join("front.png"), dir.join("side.png"));
+    sc.front.save(&f).unwrap();
+    sc.side_l.save(&s).unwrap();
+    let (model, overlay) = (dir.join("james.fcm"), dir.join("overlay.png"));
+    let run = |side: &Path| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_facecall"))
+            .arg("enroll")
+            .arg("--front")
+            .arg(&f)
+            .arg("--side")
+            .arg(side)
+            .arg("-o")
+            .arg(&model)
+            .arg("--overlay")
+            .arg(&overlay)
+            .arg("--cpu")
+            .output()
+            .expect("facecall runs")
+    };
+    let out = run(&s);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
     );
-    let side_l = render(
-        &head,
-        turn(-std::f32::consts::FRAC_PI_2),
+    let m = facecall::model::FaceModel::load(&model).expect("the model loads");
+    assert_eq!(m.positions.len(), m.mesh.positions.len());
+    assert!(m.positions.iter().all(|p| p.is_finite()));
+    let o = image::open(&overlay).expect("the overlay").to_rgba8();
+    assert_eq!(o.dimensions(), (2 * sc.w, sc.h));
+    // The wireframe is drawn over both photos.
+    let green = |x0: u32, x1: u32| {
+        (x0..x1)
+            .flat_map(|x| (0..sc.h).map(move |y| (x, y)))
+            .filter(|&(x, y)| o.get_pixel(x, y).0 == [0, 255, 0, 255])
+            .count()
+    };
+    assert!(green(0, sc.w) > 1000 && green(sc.w, 2 * sc.w) > 1000);
+    // A truncated photo: an error that names it, no panic, no model written.
+    let bad = dir.join("bad.png");
+    let bytes = std::fs::read(&s).unwrap();
+    std::fs::write(&bad, &bytes[..bytes.len() / 3]).unwrap();
+    let _ = std::fs::remove_file(&model);
+    let out = run(&bad);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("bad.png"), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+    assert!(!model.exists());
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn james_two_view_enrollment_error() {
+    let Some(head) = load_james() else { return };
+    let Scene {
+        rot,
         centre,
         scale,
         w,
         h,
-    );
+        front,
+        side_r,
+        side_l,
+    } = scene(&head);
+    let posed: Vec<Vec3> = head.landmarks.iter().map(|&p| rot * (p - centre)).collect();
+    let surface_tris: Vec<[Vec3; 3]> = head
+        .triangles
+        .iter()
+        .map(|t| t.map(|i| rot * (head.positions[i as usize] - centre)))
+        .collect();
     let out = Path::new("/tmp/two_view");
     let _ = std::fs::create_dir_all(out);
     let _ = front.save(out.join("front.png"));
@@ -232,6 +315,8 @@ fn james_two_view_enrollment_error() {
         ("facing right, net", &side_r, Front::Net),
         ("facing left, net", &side_l, Front::Net),
     ];
+    let face_width_px = face_width * scale;
+    let mut seen: [Option<(f32, f32)>; 3] = [None; 3];
     for (name, side, kind) in cases {
         let t0 = Instant::now();
         let k = &facecall::gpu::cpu::CpuKernels;
@@ -335,7 +420,7 @@ fn james_two_view_enrollment_error() {
             ggroup(48..68)
         );
         // (b) Surface: every built vertex inside the face outline, by the same similarity,
-        // to james's nearest surface vertex.
+        // to the nearest point of james's surface (its triangles, not just its vertices).
         let sim = similarity_fit(&built, &posed);
         let outline: std::collections::HashSet<u32> = model.mesh.oval.iter().copied().collect();
         let mut sum = 0.0;
@@ -345,18 +430,35 @@ fn james_two_view_enrollment_error() {
                 continue;
             }
             let q = sim(p);
-            let d = surface
+            let d = surface_tris
                 .iter()
-                .map(|s| s.distance_squared(q))
+                .map(|t| closest_on_triangle(q, t).distance_squared(q))
                 .fold(f32::MAX, f32::min)
                 .sqrt();
             sum += d;
             n += 1;
         }
         let surf_err = sum / n as f32 / face_width * 100.0;
+        // (c) The interior landmarks (brows, eyes, nose, mouth: 17..68), aligned on
+        // themselves. The jaw's 17 points are left out: james's jaw points lie on the
+        // surface where its annotators saw the outline, the mesh's jaw vertices are fixed
+        // ones (the generic model's own jaw error is ~6.8 %), so they measure the
+        // correspondence more than the model.
+        let interior = |pts: &[Vec3]| -> f32 {
+            let al = similarity_align(&pts[17..], &posed[17..]);
+            al.iter()
+                .zip(&posed[17..])
+                .map(|(a, b)| a.distance(*b))
+                .sum::<f32>()
+                / 51.0
+                / face_width
+                * 100.0
+        };
+        let (in_err, in_gen) = (interior(&built), interior(&gen));
         println!(
             "two-view ({name}): landmark error {lm_err:.2} % of face width (generic model {gen_err:.2} %), \
-             surface error {surf_err:.2} %, enroll_two_view {:.0} ms",
+             interior landmarks {in_err:.2} % (generic {in_gen:.2} %), surface error {surf_err:.2} %, \
+             enroll_two_view {:.0} ms",
             dt.as_secs_f64() * 1e3
         );
         println!(
@@ -367,14 +469,88 @@ fn james_two_view_enrollment_error() {
             group(36..48),
             group(48..68)
         );
-        // The thesis-level bar is 2 %; this implementation does not reach it on james (see
-        // the printed numbers: the silhouette-based jaw line and the edge-extreme eye/brow
-        // points are the largest errors), so the bounds are the ones it does meet, with a
-        // margin, to catch regressions.
-        assert!(lm_err <= 7.0, "landmark error {lm_err:.2} %");
-        assert!(surf_err <= 3.0, "surface error {surf_err:.2} %");
+        // The bar: the built model's vertices within 2 % of the face width of james's surface,
+        // on average, whichever front points are used.
+        assert!(surf_err <= 2.0, "surface error {surf_err:.2} %");
+        assert!(lm_err <= 6.5, "landmark error {lm_err:.2} %");
+        if kind == Front::Net {
+            // The net's front shape beats the generic model on the interior landmarks.
+            assert!(surf_err <= 1.5, "surface error {surf_err:.2} %");
+            assert!(
+                in_err < in_gen,
+                "interior {in_err:.2} % vs generic {in_gen:.2} %"
+            );
+            assert!(lm_err <= 4.5, "landmark error {lm_err:.2} %");
+        }
+        // The profile's points against james's own: s1 the nasion (27), s2 the nose tip (30),
+        // the chin's bottom the menton (8), in rows (both views share the front's framing).
+        let side_row = |n: &str| {
+            res.side_points
+                .iter()
+                .find(|(k, _)| k == n)
+                .map(|(_, p)| p[1])
+                .expect("profile point")
+        };
+        for (n, lm) in [("s1", 27), ("s2", 30), ("chin bottom", 8)] {
+            let truth = h as f32 * 0.5 - posed[lm].y * scale;
+            let d = (side_row(n) - truth).abs() / face_width_px * 100.0;
+            assert!(d <= 3.0, "{n} is {d:.1} % of the face width off ({name})");
+        }
+        // Facing left is facing right mirrored: the same model within a rounding.
+        let key = kind as usize;
+        if let Some((l0, s0)) = seen[key] {
+            assert!(
+                (lm_err - l0).abs() <= 0.2 && (surf_err - s0).abs() <= 0.2,
+                "{name}: {lm_err:.2} / {surf_err:.2} % against {l0:.2} / {s0:.2} % facing right"
+            );
+        }
+        seen[key] = Some((lm_err, surf_err));
         assert!(dt.as_secs_f64() < 5.0, "enroll_two_view took {dt:?}");
     }
+}
+
+/// The point of triangle `t` nearest `p` (Ericson, Real-Time Collision Detection, 5.1.5).
+fn closest_on_triangle(p: Vec3, t: &[Vec3; 3]) -> Vec3 {
+    let [a, b, c] = *t;
+    let (ab, ac, ap) = (b - a, c - a, p - a);
+    let (d1, d2) = (ab.dot(ap), ac.dot(ap));
+    if d1 <= 0.0 && d2 <= 0.0 {
+        return a;
+    }
+    let bp = p - b;
+    let (d3, d4) = (ab.dot(bp), ac.dot(bp));
+    if d3 >= 0.0 && d4 <= d3 {
+        return b;
+    }
+    let vc = d1 * d4 - d3 * d2;
+    if vc <= 0.0 && d1 >= 0.0 && d3 <= 0.0 {
+        return a + ab * (d1 / (d1 - d3));
+    }
+    let cp = p - c;
+    let (d5, d6) = (ab.dot(cp), ac.dot(cp));
+    if d6 >= 0.0 && d5 <= d6 {
+        return c;
+    }
+    let vb = d5 * d2 - d1 * d6;
+    if vb <= 0.0 && d2 >= 0.0 && d6 <= 0.0 {
+        return a + ac * (d2 / (d2 - d6));
+    }
+    let va = d3 * d6 - d5 * d4;
+    if va <= 0.0 && (d4 - d3) >= 0.0 && (d5 - d6) >= 0.0 {
+        return b + (c - b) * ((d4 - d3) / ((d4 - d3) + (d5 - d6)));
+    }
+    let den = 1.0 / (va + vb + vc);
+    a + ab * (vb * den) + ac * (vc * den)
+}
+
+#[test]
+fn closest_point_on_a_triangle() {
+    let t = [Vec3::ZERO, Vec3::X, Vec3::Y];
+    let near = |p: Vec3, q: Vec3| assert!(closest_on_triangle(p, &t).distance(q) < 1e-6);
+    near(Vec3::new(0.2, 0.2, 3.0), Vec3::new(0.2, 0.2, 0.0)); // above the face
+    near(Vec3::new(-1.0, -1.0, 0.5), Vec3::ZERO); // a vertex's region
+    near(Vec3::new(0.5, -2.0, 0.0), Vec3::new(0.5, 0.0, 0.0)); // an edge's
+    near(Vec3::new(1.0, 1.0, 0.0), Vec3::new(0.5, 0.5, 0.0)); // the hypotenuse
 }
 
 fn dump_points(img: &RgbaImage, pts: &[(String, [f32; 2])], path: &Path) {

@@ -10,7 +10,7 @@ use glam::Vec2;
 use image::RgbaImage;
 
 use super::profile::{lmct, Kind, Lmct};
-use super::two_view_fit::{build_model, ViewFeatures, Views};
+use super::two_view_fit::{build_model, Combine, ViewFeatures, Views};
 use crate::model::{FaceMesh, FaceModel};
 
 pub struct TwoViewResult {
@@ -19,6 +19,9 @@ pub struct TwoViewResult {
     pub front_points: Vec<(String, [f32; 2])>,
     /// Detected fiducials in the side image (pixels), by name: s1–s8 and the chin bottom.
     pub side_points: Vec<(String, [f32; 2])>,
+    /// The model's vertices where they lie in the front and in the side photo (pixels).
+    pub front_mesh: Vec<Vec2>,
+    pub side_mesh: Vec<Vec2>,
 }
 
 /// Generic-model vertices of the profile features, top to bottom: s1 nasion, s2 nose tip,
@@ -38,13 +41,15 @@ const PROFILE_NAMES: [&str; 9] = [
     "s8",
     "chin bottom",
 ];
-/// The concave/convex kind of s3..s8 (s1 concave, s2 convex are found on their own).
-const BELOW_NOSE: [Kind; 6] = [
+/// The concave/convex kind of s3..s8 and the chin bottom (s1 concave, s2 convex are found on
+/// their own).
+const BELOW_NOSE: [Kind; 7] = [
     Kind::Concave,
     Kind::Convex,
     Kind::Concave,
     Kind::Convex,
     Kind::Concave,
+    Kind::Convex,
     Kind::Convex,
 ];
 /// The generic midline, top to bottom (x = 0 in the generic model).
@@ -56,7 +61,7 @@ pub(super) const MIDLINE: [u32; 28] = [
 /// Builds an individual model from a frontal and a profile photo (see the module doc).
 /// Errors, one line each, when either image shows no head or no usable profile.
 pub fn enroll_two_view(front: &RgbaImage, side: &RgbaImage) -> Result<TwoViewResult> {
-    enroll(front, side, None)
+    enroll(front, side, None, Combine::Mean)
 }
 
 /// The front photo's points. A still photo: the tracker sees the same frame a few times, the
@@ -99,7 +104,7 @@ pub fn enroll_two_view_templates(
             )
         })
         .collect();
-    enroll(front, side, Some((&targets, &points)))
+    enroll(front, side, Some((&targets, &points)), Combine::Mean)
 }
 
 /// `enroll_two_view` with the front view's shape taken from the face-mesh net
@@ -119,7 +124,8 @@ pub fn enroll_two_view_net(
         .enumerate()
         .map(|(i, p)| (i as u32, Vec2::new(p[0], p[1])))
         .collect();
-    enroll(front, side, Some((&targets, &l.points)))
+    // Every vertex's front height is the net's measurement, the side's only the midline's.
+    enroll(front, side, Some((&targets, &l.points)), Combine::Support)
 }
 
 /// Front targets (mesh vertex, image point) replacing the thesis's, and the iBUG points to
@@ -133,6 +139,7 @@ fn enroll(
     front: &RgbaImage,
     side: &RgbaImage,
     templates: Option<FrontTargets>,
+    combine: Combine,
 ) -> Result<TwoViewResult> {
     let fmask = segment(front).context("front view")?;
     let smask = segment(side).context("side view")?;
@@ -156,12 +163,15 @@ fn enroll(
         side_features: &side_a.features,
         side_facing_right: side_a.right,
         side_row_offset: fmask_top(&fmask) as f32 - side_a.top as f32,
+        combine,
     };
-    let model = build_model(mesh, &views)?;
+    let (model, front_mesh, side_mesh) = build_model(mesh, &views)?;
     Ok(TwoViewResult {
         model,
         front_points: front_a.points,
         side_points: side_a.points,
+        front_mesh,
+        side_mesh,
     })
 }
 
@@ -253,6 +263,24 @@ pub(super) fn segment(img: &RgbaImage) -> Result<Mask> {
             "no head found: the largest region that differs from the background is only {area} px"
         );
     }
+    // Otsu splits the histogram between the background and the head's mean, so pale skin
+    // (a lit nose tip, a bald crown) near the background's colour falls out and notches the
+    // profile. Hysteresis: the head grows from Otsu's region into every pixel that stands out
+    // from the background's own spread along the border.
+    let low = {
+        let mut b: Vec<u8> = (0..w * h)
+            .filter(|&i| {
+                let (x, y) = (i % w, i / w);
+                x < 2 || y < 2 || x + 2 >= w || y + 2 >= h
+            })
+            .map(|i| dist[i])
+            .collect();
+        let k = (b.len() * 98 / 100).min(b.len() - 1);
+        let spread = *b.select_nth_unstable(k).1;
+        (2 * spread as u32 + 8).min(t as u32) as u8
+    };
+    let open: Vec<bool> = dist.iter().map(|&d| d > low).collect();
+    let comp = grow(&open, &comp, w, h);
     // Holes: what the border cannot reach through non-head pixels.
     let outside = {
         let inv: Vec<bool> = comp.iter().map(|&b| !b).collect();
@@ -334,13 +362,19 @@ fn largest_component(on: &[bool], w: usize, h: usize) -> (Vec<bool>, usize) {
 }
 
 fn flood_from_border(open: &[bool], w: usize, h: usize) -> Vec<bool> {
-    let mut seen = vec![false; w * h];
-    let mut stack: Vec<usize> = (0..w * h)
-        .filter(|&i| {
+    let border: Vec<bool> = (0..w * h)
+        .map(|i| {
             let (x, y) = (i % w, i / w);
-            (x == 0 || y == 0 || x + 1 == w || y + 1 == h) && open[i]
+            x == 0 || y == 0 || x + 1 == w || y + 1 == h
         })
         .collect();
+    grow(open, &border, w, h)
+}
+
+/// The pixels of `open` 4-connected to a seed that is itself open.
+fn grow(open: &[bool], seeds: &[bool], w: usize, h: usize) -> Vec<bool> {
+    let mut seen = vec![false; w * h];
+    let mut stack: Vec<usize> = (0..w * h).filter(|&i| seeds[i] && open[i]).collect();
     for &i in &stack {
         seen[i] = true;
     }
@@ -603,13 +637,17 @@ fn select_profile(r0: &Lmct, edge: &[bool], m: &Mask, s2_row: usize, dd: f32) ->
         .filter(|&i| row(i) <= s1_hi)
         .max_by(|&i, &j| depth(i).total_cmp(&depth(j)))
         .unwrap_or(brow);
+    // LMCT's concave corner of largest |C| there is the nasion's bend; the deepest point under
+    // the chord is only the fallback: on a shallow nasion the chord runs along the nose's
+    // straight ridge and its deepest point slides down it (james: 37 px below the nasion).
     let s1 = r
         .corners
         .iter()
         .filter(|c| c.kind == Kind::Concave)
-        .map(&pidx)
-        .filter(|&i| i > brow && i < s2 && (row(i) - row(deepest)).abs() <= 0.03 * dd + 2.0)
-        .max_by(|&i, &j| depth(i).total_cmp(&depth(j)))
+        .map(|c| (pidx(c), c.strength))
+        .filter(|&(i, _)| i < s2 && row(i) >= s1_lo && row(i) <= s1_hi)
+        .max_by(|a, b| a.1.total_cmp(&b.1))
+        .map(|(i, _)| i)
         .unwrap_or(deepest);
     // The thesis reads the profile along the image vertical, which assumes an upright head;
     // pitched, the lips and chin stop bulging along it. Their slopes are read instead along
@@ -624,12 +662,14 @@ fn select_profile(r0: &Lmct, edge: &[bool], m: &Mask, s2_row: usize, dd: f32) ->
             a.total_cmp(&b)
         });
     let rot;
+    let mut across = Vec2::X;
     let r = match touch {
         Some(t) => {
             let u = Vec2::new(colx(t) - ax, row(t) - ay).normalize_or_zero();
             if u.y > 0.5 {
                 rot = lmct(edge, m.w, m.h, path[0], 2, [u.x, u.y], [u.y, -u.x]);
                 if rot.path.len() == path.len() {
+                    across = Vec2::new(u.y, -u.x);
                     &rot
                 } else {
                     r
@@ -660,9 +700,12 @@ fn select_profile(r0: &Lmct, edge: &[bool], m: &Mask, s2_row: usize, dd: f32) ->
         .filter(|&(i, _, _)| i > s2 && row(i) >= row(s2) + 0.3 * (row(s2) - row(s1)))
         .filter(|&(i, _, _)| row(i) <= row(s2) + 1.2 * dd)
         .collect();
-    // DP over candidates in path order for the 6 kinds of s3..s8: each feature scores its
-    // strength and how well its height gap from the one before matches the generic model's
-    // gap (scaled by s1..s2), so a face longer or shorter than the generic one still fits.
+    // DP over candidates in path order for the 7 kinds of s3..s8 and the chin bottom: each
+    // feature scores its strength and how well its height gap from the one before matches the
+    // generic model's gap (scaled by s1..s2), so a face longer or shorter than the generic one
+    // still fits. The chin bottom is in the sequence so that its bend, the sharpest of the
+    // lower profile, cannot pass for s8.
+    const K: usize = BELOW_NOSE.len();
     let n = cands.len();
     let gap = |k: usize| (gy(PROFILE_VERTS[k + 1]) - gy(PROFILE_VERTS[k + 2])) * unit;
     let score = |ci: usize, k: usize, prev_row: f32| -> f32 {
@@ -675,10 +718,10 @@ fn select_profile(r0: &Lmct, edge: &[bool], m: &Mask, s2_row: usize, dd: f32) ->
         let z = (d - g) / (g + 3.0);
         0.5 * (s + 0.05).ln() - 0.5 * z * z
     };
-    let mut best = vec![[f32::NEG_INFINITY; 6]; n];
-    let mut from = vec![[usize::MAX; 6]; n];
+    let mut best = vec![[f32::NEG_INFINITY; K]; n];
+    let mut from = vec![[usize::MAX; K]; n];
     for ci in 0..n {
-        for k in 0..6 {
+        for k in 0..K {
             if cands[ci].1 != BELOW_NOSE[k] {
                 continue;
             }
@@ -704,10 +747,17 @@ fn select_profile(r0: &Lmct, edge: &[bool], m: &Mask, s2_row: usize, dd: f32) ->
     let mut out = [0usize; 9];
     out[0] = s1;
     out[1] = s2;
-    let end = (0..n).max_by(|&a, &b| best[a][5].total_cmp(&best[b][5]));
-    match end.filter(|&e| best[e][5] > f32::NEG_INFINITY) {
-        Some(mut ci) => {
-            for k in (0..6).rev() {
+    // The longest sequence found: with the chin bottom, else s3..s8 alone.
+    let ends = [K, K - 1].map(|len| {
+        (0..n)
+            .filter(|&e| best[e][len - 1] > f32::NEG_INFINITY)
+            .max_by(|&a, &b| best[a][len - 1].total_cmp(&best[b][len - 1]))
+            .map(|e| (e, len))
+    });
+    let found = ends[0].or(ends[1]);
+    match found {
+        Some((mut ci, len)) => {
+            for k in (0..len).rev() {
                 out[k + 2] = cands[ci].0;
                 if k > 0 {
                     ci = from[ci][k];
@@ -720,19 +770,47 @@ fn select_profile(r0: &Lmct, edge: &[bool], m: &Mask, s2_row: usize, dd: f32) ->
             }
         }
     }
-    // The chin bottom: the sharpest convex bend (largest C_n > 0) below s8 before the
-    // profile has run a chin's height further.
-    let s8 = out[7];
-    let lim = row(s8) + 0.5 * (row(s8) - row(out[4])).max(4.0);
-    let bottom = r
-        .node_path
-        .iter()
-        .enumerate()
-        .filter(|&(n, &p)| p > s8 && row(p) <= lim && r.curvature[n] > 0.0)
-        .max_by(|a, b| r.curvature[a.0].total_cmp(&r.curvature[b.0]))
-        .map(|(_, &p)| p)
-        .unwrap_or_else(|| first_row(expect(8)).max(s8 + 1).min(path.len() - 1));
-    out[8] = bottom;
+    if found.is_none_or(|(_, len)| len < K) {
+        // The chin bottom: the sharpest convex bend (largest C_n > 0) below s8 before the
+        // profile has run a chin's height further.
+        let s8 = out[7];
+        let lim = row(s8) + 0.5 * (row(s8) - row(out[4])).max(4.0);
+        out[8] = r
+            .node_path
+            .iter()
+            .enumerate()
+            .filter(|&(n, &p)| p > s8 && row(p) <= lim && r.curvature[n] > 0.0)
+            .max_by(|a, b| r.curvature[a.0].total_cmp(&r.curvature[b.0]))
+            .map(|(_, &p)| p)
+            .unwrap_or_else(|| first_row(expect(8)).max(s8 + 1).min(path.len() - 1));
+    }
+    // Three convex features are the profile's prominences (pronasale, labrale inferius,
+    // pogonion): LMCT's corner says which bump, but its node is where the curvature peaks, a
+    // flat bump's shoulder. Each moves to its bump's most prominent point across the face's
+    // vertical, between the features either side (the middle of a run of equals). The upper
+    // lip (s4) stays LMCT's bend: its point is the vermilion's edge at the foot of the
+    // philtrum, often as prominent as the lip, where the extreme would slide up (james: 10 px).
+    for k in [1usize, 5, 7] {
+        // Half-way to each neighbour: a flank sloping into the next feature is no bump.
+        let (lo, hi) = ((out[k - 1] + out[k]).div_ceil(2), (out[k] + out[k + 1]) / 2);
+        if lo >= hi {
+            continue;
+        }
+        let v = |i: usize| across.dot(Vec2::new(colx(i), row(i)));
+        let top = (lo..=hi).map(v).fold(f32::MIN, f32::max);
+        let Some(first) = (lo..=hi).find(|&i| v(i) >= top - 1e-3) else {
+            continue;
+        };
+        // The run of near-equals (half a pixel) around the first maximum.
+        let (mut a, mut b) = (first, first);
+        while a > lo && v(a - 1) >= top - 0.5 {
+            a -= 1;
+        }
+        while b < hi && v(b + 1) >= top - 0.5 {
+            b += 1;
+        }
+        out[k] = (a + b) / 2;
+    }
     out
 }
 
@@ -1155,4 +1233,43 @@ fn analyse_front(
         features: ViewFeatures { targets },
         points,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use image::Rgba;
+
+    /// A dark disc "head" on a pale background, with a pale patch on its right edge: what
+    /// a lit nose tip is to Otsu's threshold, which sits between the background and the head.
+    #[test]
+    fn pale_skin_at_the_outline_stays_in_the_head() {
+        let (w, h) = (200u32, 200u32);
+        let bg = Rgba([196, 206, 222, 255]);
+        let mut img = RgbaImage::from_pixel(w, h, bg);
+        for (x, y, p) in img.enumerate_pixels_mut() {
+            let (dx, dy) = (x as f32 - 100.0, y as f32 - 100.0);
+            if dx * dx + dy * dy < 60.0 * 60.0 {
+                // Skin 70 grey levels from the background; the patch only ~40.
+                *p = if dx > 45.0 && dy.abs() < 8.0 {
+                    Rgba([170, 178, 196, 255])
+                } else {
+                    Rgba([150, 160, 150, 255])
+                };
+            }
+        }
+        let m = segment(&img).expect("a head");
+        let ext = m.extents();
+        for (y, e) in ext.iter().enumerate().take(108).skip(93) {
+            let (_, r) = e.expect("head row");
+            let edge = 100.0 + (60.0f32.powi(2) - (y as f32 - 100.0).powi(2)).sqrt();
+            assert!(
+                (r as f32 - edge).abs() <= 1.5,
+                "row {y}: the head ends at {r}, its edge is at {edge:.1}"
+            );
+        }
+        // The background is not grown into.
+        assert!(!m.on[5 * w as usize + 5]);
+        assert!(!m.on[100 * w as usize + 170]);
+    }
 }

@@ -24,9 +24,40 @@ pub(super) struct Views<'a> {
     pub side_facing_right: bool,
     /// Added to a side-image row gives the front-image row of the same height.
     pub side_row_offset: f32,
+    pub combine: Combine,
 }
 
 const TEXTURE_SIZE: u32 = 512;
+
+/// How eq. 2.8 takes a vertex's height from the two views.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Combine {
+    /// The thesis: the mean of the two.
+    Mean,
+    /// Weighted by each view's support (`support`).
+    Support,
+}
+
+/// A view's support for each vertex: 1 at its feature points, falling as 1 / (1 + (d / σ)²)
+/// with the generic model's distance d to the nearest one, σ a tenth of the eyes' span.
+fn support(mesh: &FaceMesh, targets: &[(u32, Vec2)]) -> Vec<f32> {
+    let lm = |i: usize| mesh.positions[mesh.landmarks[i] as usize];
+    let sigma = 0.1 * lm(36).distance(lm(45));
+    let feat: Vec<Vec3> = targets
+        .iter()
+        .filter_map(|&(v, _)| mesh.positions.get(v as usize).copied())
+        .collect();
+    mesh.positions
+        .iter()
+        .map(|p| {
+            let d2 = feat
+                .iter()
+                .map(|q| q.distance_squared(*p))
+                .fold(f32::MAX, f32::min);
+            1.0 / (1.0 + d2 / (sigma * sigma))
+        })
+        .collect()
+}
 
 /// The generic model placed in a view by the least-squares scale and shift of its feature
 /// vertices onto their targets (no rotation: the photos are upright), so the displacement
@@ -55,7 +86,10 @@ pub(super) fn deform(placed: &[Vec2], targets: &[(u32, Vec2)]) -> Vec<Vec2> {
     crate::model::displacement::interpolate(placed, targets)
 }
 
-pub(super) fn build_model(mesh: FaceMesh, v: &Views) -> Result<FaceModel> {
+/// The built model, and its vertices where they lie in the front and in the side photo.
+pub(super) type Built = (FaceModel, Vec<Vec2>, Vec<Vec2>);
+
+pub(super) fn build_model(mesh: FaceMesh, v: &Views) -> Result<Built> {
     if v.front_features.targets.len() < 4 || v.side_features.targets.len() < 4 {
         bail!("too few feature points to fit the generic model");
     }
@@ -78,11 +112,25 @@ pub(super) fn build_model(mesh: FaceMesh, v: &Views) -> Result<FaceModel> {
         &place(&gs, &v.side_features.targets),
         &v.side_features.targets,
     );
-    // eq. 2.8: (x, y, z) = (x_f, (y_f + y_s) / 2, z_s), in pixels (both photos share a scale).
+    // eq. 2.8: (x, y, z) = (x_f, (y_f + y_s) / 2, z_s), in pixels (both photos share a scale);
+    // here y is each view's height weighted by how near that view's feature points are (the
+    // thesis's mean where both are equally near): the profile measures the midline only, so
+    // off it the side view's height is the generic model's guess, not a measurement.
+    let wf = support(&mesh, &v.front_features.targets);
+    let ws = support(&mesh, &v.side_features.targets);
     let positions: Vec<Vec3> = front
         .iter()
         .zip(&side)
-        .map(|(f, s)| Vec3::new(f.x, -(f.y + s.y + v.side_row_offset) * 0.5, s.x))
+        .enumerate()
+        .map(|(i, (f, s))| {
+            let y = match v.combine {
+                Combine::Mean => (f.y + s.y + v.side_row_offset) * 0.5,
+                Combine::Support => {
+                    (wf[i] * f.y + ws[i] * (s.y + v.side_row_offset)) / (wf[i] + ws[i])
+                }
+            };
+            Vec3::new(f.x, -y, s.x)
+        })
         .collect();
     if positions.iter().any(|p| !p.is_finite()) {
         bail!("the fitted model has non-finite coordinates");
@@ -109,7 +157,7 @@ pub(super) fn build_model(mesh: FaceMesh, v: &Views) -> Result<FaceModel> {
         source: "two-view".into(),
     };
     model.normalise();
-    Ok(model)
+    Ok((model, front_px, side_px))
 }
 
 fn vertex_normals(mesh: &FaceMesh, p: &[Vec3]) -> Vec<Vec3> {
@@ -280,5 +328,27 @@ fn fill_gaps(tex: &mut RgbaImage) {
     }
     for p in tex.pixels_mut() {
         p.0[3] = 255;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_views_support_is_one_at_its_points_and_falls_away_from_them() {
+        let mesh = FaceMesh::generic();
+        let nose_tip = 4u32;
+        let s = support(&mesh, &[(nose_tip, Vec2::ZERO)]);
+        assert!((s[nose_tip as usize] - 1.0).abs() < 1e-6);
+        let d = |i: usize| mesh.positions[i].distance(mesh.positions[nose_tip as usize]);
+        let mut by_distance: Vec<usize> = (0..mesh.positions.len()).collect();
+        by_distance.sort_by(|&a, &b| d(a).total_cmp(&d(b)));
+        for w in by_distance.windows(2) {
+            assert!(s[w[0]] >= s[w[1]] - 1e-6);
+        }
+        // The jaw's end, far from the nose, is barely supported.
+        let jaw = mesh.landmarks[0] as usize;
+        assert!(s[jaw] < 0.05, "{}", s[jaw]);
     }
 }
