@@ -104,7 +104,8 @@ fn frontal_frame(lm: &[Vec3]) -> (Mat3, Vec3) {
 }
 
 /// Orthographic render of the head posed by `rot` (model -> camera, y up) at `scale` px/unit.
-fn render(head: &Head, rot: Mat3, centre: Vec3, scale: f32, w: u32, h: u32) -> RgbaImage {
+fn render(head: &Head, rot: Mat3, centre: Vec3, scale: f32, backdrop: &RgbaImage) -> RgbaImage {
+    let (w, h) = backdrop.dimensions();
     let (cx, cy) = (w as f32 * 0.5, h as f32 * 0.5);
     let pos: Vec<Vec3> = head
         .positions
@@ -114,7 +115,7 @@ fn render(head: &Head, rot: Mat3, centre: Vec3, scale: f32, w: u32, h: u32) -> R
             Vec3::new(cx + q.x * scale, cy - q.y * scale, q.z * scale)
         })
         .collect();
-    let bg = RgbaImage::from_pixel(w, h, Rgba(BACKGROUND));
+    let bg = backdrop.clone();
     let draw = MeshDraw {
         positions: &pos,
         uvs: &head.uvs,
@@ -195,7 +196,29 @@ struct Scene {
     side_l: RgbaImage,
 }
 
+/// The backdrop: the flat colour of a studio wall, or a photo's: a warmer grey, lit
+/// unevenly (a vertical gradient) and with sensor noise.
+fn backdrop(w: u32, h: u32, photo: bool) -> RgbaImage {
+    if !photo {
+        return RgbaImage::from_pixel(w, h, Rgba(BACKGROUND));
+    }
+    let mut s = 2024u32;
+    RgbaImage::from_fn(w, h, |_, y| {
+        let mut px = [255u8; 4];
+        for (i, c) in [178.0f32, 170.0, 160.0].into_iter().enumerate() {
+            s = s.wrapping_mul(1664525).wrapping_add(1013904223);
+            let n = ((s >> 8) % 13) as f32 - 6.0;
+            px[i] = (c - 30.0 * y as f32 / h as f32 + n).clamp(0.0, 255.0) as u8;
+        }
+        Rgba(px)
+    })
+}
+
 fn scene(head: &Head) -> Scene {
+    scene_on(head, false)
+}
+
+fn scene_on(head: &Head, photo: bool) -> Scene {
     let (rot, centre) = frontal_frame(&head.landmarks);
     // The scan (hair to collar) fills ~80 % of the image height, centred.
     let (lo, hi) = head
@@ -215,9 +238,9 @@ fn scene(head: &Head) -> Scene {
         scale,
         w,
         h,
-        front: render(head, rot, centre, scale, w, h),
-        side_r: render(head, turn(quarter), centre, scale, w, h),
-        side_l: render(head, turn(-quarter), centre, scale, w, h),
+        front: render(head, rot, centre, scale, &backdrop(w, h, photo)),
+        side_r: render(head, turn(quarter), centre, scale, &backdrop(w, h, photo)),
+        side_l: render(head, turn(-quarter), centre, scale, &backdrop(w, h, photo)),
     }
 }
 
@@ -307,24 +330,49 @@ fn james_two_view_enrollment_error() {
 
     // Ground truth in the posed frame; face width: the jaw's ends at the eye line (0, 16).
     let face_width = posed[0].distance(posed[16]);
+    // The same head on a photo's noisy, unevenly lit backdrop.
+    let photo = scene_on(&head, true);
+    let _ = photo.side_l.save(out.join("side_left_photo.png"));
     let cases = [
-        ("facing right", &side_r, Front::Thesis),
-        ("facing left", &side_l, Front::Thesis),
-        ("facing right, template points", &side_r, Front::Templates),
-        ("facing left, template points", &side_l, Front::Templates),
-        ("facing right, net", &side_r, Front::Net),
-        ("facing left, net", &side_l, Front::Net),
+        ("facing right", &front, &side_r, Front::Thesis),
+        ("facing left", &front, &side_l, Front::Thesis),
+        (
+            "facing right, template points",
+            &front,
+            &side_r,
+            Front::Templates,
+        ),
+        (
+            "facing left, template points",
+            &front,
+            &side_l,
+            Front::Templates,
+        ),
+        ("facing right, net", &front, &side_r, Front::Net),
+        ("facing left, net", &front, &side_l, Front::Net),
+        (
+            "photo backdrop, facing left",
+            &photo.front,
+            &photo.side_l,
+            Front::Thesis,
+        ),
+        (
+            "photo backdrop, facing left, net",
+            &photo.front,
+            &photo.side_l,
+            Front::Net,
+        ),
     ];
     let face_width_px = face_width * scale;
     let mut seen: [Option<(f32, f32)>; 3] = [None; 3];
-    for (name, side, kind) in cases {
+    for (name, front, side, kind) in cases {
         let t0 = Instant::now();
         let k = &facecall::gpu::cpu::CpuKernels;
         use facecall::model::enroll::two_view as tv;
         let res = match kind {
-            Front::Templates => tv::enroll_two_view_templates(k, &front, side),
-            Front::Net => tv::enroll_two_view_net(k, &front, side),
-            Front::Thesis => enroll_two_view(&front, side),
+            Front::Templates => tv::enroll_two_view_templates(k, front, side),
+            Front::Net => tv::enroll_two_view_net(k, front, side),
+            Front::Thesis => enroll_two_view(front, side),
         };
         let res = match res {
             Ok(r) => r,
@@ -353,7 +401,7 @@ fn james_two_view_enrollment_error() {
                 )
             })
             .collect();
-        dump_points(&front, &res.front_points, &out.join("front_points.png"));
+        dump_points(front, &res.front_points, &out.join("front_points.png"));
         let fp = image::open(out.join("front_points.png"))
             .map(|i| i.to_rgba8())
             .unwrap_or(front.clone());
@@ -498,7 +546,7 @@ fn james_two_view_enrollment_error() {
         }
         // Facing left is facing right mirrored: the same model within a rounding.
         let key = kind as usize;
-        if let Some((l0, s0)) = seen[key] {
+        if let Some((l0, s0)) = seen[key].filter(|_| !name.starts_with("photo")) {
             assert!(
                 (lm_err - l0).abs() <= 0.2 && (surf_err - s0).abs() <= 0.2,
                 "{name}: {lm_err:.2} / {surf_err:.2} % against {l0:.2} / {s0:.2} % facing right"

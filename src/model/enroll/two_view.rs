@@ -219,29 +219,17 @@ pub(super) fn segment(img: &RgbaImage) -> Result<Mask> {
         bail!("image {w}x{h} is too small to show a head (32 px a side at least)");
     }
     let px = |x: usize, y: usize| img.get_pixel(x as u32, y as u32).0;
-    let mut border: [Vec<u8>; 3] = Default::default();
-    for y in 0..h {
-        for x in 0..w {
-            if x < 2 || y < 2 || x + 2 >= w || y + 2 >= h {
-                let p = px(x, y);
-                for c in 0..3 {
-                    border[c].push(p[c]);
-                }
-            }
-        }
-    }
-    let bg: Vec<f32> = border
-        .iter_mut()
-        .map(|v| {
-            let mid = v.len() / 2;
-            *v.select_nth_unstable(mid).1 as f32
-        })
+    let border: Vec<(usize, usize)> = (0..w * h)
+        .map(|i| (i % w, i / w))
+        .filter(|&(x, y)| x < 2 || y < 2 || x + 2 >= w || y + 2 >= h)
         .collect();
+    let bg = background_plane(&border, px);
     let dist: Vec<u8> = (0..w * h)
         .map(|i| {
-            let p = px(i % w, i / w);
+            let (x, y) = (i % w, i / w);
+            let p = px(x, y);
             let d: f32 = (0..3)
-                .map(|c| (p[c] as f32 - bg[c]).powi(2))
+                .map(|c| (p[c] as f32 - bg(c, x, y)).powi(2))
                 .sum::<f32>()
                 .sqrt();
             d.min(255.0) as u8
@@ -268,13 +256,7 @@ pub(super) fn segment(img: &RgbaImage) -> Result<Mask> {
     // profile. Hysteresis: the head grows from Otsu's region into every pixel that stands out
     // from the background's own spread along the border.
     let low = {
-        let mut b: Vec<u8> = (0..w * h)
-            .filter(|&i| {
-                let (x, y) = (i % w, i / w);
-                x < 2 || y < 2 || x + 2 >= w || y + 2 >= h
-            })
-            .map(|i| dist[i])
-            .collect();
+        let mut b: Vec<u8> = border.iter().map(|&(x, y)| dist[y * w + x]).collect();
         let k = (b.len() * 98 / 100).min(b.len() - 1);
         let spread = *b.select_nth_unstable(k).1;
         (2 * spread as u32 + 8).min(t as u32) as u8
@@ -288,6 +270,55 @@ pub(super) fn segment(img: &RgbaImage) -> Result<Mask> {
     };
     let on: Vec<bool> = outside.iter().map(|&o| !o).collect();
     Ok(Mask { w, h, on })
+}
+
+/// The background's colour over the image: per channel, the plane a + b·x + c·y fitted to the
+/// border pixels by least squares, refitted on the four fifths that fit it best, so a photo's
+/// uneven light is no distance from the background and a head or collar touching the border
+/// does not bend the fit.
+fn background_plane(
+    border: &[(usize, usize)],
+    px: impl Fn(usize, usize) -> [u8; 4],
+) -> impl Fn(usize, usize, usize) -> f32 {
+    let fit = |pts: &[(usize, usize)], c: usize| -> [f64; 3] {
+        // Normal equations of [1 x y] · p = v.
+        let mut a = [[0f64; 3]; 3];
+        let mut b = [0f64; 3];
+        for &(x, y) in pts {
+            let r = [1.0, x as f64, y as f64];
+            let v = px(x, y)[c] as f64;
+            for i in 0..3 {
+                for j in 0..3 {
+                    a[i][j] += r[i] * r[j];
+                }
+                b[i] += r[i] * v;
+            }
+        }
+        // `a` is symmetric, so rows or columns alike.
+        let m = glam::DMat3::from_cols_array_2d(&a);
+        if m.determinant().abs() > 1e-9 {
+            (m.inverse() * glam::DVec3::from_array(b)).to_array()
+        } else {
+            [b[0] / pts.len().max(1) as f64, 0.0, 0.0]
+        }
+    };
+    let eval = |p: &[f64; 3], x: usize, y: usize| p[0] + p[1] * x as f64 + p[2] * y as f64;
+    let planes: [[f64; 3]; 3] = std::array::from_fn(|c| {
+        let first = fit(border, c);
+        let mut by_fit: Vec<(f64, (usize, usize))> = border
+            .iter()
+            .map(|&(x, y)| ((px(x, y)[c] as f64 - eval(&first, x, y)).abs(), (x, y)))
+            .collect();
+        by_fit.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let keep: Vec<(usize, usize)> =
+            by_fit[..by_fit.len() * 4 / 5].iter().map(|e| e.1).collect();
+        if keep.len() < 3 {
+            first
+        } else {
+            fit(&keep, c)
+        }
+    });
+    move |c, x, y| eval(&planes[c], x, y) as f32
 }
 
 /// Otsu's threshold: the level maximising the between-class variance.
