@@ -290,6 +290,12 @@ fn enroll_cli_builds_a_model_from_two_photos() {
             .count()
     };
     assert!(green(0, sc.w) > 1000 && green(sc.w, 2 * sc.w) > 1000);
+    // The front photo given as the side one: refused, with the reason.
+    let _ = std::fs::remove_file(&model);
+    let out = run(&f);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("profile"), "{err}");
+    assert!(!model.exists());
     // A truncated photo: an error that names it, no panic, no model written.
     let bad = dir.join("bad.png");
     let bytes = std::fs::read(&s).unwrap();

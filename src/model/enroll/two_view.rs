@@ -61,7 +61,13 @@ pub(super) const MIDLINE: [u32; 28] = [
 /// Builds an individual model from a frontal and a profile photo (see the module doc).
 /// Errors, one line each, when either image shows no head or no usable profile.
 pub fn enroll_two_view(front: &RgbaImage, side: &RgbaImage) -> Result<TwoViewResult> {
-    enroll(front, side, None, Combine::Mean)
+    enroll(
+        &crate::gpu::cpu::CpuKernels,
+        front,
+        side,
+        None,
+        Combine::Mean,
+    )
 }
 
 /// The front photo's points. A still photo: the tracker sees the same frame a few times, the
@@ -81,6 +87,16 @@ fn front_landmarks(
         }
     }
     found
+}
+
+/// The head's yaw in a photo (degrees, 0 facing the camera) from the face-mesh net's 3-D fit,
+/// or `None` when the net finds no face there (a 90° profile mostly gives none).
+pub fn photo_yaw(k: &dyn crate::gpu::Kernels, img: &RgbaImage) -> Option<f32> {
+    let l = front_landmarks(k, img, crate::analysis::LandmarkSource::Net)?;
+    let v = l.mesh?.vertices;
+    // The outer eye corners (MediaPipe 33 and 263): their 3-D span's angle from the image plane.
+    let (a, b) = (v.get(33)?, v.get(263)?);
+    Some((b[2] - a[2]).atan2(b[0] - a[0]).to_degrees())
 }
 
 /// `enroll_two_view` with the front view's interior feature points taken from the deformable
@@ -104,7 +120,7 @@ pub fn enroll_two_view_templates(
             )
         })
         .collect();
-    enroll(front, side, Some((&targets, &points)), Combine::Mean)
+    enroll(k, front, side, Some((&targets, &points)), Combine::Mean)
 }
 
 /// `enroll_two_view` with the front view's shape taken from the face-mesh net
@@ -125,7 +141,13 @@ pub fn enroll_two_view_net(
         .map(|(i, p)| (i as u32, Vec2::new(p[0], p[1])))
         .collect();
     // Every vertex's front height is the net's measurement, the side's only the midline's.
-    enroll(front, side, Some((&targets, &l.points)), Combine::Support)
+    enroll(
+        k,
+        front,
+        side,
+        Some((&targets, &l.points)),
+        Combine::Support,
+    )
 }
 
 /// Front targets (mesh vertex, image point) replacing the thesis's, and the iBUG points to
@@ -136,6 +158,7 @@ type FrontTargets<'a> = (
 );
 
 fn enroll(
+    k: &dyn crate::gpu::Kernels,
     front: &RgbaImage,
     side: &RgbaImage,
     templates: Option<FrontTargets>,
@@ -143,6 +166,21 @@ fn enroll(
 ) -> Result<TwoViewResult> {
     let fmask = segment(front).context("front view")?;
     let smask = segment(side).context("side view")?;
+    // The method needs a frontal and a 90° photo; swapped or repeated photos would still give a
+    // "profile" (an ear's outline) and a model that is nonsense, so they are refused.
+    if let Some(y) = photo_yaw(k, side).filter(|y| y.abs() < 45.0) {
+        bail!(
+            "side view: the face is turned only {:.0}° from the camera; the side photo must be \
+             a profile (the head turned 90°)",
+            y.abs()
+        );
+    }
+    if let Some(y) = photo_yaw(k, front).filter(|y| y.abs() > 25.0) {
+        bail!(
+            "front view: the head is turned {:.0}°; face the camera",
+            y.abs()
+        );
+    }
     let side_a = analyse_side(&smask).context("side view")?;
     let mesh = FaceMesh::generic();
     let mut front_a = analyse_front(front, &fmask, &side_a, &mesh).context("front view")?;
