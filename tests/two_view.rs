@@ -194,7 +194,11 @@ struct Scene {
     front: RgbaImage,
     side_r: RgbaImage,
     side_l: RgbaImage,
+    /// Facing left, taken from further away: the head at `FAR` of the front photo's size.
+    side_far: RgbaImage,
 }
+
+const FAR: f32 = 0.8;
 
 /// The backdrop: the flat colour of a studio wall, or a photo's: a warmer grey, lit
 /// unevenly (a vertical gradient) and with sensor noise.
@@ -241,6 +245,13 @@ fn scene_on(head: &Head, photo: bool) -> Scene {
         front: render(head, rot, centre, scale, &backdrop(w, h, photo)),
         side_r: render(head, turn(quarter), centre, scale, &backdrop(w, h, photo)),
         side_l: render(head, turn(-quarter), centre, scale, &backdrop(w, h, photo)),
+        side_far: render(
+            head,
+            turn(-quarter),
+            centre,
+            FAR * scale,
+            &backdrop(w, h, photo),
+        ),
     }
 }
 
@@ -321,6 +332,7 @@ fn james_two_view_enrollment_error() {
         front,
         side_r,
         side_l,
+        side_far,
     } = scene(&head);
     let posed: Vec<Vec3> = head.landmarks.iter().map(|&p| rot * (p - centre)).collect();
     let surface_tris: Vec<[Vec3; 3]> = head
@@ -339,39 +351,52 @@ fn james_two_view_enrollment_error() {
     // The same head on a photo's noisy, unevenly lit backdrop.
     let photo = scene_on(&head, true);
     let _ = photo.side_l.save(out.join("side_left_photo.png"));
+    let _ = side_far.save(out.join("side_left_far.png"));
     let cases = [
-        ("facing right", &front, &side_r, Front::Thesis),
-        ("facing left", &front, &side_l, Front::Thesis),
+        ("facing right", &front, &side_r, Front::Thesis, 1.0),
+        ("facing left", &front, &side_l, Front::Thesis, 1.0),
         (
             "facing right, template points",
             &front,
             &side_r,
             Front::Templates,
+            1.0,
         ),
         (
             "facing left, template points",
             &front,
             &side_l,
             Front::Templates,
+            1.0,
         ),
-        ("facing right, net", &front, &side_r, Front::Net),
-        ("facing left, net", &front, &side_l, Front::Net),
+        ("facing right, net", &front, &side_r, Front::Net, 1.0),
+        ("facing left, net", &front, &side_l, Front::Net, 1.0),
         (
             "photo backdrop, facing left",
             &photo.front,
             &photo.side_l,
             Front::Thesis,
+            1.0,
         ),
         (
             "photo backdrop, facing left, net",
             &photo.front,
             &photo.side_l,
             Front::Net,
+            1.0,
+        ),
+        // The thesis assumes one scale; the net's rows measure the side's framing.
+        (
+            "side photo from further away, net",
+            &front,
+            &side_far,
+            Front::Net,
+            FAR,
         ),
     ];
     let face_width_px = face_width * scale;
     let mut seen: [Option<(f32, f32)>; 3] = [None; 3];
-    for (name, front, side, kind) in cases {
+    for (name, front, side, kind, zoom) in cases {
         let t0 = Instant::now();
         let k = &facecall::gpu::cpu::CpuKernels;
         use facecall::model::enroll::two_view as tv;
@@ -546,13 +571,13 @@ fn james_two_view_enrollment_error() {
                 .expect("profile point")
         };
         for (n, lm) in [("s1", 27), ("s2", 30), ("chin bottom", 8)] {
-            let truth = h as f32 * 0.5 - posed[lm].y * scale;
-            let d = (side_row(n) - truth).abs() / face_width_px * 100.0;
+            let truth = h as f32 * 0.5 - posed[lm].y * scale * zoom;
+            let d = (side_row(n) - truth).abs() / (face_width_px * zoom) * 100.0;
             assert!(d <= 3.0, "{n} is {d:.1} % of the face width off ({name})");
         }
         // Facing left is facing right mirrored: the same model within a rounding.
         let key = kind as usize;
-        if let Some((l0, s0)) = seen[key].filter(|_| !name.starts_with("photo")) {
+        if let Some((l0, s0)) = seen[key].filter(|_| name.starts_with("facing")) {
             assert!(
                 (lm_err - l0).abs() <= 0.2 && (surf_err - s0).abs() <= 0.2,
                 "{name}: {lm_err:.2} / {surf_err:.2} % against {l0:.2} / {s0:.2} % facing right"

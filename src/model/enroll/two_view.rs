@@ -41,16 +41,17 @@ const PROFILE_NAMES: [&str; 9] = [
     "s8",
     "chin bottom",
 ];
-/// The concave/convex kind of s3..s8 and the chin bottom (s1 concave, s2 convex are found on
-/// their own).
-const BELOW_NOSE: [Kind; 7] = [
-    Kind::Concave,
-    Kind::Convex,
-    Kind::Concave,
-    Kind::Convex,
-    Kind::Concave,
-    Kind::Convex,
-    Kind::Convex,
+/// The profile features LMCT's corners are matched to below the nose (`PROFILE_VERTS`
+/// indices: s3..s7 and the chin bottom) and their concave/convex kind. s1 and s2 are found on
+/// their own, and s8, the pogonion, as the chin's prominence between s7 and the chin bottom:
+/// a receding chin has no corner there at all.
+const BELOW_NOSE: [(usize, Kind); 6] = [
+    (2, Kind::Concave),
+    (3, Kind::Convex),
+    (4, Kind::Concave),
+    (5, Kind::Convex),
+    (6, Kind::Concave),
+    (8, Kind::Convex),
 ];
 /// The generic midline, top to bottom (x = 0 in the generic model).
 pub(super) const MIDLINE: [u32; 28] = [
@@ -194,13 +195,15 @@ fn enroll(
             .map(|(i, &(x, y))| (format!("ibug{i}"), [x, y]))
             .collect();
     }
+    let (side_scale, side_row_offset) = side_framing(&side_a, &front_a.features, &fmask)?;
     let views = Views {
         front,
         side,
         front_features: &front_a.features,
         side_features: &side_a.features,
         side_facing_right: side_a.right,
-        side_row_offset: fmask_top(&fmask) as f32 - side_a.top as f32,
+        side_scale,
+        side_row_offset,
         combine,
     };
     let (model, front_mesh, side_mesh) = build_model(mesh, &views)?;
@@ -518,6 +521,47 @@ pub(super) struct SideAnalysis {
     pub right: bool,
 }
 
+/// How side-image rows map to front-image rows: (scale, offset), front = side · scale +
+/// offset. Where the front view measures the profile's vertices itself (the net gives all
+/// of them), a least-squares line through the pairs of rows, so two photos taken at different
+/// distances or crops still agree; otherwise the thesis's assumption, one scale and the
+/// heads' tops level.
+fn side_framing(side: &SideAnalysis, front: &ViewFeatures, fmask: &Mask) -> Result<(f32, f32)> {
+    let pairs: Vec<(f32, f32)> = PROFILE_VERTS
+        .iter()
+        .zip(side.rows)
+        .filter_map(|(&v, rs)| {
+            let &(_, p) = front.targets.iter().find(|t| t.0 == v)?;
+            Some((rs, p.y))
+        })
+        .collect();
+    let span = |f: fn(&(f32, f32)) -> f32| {
+        let (lo, hi) = pairs
+            .iter()
+            .map(f)
+            .fold((f32::MAX, f32::MIN), |(a, b), r| (a.min(r), b.max(r)));
+        hi - lo
+    };
+    // Rows from nasion to chin on both sides, or the fit has no lever.
+    if pairs.len() < PROFILE_VERTS.len() - 1 || span(|p| p.0) < 16.0 || span(|p| p.1) < 16.0 {
+        return Ok((1.0, fmask_top(fmask) as f32 - side.top as f32));
+    }
+    let n = pairs.len() as f32;
+    let (ms, mf) = pairs
+        .iter()
+        .fold((0.0, 0.0), |(a, b), p| (a + p.0 / n, b + p.1 / n));
+    let sxy: f32 = pairs.iter().map(|p| (p.0 - ms) * (p.1 - mf)).sum();
+    let sxx: f32 = pairs.iter().map(|p| (p.0 - ms).powi(2)).sum();
+    let k = sxy / sxx;
+    if !(0.5..=2.0).contains(&k) {
+        bail!(
+            "the side photo shows the face at {k:.2}× the front photo's size; take both from \
+             about the same distance"
+        );
+    }
+    Ok((k, mf - k * ms))
+}
+
 fn fmask_top(m: &Mask) -> usize {
     m.on.iter().position(|&b| b).map(|i| i / m.w).unwrap_or(0)
 }
@@ -749,6 +793,31 @@ fn select_profile(r0: &Lmct, edge: &[bool], m: &Mask, s2_row: usize, dd: f32) ->
         }
         None => r,
     };
+    // The most prominent path index across the face's vertical in lo..=hi: the middle of the
+    // run of near-equals (half a pixel) around the first maximum.
+    let prominence = |lo: usize, hi: usize| -> Option<usize> {
+        if lo >= hi || hi >= path.len() {
+            return None;
+        }
+        let v = |i: usize| across.dot(Vec2::new(colx(i), row(i)));
+        let top = (lo..=hi).map(v).fold(f32::MIN, f32::max);
+        let first = (lo..=hi).find(|&i| v(i) >= top - 1e-3)?;
+        let (mut a, mut b) = (first, first);
+        while a > lo && v(a - 1) >= top - 0.5 {
+            a -= 1;
+        }
+        while b < hi && v(b + 1) >= top - 0.5 {
+            b += 1;
+        }
+        Some((a + b) / 2)
+    };
+    // s2 on the tip's most prominent point, before the features below are measured from it.
+    let tip_span = row(s2) - row(s1);
+    let s2 = prominence(
+        first_row(row(s2) - 0.5 * tip_span),
+        first_row(row(s2) + 0.25 * tip_span),
+    )
+    .unwrap_or(s2);
     // Expected rows of s3..s8 and the chin bottom from the generic model's proportions,
     // scaled by the s1..s2 height.
     let g = FaceMesh::generic();
@@ -769,14 +838,15 @@ fn select_profile(r0: &Lmct, edge: &[bool], m: &Mask, s2_row: usize, dd: f32) ->
         .filter(|&(i, _, _)| i > s2 && row(i) >= row(s2) + 0.3 * (row(s2) - row(s1)))
         .filter(|&(i, _, _)| row(i) <= row(s2) + 1.2 * dd)
         .collect();
-    // DP over candidates in path order for the 7 kinds of s3..s8 and the chin bottom: each
-    // feature scores its strength and how well its height gap from the one before matches the
-    // generic model's gap (scaled by s1..s2), so a face longer or shorter than the generic one
-    // still fits. The chin bottom is in the sequence so that its bend, the sharpest of the
-    // lower profile, cannot pass for s8.
+    // DP over candidates in path order for s3..s7 and the chin bottom: each feature scores
+    // its strength and how well its height gap from the one before matches the generic
+    // model's gap (scaled by s1..s2), so a face longer or shorter than the generic one still
+    // fits. The chin bottom is in the sequence so that its bend, the sharpest of the lower
+    // profile, cannot pass for an earlier feature.
     const K: usize = BELOW_NOSE.len();
     let n = cands.len();
-    let gap = |k: usize| (gy(PROFILE_VERTS[k + 1]) - gy(PROFILE_VERTS[k + 2])) * unit;
+    let prev = |k: usize| if k == 0 { 1 } else { BELOW_NOSE[k - 1].0 };
+    let gap = |k: usize| (gy(PROFILE_VERTS[prev(k)]) - gy(PROFILE_VERTS[BELOW_NOSE[k].0])) * unit;
     let score = |ci: usize, k: usize, prev_row: f32| -> f32 {
         let (i, _, s) = cands[ci];
         let g = gap(k);
@@ -791,7 +861,7 @@ fn select_profile(r0: &Lmct, edge: &[bool], m: &Mask, s2_row: usize, dd: f32) ->
     let mut from = vec![[usize::MAX; K]; n];
     for ci in 0..n {
         for k in 0..K {
-            if cands[ci].1 != BELOW_NOSE[k] {
+            if cands[ci].1 != BELOW_NOSE[k].1 {
                 continue;
             }
             if k == 0 {
@@ -816,7 +886,7 @@ fn select_profile(r0: &Lmct, edge: &[bool], m: &Mask, s2_row: usize, dd: f32) ->
     let mut out = [0usize; 9];
     out[0] = s1;
     out[1] = s2;
-    // The longest sequence found: with the chin bottom, else s3..s8 alone.
+    // The longest sequence found: with the chin bottom, else s3..s7 alone.
     let ends = [K, K - 1].map(|len| {
         (0..n)
             .filter(|&e| best[e][len - 1] > f32::NEG_INFINITY)
@@ -827,58 +897,43 @@ fn select_profile(r0: &Lmct, edge: &[bool], m: &Mask, s2_row: usize, dd: f32) ->
     match found {
         Some((mut ci, len)) => {
             for k in (0..len).rev() {
-                out[k + 2] = cands[ci].0;
+                out[BELOW_NOSE[k].0] = cands[ci].0;
                 if k > 0 {
                     ci = from[ci][k];
                 }
             }
         }
         None => {
-            for k in 2..8 {
+            for k in 2..7 {
                 out[k] = first_row(expect(k)).max(out[k - 1] + 1).min(path.len() - 1);
             }
         }
     }
     if found.is_none_or(|(_, len)| len < K) {
-        // The chin bottom: the sharpest convex bend (largest C_n > 0) below s8 before the
-        // profile has run a chin's height further.
-        let s8 = out[7];
-        let lim = row(s8) + 0.5 * (row(s8) - row(out[4])).max(4.0);
+        // The chin bottom: the sharpest convex bend (largest C_n > 0) below s7 within half
+        // as far again as the generic model's s7..chin-bottom gap.
+        let s7 = out[6];
+        let lim = row(s7) + 1.5 * gap(K - 1).max(4.0);
         out[8] = r
             .node_path
             .iter()
             .enumerate()
-            .filter(|&(n, &p)| p > s8 && row(p) <= lim && r.curvature[n] > 0.0)
+            .filter(|&(n, &p)| p > s7 + 1 && row(p) <= lim && r.curvature[n] > 0.0)
             .max_by(|a, b| r.curvature[a.0].total_cmp(&r.curvature[b.0]))
             .map(|(_, &p)| p)
-            .unwrap_or_else(|| first_row(expect(8)).max(s8 + 1).min(path.len() - 1));
+            .unwrap_or_else(|| first_row(expect(8)).max(s7 + 2).min(path.len() - 1));
     }
-    // Three convex features are the profile's prominences (pronasale, labrale inferius,
-    // pogonion): LMCT's corner says which bump, but its node is where the curvature peaks, a
-    // flat bump's shoulder. Each moves to its bump's most prominent point across the face's
-    // vertical, between the features either side (the middle of a run of equals). The upper
-    // lip (s4) stays LMCT's bend: its point is the vermilion's edge at the foot of the
-    // philtrum, often as prominent as the lip, where the extreme would slide up (james: 10 px).
-    for k in [1usize, 5, 7] {
+    // s8 starts half-way; the prominence search below puts it on the chin's most forward point.
+    out[7] = (out[6] + out[8]) / 2;
+    // The lower lip and the chin are prominences too (labrale inferius, pogonion), placed like
+    // s2. The upper lip (s4) stays LMCT's bend: its point is the vermilion's edge at the foot
+    // of the philtrum, often as prominent as the lip, where the extreme would slide up
+    // (james: 10 px).
+    for k in [5usize, 7] {
         // Half-way to each neighbour: a flank sloping into the next feature is no bump.
-        let (lo, hi) = ((out[k - 1] + out[k]).div_ceil(2), (out[k] + out[k + 1]) / 2);
-        if lo >= hi {
-            continue;
+        if let Some(i) = prominence((out[k - 1] + out[k]).div_ceil(2), (out[k] + out[k + 1]) / 2) {
+            out[k] = i;
         }
-        let v = |i: usize| across.dot(Vec2::new(colx(i), row(i)));
-        let top = (lo..=hi).map(v).fold(f32::MIN, f32::max);
-        let Some(first) = (lo..=hi).find(|&i| v(i) >= top - 1e-3) else {
-            continue;
-        };
-        // The run of near-equals (half a pixel) around the first maximum.
-        let (mut a, mut b) = (first, first);
-        while a > lo && v(a - 1) >= top - 0.5 {
-            a -= 1;
-        }
-        while b < hi && v(b + 1) >= top - 0.5 {
-            b += 1;
-        }
-        out[k] = (a + b) / 2;
     }
     out
 }

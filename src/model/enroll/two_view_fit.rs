@@ -22,7 +22,9 @@ pub(super) struct Views<'a> {
     pub front_features: &'a ViewFeatures,
     pub side_features: &'a ViewFeatures,
     pub side_facing_right: bool,
-    /// Added to a side-image row gives the front-image row of the same height.
+    /// Front-image pixels per side-image pixel: a side row r is front row r · scale + offset.
+    pub side_scale: f32,
+    /// See `side_scale`.
     pub side_row_offset: f32,
     pub combine: Combine,
 }
@@ -108,10 +110,15 @@ pub(super) fn build_model(mesh: FaceMesh, v: &Views) -> Result<Built> {
         &place(&gf, &v.front_features.targets),
         &v.front_features.targets,
     );
-    let side = deform(
-        &place(&gs, &v.side_features.targets),
-        &v.side_features.targets,
-    );
+    // The side plane in front-image pixels, so depth and height share the front's scale.
+    let k = v.side_scale;
+    let side_targets: Vec<(u32, Vec2)> = v
+        .side_features
+        .targets
+        .iter()
+        .map(|&(i, p)| (i, p * k))
+        .collect();
+    let side = deform(&place(&gs, &side_targets), &side_targets);
     // eq. 2.8: (x, y, z) = (x_f, (y_f + y_s) / 2, z_s), in pixels (both photos share a scale);
     // here y is each view's height weighted by how near that view's feature points are (the
     // thesis's mean where both are equally near): the profile measures the midline only, so
@@ -140,11 +147,11 @@ pub(super) fn build_model(mesh: FaceMesh, v: &Views) -> Result<Built> {
         .zip(&positions)
         .map(|(s, p)| {
             let x = if v.side_facing_right {
-                s.x
+                s.x / k
             } else {
-                (v.side.width() - 1) as f32 - s.x
+                (v.side.width() - 1) as f32 - s.x / k
             };
-            Vec2::new(x, -p.y - v.side_row_offset)
+            Vec2::new(x, (-p.y - v.side_row_offset) / k)
         })
         .collect();
     let front_px: Vec<Vec2> = positions.iter().map(|p| Vec2::new(p.x, -p.y)).collect();
