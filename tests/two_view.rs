@@ -562,7 +562,8 @@ fn james_two_view_enrollment_error() {
             assert!(lm_err <= 4.5, "landmark error {lm_err:.2} %");
         }
         // The profile's points against james's own: s1 the nasion (27), s2 the nose tip (30),
-        // the chin's bottom the menton (8), in rows (both views share the front's framing).
+        // the chin's bottom the menton (8), in side-photo rows (`zoom` for the one taken from
+        // further away, scaled about the image centre).
         let side_row = |n: &str| {
             res.side_points
                 .iter()

@@ -62,13 +62,8 @@ pub(super) const MIDLINE: [u32; 28] = [
 /// Builds an individual model from a frontal and a profile photo (see the module doc).
 /// Errors, one line each, when either image shows no head or no usable profile.
 pub fn enroll_two_view(front: &RgbaImage, side: &RgbaImage) -> Result<TwoViewResult> {
-    enroll(
-        &crate::gpu::cpu::CpuKernels,
-        front,
-        side,
-        None,
-        Combine::Mean,
-    )
+    let k = &crate::gpu::cpu::CpuKernels;
+    enroll(k, front, side, None, Combine::Mean, photo_yaw(k, front))
 }
 
 /// The front photo's points. A still photo: the tracker sees the same frame a few times, the
@@ -94,9 +89,13 @@ fn front_landmarks(
 /// or `None` when the net finds no face there (a 90° profile mostly gives none).
 pub fn photo_yaw(k: &dyn crate::gpu::Kernels, img: &RgbaImage) -> Option<f32> {
     let l = front_landmarks(k, img, crate::analysis::LandmarkSource::Net)?;
-    let v = l.mesh?.vertices;
-    // The outer eye corners (MediaPipe 33 and 263): their 3-D span's angle from the image plane.
-    let (a, b) = (v.get(33)?, v.get(263)?);
+    mesh_yaw(&l.mesh?)
+}
+
+/// The yaw of the net's fit: the outer eye corners' (MediaPipe 33 and 263) 3-D span's angle
+/// from the image plane.
+fn mesh_yaw(m: &crate::analysis::landmark_net::MeshFit) -> Option<f32> {
+    let (a, b) = (m.vertices.get(33)?, m.vertices.get(263)?);
     Some((b[2] - a[2]).atan2(b[0] - a[0]).to_degrees())
 }
 
@@ -121,7 +120,15 @@ pub fn enroll_two_view_templates(
             )
         })
         .collect();
-    enroll(k, front, side, Some((&targets, &points)), Combine::Mean)
+    let yaw = photo_yaw(k, front);
+    enroll(
+        k,
+        front,
+        side,
+        Some((&targets, &points)),
+        Combine::Mean,
+        yaw,
+    )
 }
 
 /// `enroll_two_view` with the front view's shape taken from the face-mesh net
@@ -142,12 +149,14 @@ pub fn enroll_two_view_net(
         .map(|(i, p)| (i as u32, Vec2::new(p[0], p[1])))
         .collect();
     // Every vertex's front height is the net's measurement, the side's only the midline's.
+    let yaw = mesh_yaw(&mesh);
     enroll(
         k,
         front,
         side,
         Some((&targets, &l.points)),
         Combine::Support,
+        yaw,
     )
 }
 
@@ -164,6 +173,7 @@ fn enroll(
     side: &RgbaImage,
     templates: Option<FrontTargets>,
     combine: Combine,
+    front_yaw: Option<f32>,
 ) -> Result<TwoViewResult> {
     let fmask = segment(front).context("front view")?;
     let smask = segment(side).context("side view")?;
@@ -176,7 +186,7 @@ fn enroll(
             y.abs()
         );
     }
-    if let Some(y) = photo_yaw(k, front).filter(|y| y.abs() > 25.0) {
+    if let Some(y) = front_yaw.filter(|y| y.abs() > 25.0) {
         bail!(
             "front view: the head is turned {:.0}°; face the camera",
             y.abs()

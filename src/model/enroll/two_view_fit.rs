@@ -123,19 +123,19 @@ pub(super) fn build_model(mesh: FaceMesh, v: &Views) -> Result<Built> {
     // here y is each view's height weighted by how near that view's feature points are (the
     // thesis's mean where both are equally near): the profile measures the midline only, so
     // off it the side view's height is the generic model's guess, not a measurement.
-    let wf = support(&mesh, &v.front_features.targets);
-    let ws = support(&mesh, &v.side_features.targets);
+    let weights: Vec<(f32, f32)> = match v.combine {
+        Combine::Mean => vec![(1.0, 1.0); mesh.positions.len()],
+        Combine::Support => support(&mesh, &v.front_features.targets)
+            .into_iter()
+            .zip(support(&mesh, &v.side_features.targets))
+            .collect(),
+    };
     let positions: Vec<Vec3> = front
         .iter()
         .zip(&side)
-        .enumerate()
-        .map(|(i, (f, s))| {
-            let y = match v.combine {
-                Combine::Mean => (f.y + s.y + v.side_row_offset) * 0.5,
-                Combine::Support => {
-                    (wf[i] * f.y + ws[i] * (s.y + v.side_row_offset)) / (wf[i] + ws[i])
-                }
-            };
+        .zip(&weights)
+        .map(|((f, s), &(wf, ws))| {
+            let y = (wf * f.y + ws * (s.y + v.side_row_offset)) / (wf + ws);
             Vec3::new(f.x, -y, s.x)
         })
         .collect();
