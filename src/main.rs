@@ -745,12 +745,6 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
         } => {
             let k = kernels(backend)?;
             let mut stream = facecall::codec::fcv::read_file(&input)?;
-            if stream.truncated {
-                eprintln!(
-                    "decode: {}: the stream is cut short; its last frames are held",
-                    input.display()
-                );
-            }
             if let Some(p) = drop {
                 if !(0.0..=1.0).contains(&p) {
                     anyhow::bail!("--drop must be in 0..1");
@@ -780,6 +774,9 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
                 },
             )?;
             out.finish()?;
+            if let Some(end) = facecall::codec::stream::describe_end(&stream, &stats) {
+                eprintln!("decode: {}: {end}", input.display());
+            }
             eprintln!(
                 "decode: {} frames ({} concealed, {} damaged packets) in {:.1} s ({:.1} fps) -> {}",
                 stats.frames,
@@ -1639,8 +1636,24 @@ fn call(a: CallArgs) -> anyhow::Result<()> {
         report.rtt_ms
     );
     println!("{}", report.json_line());
-    Ok(())
+    match report.ended.exit_code() {
+        0 => Ok(()),
+        code => Err(Exit(code).into()),
+    }
 }
+
+/// A command that has said why it failed and ends with this exit code (a failed call: its
+/// report is already out).
+#[derive(Debug)]
+struct Exit(i32);
+
+impl std::fmt::Display for Exit {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "exit code {}", self.0)
+    }
+}
+
+impl std::error::Error for Exit {}
 
 /// When the process started (the app counts its start-up from here).
 static LAUNCHED: std::sync::OnceLock<std::time::Instant> = std::sync::OnceLock::new();
@@ -1655,6 +1668,9 @@ fn main() {
         .with_writer(std::io::stderr)
         .init();
     if let Err(e) = run() {
+        if let Some(Exit(code)) = e.downcast_ref::<Exit>() {
+            std::process::exit(*code);
+        }
         eprintln!("facecall: {e:#}");
         std::process::exit(1);
     }

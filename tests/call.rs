@@ -139,39 +139,79 @@ fn a_bad_network_conceals_losses_and_every_frame_is_output() {
     assert!((0.05..0.4).contains(&share), "concealed share {share:.3}");
 }
 
+/// The sample's first 16 frames coded at 8 kbit/s with the generic model (once), and the
+/// frame size.
+fn coded_sample() -> &'static (PathBuf, (u32, u32)) {
+    use facecall::codec::{encoder, fcv};
+    use facecall::gpu::cpu::CpuKernels;
+    static S: std::sync::OnceLock<(PathBuf, (u32, u32))> = std::sync::OnceLock::new();
+    S.get_or_init(|| {
+        let mut src = facecall::capture::open_source(&sample()).unwrap();
+        let an = encoder::analyse(
+            &CpuKernels,
+            src.as_mut(),
+            facecall::model::FaceModel::generic(),
+            Some(16),
+            0,
+            false,
+        )
+        .unwrap();
+        let mut src = facecall::capture::open_source(&sample()).unwrap();
+        let enc = encoder::encode(
+            &CpuKernels,
+            &an,
+            src.as_mut(),
+            &encoder::EncoderConfig::new(8.0),
+            false,
+        )
+        .unwrap();
+        let path = tmp("coded-sample").join("sample.fcv");
+        let mut file = Vec::new();
+        fcv::write(&mut file, &enc.setup, &enc.frames).unwrap();
+        std::fs::write(&path, &file).unwrap();
+        (path, (an.info.width, an.info.height))
+    })
+}
+
+/// Pairing survives what the media survives: both sides on a path that loses a fifth of the
+/// datagrams each way, reorders a tenth and jitters them by up to 200 ms. Each seed pairs and
+/// both sides show frames (seeds 1-10 are in issue 19's note).
+#[test]
+fn calls_pair_and_exchange_frames_through_a_bad_network() {
+    let coded = coded_sample().0.to_string_lossy().into_owned();
+    let bad = Impairment::parse("loss=0.2,reorder=0.1,jitter=200").unwrap();
+    for seed in [1, 2, 3] {
+        let mut a = Side::new(coded.clone());
+        a.link.impair = bad.clone();
+        a.link.seed = seed;
+        // Ten seconds: each 15 kB setup takes seconds through this loss (QUIC's congestion
+        // window stays small), and a side hangs up when its own frames are done.
+        a.looped = true;
+        a.frames = Some(250);
+        let b = a.clone();
+        let (ra, rb) = pair_on_loopback(&a, &b).unwrap();
+        for (name, r) in [("listener", &ra), ("caller", &rb)] {
+            eprintln!("seed {seed} {name}: {}", r.json_line());
+            assert!(!r.ended.failed(), "seed {seed} {name}: {}", r.ended);
+            assert!(
+                r.received_frames > 0,
+                "seed {seed} {name}: no frame arrived"
+            );
+        }
+    }
+}
+
 /// A stream from `encode` sent through the call arrives as the local decode has it, picture for
 /// picture: the network adds nothing and takes nothing on a clean link.
 #[test]
 fn a_coded_stream_arrives_as_decoded_locally() {
-    use facecall::codec::{encoder, fcv, stream::decode_stream};
+    use facecall::codec::{fcv, stream::decode_stream};
     use facecall::gpu::cpu::CpuKernels;
     let d = tmp("coded");
-    let mut src = facecall::capture::open_source(&sample()).unwrap();
-    let an = encoder::analyse(
-        &CpuKernels,
-        src.as_mut(),
-        facecall::model::FaceModel::generic(),
-        Some(16),
-        0,
-        false,
-    )
-    .unwrap();
-    let mut src = facecall::capture::open_source(&sample()).unwrap();
-    let enc = encoder::encode(
-        &CpuKernels,
-        &an,
-        src.as_mut(),
-        &encoder::EncoderConfig::new(8.0),
-        false,
-    )
-    .unwrap();
-    let path = d.join("sample.fcv");
-    let mut file = Vec::new();
-    fcv::write(&mut file, &enc.setup, &enc.frames).unwrap();
-    std::fs::write(&path, &file).unwrap();
+    let (path, (w, h)) = coded_sample();
+    let (w, h) = (*w, *h);
     // The local decode, through a .y4m as the recordings are.
-    let stream = fcv::read_file(&path).unwrap();
-    let (w, h) = (an.info.width, an.info.height);
+    let stream = fcv::read_file(path).unwrap();
     let mut out = facecall::capture::Y4mWriter::create(d.join("local.y4m"), w, h, 25, 1).unwrap();
     decode_stream(&CpuKernels, None, &stream, &mut |img| {
         out.write_frame(&facecall::capture::Frame {

@@ -190,7 +190,7 @@ fn lost_and_damaged_packets_are_concealed_without_losing_frames() {
     let lossy = fcv::Stream {
         setup: s.setup.clone(),
         frames,
-        truncated: false,
+        trailing: 0,
     };
     let (out, stats) = decode(&lossy);
     assert_eq!(out.len(), FRAMES);
@@ -262,7 +262,7 @@ fn damaged_streams_are_errors_or_concealed_never_panics() {
     assert!(facecall::codec::decoder::Decoder::new(&bad, None).is_err());
     // A file cut in the middle of a frame record keeps what came before.
     let cut = fcv::parse(&file[..file.len() - 2]).unwrap();
-    assert!(cut.truncated);
+    assert!(cut.truncated());
     let (out, _) = decode(&cut);
     assert_eq!(out.len(), FRAMES, "padded to the setup's frame count");
     assert!(fcv::parse(b"not a stream").is_err());
@@ -358,4 +358,136 @@ fn the_reference_is_the_most_typical_face_both_ways() {
         );
     }
     assert!(an.textures[an.reference_index].is_some());
+}
+
+/// The stream's setup with its frame count replaced and its checksum re-sealed, as anyone can.
+fn resealed(s: &fcv::Stream, edit: impl FnOnce(&mut Vec<u8>)) -> fcv::Stream {
+    let mut body = open_setup(&s.setup).unwrap();
+    edit(&mut body);
+    fcv::Stream {
+        setup: facecall::codec::packet::seal_setup(&body),
+        frames: s.frames.clone(),
+        trailing: 0,
+    }
+}
+
+/// The setup body's frame count: after the size (2 × u16) and the rate (2 × u32).
+const FRAMES_AT: usize = 12;
+
+#[test]
+fn a_resealed_frame_count_cannot_make_the_decoder_write_without_end() {
+    use facecall::codec::stream::{describe_end, TAIL_SECONDS};
+    let (file, _) = stream_8k();
+    let s = fcv::parse(file).unwrap();
+    let fps = Setup::from_bytes(&open_setup(&s.setup).unwrap())
+        .unwrap()
+        .fps();
+    let tail = (TAIL_SECONDS * fps).ceil() as usize;
+    let claim = resealed(&s, |b| {
+        b[FRAMES_AT..FRAMES_AT + 4].copy_from_slice(&2000u32.to_le_bytes())
+    });
+    let (out, stats) = decode(&claim);
+    assert_eq!(out.len(), FRAMES + tail, "the packets' frames and the tail");
+    assert_eq!((stats.tail, stats.missing()), (tail, 2000 - FRAMES - tail));
+    let note = describe_end(&claim, &stats).unwrap();
+    assert!(
+        note.contains("counts 2000 frames") && note.contains(&format!("reach {FRAMES}")),
+        "{note}"
+    );
+    // A count past a day of frames is refused with the reason.
+    let absurd = resealed(&s, |b| {
+        b[FRAMES_AT..FRAMES_AT + 4].copy_from_slice(&u32::MAX.to_le_bytes())
+    });
+    let e = decode_stream(&CpuKernels, None, &absurd, &mut |_| Ok(()))
+        .err()
+        .map(|e| e.to_string())
+        .unwrap_or_default();
+    assert!(e.contains("4294967295 frames") && e.contains("days"), "{e}");
+    // A frame rate that would make the tail itself huge is refused too.
+    let fast = resealed(&s, |b| {
+        b[4..12].copy_from_slice(&[255, 255, 255, 255, 1, 0, 0, 0])
+    });
+    assert!(decode_stream(&CpuKernels, None, &fast, &mut |_| Ok(())).is_err());
+}
+
+#[test]
+fn bytes_appended_to_a_whole_stream_are_named_as_such() {
+    use facecall::codec::stream::describe_end;
+    let (file, _) = stream_8k();
+    let mut long = file.clone();
+    long.extend_from_slice(b"\xff\xff\xff garbage after the end");
+    let s = fcv::parse(&long).unwrap();
+    assert!(s.truncated());
+    let (out, stats) = decode(&s);
+    assert_eq!(out.len(), FRAMES);
+    let note = describe_end(&s, &stats).unwrap();
+    assert!(
+        note.contains("not part of the stream") && !note.contains("cut short"),
+        "{note}"
+    );
+    // The whole stream has nothing to say; a cut one says it is cut.
+    assert!(describe_end(&fcv::parse(file).unwrap(), &stats).is_none());
+    let cut = fcv::parse(&file[..file.len() - 2]).unwrap();
+    let (_, stats) = decode(&cut);
+    let note = describe_end(&cut, &stats).unwrap();
+    assert!(note.contains("cut short"), "{note}");
+}
+
+/// Seeded mutations of the setup body, re-sealed so they pass the checksum: the counts, the
+/// rate and random bytes. Each decode is an error or ends with a bounded output.
+#[test]
+fn resealed_mutated_setups_decode_boundedly_or_are_refused() {
+    use facecall::codec::stream::TAIL_SECONDS;
+    let (file, _) = stream_8k();
+    let full = fcv::parse(file).unwrap();
+    // Three packets are enough to reach every count; more would only cost decode time.
+    let s = fcv::Stream {
+        setup: full.setup.clone(),
+        frames: full.frames[..3].to_vec(),
+        trailing: 0,
+    };
+    let body_len = open_setup(&s.setup).unwrap().len();
+    let mut state = 0x2545_f491_4f6c_dd1du64;
+    let mut next = move || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        state
+    };
+    let max_tail = (TAIL_SECONDS * facecall::codec::setup::MAX_FPS).ceil() as usize;
+    let (mut decoded, mut refused) = (0, 0);
+    for i in 0..120 {
+        let m = resealed(&s, |b| match i % 4 {
+            // The frame count, the rate's numerator or denominator: any u32.
+            0 => b[FRAMES_AT..FRAMES_AT + 4].copy_from_slice(&(next() as u32).to_le_bytes()),
+            1 => b[4..8].copy_from_slice(&(next() as u32).to_le_bytes()),
+            2 => b[8..12].copy_from_slice(&(next() as u32).to_le_bytes()),
+            _ => {
+                for _ in 0..1 + next() % 4 {
+                    let at = next() as usize % body_len;
+                    b[at] ^= 1 << (next() % 8);
+                }
+            }
+        });
+        let mut written = 0usize;
+        match decode_stream(&CpuKernels, None, &m, &mut |_| {
+            written += 1;
+            Ok(())
+        }) {
+            Ok(stats) => {
+                decoded += 1;
+                assert_eq!(stats.frames, written);
+                assert!(
+                    written <= 3 * 128 + max_tail,
+                    "mutation {i}: {written} frames from 3 packets"
+                );
+            }
+            Err(e) => {
+                refused += 1;
+                assert!(!e.to_string().is_empty());
+            }
+        }
+    }
+    println!("re-sealed mutated setups: {decoded} decoded, {refused} refused");
+    assert!(decoded > 0 && refused > 0);
 }

@@ -271,7 +271,7 @@ pub fn run(
                     let lossy = super::fcv::Stream {
                         setup: stream.setup.clone(),
                         frames: drop_packets(&stream.frames, p, 1),
-                        truncated: false,
+                        trailing: 0,
                     };
                     let (q, st) = decode_scored(k, renderer.clone(), &lossy, &clip, &masks)?;
                     eprintln!(
@@ -378,18 +378,29 @@ pub fn compare(
         .transpose()?;
     let mut rec = Y4mReader::open(recording)?;
     let mut orig = crate::capture::Replay::open(original, looped, 1.0)?;
-    let length = orig.clip_info().frames.unwrap_or(u64::MAX).max(1);
-    for i in 0..from {
+    let known = orig.clip_info().frames;
+    let length = known.unwrap_or(u64::MAX).max(1);
+    // A looped clip shows frame `from` where it shows `from mod length`: start there, so the
+    // offset costs at most one pass over the clip whatever its size.
+    let start = match known {
+        Some(n) if looped => from % n.max(1),
+        Some(n) if from >= n => {
+            anyhow::bail!("{original} has {n} frames, fewer than --from {from} (--loop to wrap)")
+        }
+        _ => from,
+    };
+    for i in 0..start {
         if orig.next_frame()?.is_none() {
             anyhow::bail!("{original} has {i} frames, fewer than --from {from}");
         }
     }
     let (mut face, mut frame) = (Accumulator::new(), Accumulator::new());
-    let mut i = from;
+    let mut recorded = 0u64;
     while let Some(r) = rec.next_frame()? {
-        if i < from + skip {
+        let i = start + recorded;
+        recorded += 1;
+        if recorded <= skip {
             orig.next_frame()?;
-            i += 1;
             continue;
         }
         let Some(o) = orig.next_frame()? else {
@@ -417,7 +428,17 @@ pub fn compare(
                 face.push(s);
             }
         }
-        i += 1;
+    }
+    if frame.count() == 0 {
+        anyhow::bail!(
+            "nothing to score: {} holds {recorded} frames{}",
+            recording.display(),
+            if recorded > 0 {
+                format!(", and --skip {skip} leaves none")
+            } else {
+                String::new()
+            }
+        );
     }
     Ok(Quality {
         face_frames: face.count(),

@@ -39,12 +39,21 @@ pub fn write(out: &mut dyn Write, setup: &[u8], frames: &[Vec<u8>]) -> Result<()
 }
 
 /// Reads an `.fcv` stream: the setup packet and the frame packets. A damaged tail (a length
-/// past the end, an oversized record) ends the list with `truncated` set; what came before
-/// is kept.
+/// past the end, an oversized record, bytes appended) ends the list, and `trailing` counts
+/// its bytes; what came before is kept.
 pub struct Stream {
     pub setup: Vec<u8>,
     pub frames: Vec<Vec<u8>>,
-    pub truncated: bool,
+    /// Bytes after the last whole record (0: the file ends on a record).
+    pub trailing: usize,
+}
+
+impl Stream {
+    /// Whether the file ends in something that is no whole record: a record cut off, or bytes
+    /// appended (which of the two the setup's frame count tells: `stream::describe_end`).
+    pub fn truncated(&self) -> bool {
+        self.trailing > 0
+    }
 }
 
 fn read_varint(bytes: &[u8], pos: &mut usize) -> Option<usize> {
@@ -72,15 +81,16 @@ pub fn parse(bytes: &[u8]) -> Result<Stream> {
     let setup = bytes[pos..pos + len].to_vec();
     pos += len;
     let mut frames = Vec::new();
-    let mut truncated = false;
+    let mut trailing = 0;
     while pos < bytes.len() {
+        let at = pos;
         match read_varint(bytes, &mut pos) {
             Some(n) if n <= MAX_FRAME_PACKET && pos + n <= bytes.len() => {
                 frames.push(bytes[pos..pos + n].to_vec());
                 pos += n;
             }
             _ => {
-                truncated = true;
+                trailing = bytes.len() - at;
                 break;
             }
         }
@@ -88,7 +98,7 @@ pub fn parse(bytes: &[u8]) -> Result<Stream> {
     Ok(Stream {
         setup,
         frames,
-        truncated,
+        trailing,
     })
 }
 
@@ -115,13 +125,13 @@ mod tests {
         let mut out = Vec::new();
         write(&mut out, &setup, &frames).unwrap();
         let s = parse(&out).unwrap();
-        assert_eq!(
-            (s.setup, s.frames, s.truncated),
-            (setup, frames.clone(), false)
-        );
+        assert_eq!((s.setup, s.frames, s.trailing), (setup, frames.clone(), 0));
         let cut = parse(&out[..out.len() - 5]).unwrap();
         assert_eq!(cut.frames, frames[..2].to_vec());
-        assert!(cut.truncated);
+        assert_eq!(
+            cut.trailing, 197,
+            "the cut record: its length and what is left of it"
+        );
         assert!(parse(b"FCV2").is_err());
         assert!(parse(&out[..10]).is_err());
     }

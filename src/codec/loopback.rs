@@ -39,7 +39,7 @@ pub fn run(
     let stream = super::fcv::Stream {
         setup: enc.setup.clone(),
         frames: enc.frames.clone(),
-        truncated: false,
+        trailing: 0,
     };
     let masks = face_masks(an, None)?;
     let show = an

@@ -14,6 +14,31 @@ use crate::gpu::kernels::{BlendParams, WarpSample};
 
 /// Largest frame side the decoder accepts.
 pub const MAX_SIDE: u32 = 4096;
+/// Highest frame rate a stream may declare: a bound on every count derived from time (the
+/// decoder's tail, a day's frames).
+pub const MAX_FPS: f64 = 1000.0;
+/// Longest stream a setup may count frames for, seconds (a day): past that a count is not a
+/// recording but a claim, and a decoder would write for it.
+pub const MAX_STREAM_SECONDS: f64 = 86_400.0;
+
+/// Checks a stream's declared rate and frame count (0: open-ended), so nothing downstream
+/// writes or waits for more than a day's frames at a sane rate.
+pub fn check_rate_and_count(fps_num: u32, fps_den: u32, frames: u32) -> Result<()> {
+    if fps_num == 0 || fps_den == 0 {
+        bail!("setup: frame rate {fps_num}/{fps_den}");
+    }
+    let fps = fps_num as f64 / fps_den as f64;
+    if fps > MAX_FPS {
+        bail!("setup: a frame rate of {fps:.0} fps (at most {MAX_FPS:.0})");
+    }
+    if frames as f64 > MAX_STREAM_SECONDS * fps {
+        bail!(
+            "setup: {frames} frames is {:.1} days at {fps:.2} fps; a stream counts at most a day",
+            frames as f64 / fps / 86_400.0
+        );
+    }
+    Ok(())
+}
 const MAX_DIM: usize = 200_000;
 
 #[derive(Clone, Debug, PartialEq)]
@@ -189,10 +214,8 @@ impl Setup {
         }
         let fps_num = r.u32()?;
         let fps_den = r.u32()?;
-        if fps_num == 0 || fps_den == 0 {
-            bail!("setup: frame rate {fps_num}/{fps_den}");
-        }
         let frames = r.u32()?;
+        check_rate_and_count(fps_num, fps_den, frames)?;
         let jl = r.u32()? as usize;
         let reference_jpeg = r.take(jl)?.to_vec();
         let nv = r.u32()? as usize;

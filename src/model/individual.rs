@@ -151,21 +151,78 @@ impl FaceModel {
         {
             bail!("model has non-finite coordinates");
         }
-        let texture = image::load_from_memory_with_format(png, image::ImageFormat::Png)
-            .context("model texture")?;
-        if texture.width() > MAX_TEXTURE_SIDE || texture.height() > MAX_TEXTURE_SIDE {
+        let positions: Vec<Vec3> = header.positions.into_iter().map(Vec3::from_array).collect();
+        let uvs: Vec<Vec2> = header.uvs.into_iter().map(Vec2::from_array).collect();
+        check_shape(&mesh, &positions)?;
+        if let Some((i, uv)) = uvs
+            .iter()
+            .enumerate()
+            .find(|(_, t)| !(UV_RANGE.contains(&t.x) && UV_RANGE.contains(&t.y)))
+        {
             bail!(
-                "model texture {}x{} is too large",
-                texture.width(),
-                texture.height()
+                "vertex {i}'s texture coordinates ({}, {}) lie far outside its texture",
+                uv.x,
+                uv.y
             );
         }
+        let texture = decode_texture(png)?;
         Ok(Self {
             mesh,
-            positions: header.positions.into_iter().map(Vec3::from_array).collect(),
-            uvs: header.uvs.into_iter().map(Vec2::from_array).collect(),
-            texture: texture.to_rgba8(),
+            positions,
+            uvs,
+            texture,
             source: header.source,
         })
     }
+}
+
+/// Texture coordinates a model may hold: its texture, and as much again around it (a face
+/// enrolled at the frame's edge reaches past its crop; clamped when sampled).
+const UV_RANGE: std::ops::RangeInclusive<f32> = -1.0..=2.0;
+
+/// A model's vertices are in the generic frame (`FaceModel::normalise`): the outer eye
+/// corners as far apart as the generic's, and the head no larger than a few of the generic's.
+/// Anything else (all zeros, a scaled-up or scattered mesh) is no face the adaptation can fit.
+fn check_shape(mesh: &FaceMesh, positions: &[Vec3]) -> Result<()> {
+    let g = &mesh.positions;
+    let corners =
+        |p: &[Vec3]| p[mesh.landmarks[36] as usize].distance(p[mesh.landmarks[45] as usize]);
+    let ratio = corners(positions) / corners(g);
+    if !(0.5..=2.0).contains(&ratio) {
+        bail!(
+            "its outer eye corners are {ratio:.3} times the generic model's distance apart \
+             (a saved model has 1): not a face in the model's frame"
+        );
+    }
+    let centre = g.iter().copied().sum::<Vec3>() / g.len() as f32;
+    let radius = g.iter().map(|p| p.distance(centre)).fold(0.0, f32::max);
+    if let Some(i) = positions
+        .iter()
+        .position(|p| p.distance(centre) > 4.0 * radius)
+    {
+        bail!(
+            "vertex {i} lies {:.1} head radii from the face's centre",
+            positions[i].distance(centre) / radius
+        );
+    }
+    Ok(())
+}
+
+/// The PNG, its declared size checked before a pixel is decoded (a small file can declare a
+/// huge image).
+fn decode_texture(png: &[u8]) -> Result<RgbaImage> {
+    let reader =
+        || image::ImageReader::with_format(std::io::Cursor::new(png), image::ImageFormat::Png);
+    let (w, h) = reader().into_dimensions().context("model texture")?;
+    if w > MAX_TEXTURE_SIDE || h > MAX_TEXTURE_SIDE {
+        bail!("model texture {w}x{h} is too large (at most {MAX_TEXTURE_SIDE} a side)");
+    }
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(MAX_TEXTURE_SIDE);
+    limits.max_image_height = Some(MAX_TEXTURE_SIDE);
+    // The decoded image and the decoder's own buffers.
+    limits.max_alloc = Some(3 * 4 * (w as u64) * (h as u64) + (1 << 20));
+    let mut r = reader();
+    r.limits(limits);
+    Ok(r.decode().context("model texture")?.to_rgba8())
 }

@@ -28,7 +28,7 @@ use super::rate::{PathSample, RateControl};
 use super::receiver::{receiver_pipeline, FromScreen, Inbound, ScreenCounters};
 pub use super::receiver::{Recorder, Screen, Shown};
 use super::report::{us, QuicFrames};
-pub use super::report::{CallReport, RecvTimes, SendTimes};
+pub use super::report::{CallReport, Ending, RecvTimes, SendTimes};
 pub use super::sender::Media;
 use super::sender::{coded_pipeline, sender_pipeline, Outgoing, SenderCounters, ToNet};
 use super::watch::{Phase, Watch};
@@ -228,7 +228,8 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
     let mut last_report = Instant::now();
     let started = Instant::now();
     let mut local_bye_at: Option<Instant> = None;
-    let mut closed_reason: Option<String> = None;
+    // How the link closed under us, if it did (before the peer's Bye).
+    let mut closed_reason: Option<Ending> = None;
     let mut peer_queue_ms = 0u32;
     report.lowest_target_kbps = user_kbps as f64;
     let mut user_kbps_now = user_kbps;
@@ -242,22 +243,28 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
         }
         if bye_sent && peer_done {
             ended = match (&local_error, peer_bye.is_some()) {
-                (Some(e), _) => format!("this side failed: {e}"),
+                (Some(e), _) => Ending::SideFailed(e.clone()),
                 (None, true)
                     if local_bye_at.is_some_and(|t| peer_bye.is_some_and(|(_, p)| p < t)) =>
                 {
-                    "the other side hung up".into()
+                    Ending::PeerHungUp
                 }
-                _ => "hung up".into(),
+                _ => Ending::HungUp,
             };
             break;
         }
         if let Some(r) = &closed_reason {
-            ended = format!("the link dropped: {r}");
+            ended = match &local_error {
+                Some(e) => Ending::SideFailed(e.clone()),
+                None => r.clone(),
+            };
             break;
         }
         if local_bye_at.is_some_and(|t| t.elapsed() > Duration::from_secs(15)) {
-            ended = "the other side did not answer the hang-up".into();
+            ended = match &local_error {
+                Some(e) => Ending::SideFailed(e.clone()),
+                None => Ending::HangUpUnanswered,
+            };
             break;
         }
         tokio::select! {
@@ -326,7 +333,7 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
                 Some(Ok(m)) => tracing::warn!("unexpected control message {m:?}"),
                 // After the peer's Bye its stream ends; the tick flushes what is on the way.
                 Some(Err(e)) if peer_bye.is_none() => {
-                    closed_reason = Some(conn.close_reason().map_or_else(|| e.to_string(), |r| r.to_string()));
+                    closed_reason = Some(conn.close_reason().map_or_else(|| Ending::LinkDropped(e.to_string()), |r| closed_by(&r, bye_sent)));
                 }
                 Some(Err(_)) => {}
                 None => {}
@@ -411,7 +418,7 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
                 if let Some(r) = conn.close_reason() {
                     // After the peer's Bye its close is the normal end; what is buffered still plays.
                     if peer_bye.is_none() {
-                        closed_reason = Some(r.to_string());
+                        closed_reason = Some(closed_by(&r, bye_sent));
                     }
                 }
             }
@@ -473,7 +480,7 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
         report.jitter_delay_ms = jb.stats.delay_ms;
         report.late_frames += jb.stats.late;
     }
-    conn.close(CLOSE_BYE.into(), b"bye");
+    conn.close(CLOSE_BYE.into(), BYE_REASON);
     reader.abort();
     setups.abort();
     controls.abort();
@@ -505,6 +512,28 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
     }
     report.ended = ended;
     Ok(report)
+}
+
+/// The reason a hang-up's close carries.
+const BYE_REASON: &[u8] = b"bye";
+
+/// How a call ends when its connection closes before the other side's Bye came: a peer that
+/// closes with the hang-up code hung up (its Bye crossed ours, or was lost with the stream);
+/// anything else is the link dropping.
+fn closed_by(r: &quinn::ConnectionError, bye_sent: bool) -> Ending {
+    match r {
+        // The code alone is not enough: quinn closes a dropped connection with code 0 too.
+        quinn::ConnectionError::ApplicationClosed(c)
+            if c.error_code == CLOSE_BYE.into() && c.reason.as_ref() == BYE_REASON =>
+        {
+            if bye_sent {
+                Ending::HungUp
+            } else {
+                Ending::PeerHungUp
+            }
+        }
+        _ => Ending::LinkDropped(r.to_string()),
+    }
 }
 
 /// The previous sample the live figures are differences from.
@@ -816,5 +845,32 @@ impl Outbox {
                 self.log.push(t);
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn closed(code: u32, reason: &'static [u8]) -> quinn::ConnectionError {
+        quinn::ConnectionError::ApplicationClosed(quinn::ApplicationClose {
+            error_code: code.into(),
+            reason: Bytes::from_static(reason),
+        })
+    }
+
+    #[test]
+    fn a_close_is_a_hang_up_only_with_the_hang_up_code_and_reason() {
+        assert_eq!(
+            closed_by(&closed(CLOSE_BYE, BYE_REASON), true),
+            Ending::HungUp
+        );
+        assert_eq!(
+            closed_by(&closed(CLOSE_BYE, BYE_REASON), false),
+            Ending::PeerHungUp
+        );
+        // A dropped connection (a caller that gave up pairing) closes with code 0, no reason.
+        assert!(closed_by(&closed(0, b""), false).failed());
+        assert!(closed_by(&quinn::ConnectionError::TimedOut, true).failed());
     }
 }

@@ -126,8 +126,23 @@ pub async fn listen(
     opts.stop = stop.unwrap_or(opts.stop);
     let l = Listener::bind(addr, &side.link)?;
     on_listening(l.addr, l.code);
-    let session = l.accept().await?;
-    call::run(session, io, opts).await
+    let started = Instant::now();
+    let session = tokio::select! {
+        s = l.accept() => s,
+        _ = hung_up(&opts.stop) => Err(anyhow::anyhow!("hung up before anyone called")),
+    };
+    match session {
+        Ok(s) => call::run(s, io, opts).await,
+        Err(e) => Ok(CallReport::no_peer(&e, started.elapsed().as_secs_f64())),
+    }
+}
+
+/// Resolves when `stop` is set (Ctrl-C, the app's hang-up): what a wait for the other side
+/// races against, so no wait outlasts the user's patience.
+async fn hung_up(stop: &AtomicBool) {
+    while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
 }
 
 /// Calls `addr` with `code` and runs the call.
@@ -141,8 +156,15 @@ pub async fn dial(
     let (io, mut opts) = io(side)?;
     opts.epoch = epoch.unwrap_or(opts.epoch);
     opts.stop = stop.unwrap_or(opts.stop);
-    let session = link::connect(code, addr, &side.link).await?;
-    call::run(session, io, opts).await
+    let started = Instant::now();
+    let session = tokio::select! {
+        s = link::connect(code, addr, &side.link) => s,
+        _ = hung_up(&opts.stop) => Err(anyhow::anyhow!("hung up while calling {addr}")),
+    };
+    match session {
+        Ok(s) => call::run(s, io, opts).await,
+        Err(e) => Ok(CallReport::no_peer(&e, started.elapsed().as_secs_f64())),
+    }
 }
 
 /// Two headless calls on 127.0.0.1 in this process, `a` listening and `b` calling, on one

@@ -16,7 +16,9 @@ use tokio::time::timeout;
 
 use super::control::{Control, VERSION};
 use super::impair::Impairment;
-use super::pairing::{fingerprint, Gate, PairingCode, Verdict, EXPORTER_LABEL};
+use super::pairing::{
+    fingerprint, proof_wait, Gate, PairingCode, Verdict, EXPORTER_LABEL, PROOF_RTTS,
+};
 use super::socket;
 
 pub const ALPN: &[u8] = b"facecall/1";
@@ -25,7 +27,12 @@ pub const CLOSE_BYE: u32 = 0;
 pub const CLOSE_WRONG_CODE: u32 = 1;
 pub const CLOSE_CODE_EXHAUSTED: u32 = 2;
 pub const CLOSE_PROTOCOL: u32 = 3;
-const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(5);
+/// The QUIC handshake's bound. Before it completes there is no round-trip measure; quinn's
+/// idle timeout ends a handshake that hears nothing, and this one that hears but never ends.
+const HANDSHAKE_LIMIT: Duration = Duration::from_secs(20);
+/// Callers greeted at once (quinn's own door holds `max_incoming` more): a caller who stays
+/// silent holds one place for at most its proof wait, and the real caller gets another.
+const MAX_GREETING: usize = 8;
 
 #[derive(Clone, Debug)]
 pub struct LinkConfig {
@@ -233,67 +240,50 @@ impl Listener {
         })
     }
 
-    /// Waits for the caller with the code. Wrong codes are refused and logged; after the
+    /// Waits for the caller with the code. Callers are greeted side by side (one slow or
+    /// silent caller does not hold the door); wrong codes are refused and logged; after the
     /// call is taken every later caller is refused at the QUIC level.
     pub async fn accept(mut self) -> Result<Session> {
+        let mut greeting = tokio::task::JoinSet::new();
         loop {
-            let Some(incoming) = self.endpoint.accept().await else {
-                bail!("the listening endpoint closed");
-            };
-            let remote = incoming.remote_address();
-            let conn = match incoming.accept() {
-                Ok(c) => match timeout(HANDSHAKE_TIMEOUT, c).await {
-                    Ok(Ok(c)) => c,
-                    Ok(Err(e)) => {
-                        tracing::warn!("handshake with {remote} failed: {e}");
-                        continue;
+            let greeted = tokio::select! {
+                incoming = self.endpoint.accept() => {
+                    let Some(incoming) = incoming else {
+                        bail!("the listening endpoint closed");
+                    };
+                    if greeting.len() >= MAX_GREETING {
+                        tracing::warn!("refused {}: {MAX_GREETING} callers at the door", incoming.remote_address());
+                        incoming.refuse();
+                    } else {
+                        greeting.spawn(greet(incoming));
                     }
-                    Err(_) => {
-                        tracing::warn!("handshake with {remote} timed out");
+                    continue;
+                }
+                Some(done) = greeting.join_next() => match done {
+                    Ok(g) => g,
+                    Err(e) => {
+                        tracing::warn!("a greeting ended: {e}");
                         continue;
                     }
                 },
+            };
+            let (remote, conn, mut send, recv, proof) = match greeted {
+                Ok(g) => g,
                 Err(e) => {
-                    tracing::warn!("refused {remote}: {e}");
+                    tracing::warn!("{e:#}");
                     continue;
                 }
             };
-            let hello = timeout(HANDSHAKE_TIMEOUT, async {
-                let (send, mut recv) = conn.accept_bi().await?;
-                let m = read_control(&mut recv).await?;
-                anyhow::Ok((send, recv, m))
-            })
-            .await;
-            let (mut send, recv, m) = match hello {
-                Ok(Ok(x)) => x,
-                Ok(Err(e)) => {
-                    tracing::warn!("{remote}: no pairing proof ({e})");
-                    conn.close(VarInt::from_u32(CLOSE_PROTOCOL), b"no pairing proof");
-                    continue;
-                }
-                Err(_) => {
-                    tracing::warn!("{remote}: no pairing proof within {HANDSHAKE_TIMEOUT:?}");
-                    conn.close(VarInt::from_u32(CLOSE_PROTOCOL), b"no pairing proof");
-                    continue;
-                }
-            };
-            let Some(Control::Hello { version, proof }) = m else {
-                conn.close(VarInt::from_u32(CLOSE_PROTOCOL), b"expected hello");
-                continue;
-            };
-            if version != VERSION {
-                conn.close(VarInt::from_u32(CLOSE_PROTOCOL), b"protocol version");
-                tracing::warn!("{remote}: protocol version {version}, ours {VERSION}");
-                continue;
-            }
             let mut ex = [0u8; 32];
             conn.export_keying_material(&mut ex, EXPORTER_LABEL, b"")
                 .map_err(|_| anyhow!("TLS exporter unavailable"))?;
             match self.gate.knock(&ex, &proof) {
                 Verdict::Accept => {
                     write_control(&mut send, &Control::Welcome).await?;
+                    // Those still at the door are dropped (closed), and everyone after the
+                    // caller is turned away at the QUIC level.
+                    greeting.abort_all();
                     let endpoint = self.endpoint.clone();
-                    // Everyone after the caller is turned away at the QUIC level.
                     tokio::spawn(async move {
                         while let Some(inc) = endpoint.accept().await {
                             tracing::warn!(
@@ -327,6 +317,80 @@ impl Listener {
     }
 }
 
+/// What a caller at the door has said: its connection, the control stream and its proof.
+type Greeted = (SocketAddr, Connection, SendStream, RecvStream, [u8; 32]);
+
+/// One caller at the door: the QUIC handshake, then its hello with the pairing proof,
+/// waited for as many round trips as QUIC's loss recovery may need (`proof_wait`).
+async fn greet(incoming: quinn::Incoming) -> Result<Greeted> {
+    let remote = incoming.remote_address();
+    let started = std::time::Instant::now();
+    let connecting = incoming
+        .accept()
+        .with_context(|| format!("refused {remote}"))?;
+    let conn = match timeout(HANDSHAKE_LIMIT, connecting).await {
+        Ok(Ok(c)) => c,
+        Ok(Err(e)) => bail!(
+            "handshake with {remote} failed after {}: {e}",
+            since(started)
+        ),
+        Err(_) => bail!(
+            "handshake with {remote} did not complete in {}",
+            since(started)
+        ),
+    };
+    let rtt = conn.rtt();
+    let wait = proof_wait(rtt);
+    let hello = timeout(wait, async {
+        let (send, mut recv) = conn.accept_bi().await?;
+        let m = read_control(&mut recv).await?;
+        anyhow::Ok((send, recv, m))
+    })
+    .await;
+    let (send, recv, m) = match hello {
+        Ok(Ok(x)) => x,
+        Ok(Err(e)) => {
+            conn.close(VarInt::from_u32(CLOSE_PROTOCOL), b"no pairing proof");
+            bail!("{remote}: no pairing proof ({e})");
+        }
+        Err(_) => {
+            conn.close(VarInt::from_u32(CLOSE_PROTOCOL), b"no pairing proof");
+            bail!("{remote}: no pairing proof in {}", tried(&conn, rtt, wait));
+        }
+    };
+    match m {
+        Some(Control::Hello { version, proof }) if version == VERSION => {
+            Ok((remote, conn, send, recv, proof))
+        }
+        Some(Control::Hello { version, .. }) => {
+            conn.close(VarInt::from_u32(CLOSE_PROTOCOL), b"protocol version");
+            bail!("{remote}: protocol version {version}, ours {VERSION}");
+        }
+        _ => {
+            conn.close(VarInt::from_u32(CLOSE_PROTOCOL), b"expected hello");
+            bail!("{remote}: its first message was not a hello");
+        }
+    }
+}
+
+/// Seconds since `t`, for messages.
+fn since(t: std::time::Instant) -> String {
+    format!("{:.1} s", t.elapsed().as_secs_f64())
+}
+
+/// How long a wait on `conn` lasted, the round trip it was counted in, and what QUIC lost
+/// meanwhile, for messages.
+fn tried(conn: &Connection, rtt: Duration, wait: Duration) -> String {
+    format!(
+        "{:.1} s ({PROOF_RTTS} round trips of {} ms, within {}..{} s; QUIC resent {} lost packets)",
+        wait.as_secs_f64(),
+        rtt.as_millis(),
+        super::pairing::PROOF_WAIT_MIN.as_secs(),
+        super::pairing::PROOF_WAIT_MAX.as_secs(),
+        conn.stats().path.lost_packets
+    )
+}
+
 /// Calls the listener at `addr` that gave out `code`.
 pub async fn connect(code: &PairingCode, addr: SocketAddr, cfg: &LinkConfig) -> Result<Session> {
     let mut tls = rustls::ClientConfig::builder_with_provider(provider())
@@ -358,8 +422,11 @@ pub async fn connect(code: &PairingCode, addr: SocketAddr, cfg: &LinkConfig) -> 
     let connecting = endpoint
         .connect_with(client, addr, "facecall")
         .with_context(|| format!("cannot call {addr}"))?;
-    let conn = match timeout(Duration::from_secs(10), connecting).await {
-        Err(_) => bail!("no answer from {addr} within 10 s"),
+    let started = std::time::Instant::now();
+    let conn = match timeout(HANDSHAKE_LIMIT, connecting).await {
+        Err(_) | Ok(Err(quinn::ConnectionError::TimedOut)) => {
+            bail!("no answer from {addr} in {}", since(started))
+        }
         Ok(Err(e)) => return Err(refusal(e, addr)),
         Ok(Ok(c)) => c,
     };
@@ -375,7 +442,9 @@ pub async fn connect(code: &PairingCode, addr: SocketAddr, cfg: &LinkConfig) -> 
         },
     )
     .await?;
-    let reply = timeout(HANDSHAKE_TIMEOUT, read_control(&mut recv)).await;
+    let rtt = conn.rtt();
+    let wait = proof_wait(rtt);
+    let reply = timeout(wait, read_control(&mut recv)).await;
     match reply {
         Ok(Ok(Some(Control::Welcome))) => Ok(Session {
             endpoint,
@@ -389,7 +458,10 @@ pub async fn connect(code: &PairingCode, addr: SocketAddr, cfg: &LinkConfig) -> 
             Some(r) => Err(refusal(r, addr)),
             None => Err(e),
         },
-        Err(_) => bail!("{addr} did not answer the pairing proof within {HANDSHAKE_TIMEOUT:?}"),
+        Err(_) => bail!(
+            "{addr} did not answer the pairing proof in {}",
+            tried(&conn, rtt, wait)
+        ),
     }
 }
 

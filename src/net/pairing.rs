@@ -11,6 +11,7 @@
 //! gets that many tries at 2^32, and a forged certificate needs a 64-bit prefix collision.
 
 use std::fmt;
+use std::time::Duration;
 
 use ring::{digest, hmac};
 use thiserror::Error;
@@ -138,6 +139,20 @@ impl fmt::Display for PairingCode {
     }
 }
 
+/// Round trips one side waits for the other's pairing message once QUIC is up. QUIC resends
+/// what is lost after its probe timeout (a few round trips), doubling it each time, so a
+/// message that is lost three times running (1 in 125 over a path losing 20 %) arrives after
+/// some 30 round trips: the wait is counted in them, not in seconds.
+pub const PROOF_RTTS: u32 = 64;
+pub const PROOF_WAIT_MIN: Duration = Duration::from_secs(5);
+pub const PROOF_WAIT_MAX: Duration = Duration::from_secs(60);
+
+/// How long to wait for the pairing proof or its answer on a path of round trip `rtt`.
+pub fn proof_wait(rtt: Duration) -> Duration {
+    rtt.saturating_mul(PROOF_RTTS)
+        .clamp(PROOF_WAIT_MIN, PROOF_WAIT_MAX)
+}
+
 /// The listener's door: one caller, who must prove the code; everyone else is turned away.
 #[derive(Debug)]
 pub struct Gate {
@@ -252,6 +267,15 @@ mod tests {
             "a wrong secret"
         );
         assert!(!c.verify(&exporter, &p[..31]));
+    }
+
+    #[test]
+    fn the_proof_wait_is_counted_in_round_trips_within_bounds() {
+        let ms = Duration::from_millis;
+        assert_eq!(proof_wait(ms(1)), PROOF_WAIT_MIN, "loopback: the floor");
+        assert_eq!(proof_wait(ms(300)), ms(300) * PROOF_RTTS);
+        assert_eq!(proof_wait(Duration::from_secs(5)), PROOF_WAIT_MAX);
+        assert_eq!(proof_wait(Duration::MAX), PROOF_WAIT_MAX);
     }
 
     #[test]

@@ -135,6 +135,10 @@ pub(super) fn receiver_pipeline(
 ) -> Result<Vec<RecvTimes>> {
     let mut dec: Option<Decoder> = None;
     let mut last_index: Option<u64> = None;
+    // The first shown frame's capture index and when it was shown: what later indices are
+    // believed against.
+    let mut first_shown: Option<(u64, u64)> = None;
+    let mut unbelieved = 0u64;
     let mut times = Vec::new();
     let mut bad_run = 0u32;
     let mut lead_lost = 0u64;
@@ -178,7 +182,19 @@ pub(super) fn receiver_pipeline(
                         // Only possible after guessing a lost frame's index: keep the count.
                         continue;
                     }
-                    for i in l + 1..index {
+                    let reach = first_shown.map_or(index, |(f, t)| {
+                        reachable_index(f, us(epoch).saturating_sub(t), d.setup.fps())
+                    });
+                    let held_to = index.min(reach).max(l + 1);
+                    if held_to < index {
+                        if unbelieved == 0 {
+                            tracing::warn!(
+                                "the other side's capture index jumped to {index}, past the {reach} its clock allows: not held frame by frame"
+                            );
+                        }
+                        unbelieved += index - held_to;
+                    }
+                    for i in l + 1..held_to {
                         counters.skipped.fetch_add(1, Ordering::Relaxed);
                         screen.show(
                             &d.hold(),
@@ -192,6 +208,9 @@ pub(super) fn receiver_pipeline(
                 }
                 if last_index.is_none() && lead_lost == 0 {
                     counters.first_index.store(index, Ordering::Relaxed);
+                }
+                if first_shown.is_none() {
+                    first_shown = Some((index, us(epoch)));
                 }
                 last_index = Some(index);
                 let decoding = us(epoch);
@@ -252,6 +271,19 @@ pub(super) fn receiver_pipeline(
     Ok(times)
 }
 
+/// Seconds of frames a peer's capture index may run ahead of the time since its first frame
+/// was shown here (its frames' jitter, a burst after a stall).
+const INDEX_SLACK_S: f64 = 2.0;
+
+/// The highest capture index a peer can have reached `elapsed_us` after its frame `first`
+/// was shown, capturing at most `fps` frames a second. A gap past it is no run of frames the
+/// sender skipped but a claim (a hostile or broken packet), and is not held frame by frame:
+/// a recording never runs ahead of the clock by more than the slack.
+pub(super) fn reachable_index(first: u64, elapsed_us: u64, fps: f64) -> u64 {
+    let frames = (elapsed_us as f64 / 1e6 + INDEX_SLACK_S) * fps.max(0.0);
+    first.saturating_add(frames.ceil().min(u64::MAX as f64) as u64)
+}
+
 /// Frames that never came, at capture indices `range`: the last good picture, counted.
 fn show_lost(
     screen: &mut dyn Screen,
@@ -271,4 +303,17 @@ fn show_lost(
         )?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_capture_index_is_believed_only_as_far_as_the_clock_reaches() {
+        // 25 fps, 4 s after frame 100 was shown: 6 s of frames at most.
+        assert_eq!(reachable_index(100, 4_000_000, 25.0), 250);
+        assert_eq!(reachable_index(0, 0, 25.0), 50, "the slack alone");
+        assert_eq!(reachable_index(u64::MAX - 3, u64::MAX, 1000.0), u64::MAX);
+    }
 }

@@ -78,19 +78,79 @@ pub struct CallReport {
     /// What the peer reported of our frames: (played, lost, late).
     pub peer_view: (u64, u64, u64),
     pub seconds: f64,
-    /// How the call ended, in words.
-    pub ended: String,
+    /// How the call ended (in words in the JSON line, beside `failed`).
+    pub ended: Ending,
     #[serde(skip)]
     pub send_times: Vec<SendTimes>,
     #[serde(skip)]
     pub recv_times: Vec<RecvTimes>,
 }
 
+/// How a call ended. A hang-up, ours or theirs, is a call that worked; the rest are failures,
+/// each with its own exit code for scripts (`facecall call`; 1 stays bad input, 2 bad usage).
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub enum Ending {
+    #[default]
+    HungUp,
+    PeerHungUp,
+    /// We hung up and the other side did not confirm it in time: ours was still a hang-up.
+    HangUpUnanswered,
+    /// The call never started: no answer, refused, pairing failed, or nobody called.
+    NoPeer(String),
+    LinkDropped(String),
+    /// This side's camera, analysis or coder failed.
+    SideFailed(String),
+}
+
+impl Ending {
+    pub fn failed(&self) -> bool {
+        self.exit_code() != 0
+    }
+
+    pub fn exit_code(&self) -> i32 {
+        match self {
+            Ending::HungUp | Ending::PeerHungUp | Ending::HangUpUnanswered => 0,
+            Ending::NoPeer(_) => 3,
+            Ending::LinkDropped(_) => 4,
+            Ending::SideFailed(_) => 5,
+        }
+    }
+}
+
+impl std::fmt::Display for Ending {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Ending::HungUp => write!(f, "hung up"),
+            Ending::PeerHungUp => write!(f, "the other side hung up"),
+            Ending::HangUpUnanswered => write!(f, "the other side did not answer the hang-up"),
+            Ending::NoPeer(e) => write!(f, "the call did not go through: {e}"),
+            Ending::LinkDropped(e) => write!(f, "the link dropped: {e}"),
+            Ending::SideFailed(e) => write!(f, "this side failed: {e}"),
+        }
+    }
+}
+
+impl serde::Serialize for Ending {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.collect_str(self)
+    }
+}
+
 impl CallReport {
+    /// The report of a call that never started.
+    pub fn no_peer(e: &anyhow::Error, seconds: f64) -> Self {
+        Self {
+            ended: Ending::NoPeer(format!("{e:#}")),
+            seconds,
+            ..Default::default()
+        }
+    }
+
     /// The contract's JSON stats line.
     pub fn json_line(&self) -> String {
         let mut v = serde_json::to_value(self).unwrap_or_default();
         if let Some(o) = v.as_object_mut() {
+            o.insert("failed".into(), serde_json::json!(self.ended.failed()));
             for k in [
                 "kbps_media",
                 "kbps_wire",
