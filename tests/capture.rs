@@ -1,5 +1,7 @@
 //! Frame sources against the shared clips and against synthetic files with known answers.
 
+mod require;
+
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
@@ -55,7 +57,7 @@ fn open_err(path: &Path) -> String {
 fn every_clip_opens_and_its_frame_count_matches_the_file_size() {
     let clips = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/clips");
     let Ok(dir) = std::fs::read_dir(&clips) else {
-        eprintln!("skipped: {} is absent", clips.display());
+        require::missing(&format!("{} is absent", clips.display()));
         return;
     };
     let mut paths: Vec<PathBuf> = dir

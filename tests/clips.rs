@@ -1,6 +1,8 @@
 //! Regression tests on the real clips of ../shared/data (skipped, with a reason, where absent):
 //! the localization bars, and background compensation of a synthetic pan/tilt with known angles.
 
+mod require;
+
 use facecall::analysis::camera::{
     estimate_rotation, mean_residual_motion, simulate_rotation, CameraIntrinsics,
 };
@@ -18,7 +20,7 @@ fn data() -> Option<PathBuf> {
     if d.join("clips").is_dir() {
         Some(d)
     } else {
-        eprintln!("skipping: ../shared/data is absent");
+        require::missing("../shared/data is absent");
         None
     }
 }
@@ -282,7 +284,7 @@ fn gpu_and_cpu_paths_give_the_same_windows() {
     let ctx = match facecall::gpu::GpuContext::new(true) {
         Ok(c) => c,
         Err(e) => {
-            eprintln!("skipping: no software adapter ({e})");
+            require::missing(&format!("no software adapter ({e})"));
             return;
         }
     };

@@ -1,6 +1,8 @@
 //! Haar-cascade face detector on real stills and clips (`../shared/data`), plus the negative and
 //! error cases. Data-driven tests skip, with a printed reason, where the data is absent.
 
+mod require;
+
 use facecall::analysis::detect::{detect_faces, Cascade, DetectParams, Detection};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -10,7 +12,7 @@ fn data_dir() -> Option<PathBuf> {
     if d.is_dir() {
         Some(d)
     } else {
-        eprintln!("skipping: {} is absent", d.display());
+        require::missing(&format!("{} is absent", d.display()));
         None
     }
 }

@@ -7,6 +7,8 @@
 //! 0..1); projections relative 1e-4; morphology, median, grow and CCL labels exact, CCL
 //! centroids 1e-3; frame difference <= 0.1 % differing pixels.
 
+mod require;
+
 use std::fmt::Debug;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, OnceLock};
@@ -26,16 +28,13 @@ fn gpu() -> Option<&'static GpuKernels> {
         let ctx = match GpuContext::new(true) {
             Ok(c) => Arc::new(c),
             Err(e) => {
-                eprintln!("no software adapter: {e}");
+                require::missing(&format!("no software adapter ({e})"));
                 return None;
             }
         };
         eprintln!("{}", ctx.describe());
         Some(GpuKernels::new(ctx).expect("pipelines compile on lavapipe"))
     });
-    if k.is_none() {
-        println!("skipping: no software adapter");
-    }
     k.as_ref()
 }
 
@@ -282,7 +281,7 @@ fn rgba_of(w: u32, h: u32, frame: &[u8]) -> Vec<u8> {
 
 fn real_frames(count: usize) -> Option<(u32, u32, Vec<Vec<u8>>)> {
     let Some(dir) = data_dir() else {
-        println!("note: ../shared/data absent, real-frame cases skipped");
+        require::missing("../shared/data is absent: the real-frame cases");
         return None;
     };
     y4m_frames(&dir.join("foreman_cif.y4m"), count)

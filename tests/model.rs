@@ -2,6 +2,8 @@
 //! global pose, the local adaptation on a rendered face with known deformation (Experiment
 //! II), enrollment from video, and the renderer against its CPU twin.
 
+mod require;
+
 mod common;
 
 use std::collections::BTreeMap;
@@ -339,7 +341,7 @@ fn renderer_matches_its_cpu_twin() {
     let ctx = match facecall::gpu::GpuContext::new(true) {
         Ok(c) => std::sync::Arc::new(c),
         Err(e) => {
-            println!("skipping: no software adapter ({e})");
+            require::missing(&format!("no software adapter ({e})"));
             return;
         }
     };

@@ -2,6 +2,8 @@
 //! rendered in front and side view, enrolled, and the built model compared with the head's
 //! own 3-D landmarks and surface; plus LMCT on synthetic curves and bad inputs.
 
+mod require;
+
 use std::path::Path;
 use std::time::Instant;
 
@@ -42,7 +44,9 @@ struct Head {
 fn load_james() -> Option<Head> {
     let dir = Path::new(DATA);
     if !dir.join("james.obj").exists() {
-        println!("SKIP: {DATA} is absent (the shared test data is not checked out)");
+        require::missing(&format!(
+            "{DATA} is absent (the shared test data is not checked out)"
+        ));
         return None;
     }
     let text = std::fs::read_to_string(dir.join("james.obj")).expect("james.obj reads");

@@ -401,6 +401,11 @@ mod tests {
     #[test]
     fn x264_hits_small_target() {
         if !available(Baseline::X264) {
+            // .ci/run installs ffmpeg and sets this: there a skip would hide the test.
+            assert!(
+                std::env::var_os("FACECALL_REQUIRE_ALL").is_none_or(|v| v == "0"),
+                "ffmpeg with libx264 is not available, and FACECALL_REQUIRE_ALL is set"
+            );
             eprintln!("skipping x264_hits_small_target: ffmpeg with libx264 not available");
             return;
         }
