@@ -126,10 +126,21 @@ pub async fn listen(
     opts.stop = stop.unwrap_or(opts.stop);
     let l = Listener::bind(addr, &side.link)?;
     on_listening(l.addr, l.code);
+    paired_call(l.accept(), "hung up before anyone called", io, opts).await
+}
+
+/// Runs the call on the session `pairing` gives. A pairing that fails, or that the user hangs
+/// up on (`cancelled` says how), ends it as a call that never went through, with its report.
+async fn paired_call(
+    pairing: impl std::future::Future<Output = Result<link::Session>>,
+    cancelled: &str,
+    io: CallIo,
+    opts: CallOptions,
+) -> Result<CallReport> {
     let started = Instant::now();
     let session = tokio::select! {
-        s = l.accept() => s,
-        _ = hung_up(&opts.stop) => Err(anyhow::anyhow!("hung up before anyone called")),
+        s = pairing => s,
+        _ = hung_up(&opts.stop) => Err(anyhow::anyhow!("{cancelled}")),
     };
     match session {
         Ok(s) => call::run(s, io, opts).await,
@@ -156,15 +167,8 @@ pub async fn dial(
     let (io, mut opts) = io(side)?;
     opts.epoch = epoch.unwrap_or(opts.epoch);
     opts.stop = stop.unwrap_or(opts.stop);
-    let started = Instant::now();
-    let session = tokio::select! {
-        s = link::connect(code, addr, &side.link) => s,
-        _ = hung_up(&opts.stop) => Err(anyhow::anyhow!("hung up while calling {addr}")),
-    };
-    match session {
-        Ok(s) => call::run(s, io, opts).await,
-        Err(e) => Ok(CallReport::no_peer(&e, started.elapsed().as_secs_f64())),
-    }
+    let cancelled = format!("hung up while calling {addr}");
+    paired_call(link::connect(code, addr, &side.link), &cancelled, io, opts).await
 }
 
 /// Two headless calls on 127.0.0.1 in this process, `a` listening and `b` calling, on one
