@@ -14,6 +14,7 @@ use crate::gpu::kernels::{BlendParams, WarpSample};
 
 /// Largest frame side the decoder accepts.
 pub const MAX_SIDE: u32 = 4096;
+const MAX_DIM: usize = 200_000;
 /// Highest frame rate a stream may declare: a bound on every count derived from time (the
 /// decoder's tail, a day's frames).
 pub const MAX_FPS: f64 = 1000.0;
@@ -39,7 +40,6 @@ pub fn check_rate_and_count(fps_num: u32, fps_den: u32, frames: u32) -> Result<(
     }
     Ok(())
 }
-const MAX_DIM: usize = 200_000;
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct AreaCoder {

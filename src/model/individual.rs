@@ -218,9 +218,8 @@ fn decode_texture(png: &[u8]) -> Result<RgbaImage> {
         bail!("model texture {w}x{h} is too large (at most {MAX_TEXTURE_SIDE} a side)");
     }
     let mut limits = image::Limits::default();
-    limits.max_image_width = Some(MAX_TEXTURE_SIDE);
-    limits.max_image_height = Some(MAX_TEXTURE_SIDE);
-    // The decoded image and the decoder's own buffers.
+    // The decoded image and the decoder's own buffers: a stream that grows past what its
+    // header declared stops there.
     limits.max_alloc = Some(3 * 4 * (w as u64) * (h as u64) + (1 << 20));
     let mut r = reader();
     r.limits(limits);

@@ -138,7 +138,7 @@ pub(super) fn receiver_pipeline(
     // The first shown frame's capture index and when it was shown: what later indices are
     // believed against.
     let mut first_shown: Option<(u64, u64)> = None;
-    let mut unbelieved = 0u64;
+    let mut warned_of_jump = false;
     let mut times = Vec::new();
     let mut bad_run = 0u32;
     let mut lead_lost = 0u64;
@@ -186,13 +186,11 @@ pub(super) fn receiver_pipeline(
                         reachable_index(f, us(epoch).saturating_sub(t), d.setup.fps())
                     });
                     let held_to = index.min(reach).max(l + 1);
-                    if held_to < index {
-                        if unbelieved == 0 {
-                            tracing::warn!(
-                                "the other side's capture index jumped to {index}, past the {reach} its clock allows: not held frame by frame"
-                            );
-                        }
-                        unbelieved += index - held_to;
+                    if held_to < index && !warned_of_jump {
+                        warned_of_jump = true;
+                        tracing::warn!(
+                            "the other side's capture index jumped to {index}, past the {reach} its clock allows: not held frame by frame"
+                        );
                     }
                     for i in l + 1..held_to {
                         counters.skipped.fetch_add(1, Ordering::Relaxed);
