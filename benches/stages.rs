@@ -163,5 +163,33 @@ fn stages(c: &mut Criterion) {
     }
 }
 
-criterion_group!(benches, stages);
+/// The face-mesh network on one 192×192 crop (CPU, this thread), and the crop's resampling.
+fn face_mesh_net(c: &mut Criterion) {
+    use facecall::analysis::landmark_net::{crop, FaceMeshNet, Roi, INPUT};
+    let Ok(net) = FaceMeshNet::embedded() else {
+        return;
+    };
+    let input: Vec<f32> = (0..INPUT * INPUT * 3)
+        .map(|i| ((i * 37) % 255) as f32 / 255.0)
+        .collect();
+    let (w, h) = (640u32, 480u32);
+    let spec = common::FaceSpec {
+        cx: 320.0,
+        cy: 240.0,
+        rx: 95.0,
+    };
+    let (rgba, _) = common::draw_face(w, h, &spec, 1);
+    let roi = Roi {
+        cx: 320.0,
+        cy: 240.0,
+        size: 300.0,
+        angle: 0.1,
+    };
+    let mut g = c.benchmark_group("face_mesh_net");
+    g.bench_function("infer", |b| b.iter(|| net.infer(&input)));
+    g.bench_function("crop", |b| b.iter(|| crop(&rgba, w, h, &roi)));
+    g.finish();
+}
+
+criterion_group!(benches, face_mesh_net, stages);
 criterion_main!(benches);

@@ -4,6 +4,7 @@
 //! (sizes, offsets, every operator's shapes), so running a loaded graph cannot go out of
 //! bounds.
 
+use super::kernels;
 use anyhow::{bail, ensure, Context, Result};
 use serde::Deserialize;
 
@@ -52,32 +53,37 @@ pub struct Shape {
 }
 
 impl Shape {
-    fn len(&self) -> usize {
+    pub(super) fn len(&self) -> usize {
         self.h * self.w * self.c
     }
 }
 
+/// A convolution's weights and geometry (regular or depthwise).
+#[derive(Clone, Debug)]
+pub(super) struct Kernel {
+    /// Regular: [ky][kx][in][out] (transposed from TFLite's [out][ky][kx][in], so the weights
+    /// are the right-hand matrix of the im2col product). Depthwise: [ky][kx][c].
+    pub w: Vec<f32>,
+    pub b: Vec<f32>,
+    pub k: usize,
+    pub stride: usize,
+    /// Zero padding before the first row and column.
+    pub pad: (usize, usize),
+}
+
 #[derive(Clone, Debug)]
 enum Op {
-    /// Weights stored [ky][kx][in][out] (transposed from TFLite's [out][ky][kx][in] so the
-    /// innermost loop runs over contiguous output channels).
+    /// A regular convolution; `fuse` folds a following residual add and PReLU into it.
     Conv {
         x: usize,
-        w: Vec<f32>,
-        b: Vec<f32>,
-        k: usize,
-        stride: usize,
-        pad: (usize, usize),
+        kernel: Kernel,
+        residual: Option<usize>,
+        prelu: Option<Vec<f32>>,
         out: usize,
     },
-    /// Weights [ky][kx][c].
     DwConv {
         x: usize,
-        w: Vec<f32>,
-        b: Vec<f32>,
-        k: usize,
-        stride: usize,
-        pad: (usize, usize),
+        kernel: Kernel,
         out: usize,
     },
     Prelu {
@@ -104,6 +110,35 @@ enum Op {
     },
 }
 
+impl Op {
+    fn output(&self) -> usize {
+        match *self {
+            Op::Conv { out, .. }
+            | Op::DwConv { out, .. }
+            | Op::Prelu { out, .. }
+            | Op::Add { out, .. }
+            | Op::MaxPool { out, .. }
+            | Op::PadChannels { out, .. } => out,
+        }
+    }
+
+    fn inputs(&self) -> Vec<usize> {
+        match *self {
+            Op::Conv {
+                x,
+                residual: Some(r),
+                ..
+            } => vec![x, r],
+            Op::Conv { x, .. }
+            | Op::DwConv { x, .. }
+            | Op::Prelu { x, .. }
+            | Op::MaxPool { x, .. }
+            | Op::PadChannels { x, .. } => vec![x],
+            Op::Add { a, b, .. } => vec![a, b],
+        }
+    }
+}
+
 /// A loaded graph.
 #[derive(Clone, Debug)]
 pub struct Graph {
@@ -111,6 +146,9 @@ pub struct Graph {
     shapes: Vec<Shape>,
     input: usize,
     outputs: Vec<usize>,
+    /// The index of the last operator reading each tensor (`usize::MAX` for the graph's
+    /// input and outputs, which are never overwritten).
+    last_use: Vec<usize>,
 }
 
 fn f16_to_f32(h: u16) -> f32 {
@@ -242,11 +280,15 @@ impl Graph {
                         }
                         let op = Op::Conv {
                             x,
-                            w: t,
-                            b,
-                            k,
-                            stride: d.stride,
-                            pad: (ph, pw),
+                            kernel: Kernel {
+                                w: t,
+                                b,
+                                k,
+                                stride: d.stride,
+                                pad: (ph, pw),
+                            },
+                            residual: None,
+                            prelu: None,
                             out: d.output,
                         };
                         (op, Shape { h: oh, w: ow, c: o })
@@ -257,11 +299,13 @@ impl Graph {
                         );
                         let op = Op::DwConv {
                             x,
-                            w,
-                            b,
-                            k,
-                            stride: d.stride,
-                            pad: (ph, pw),
+                            kernel: Kernel {
+                                w,
+                                b,
+                                k,
+                                stride: d.stride,
+                                pad: (ph, pw),
+                            },
                             out: d.output,
                         };
                         (
@@ -357,15 +401,26 @@ impl Graph {
             );
             out.push(o);
         }
-        let shapes = shapes
+        let shapes: Vec<Shape> = shapes
             .into_iter()
             .map(|s| s.unwrap_or(Shape { h: 0, w: 0, c: 0 }))
             .collect();
+        let ops = fuse(ops, &out, shapes.len());
+        let mut last_use = vec![0; shapes.len()];
+        for (n, op) in ops.iter().enumerate() {
+            for t in op.inputs() {
+                last_use[t] = n;
+            }
+        }
+        for &t in out.iter().chain([&input]) {
+            last_use[t] = usize::MAX;
+        }
         Ok(Graph {
             ops,
             shapes,
             input,
             outputs: out,
+            last_use,
         })
     }
 
@@ -381,79 +436,85 @@ impl Graph {
             input.len(),
             self.input_shape().len()
         );
+        thread_local! {
+            static BUFFERS: std::cell::RefCell<kernels::Buffers> = Default::default();
+        }
+        BUFFERS.with_borrow_mut(|bufs| self.run_with(input, bufs))
+    }
+
+    fn run_with(&self, input: &[f32], bufs: &mut kernels::Buffers) -> Result<Vec<Vec<f32>>> {
         let mut vals: Vec<Vec<f32>> = vec![Vec::new(); self.shapes.len()];
-        vals[self.input] = input.to_vec();
-        for op in &self.ops {
+        let mut x0 = bufs.get(input.len(), 0.0);
+        x0.copy_from_slice(input);
+        vals[self.input] = x0;
+        for (n, op) in self.ops.iter().enumerate() {
+            let so = self.shapes[op.output()];
             let (out, v) = match op {
                 Op::Conv {
                     x,
-                    w,
-                    b,
-                    k,
-                    stride,
-                    pad,
+                    kernel,
+                    residual,
+                    prelu,
                     out,
-                } => (
-                    *out,
-                    conv(
-                        &vals[*x],
-                        self.shapes[*x],
-                        self.shapes[*out],
-                        w,
-                        b,
-                        *k,
-                        *stride,
-                        *pad,
-                    ),
-                ),
-                Op::DwConv {
-                    x,
-                    w,
-                    b,
-                    k,
-                    stride,
-                    pad,
-                    out,
-                } => (
-                    *out,
-                    dwconv(
-                        &vals[*x],
-                        self.shapes[*x],
-                        self.shapes[*out],
-                        w,
-                        b,
-                        *k,
-                        *stride,
-                        *pad,
-                    ),
-                ),
+                } => {
+                    let mut y = match *residual {
+                        Some(r) if self.last_use[r] == n && r != *x => std::mem::take(&mut vals[r]),
+                        Some(r) => {
+                            let mut y = bufs.get(so.len(), 0.0);
+                            y.copy_from_slice(&vals[r]);
+                            y
+                        }
+                        None => bufs.get(so.len(), 0.0),
+                    };
+                    kernels::add_bias(&mut y, &kernel.b);
+                    kernels::conv_acc(&vals[*x], self.shapes[*x], so, kernel, &mut y, bufs);
+                    if let Some(alpha) = prelu {
+                        kernels::prelu(&mut y, alpha);
+                    }
+                    (*out, y)
+                }
+                Op::DwConv { x, kernel, out } => {
+                    let mut y = bufs.get(so.len(), 0.0);
+                    kernels::dwconv(&vals[*x], self.shapes[*x], so, kernel, &mut y);
+                    (*out, y)
+                }
                 Op::Prelu { x, alpha, out } => {
-                    let c = alpha.len();
-                    let v = vals[*x]
-                        .iter()
-                        .enumerate()
-                        .map(|(i, &v)| if v >= 0.0 { v } else { alpha[i % c] * v })
-                        .collect();
+                    let mut v = take_or_copy(&mut vals, *x, self.last_use[*x] == n, bufs);
+                    kernels::prelu(&mut v, alpha);
                     (*out, v)
                 }
                 Op::Add { a, b, out } => {
-                    let v = vals[*a].iter().zip(&vals[*b]).map(|(p, q)| p + q).collect();
+                    let (a, b) = if self.last_use[*a] != n && self.last_use[*b] == n {
+                        (*b, *a)
+                    } else {
+                        (*a, *b)
+                    };
+                    let mut v = take_or_copy(&mut vals, a, self.last_use[a] == n && a != b, bufs);
+                    for (p, &q) in v.iter_mut().zip(&vals[b]) {
+                        *p += q;
+                    }
                     (*out, v)
                 }
-                Op::MaxPool { x, k, stride, out } => (
-                    *out,
-                    maxpool(&vals[*x], self.shapes[*x], self.shapes[*out], *k, *stride),
-                ),
+                Op::MaxPool { x, k, stride, out } => {
+                    let mut y = bufs.get(so.len(), f32::NEG_INFINITY);
+                    kernels::maxpool(&vals[*x], self.shapes[*x], so, *k, *stride, &mut y);
+                    (*out, y)
+                }
                 Op::PadChannels { x, before, out } => {
-                    let (si, so) = (self.shapes[*x], self.shapes[*out]);
-                    let mut v = vec![0f32; so.len()];
+                    let si = self.shapes[*x];
+                    let mut v = bufs.get(so.len(), 0.0);
                     for (p, src) in vals[*x].chunks_exact(si.c).enumerate() {
                         v[p * so.c + before..p * so.c + before + si.c].copy_from_slice(src);
                     }
                     (*out, v)
                 }
             };
-            vals[out] = v;
+            for t in op.inputs() {
+                if self.last_use[t] == n {
+                    bufs.put(std::mem::take(&mut vals[t]));
+                }
+            }
+            bufs.put(std::mem::replace(&mut vals[out], v));
         }
         Ok(self
             .outputs
@@ -463,106 +524,92 @@ impl Graph {
     }
 }
 
-/// Input pixel for output position `o`, kernel tap `t`: None in the zero padding.
-#[inline]
-fn tap(o: usize, t: usize, stride: usize, pad: usize, n: usize) -> Option<usize> {
-    (o * stride + t).checked_sub(pad).filter(|&i| i < n)
+/// A tensor's values for an operator to overwrite: moved out when nothing reads it later.
+fn take_or_copy(
+    vals: &mut [Vec<f32>],
+    t: usize,
+    last: bool,
+    bufs: &mut kernels::Buffers,
+) -> Vec<f32> {
+    if last {
+        std::mem::take(&mut vals[t])
+    } else {
+        let mut v = bufs.get(vals[t].len(), 0.0);
+        v.copy_from_slice(&vals[t]);
+        v
+    }
 }
 
-/// The loop both convolutions share: each output pixel starts at the bias, then `mac` adds
-/// every in-bounds kernel tap (the input pixel, the tap's `per_tap` weights).
-#[allow(clippy::too_many_arguments)]
-fn convolve(
-    x: &[f32],
-    si: Shape,
-    so: Shape,
-    w: &[f32],
-    b: &[f32],
-    k: usize,
-    stride: usize,
-    pad: (usize, usize),
-    per_tap: usize,
-    mac: impl Fn(&mut [f32], &[f32], &[f32]),
-) -> Vec<f32> {
-    let mut y = vec![0f32; so.len()];
-    for oy in 0..so.h {
-        for ox in 0..so.w {
-            let acc = &mut y[(oy * so.w + ox) * so.c..][..so.c];
-            acc.copy_from_slice(b);
-            for ky in 0..k {
-                let Some(iy) = tap(oy, ky, stride, pad.0, si.h) else {
-                    continue;
-                };
-                for kx in 0..k {
-                    let Some(ix) = tap(ox, kx, stride, pad.1, si.w) else {
-                        continue;
-                    };
-                    let px = &x[(iy * si.w + ix) * si.c..][..si.c];
-                    mac(acc, px, &w[(ky * k + kx) * per_tap..][..per_tap]);
+/// Folds each `conv → add(residual) → PReLU` chain (or `conv → PReLU`, `conv → add`) into
+/// the convolution, which then runs where the chain's last operator was, when the residual is
+/// ready: two passes over the activation saved per block. A link is folded only when its
+/// tensor has that one reader and is no graph output, and only in a graph where every tensor
+/// is written once (anything else runs as the file says).
+fn fuse(ops: Vec<Op>, outputs: &[usize], tensors: usize) -> Vec<Op> {
+    let mut writers = vec![0usize; tensors];
+    let mut readers = vec![0usize; tensors];
+    let mut reader = vec![0usize; tensors];
+    for (i, op) in ops.iter().enumerate() {
+        writers[op.output()] += 1;
+        for t in op.inputs() {
+            readers[t] += 1;
+            reader[t] = i;
+        }
+    }
+    for &o in outputs {
+        readers[o] += 2;
+    }
+    if writers.iter().any(|&w| w > 1) {
+        return ops;
+    }
+    let mut slots: Vec<Option<Op>> = ops.into_iter().map(Some).collect();
+    for i in 0..slots.len() {
+        let Some(Op::Conv {
+            out,
+            residual: None,
+            prelu: None,
+            ..
+        }) = slots[i]
+        else {
+            continue;
+        };
+        let (mut end, mut at, mut residual, mut alpha) = (out, i, None, None);
+        let mut folded = Vec::new();
+        // The one later operator reading `t`, if `t` has just that reader.
+        let next = |t: usize, at: usize| (readers[t] == 1 && reader[t] > at).then(|| reader[t]);
+        if let Some(j) = next(end, at) {
+            if let Some(Op::Add { a, b, out }) = slots[j] {
+                let other = if a == end { b } else { a };
+                if other != end {
+                    (residual, end, at) = (Some(other), out, j);
+                    folded.push(j);
                 }
             }
         }
-    }
-    y
-}
-
-#[allow(clippy::too_many_arguments)]
-fn conv(
-    x: &[f32],
-    si: Shape,
-    so: Shape,
-    w: &[f32],
-    b: &[f32],
-    k: usize,
-    stride: usize,
-    pad: (usize, usize),
-) -> Vec<f32> {
-    let n = so.c;
-    convolve(x, si, so, w, b, k, stride, pad, si.c * n, |acc, px, wk| {
-        for (&v, row) in px.iter().zip(wk.chunks_exact(n)) {
-            for (a, &wv) in acc.iter_mut().zip(row) {
-                *a += v * wv;
+        if let Some(j) = next(end, at) {
+            if let Some(Op::Prelu { alpha: a, out, .. }) = &slots[j] {
+                (alpha, end, at) = (Some(a.clone()), *out, j);
+                folded.push(j);
             }
         }
-    })
-}
-
-#[allow(clippy::too_many_arguments)]
-fn dwconv(
-    x: &[f32],
-    si: Shape,
-    so: Shape,
-    w: &[f32],
-    b: &[f32],
-    k: usize,
-    stride: usize,
-    pad: (usize, usize),
-) -> Vec<f32> {
-    convolve(x, si, so, w, b, k, stride, pad, si.c, |acc, px, wk| {
-        for ((a, &v), &wv) in acc.iter_mut().zip(px).zip(wk) {
-            *a += v * wv;
+        if at == i {
+            continue;
         }
-    })
-}
-
-fn maxpool(x: &[f32], si: Shape, so: Shape, k: usize, stride: usize) -> Vec<f32> {
-    let c = si.c;
-    let mut y = vec![f32::NEG_INFINITY; so.len()];
-    for oy in 0..so.h {
-        for ox in 0..so.w {
-            let acc = &mut y[(oy * so.w + ox) * c..][..c];
-            for ky in 0..k {
-                for kx in 0..k {
-                    let (iy, ix) = (oy * stride + ky, ox * stride + kx);
-                    let px = &x[(iy * si.w + ix) * c..][..c];
-                    for (a, &v) in acc.iter_mut().zip(px) {
-                        *a = a.max(v);
-                    }
-                }
-            }
+        let Some(Op::Conv { x, kernel, .. }) = slots[i].take() else {
+            continue;
+        };
+        for j in folded {
+            slots[j] = None;
         }
+        slots[at] = Some(Op::Conv {
+            x,
+            kernel,
+            residual,
+            prelu: alpha,
+            out: end,
+        });
     }
-    y
+    slots.into_iter().flatten().collect()
 }
 
 #[cfg(test)]
@@ -584,6 +631,109 @@ mod tests {
         assert_eq!(out_size(96, 3, 1, true), Some((96, 1)));
         assert_eq!(out_size(3, 3, 3, false), Some((1, 0)));
         assert_eq!(out_size(2, 3, 1, false), None);
+    }
+
+    /// The textbook loops, the fast paths' reference.
+    #[allow(clippy::too_many_arguments)]
+    fn naive(
+        x: &[f32],
+        si: Shape,
+        so: Shape,
+        w: &[f32],
+        b: &[f32],
+        k: usize,
+        stride: usize,
+        pad: (usize, usize),
+        depthwise: bool,
+    ) -> Vec<f32> {
+        let mut y = vec![0f32; so.len()];
+        for oy in 0..so.h {
+            for ox in 0..so.w {
+                for oc in 0..so.c {
+                    let mut acc = b[oc];
+                    for ky in 0..k {
+                        for kx in 0..k {
+                            let (Some(iy), Some(ix)) = (
+                                kernels::tap(oy, ky, stride, pad.0, si.h),
+                                kernels::tap(ox, kx, stride, pad.1, si.w),
+                            ) else {
+                                continue;
+                            };
+                            let px = (iy * si.w + ix) * si.c;
+                            if depthwise {
+                                acc += x[px + oc] * w[(ky * k + kx) * si.c + oc];
+                            } else {
+                                for ic in 0..si.c {
+                                    acc += x[px + ic] * w[((ky * k + kx) * si.c + ic) * so.c + oc];
+                                }
+                            }
+                        }
+                    }
+                    y[(oy * so.w + ox) * so.c + oc] = acc;
+                }
+            }
+        }
+        y
+    }
+
+    #[test]
+    fn fast_convolutions_match_the_textbook_loops() {
+        let mut seed = 7u32;
+        let mut rnd = |n: usize| -> Vec<f32> {
+            (0..n)
+                .map(|_| {
+                    seed = seed.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+                    (seed >> 8) as f32 / (1 << 24) as f32 - 0.5
+                })
+                .collect()
+        };
+        // (input h, w, in channels, out channels, kernel, stride, SAME padding)
+        for (h, w, ci, co, k, stride, same) in [
+            (9, 7, 3, 5, 3, 2, true),
+            (8, 8, 4, 6, 3, 1, true),
+            (6, 5, 5, 4, 1, 1, false),
+            (7, 7, 2, 3, 3, 3, false),
+            (3, 3, 6, 9, 3, 1, false),
+            (10, 4, 8, 8, 5, 2, true),
+        ] {
+            let si = Shape { h, w, c: ci };
+            let (oh, ph) = out_size(h, k, stride, same).unwrap();
+            let (ow, pw) = out_size(w, k, stride, same).unwrap();
+            let x = rnd(si.len());
+            let so = Shape {
+                h: oh,
+                w: ow,
+                c: co,
+            };
+            let (wt, b) = (rnd(k * k * ci * co), rnd(co));
+            let want = naive(&x, si, so, &wt, &b, k, stride, (ph, pw), false);
+            let kn = Kernel {
+                w: wt.clone(),
+                b: b.clone(),
+                k,
+                stride,
+                pad: (ph, pw),
+            };
+            let mut got = vec![0f32; so.len()];
+            kernels::add_bias(&mut got, &b);
+            kernels::conv_acc(&x, si, so, &kn, &mut got, &mut kernels::Buffers::default());
+            let sd = Shape { c: ci, ..so };
+            let (wd, bd) = (rnd(k * k * ci), rnd(ci));
+            let want_dw = naive(&x, si, sd, &wd, &bd, k, stride, (ph, pw), true);
+            let kd = Kernel {
+                w: wd.clone(),
+                b: bd.clone(),
+                k,
+                stride,
+                pad: (ph, pw),
+            };
+            let mut got_dw = vec![0f32; sd.len()];
+            kernels::dwconv(&x, si, sd, &kd, &mut got_dw);
+            for (g, e) in got.iter().zip(&want).chain(got_dw.iter().zip(&want_dw)) {
+                assert!((g - e).abs() < 1e-5, "{h}x{w} k{k} s{stride}: {g} vs {e}");
+            }
+            assert_eq!((got.len(), got_dw.len()), (want.len(), want_dw.len()));
+        }
     }
 
     #[test]

@@ -11,6 +11,7 @@
 
 pub mod graph;
 pub mod iris;
+mod kernels;
 
 use crate::gpu::Rect;
 use anyhow::{Context, Result};
