@@ -210,6 +210,11 @@ enum Command {
         /// Report the templates' points as fitted, without the temporal smoothing.
         #[arg(long)]
         raw_points: bool,
+        /// Also run the thesis's head tracking and organ localization (§3.2–3.3) beside the
+        /// net, for the JSON's "windows", "loc", "symmetry", "motion_head" and "camera" and
+        /// the debug panels (implied by --debug-dir and --tracker templates).
+        #[arg(long)]
+        thesis_stages: bool,
         /// Adapt this face model to every face frame and add "mesh" and "mesh_points" to the
         /// JSON: a .fcm from `enroll`, "generic", or "auto" (enroll from the input's first
         /// frames).
@@ -470,6 +475,9 @@ enum Command {
         /// See `analyze --raw-points`.
         #[arg(long)]
         raw_points: bool,
+        /// See `analyze --thesis-stages` (the organ-window columns need them).
+        #[arg(long)]
+        thesis_stages: bool,
         /// Also enroll each clip's person from its first frames, adapt the model to every
         /// frame and score the mesh's landmark vertices ("mesh_points") the same way.
         #[arg(long)]
@@ -865,8 +873,18 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
             }
         }
         Command::Info { software_adapter } => {
-            let ctx = facecall::gpu::context::GpuContext::new(software_adapter)?;
+            let ctx =
+                std::sync::Arc::new(facecall::gpu::context::GpuContext::new(software_adapter)?);
             println!("{}", ctx.describe());
+            // The routing the analysis would settle on for a 640x480 camera.
+            let routed =
+                facecall::gpu::RoutedKernels::new(facecall::gpu::dispatch::GpuKernels::new(ctx)?);
+            routed.calibrate(640, 480);
+            println!(
+                "routing at 640x480 (measured, best of {} calls a route):\n{}",
+                facecall::gpu::routed::TRIALS,
+                routed.describe_routing()
+            );
         }
         Command::Analyze {
             input,
@@ -878,11 +896,13 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
             camera,
             no_prior,
             raw_points,
+            thesis_stages,
             model,
             backend,
         } => {
             let k = kernels(backend)?;
             let input = input_or_sample(input, "analyze: no input given, running on")?;
+            let thesis_stages = thesis_stages || debug_dir.is_some();
             let model = match model.as_deref() {
                 Some("auto") => {
                     let mut src = capture::open_source(&input)?;
@@ -927,6 +947,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
                 camera: camera.as_deref().map(parse_camera).transpose()?,
                 no_prior,
                 raw_points,
+                thesis_stages,
                 tracker: None,
                 progress: true,
                 model,
@@ -949,6 +970,9 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
                 faces
             );
             eprintln!("analyze: mean per frame: {}", s.mean_times);
+            if let Some(r) = k.routing().filter(|r| !r.is_empty()) {
+                eprintln!("analyze: kernel routing:\n{r}");
+            }
         }
         Command::Score {
             ours,
@@ -975,6 +999,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
             out,
             no_prior,
             raw_points,
+            thesis_stages,
             mesh,
             backend,
         } => {
@@ -1034,6 +1059,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
                     json: Some(json.clone()),
                     no_prior,
                     raw_points,
+                    thesis_stages,
                     model,
                     ..Default::default()
                 };

@@ -37,17 +37,9 @@ fn luma_frames(path: &std::path::Path, n: usize) -> Vec<Plane> {
     out
 }
 
+/// With the thesis's stages (§3.2–3.3), whose windows the localization bars score.
 fn run_clip(d: &std::path::Path, clip: &str, frames: u64) -> facecall::analysis::eval::ClipScore {
-    run_clip_scores(d, clip, frames).0
-}
-
-fn run_clip_scores(
-    d: &std::path::Path,
-    clip: &str,
-    frames: u64,
-) -> (facecall::analysis::eval::ClipScore, LandmarkScore) {
-    let (s, lm, _) = run_clip_with(d, clip, frames, None, LandmarkSource::Net);
-    (s, lm)
+    run_clip_with(d, clip, frames, None, LandmarkSource::Net, true).0
 }
 
 /// The analysis of a clip's first frames (with `model`, the mesh adapted too): the window
@@ -58,6 +50,7 @@ fn run_clip_with(
     frames: u64,
     model: Option<facecall::model::FaceModel>,
     tracker: LandmarkSource,
+    thesis_stages: bool,
 ) -> (
     facecall::analysis::eval::ClipScore,
     LandmarkScore,
@@ -78,6 +71,7 @@ fn run_clip_with(
         max_frames: Some(frames),
         model,
         tracker: Some(tracker),
+        thesis_stages,
         ..Default::default()
     };
     analyze_source(&CpuKernels, src.as_mut(), &opts).expect("analysis runs");
@@ -108,7 +102,7 @@ fn adapted_mesh_keeps_the_template_accuracy_on_real_clips() {
         let e = facecall::model::enroll::video::enroll_video(&CpuKernels, src.as_mut(), 10)
             .expect("the person enrolls from the first frames");
         let (_, templates, mesh) =
-            run_clip_with(&d, clip, frames, Some(e.model), LandmarkSource::Net);
+            run_clip_with(&d, clip, frames, Some(e.model), LandmarkSource::Net, false);
         let mesh = mesh.expect("mesh scored");
         eprintln!(
             "{clip}: templates NME {:.4}, mesh points {:.4} ({} of {} frames)",
@@ -164,7 +158,7 @@ type Bounds<'a> = &'a [(&'a str, u64, f64, f64, f64)];
 
 fn landmarks_within(d: &std::path::Path, tracker: LandmarkSource, bounds: Bounds) {
     for &(clip, frames, all, eyes, jitter) in bounds {
-        let (_, lm, _) = run_clip_with(d, clip, frames, None, tracker);
+        let (_, lm, _) = run_clip_with(d, clip, frames, None, tracker, false);
         eprintln!("{clip}: {lm:?}");
         assert!(
             lm.scored_frames as f64 >= 0.95 * lm.ref_frames as f64,
@@ -309,6 +303,7 @@ fn gpu_and_cpu_paths_give_the_same_windows() {
             let opts = AnalyzeOptions {
                 json: Some(json.clone()),
                 max_frames: Some(frames),
+                thesis_stages: true,
                 ..Default::default()
             };
             analyze_source(k, src.as_mut(), &opts).expect("analysis runs");

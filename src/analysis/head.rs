@@ -169,6 +169,17 @@ impl HeadTracker {
 
     /// Detections and the in-plane angle of the frame rotation they were found in.
     fn detect_faces(&self, y: &Plane) -> (Vec<Detection>, f32) {
+        self.detect_faces_with(y, 16, true)
+    }
+
+    /// `detect_faces` with the smallest face a `min_divisor`-th of the frame's short side, and
+    /// the two tilted passes only if `tilted`.
+    fn detect_faces_with(
+        &self,
+        y: &Plane,
+        min_divisor: u32,
+        tilted: bool,
+    ) -> (Vec<Detection>, f32) {
         let cascade = Cascade::frontal_face();
         let mut p = DetectParams::default();
         // While tracking, search near the last head at a similar size first.
@@ -190,9 +201,9 @@ impl HeadTracker {
                 return (found, 0.0);
             }
         }
-        p.min_size = p.min_size.max(y.width.min(y.height) / 16);
+        p.min_size = p.min_size.max(y.width.min(y.height) / min_divisor.max(1));
         let found = detect_faces(&y.data, y.width, y.height, cascade, &p);
-        if !found.is_empty() {
+        if !found.is_empty() || !tilted {
             return (found, 0.0);
         }
         // The cascade is trained on upright faces; a tilted head (±20°) is found in the frame
@@ -240,6 +251,23 @@ impl HeadTracker {
             (a.w * a.h * (a.neighbours as f32).sqrt())
                 .total_cmp(&(b.w * b.h * (b.neighbours as f32).sqrt()))
         })
+    }
+
+    /// The Viola–Jones detector alone on a frame's unfiltered luma: the head box of the chosen
+    /// face (near the accepted head while there is one) and its in-plane angle.
+    /// `thorough`: faces down to a 16th of the short side and tilted ±20° (a face just lost
+    /// is likely still there, perhaps turned); else upright ones from an 8th (a person
+    /// sitting down to a call), a fraction of the work.
+    pub fn detect(&self, y_raw: &Plane, thorough: bool) -> (Option<Rect>, f32) {
+        let (faces, angle) = if thorough {
+            self.detect_faces_with(y_raw, 16, true)
+        } else {
+            self.detect_faces_with(y_raw, 8, false)
+        };
+        let head = self
+            .choose_face(&faces)
+            .map(|d| head_from_detection(&d, y_raw.width, y_raw.height));
+        (head, angle)
     }
 
     /// Tell the tracker which head box the analysis finally accepted for this frame.

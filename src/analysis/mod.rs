@@ -9,6 +9,7 @@ pub mod locate;
 pub mod overlay;
 pub mod run;
 pub mod templates;
+mod tracked;
 
 use crate::gpu::{ColorPlanes, Kernels, Rect};
 use head::{HeadConfig, HeadObservation, HeadTracker};
@@ -72,17 +73,25 @@ pub struct FrameRecord {
     pub frame: u64,
     pub face: bool,
     pub head: Option<[i32; 4]>,
-    pub windows: Option<WindowsJson>,
-    /// Where the head box came from: "detector", "tracked", "skin", "motion" or "none".
+    /// Where the head box came from: "detector" (acquired this frame), "mesh" (the net's
+    /// tracked points), and with the thesis stages also "tracked", "skin", "motion"; "none".
     pub head_source: &'static str,
+    // The thesis stages' fields (§3.2–3.3): absent unless they ran (`--thesis-stages`, or
+    // the templates), and `windows` / `motion_head` also where nothing was found.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub windows: Option<WindowsJson>,
     /// Where the windows came from: "blobs", "tracked", "geometry" or "none".
-    pub loc: &'static str,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub loc: Option<&'static str>,
     /// Eye-pair symmetry confidence (eq. 3.13).
-    pub symmetry: f32,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub symmetry: Option<f32>,
     /// The head box of the thesis's motion-silhouette method alone (§3.2), for comparison.
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub motion_head: Option<[i32; 4]>,
     /// Estimated camera pan / tilt since the previous frame (radians).
-    pub camera: [f32; 2],
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub camera: Option<[f32; 2]>,
     /// Template parameters per organ with confidences (§3.4).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub shapes: Option<serde_json::Value>,
@@ -178,8 +187,11 @@ impl std::fmt::Display for StageTimes {
 pub struct FrameAnalysis {
     pub times: StageTimes,
     pub record: FrameRecord,
+    /// The low-passed colour planes; without the thesis stages only around the face (zero
+    /// elsewhere), which is all the irises and the mesh adaptation read.
     pub planes: ColorPlanes,
-    pub head: HeadObservation,
+    /// The §3.2 head tracking (with the thesis stages).
+    pub head: Option<HeadObservation>,
     pub loc: Option<Localization>,
     /// The templates' fit (with `LandmarkSource::Templates`).
     pub features: Option<templates::FeatureSet>,
@@ -240,6 +252,8 @@ pub struct Analyzer {
     since_confirmed: Option<u32>,
     last_angle: f32,
     size: (u32, u32),
+    thesis_stages: bool,
+    detector: tracked::DetectorSchedule,
 }
 
 impl Analyzer {
@@ -266,12 +280,15 @@ impl Analyzer {
             since_confirmed: None,
             last_angle: 0.0,
             size: (width, height),
+            thesis_stages: false,
+            detector: tracked::DetectorSchedule::new(25.0),
         }
     }
 
     /// The source's frame rate (for the temporal smoothing of the points).
     pub fn set_frame_rate(&mut self, fps: f32) {
         self.fitter.set_frame_rate(fps);
+        self.detector = tracked::DetectorSchedule::new(fps);
         self.net_smoother = templates::temporal::PointSmoother::new(fps, self.net_smoother.params);
     }
 
@@ -303,7 +320,7 @@ impl Analyzer {
                 return None;
             }
         };
-        let mut fit = match self.mesh_tracker.step(net, rgba, w, h, head) {
+        let fit = match self.mesh_tracker.step(net, rgba, w, h, head) {
             Ok(Some(f)) => f,
             Ok(None) => {
                 self.net_smoother.reset();
@@ -314,6 +331,17 @@ impl Analyzer {
                 return None;
             }
         };
+        Some(self.net_points(k, planes, fit))
+    }
+
+    /// A fit's points: the iBUG-68 points, the fiducials and the vertices, smoothed over time,
+    /// and the irises found in its eyes.
+    fn net_points(
+        &mut self,
+        k: &dyn Kernels,
+        planes: &ColorPlanes,
+        mut fit: landmark_net::MeshFit,
+    ) -> Landmarks {
         let v = &fit.vertices;
         let at = |i: u32| (v[i as usize][0], v[i as usize][1]);
         let mut pts: BTreeMap<u32, (f32, f32)> = landmark_net::ibug_points(v)
@@ -350,14 +378,31 @@ impl Analyzer {
         pts.retain(|&i, _| i < 100);
         fit.irises = landmark_net::iris::irises(k, planes, &fit.vertices)
             .map(|i| i.map(|i| [i.x, i.y, i.r]));
-        Some(Landmarks {
+        Landmarks {
             points: pts,
             fiducials,
             mesh: Some(fit),
-        })
+        }
     }
 
+    /// Also run the thesis's §3.2–3.3 stages (motion silhouette, skin, region growing, organ
+    /// windows) beside the net, for their JSON fields and debug panels; the templates always
+    /// run them (they search the windows).
+    pub fn set_thesis_stages(&mut self, on: bool) {
+        self.thesis_stages = on;
+    }
+
+    /// Analyses one frame. With the net (the default) only what feeds the points runs: the
+    /// net on its tracked crop, the detector to (re)acquire, the irises; see `tracked`.
     pub fn process(&mut self, k: &dyn Kernels, rgba: &[u8], index: u64) -> FrameAnalysis {
+        if self.source == LandmarkSource::Net && !self.thesis_stages {
+            return self.process_tracked(k, rgba, index);
+        }
+        self.process_thesis(k, rgba, index)
+    }
+
+    /// Every stage of chapter 3, the net (or the templates) on the head they find.
+    fn process_thesis(&mut self, k: &dyn Kernels, rgba: &[u8], index: u64) -> FrameAnalysis {
         let (w, h) = self.size;
         let t0 = std::time::Instant::now();
         let (planes, raw_y) = analysis_planes(k, rgba, w, h);
@@ -447,8 +492,11 @@ impl Analyzer {
                 mesh: None,
             })
         });
-        // The net keeps a face the detector lost (turned, blurred) while its crop shows one.
+        // With the net, its face presence decides: it keeps a face the detector lost (turned,
+        // blurred) while its crop shows one, and refuses what the detector took for one.
+        let net_decides = self.source == LandmarkSource::Net;
         let (face, head, source) = match (&landmarks, face) {
+            (None, true) if net_decides => (false, None, "none"),
             (Some(l), false) => (
                 true,
                 l.mesh
@@ -469,14 +517,14 @@ impl Analyzer {
                 .filter(|_| face)
                 .map(|l| WindowsJson::from(&l.windows)),
             head_source: if face { source } else { "none" },
-            loc: if face {
+            loc: Some(if face {
                 loc.as_ref().map_or("none", |l| l.source)
             } else {
                 "none"
-            },
-            symmetry: loc.as_ref().map_or(0.0, |l| l.symmetry),
+            }),
+            symmetry: Some(loc.as_ref().map_or(0.0, |l| l.symmetry)),
             motion_head: obs.motion_head.map(|r| r.to_array()),
-            camera: [obs.camera.alpha, obs.camera.gamma],
+            camera: Some([obs.camera.alpha, obs.camera.gamma]),
             shapes: match (&features, &landmarks) {
                 (Some(f), _) => Some(templates::json::shapes(f)),
                 (None, Some(Landmarks { mesh: Some(m), .. })) => Some(serde_json::json!({
@@ -515,7 +563,7 @@ impl Analyzer {
             times,
             record,
             planes,
-            head: obs,
+            head: Some(obs),
             loc,
             features,
             landmarks,
@@ -524,7 +572,7 @@ impl Analyzer {
 }
 
 /// The head box a mesh spans (for frames only the net saw a face in).
-fn mesh_box(v: &[[f32; 3]]) -> Rect {
+pub(crate) fn mesh_box(v: &[[f32; 3]]) -> Rect {
     let [x0, y0, x1, y1] = landmark_net::bounds(v.iter().map(|p| (p[0], p[1])));
     Rect::new(x0 as i32, y0 as i32, x1 as i32, y1 as i32)
 }

@@ -84,26 +84,30 @@ fn draw_windows(img: &mut RgbaImage, a: &FrameAnalysis) {
 pub fn compose(rgba: &[u8], a: &FrameAnalysis) -> RgbaImage {
     let (w, h) = (a.planes.y.width, a.planes.y.height);
     let mut p1 = frame_image(rgba, w, h, 1.0);
-    if let Some(mh) = a.head.motion_head {
+    // The motion panels are black where the thesis stages did not run.
+    let head = a.head.as_ref();
+    let motion_head = head.and_then(|o| o.motion_head);
+    if let Some(mh) = motion_head {
         draw_rect(&mut p1, &mh, YELLOW);
     }
     draw_windows(&mut p1, a);
-    let p2 = a
-        .head
-        .motion_mask
-        .as_ref()
+    let p2 = head
+        .and_then(|o| o.motion_mask.as_ref())
         .map_or_else(|| black(w, h), |m| mask_image(m, [255, 255, 255]));
-    let maxf = a.head.fused.data.iter().cloned().fold(1.0f32, f32::max);
-    let p3 = RgbaImage::from_fn(w, h, |x, y| {
-        let v = (a.head.fused.get(x, y) / maxf * 255.0) as u8;
-        Rgba([v, v, v, 255])
-    });
-    let mut p4 = a
-        .head
-        .silhouette
-        .as_ref()
+    let p3 = head.map_or_else(
+        || black(w, h),
+        |o| {
+            let maxf = o.fused.data.iter().cloned().fold(1.0f32, f32::max);
+            RgbaImage::from_fn(w, h, |x, y| {
+                let v = (o.fused.get(x, y) / maxf * 255.0) as u8;
+                Rgba([v, v, v, 255])
+            })
+        },
+    );
+    let mut p4 = head
+        .and_then(|o| o.silhouette.as_ref())
         .map_or_else(|| black(w, h), |m| mask_image(m, [200, 200, 200]));
-    if let Some(mh) = a.head.motion_head {
+    if let Some(mh) = motion_head {
         draw_rect(&mut p4, &mh, YELLOW);
     }
     let mut p5 = frame_image(rgba, w, h, 0.3);

@@ -21,6 +21,8 @@ pub struct AnalyzeOptions {
     pub no_prior: bool,
     /// Points as fitted, without temporal smoothing.
     pub raw_points: bool,
+    /// Run the thesis's §3.2–3.3 stages beside the net (`Analyzer::set_thesis_stages`).
+    pub thesis_stages: bool,
     /// Where the points come from (None: the process default, the CLI's `--tracker`).
     pub tracker: Option<super::LandmarkSource>,
     /// Print progress lines on stderr.
@@ -69,6 +71,7 @@ pub fn analyze_source(
         if let Some(t) = opts.tracker {
             a.set_landmarks(t);
         }
+        a.set_thesis_stages(opts.thesis_stages);
         if opts.raw_points {
             a.set_smoothing(super::templates::temporal::OneEuroParams {
                 min_cutoff: f32::INFINITY,

@@ -29,6 +29,11 @@ pub trait Kernels: Send + Sync {
     /// frame on a few thousand pixels); by default these same kernels.
     fn for_crops(&self) -> &dyn Kernels;
 
+    /// Where each kernel runs, one line a kind, for routed backends (`RoutedKernels`).
+    fn routing(&self) -> Option<String> {
+        None
+    }
+
     /// RGBA8 (row-major, 4 bytes a pixel, alpha ignored) to Y, U, V (BT.601 full range:
     /// y = .299r + .587g + .114b; u = 128 + (-.168736r - .331264g + .5b);
     /// v = 128 + (.5r - .418688g - .081312b)), HSV hue in [0,1) and saturation (see ColorPlanes).

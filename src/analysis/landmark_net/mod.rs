@@ -33,6 +33,9 @@ const EYE_L: usize = 263;
 const BOX_SCALE: f32 = 1.6;
 /// Face-presence probability under which the fit is dropped.
 pub const MIN_PRESENCE: f32 = 0.5;
+/// Frames the tracked crop is kept without a face in it, tried again each frame, before the
+/// tracker gives up (and the head box must restart it).
+const GRACE_FRAMES: u32 = 2;
 
 /// Where each iBUG-68 point sits relative to its MediaPipe vertex (`model::mesh::IBUG_TO_MEDIAPIPE`),
 /// in the eye frame: x along the outer-eye-corner line, y across it (down), in units of that
@@ -218,18 +221,28 @@ pub fn crop(rgba: &[u8], w: u32, h: u32, roi: &Roi) -> Vec<f32> {
         out.resize(INPUT * INPUT * 3, 0.0);
         return out;
     }
-    let px = |x: usize, y: usize, c: usize| rgba[(y * w + x) * 4 + c] as f32;
+    // `Roi::to_image` is affine: the image position of crop pixel (u, v) is the crop's origin
+    // plus u and v times two steps, computed once.
+    let (ox, oy) = roi.to_image(0.5, 0.5);
+    let (ux, uy) = roi.to_image(1.5, 0.5);
+    let (vx, vy) = roi.to_image(0.5, 1.5);
+    let (du, dv) = ((ux - ox, uy - oy), (vx - ox, vy - oy));
+    let (xmax, ymax) = ((w - 1) as f32, (h - 1) as f32);
+    let px = |i: usize, c: usize| rgba[i * 4 + c] as f32;
     for v in 0..INPUT {
+        let (rx, ry) = (ox + v as f32 * dv.0, oy + v as f32 * dv.1);
         for u in 0..INPUT {
-            let (x, y) = roi.to_image(u as f32 + 0.5, v as f32 + 0.5);
-            let (x, y) = (x.clamp(0.0, (w - 1) as f32), y.clamp(0.0, (h - 1) as f32));
-            let (x0, y0) = (x.floor() as usize, y.floor() as usize);
+            let x = (rx + u as f32 * du.0).clamp(0.0, xmax);
+            let y = (ry + u as f32 * du.1).clamp(0.0, ymax);
+            // Non-negative after the clamp, so truncation is the floor.
+            let (x0, y0) = (x as usize, y as usize);
             let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
             let (fx, fy) = (x - x0 as f32, y - y0 as f32);
-            for c in 0..3 {
-                let top = px(x0, y0, c) * (1.0 - fx) + px(x1, y0, c) * fx;
-                let bot = px(x0, y1, c) * (1.0 - fx) + px(x1, y1, c) * fx;
-                out.push((top * (1.0 - fy) + bot * fy) / 255.0);
+            let (a, b, c, d) = (y0 * w + x0, y0 * w + x1, y1 * w + x0, y1 * w + x1);
+            for ch in 0..3 {
+                let top = px(a, ch) * (1.0 - fx) + px(b, ch) * fx;
+                let bot = px(c, ch) * (1.0 - fx) + px(d, ch) * fx;
+                out.push((top * (1.0 - fy) + bot * fy) * (1.0 / 255.0));
             }
         }
     }
@@ -241,11 +254,19 @@ pub fn crop(rgba: &[u8], w: u32, h: u32, roi: &Roi) -> Vec<f32> {
 #[derive(Default)]
 pub struct MeshTracker {
     prev: Option<Roi>,
+    /// Frames in a row the tracked crop showed no face.
+    misses: u32,
 }
 
 impl MeshTracker {
     pub fn reset(&mut self) {
         self.prev = None;
+        self.misses = 0;
+    }
+
+    /// Whether a crop is being tracked (it may have missed the face the last few frames).
+    pub fn tracking(&self) -> bool {
+        self.prev.is_some()
     }
 
     /// The mesh in this frame: from the tracked crop, else from the head box (refined once
@@ -258,18 +279,56 @@ impl MeshTracker {
         h: u32,
         head: Option<(&Rect, f32)>,
     ) -> Result<Option<MeshFit>> {
-        if let Some(roi) = self.prev {
-            let f = net.fit(rgba, w, h, &roi)?;
-            if f.presence >= MIN_PRESENCE {
-                self.prev = Some(Roi::from_points(&f.vertices));
-                return Ok(Some(f));
-            }
+        if let Some(f) = self.track(net, rgba, w, h)? {
+            return Ok(Some(f));
         }
         self.prev = None;
-        let Some((r, angle)) = head else {
+        match head {
+            Some((r, angle)) => self.acquire(net, rgba, w, h, r, angle),
+            None => Ok(None),
+        }
+    }
+
+    /// The mesh in the crop the last face's points give; None when the net sees no face there
+    /// (the crop is kept for `GRACE_FRAMES` such frames) or nothing is tracked.
+    pub fn track(
+        &mut self,
+        net: &FaceMeshNet,
+        rgba: &[u8],
+        w: u32,
+        h: u32,
+    ) -> Result<Option<MeshFit>> {
+        let Some(roi) = self.prev else {
             return Ok(None);
         };
-        let first = net.fit(rgba, w, h, &Roi::from_box(r, angle))?;
+        let f = net.fit(rgba, w, h, &roi)?;
+        if f.presence < MIN_PRESENCE {
+            tracing::debug!("track: no face at presence {:.3}", f.presence);
+            self.misses += 1;
+            if self.misses > GRACE_FRAMES {
+                self.reset();
+            }
+            return Ok(None);
+        }
+        self.misses = 0;
+        self.prev = Some(Roi::from_points(&f.vertices));
+        Ok(Some(f))
+    }
+
+    /// Starts tracking from a head box (and its in-plane angle): the net in the box's crop,
+    /// then once more in the crop its own points give. None when either sees no face.
+    pub fn acquire(
+        &mut self,
+        net: &FaceMeshNet,
+        rgba: &[u8],
+        w: u32,
+        h: u32,
+        head: &Rect,
+        angle: f32,
+    ) -> Result<Option<MeshFit>> {
+        self.reset();
+        let first = net.fit(rgba, w, h, &Roi::from_box(head, angle))?;
+        tracing::debug!("acquire: presence {:.3} in the head box", first.presence);
         if first.presence < MIN_PRESENCE {
             return Ok(None);
         }
