@@ -123,6 +123,57 @@ fn codec(c: &mut Criterion) {
         });
     }
     group.finish();
+    sender_frame(c, &frames, &info);
+}
+
+/// The sender's whole frame as a call runs it after training: the decoded camera frame through
+/// the tracker (analysis, adaptation) and the coder (motion, textures, rate) to its packet, on
+/// the CPU in this thread; then the mean split of the timed frames.
+fn sender_frame(c: &mut Criterion, frames: &[Frame], info: &SourceInfo) {
+    let src = enlarged(frames, info);
+    let model =
+        facecall::model::enroll::video::enroll_video(&CpuKernels, &mut enlarged(frames, info), 6)
+            .expect("the sample face enrolls")
+            .model;
+    let k = CpuKernels;
+    let mut tracker = encoder::Tracker::new(&k, src.info(), model).expect("tracker");
+    for f in frames {
+        tracker.track(&k, &f.rgba).expect("tracks");
+    }
+    let an = tracker.take_analysis().expect("a face to code");
+    let mut coder = encoder::prepare(&an, &EncoderConfig::new(8.0)).expect("setup");
+    let mut i = 0;
+    let mut sum = [0f64; 5];
+    let mut n = 0u32;
+    let mut group = c.benchmark_group("sender 640x480");
+    group.sample_size(20);
+    group.bench_function("frame/cpu", |b| {
+        b.iter(|| {
+            i += 1;
+            let f = &frames[i % frames.len()];
+            let mesh = tracker.track(&k, &f.rgba).expect("tracks");
+            let packet = coder.code(&k, i, &f.rgba, mesh.as_deref()).expect("codes");
+            let (t, c) = (tracker.last_ms(), coder.last_ms);
+            for (s, v) in
+                sum.iter_mut()
+                    .zip([t.analysis, t.adaptation, c.motion, c.textures, c.rate])
+            {
+                *s += v as f64;
+            }
+            n += 1;
+            packet
+        })
+    });
+    group.finish();
+    let m = |j: usize| sum[j] / n.max(1) as f64;
+    eprintln!(
+        "sender frame split (mean of {n}): analysis {:.2} ms, adaptation {:.2} ms, motion + refine {:.2} ms, textures {:.2} ms, rate + packet {:.2} ms",
+        m(0),
+        m(1),
+        m(2),
+        m(3),
+        m(4)
+    );
 }
 
 criterion_group!(benches, codec);

@@ -133,6 +133,7 @@ pub struct Tracker {
     /// the kept frames (frame pixels, depth, iBUG points; by frame index). None: keep the first.
     window: Option<Vec<Option<Kept>>>,
     pub keep: bool,
+    last_ms: SenderTimes,
 }
 
 /// Frames `Tracker::typical_in_window` holds at most (~440 MB at 1280×720); a longer training
@@ -176,7 +177,13 @@ impl Tracker {
             reference_from: 0,
             window: None,
             keep: true,
+            last_ms: Default::default(),
         })
+    }
+
+    /// Milliseconds the last frame spent in the analysis and the adaptation.
+    pub fn last_ms(&self) -> SenderTimes {
+        self.last_ms
     }
 
     /// Takes the reference at frame `i` (or the first good face after it) instead of the first
@@ -227,8 +234,11 @@ impl Tracker {
         }
         let i = self.frames;
         self.frames += 1;
+        let t0 = Instant::now();
         let a = self.analyzer.process(k, rgba, i as u64);
+        self.last_ms.analysis = t0.elapsed().as_secs_f32() * 1e3;
         self.marks = crate::analysis::overlay::Marks::of(&a);
+        let t1 = Instant::now();
         let adapted = a.landmarks.as_ref().and_then(|f| {
             self.adapter.track(
                 k,
@@ -238,6 +248,7 @@ impl Tracker {
             )
         });
         self.prev = adapted.clone();
+        self.last_ms.adaptation = t1.elapsed().as_secs_f32() * 1e3;
         let mesh = adapted.as_ref().map(|m| m.fine.clone());
         if self.reference.is_none() && i >= self.reference_from {
             if let Some(m) = &adapted {
@@ -648,6 +659,7 @@ pub fn prepare(an: &Analysis, cfg: &EncoderConfig) -> Result<FrameCoder> {
         ..Default::default()
     };
     Ok(FrameCoder {
+        last_ms: Default::default(),
         setup_packet,
         layout,
         setup,
@@ -708,7 +720,24 @@ pub fn encode(
 
 /// The per-frame half of the encoder: the setup it announced, the rate control's state and
 /// the running report.
+/// Milliseconds one sender frame spent per stage (`Tracker::last_ms`, `FrameCoder::last_ms`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct SenderTimes {
+    /// The analysis (`Analyzer::process`).
+    pub analysis: f32,
+    /// The model adaptation to its points (global, DM, EOM).
+    pub adaptation: f32,
+    /// The motion's estimate and the analysis-by-synthesis polish (`refine`).
+    pub motion: f32,
+    /// The textures of interest taken from the frame (`toi::extract`).
+    pub textures: f32,
+    /// The rate control's texture choice and the packet.
+    pub rate: f32,
+}
+
 pub struct FrameCoder {
+    /// The stages of the last frame coded (`motion`, `textures`, `rate`).
+    pub last_ms: SenderTimes,
     pub setup_packet: Vec<u8>,
     /// The setup as the decoder reads it back (the encoder codes with these numbers).
     pub setup: Setup,
@@ -764,6 +793,7 @@ impl FrameCoder {
             self.credit -= 8.0 * (bytes.len() + 1) as f64;
             return Ok(bytes);
         };
+        let t0 = Instant::now();
         let motion = &self.setup.motion;
         let exact = motion.estimate(mesh);
         // The tracked mesh through the basis, unquantized: what the basis alone loses.
@@ -794,7 +824,9 @@ impl FrameCoder {
         }
         self.vertices += mesh.len();
         let v: Vec<[f32; 2]> = decoded.iter().map(|p| [p.x, p.y]).collect();
+        let t1 = Instant::now();
         let tex = toi::extract(k, &self.placements, &self.table, rgba, w, h, &v);
+        let t2 = Instant::now();
         let fixed_bits = 8 * (FRAME_OVERHEAD + 1) + 1;
         let se = super::bits::BitWriter::se_len;
         let motion_bits: u32 = pose
@@ -838,6 +870,9 @@ impl FrameCoder {
         self.report.face_frames += 1;
         self.report.motion_bits += motion_bits as f64;
         self.report.texture_bits += spent - mandatory;
+        self.last_ms.motion = (t1 - t0).as_secs_f32() * 1e3;
+        self.last_ms.textures = (t2 - t1).as_secs_f32() * 1e3;
+        self.last_ms.rate = t2.elapsed().as_secs_f32() * 1e3;
         Ok(bytes)
     }
 

@@ -24,6 +24,14 @@ pub struct Fitter {
     pub iterations: usize,
 }
 
+/// Pixels of the reference face's bounding box the fit samples, about: the sampling grid
+/// widens on large faces so a frame costs the same at any resolution (16 parameters need a few
+/// thousand pixels, not the 15 000 a 640×480 face has at every other pixel).
+const TARGET_SAMPLES: f32 = 5000.0;
+
+/// A Gauss–Newton step lowering the cost by less than this share is the last.
+const CONVERGED: f32 = 0.005;
+
 /// Residuals past this many grey levels count linearly (Huber).
 const DELTA: f32 = 10.0;
 
@@ -38,7 +46,7 @@ fn huber(r: f32) -> f32 {
 
 impl Fitter {
     /// `reference`: the coded reference mesh; `rgba`: the decoded reference frame. Pixels are
-    /// taken on a grid of `stride`.
+    /// taken on a grid of `stride` or wider (`TARGET_SAMPLES`).
     pub fn new(
         coder: &MotionCoder,
         triangles: &[[u32; 3]],
@@ -62,6 +70,19 @@ impl Fitter {
                 iterations: 8,
             };
         }
+        let (lo, hi) = reference.iter().fold(
+            (
+                glam::Vec2::splat(f32::INFINITY),
+                glam::Vec2::splat(f32::NEG_INFINITY),
+            ),
+            |(lo, hi), p| (lo.min(*p), hi.max(*p)),
+        );
+        let area = ((hi - lo).x * (hi - lo).y).max(0.0);
+        let stride = if area.is_finite() {
+            stride.max((area / TARGET_SAMPLES).sqrt().round() as u32)
+        } else {
+            stride
+        };
         for t in triangles {
             if t.iter().any(|&i| i as usize >= v) {
                 continue;
@@ -227,7 +248,7 @@ impl Fitter {
                 break;
             };
             // Accept the step, or half of it, only where it lowers the cost.
-            let mut accepted = false;
+            let mut accepted = None;
             for frac in [1.0f32, 0.5, 0.25] {
                 let t: Vec<f32> = theta
                     .iter()
@@ -235,14 +256,17 @@ impl Fitter {
                     .map(|(a, d)| a + frac * *d as f32)
                     .collect();
                 let r = self.residuals(k, coder, rgba, width, height, std::slice::from_ref(&t));
-                if self.cost(&r[0], &t, &prior, &scale) < c0 {
+                let c = self.cost(&r[0], &t, &prior, &scale);
+                if c < c0 {
                     theta = t;
-                    accepted = true;
+                    accepted = Some(c);
                     break;
                 }
             }
-            if !accepted {
-                break;
+            // Converged: a step that no longer buys a noticeable share of the cost ends it.
+            match accepted {
+                Some(c) if c < (1.0 - CONVERGED) * c0 => {}
+                _ => break,
             }
         }
         theta
