@@ -12,9 +12,9 @@ pub fn sample_split(field: &Plane, x: f32, y: f32) -> f32 {
     let (w, h) = (field.width as f32, field.height as f32);
     let x = x.clamp(0.0, w - 1.0);
     let y = y.clamp(0.0, h - 1.0);
-    let (x0, y0) = (x.floor(), y.floor());
-    let (fx, fy) = (x - x0, y - y0);
-    let (xi, yi) = (x0 as i32, y0 as i32);
+    // Non-negative after the clamp: truncation is the floor, without a libm call.
+    let (xi, yi) = (x as i32, y as i32);
+    let (fx, fy) = (x - xi as f32, y - yi as f32);
     let a = field.get_clamped(xi, yi);
     let b = field.get_clamped(xi + 1, yi);
     let c = field.get_clamped(xi, yi + 1);

@@ -46,7 +46,9 @@ pub fn sample_rgb(rgba: &[u8], width: u32, height: u32, x: f32, y: f32) -> [f32;
     let (w, h) = (width as i32, height as i32);
     let x = x.clamp(0.0, (w - 1) as f32);
     let y = y.clamp(0.0, (h - 1) as f32);
-    let (x0, y0) = (x.floor() as i32, y.floor() as i32);
+    // Non-negative after the clamp, so truncation is the floor (and, unlike `floor` on
+    // baseline x86-64, no libm call: this is the warp's inner loop).
+    let (x0, y0) = (x as i32, y as i32);
     let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
     let (fx, fy) = (x - x0 as f32, y - y0 as f32);
     let px = |xx: i32, yy: i32, c: usize| rgba[((yy * w + xx) * 4) as usize + c] as f32;
