@@ -33,14 +33,19 @@ fn backends() -> Vec<(&'static str, Box<dyn Kernels>)> {
     v
 }
 
-fn stages(c: &mut Criterion) {
+/// The drawn test face at 640×480, centred.
+fn drawn_face() -> (u32, u32, Vec<u8>) {
     let (w, h) = (640u32, 480u32);
     let spec = common::FaceSpec {
         cx: 320.0,
         cy: 240.0,
         rx: 95.0,
     };
-    let (rgba, _) = common::draw_face(w, h, &spec, 1);
+    (w, h, common::draw_face(w, h, &spec, 1).0)
+}
+
+fn stages(c: &mut Criterion) {
+    let (w, h, rgba) = drawn_face();
     let spec2 = common::FaceSpec {
         cx: 324.0,
         cy: 241.0,
@@ -172,13 +177,7 @@ fn face_mesh_net(c: &mut Criterion) {
     let input: Vec<f32> = (0..INPUT * INPUT * 3)
         .map(|i| ((i * 37) % 255) as f32 / 255.0)
         .collect();
-    let (w, h) = (640u32, 480u32);
-    let spec = common::FaceSpec {
-        cx: 320.0,
-        cy: 240.0,
-        rx: 95.0,
-    };
-    let (rgba, _) = common::draw_face(w, h, &spec, 1);
+    let (w, h, rgba) = drawn_face();
     let roi = Roi {
         cx: 320.0,
         cy: 240.0,
