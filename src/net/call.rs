@@ -540,6 +540,9 @@ fn closed_by(r: &quinn::ConnectionError, bye_sent: bool) -> Ending {
 #[derive(Default)]
 struct LiveSampler {
     last: Option<(Instant, u64, u64, u64, u64, u64)>,
+    /// The phase last published: a change goes out at once, not with the next rates (the
+    /// app said "waiting for the other person" over their face for up to a second).
+    phase: Option<Phase>,
 }
 
 impl LiveSampler {
@@ -553,6 +556,10 @@ impl LiveSampler {
         screen: &ScreenCounters,
         sender: &SenderCounters,
     ) {
+        if self.phase != Some(phase) {
+            self.phase = Some(phase);
+            w.update(|s| s.phase = phase);
+        }
         let now = Instant::now();
         let received = screen.received.load(Ordering::Relaxed);
         let concealed = screen.concealed.load(Ordering::Relaxed);
