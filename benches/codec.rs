@@ -153,7 +153,7 @@ fn sender_frame(c: &mut Criterion, frames: &[Frame], info: &SourceInfo) {
             let f = &frames[i % frames.len()];
             let mesh = tracker.track(&k, &f.rgba).expect("tracks");
             let packet = coder.code(&k, i, &f.rgba, mesh.as_deref()).expect("codes");
-            let (t, c) = (tracker.last_ms(), coder.last_ms);
+            let (t, c) = (tracker.last_ms(), coder.last_ms());
             for (s, v) in
                 sum.iter_mut()
                     .zip([t.analysis, t.adaptation, c.motion, c.textures, c.rate])

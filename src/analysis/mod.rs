@@ -527,13 +527,7 @@ impl Analyzer {
             camera: Some([obs.camera.alpha, obs.camera.gamma]),
             shapes: match (&features, &landmarks) {
                 (Some(f), _) => Some(templates::json::shapes(f)),
-                (None, Some(Landmarks { mesh: Some(m), .. })) => Some(serde_json::json!({
-                    "net": {
-                        "presence": (m.presence * 1000.0).round() / 1000.0,
-                        "roi": [m.roi.cx.round(), m.roi.cy.round(), m.roi.size.round(),
-                                (m.roi.angle * 1000.0).round() / 1000.0],
-                    }
-                })),
+                (None, Some(Landmarks { mesh: Some(m), .. })) => Some(net_shapes(m)),
                 _ => None,
             },
             points: landmarks
@@ -569,6 +563,17 @@ impl Analyzer {
             landmarks,
         }
     }
+}
+
+/// The record's `shapes` for a net fit: its face presence and crop.
+fn net_shapes(m: &landmark_net::MeshFit) -> serde_json::Value {
+    serde_json::json!({
+        "net": {
+            "presence": (m.presence * 1000.0).round() / 1000.0,
+            "roi": [m.roi.cx.round(), m.roi.cy.round(), m.roi.size.round(),
+                    (m.roi.angle * 1000.0).round() / 1000.0],
+        }
+    })
 }
 
 /// The head box a mesh spans (for frames only the net saw a face in).

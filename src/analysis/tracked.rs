@@ -12,11 +12,12 @@
 
 use super::landmark_net::{FaceMeshNet, MeshFit};
 use super::{analysis_planes, mesh_box, Analyzer, FrameAnalysis, FrameRecord, StageTimes};
+use crate::gpu::cpu::color::luma;
 use crate::gpu::{ColorPlanes, Kernels, Plane, Rect};
 use std::time::Instant;
 
 /// When the detector runs while no face is tracked: every frame, thoroughly, for half a second
-/// after one is lost, else a quick upright search five times a second to notice one entering.
+/// after one is lost, else a quick upright search ten times a second to notice one entering.
 pub(super) struct DetectorSchedule {
     idle: u32,
     reacquire: u32,
@@ -58,21 +59,14 @@ impl DetectorSchedule {
     }
 }
 
-/// The frame's luma as the detector wants it (BT.601, unfiltered).
-fn luma(rgba: &[u8], w: u32, h: u32) -> Plane {
-    let data = rgba
-        .chunks_exact(4)
-        .map(|p| 0.299 * p[0] as f32 + 0.587 * p[1] as f32 + 0.114 * p[2] as f32)
-        .collect();
-    Plane::from_vec(w, h, data)
-}
-
 /// The analysis planes computed only inside `region` (with a margin so the blur there matches
 /// the whole frame's), zero elsewhere: the face is a tenth of a webcam frame.
 fn planes_in(k: &dyn Kernels, rgba: &[u8], w: u32, h: u32, region: Rect) -> ColorPlanes {
     let r = region.clamp_to(w, h);
-    let (cw, ch) = (r.width().max(1) as u32, r.height().max(1) as u32);
-    let (cw, ch) = (cw.min(w - r.left as u32), ch.min(h - r.top as u32));
+    if r.is_empty() {
+        return zero_planes(w, h);
+    }
+    let (cw, ch) = (r.width() as u32, r.height() as u32);
     let mut sub = Vec::with_capacity((cw * ch * 4) as usize);
     for y in 0..ch {
         let start = (((r.top as u32 + y) * w + r.left as u32) * 4) as usize;
@@ -94,6 +88,16 @@ fn planes_in(k: &dyn Kernels, rgba: &[u8], w: u32, h: u32, region: Rect) -> Colo
         v: paste(&p.v),
         hue: paste(&p.hue),
         sat: paste(&p.sat),
+    }
+}
+
+fn zero_planes(w: u32, h: u32) -> ColorPlanes {
+    ColorPlanes {
+        y: Plane::new(w, h),
+        u: Plane::new(w, h),
+        v: Plane::new(w, h),
+        hue: Plane::new(w, h),
+        sat: Plane::new(w, h),
     }
 }
 
@@ -130,13 +134,7 @@ impl Analyzer {
         let t1 = Instant::now();
         let planes = match &fit {
             Some(f) => planes_in(k, rgba, w, h, face_region(f)),
-            None => ColorPlanes {
-                y: Plane::new(w, h),
-                u: Plane::new(w, h),
-                v: Plane::new(w, h),
-                hue: Plane::new(w, h),
-                sat: Plane::new(w, h),
-            },
+            None => zero_planes(w, h),
         };
         let planes_ms = t1.elapsed().as_secs_f32() * 1e3;
         let t2 = Instant::now();
@@ -223,15 +221,7 @@ impl Analyzer {
             symmetry: None,
             motion_head: None,
             camera: None,
-            shapes: mesh.map(|m| {
-                serde_json::json!({
-                    "net": {
-                        "presence": (m.presence * 1000.0).round() / 1000.0,
-                        "roi": [m.roi.cx.round(), m.roi.cy.round(), m.roi.size.round(),
-                                (m.roi.angle * 1000.0).round() / 1000.0],
-                    }
-                })
-            }),
+            shapes: mesh.map(super::net_shapes),
             points: l.map(|l| super::templates::json::point_map(&l.points)),
             iris: mesh.and_then(|m| super::templates::json::iris_pair(m.irises)),
             fiducials: l.map(|l| super::templates::json::fiducial_list(&l.fiducials)),

@@ -736,8 +736,7 @@ pub struct SenderTimes {
 }
 
 pub struct FrameCoder {
-    /// The stages of the last frame coded (`motion`, `textures`, `rate`).
-    pub last_ms: SenderTimes,
+    last_ms: SenderTimes,
     pub setup_packet: Vec<u8>,
     /// The setup as the decoder reads it back (the encoder codes with these numbers).
     pub setup: Setup,
@@ -761,6 +760,11 @@ pub struct FrameCoder {
 }
 
 impl FrameCoder {
+    /// Milliseconds the last frame coded spent in the motion, the textures and the rate.
+    pub fn last_ms(&self) -> SenderTimes {
+        self.last_ms
+    }
+
     /// A new target rate for the frames from now on (rate adaptation in a call); the bases and
     /// the motion coder keep the size the setup announced.
     pub fn set_kbps(&mut self, kbps: f32) {

@@ -225,11 +225,7 @@ impl Synthesizer<'_> {
 
 /// BT.601 luminance of an RGBA image (what the analysis's Y plane is before its low-pass).
 pub fn luma(img: &RgbaImage) -> Plane {
-    let data = img
-        .pixels()
-        .map(|p| 0.299 * p.0[0] as f32 + 0.587 * p.0[1] as f32 + 0.114 * p.0[2] as f32)
-        .collect();
-    Plane::from_vec(img.width(), img.height(), data)
+    crate::gpu::cpu::color::luma(img.as_raw(), img.width(), img.height())
 }
 
 /// Table 4.1: mean vertex error per region, coarse and fine, over the vertices the springs

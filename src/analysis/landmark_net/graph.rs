@@ -122,20 +122,17 @@ impl Op {
         }
     }
 
-    fn inputs(&self) -> Vec<usize> {
-        match *self {
-            Op::Conv {
-                x,
-                residual: Some(r),
-                ..
-            } => vec![x, r],
-            Op::Conv { x, .. }
-            | Op::DwConv { x, .. }
+    /// The tensors an operator reads (one or two; no allocation, it runs per operator).
+    fn inputs(&self) -> impl Iterator<Item = usize> {
+        let (a, b) = match *self {
+            Op::Conv { x, residual, .. } => (x, residual),
+            Op::DwConv { x, .. }
             | Op::Prelu { x, .. }
             | Op::MaxPool { x, .. }
-            | Op::PadChannels { x, .. } => vec![x],
-            Op::Add { a, b, .. } => vec![a, b],
-        }
+            | Op::PadChannels { x, .. } => (x, None),
+            Op::Add { a, b, .. } => (a, Some(b)),
+        };
+        std::iter::once(a).chain(b)
     }
 }
 

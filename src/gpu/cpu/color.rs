@@ -54,6 +54,16 @@ pub fn hue_sat(r: f32, g: f32, b: f32) -> (f32, f32) {
     (h, sat)
 }
 
+/// The Y plane alone of an RGBA8 frame (the `y` of `color_planes`), for the face detector
+/// and the tests that want luminance without the other four planes.
+pub fn luma(rgba: &[u8], width: u32, height: u32) -> Plane {
+    let data = rgba
+        .chunks_exact(4)
+        .map(|p| yuv(p[0] as f32, p[1] as f32, p[2] as f32).0)
+        .collect();
+    Plane::from_vec(width, height, data)
+}
+
 /// BT.601 full-range Y, U, V of one pixel, inputs in 0..255.
 #[inline]
 pub fn yuv(r: f32, g: f32, b: f32) -> (f32, f32, f32) {
