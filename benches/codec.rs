@@ -70,7 +70,7 @@ fn codec(c: &mut Criterion) {
         facecall::model::enroll::video::enroll_video(&CpuKernels, &mut enlarged(&frames, &info), 6)
             .expect("the sample face enrolls")
             .model;
-    let an = encoder::analyse(
+    let an = facecall::pipeline::clip::analyse(
         &CpuKernels,
         &mut enlarged(&frames, &info),
         model,
@@ -136,7 +136,8 @@ fn sender_frame(c: &mut Criterion, frames: &[Frame], info: &SourceInfo) {
             .expect("the sample face enrolls")
             .model;
     let k = CpuKernels;
-    let mut tracker = encoder::Tracker::new(&k, src.info(), model).expect("tracker");
+    let mut tracker =
+        facecall::pipeline::sender::Tracker::new(&k, src.info(), model).expect("tracker");
     for f in frames {
         tracker.track(&k, &f.rgba).expect("tracks");
     }

@@ -51,7 +51,7 @@ fn main() -> anyhow::Result<()> {
     let make = |input: &str, name: &str, seed: u64| {
         let mut s = Side::new(input);
         s.record = Some(a.out.join(format!("{name}_received.y4m")));
-        s.kbps = a.kbps;
+        s.coder.kbps = a.kbps;
         s.frames = a.frames;
         s.speed = a.speed;
         s.looped = a.looped;

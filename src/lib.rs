@@ -8,5 +8,6 @@ pub mod gpu;
 pub mod live;
 pub mod model;
 pub mod net;
+pub mod pipeline;
 pub mod render;
 pub mod ui;

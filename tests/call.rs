@@ -7,8 +7,8 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use facecall::capture::{FrameSource, Replay, Y4mReader};
-use facecall::codec::bench::luma;
 use facecall::codec::quality::frame_scores;
+use facecall::codec::score::luma;
 use facecall::net::call::CallReport;
 use facecall::net::headless::{pair_on_loopback, Side};
 use facecall::net::impair::Impairment;
@@ -147,7 +147,7 @@ fn coded_sample() -> &'static (PathBuf, (u32, u32)) {
     static S: std::sync::OnceLock<(PathBuf, (u32, u32))> = std::sync::OnceLock::new();
     S.get_or_init(|| {
         let mut src = facecall::capture::open_source(&sample()).unwrap();
-        let an = encoder::analyse(
+        let an = facecall::pipeline::clip::analyse(
             &CpuKernels,
             src.as_mut(),
             facecall::model::FaceModel::generic(),
@@ -157,7 +157,7 @@ fn coded_sample() -> &'static (PathBuf, (u32, u32)) {
         )
         .unwrap();
         let mut src = facecall::capture::open_source(&sample()).unwrap();
-        let enc = encoder::encode(
+        let enc = facecall::pipeline::clip::encode(
             &CpuKernels,
             &an,
             src.as_mut(),

@@ -7,12 +7,12 @@ use facecall::analysis::camera::{
     estimate_rotation, mean_residual_motion, simulate_rotation, CameraIntrinsics,
 };
 use facecall::analysis::eval::{read_jsonl, score, score_landmarks, LandmarkScore};
-use facecall::analysis::run::{analyze_source, AnalyzeOptions};
 use facecall::analysis::LandmarkSource;
 use facecall::capture::open_source;
 use facecall::gpu::cpu::frame_diff::compensate;
 use facecall::gpu::cpu::CpuKernels;
 use facecall::gpu::{Kernels, Plane};
+use facecall::pipeline::analyze::{analyze_source, AnalyzeOptions};
 use std::path::PathBuf;
 
 fn data() -> Option<PathBuf> {

@@ -28,13 +28,15 @@ fn analysis() -> &'static Analysis {
             .unwrap()
             .model;
         let mut src = open_source(&spec).unwrap();
-        encoder::analyse(&CpuKernels, src.as_mut(), model, Some(FRAMES), 0, false).unwrap()
+        facecall::pipeline::clip::analyse(&CpuKernels, src.as_mut(), model, Some(FRAMES), 0, false)
+            .unwrap()
     })
 }
 
 fn encoded(cfg: &EncoderConfig) -> (Vec<u8>, encoder::Encoded) {
     let mut src = open_source(&clip().to_string_lossy()).unwrap();
-    let enc = encoder::encode(&CpuKernels, analysis(), src.as_mut(), cfg, false).unwrap();
+    let enc = facecall::pipeline::clip::encode(&CpuKernels, analysis(), src.as_mut(), cfg, false)
+        .unwrap();
     let mut file = Vec::new();
     fcv::write(&mut file, &enc.setup, &enc.frames).unwrap();
     (file, enc)
@@ -49,7 +51,7 @@ fn stream_8k() -> &'static (Vec<u8>, encoder::Encoded) {
 fn decode(stream: &fcv::Stream) -> (Vec<Vec<u8>>, facecall::codec::stream::DecodeStats) {
     let mut out = Vec::new();
     let stats = decode_stream(&CpuKernels, None, stream, &mut |img| {
-        out.push(facecall::codec::bench::luma(img.as_raw()));
+        out.push(facecall::codec::score::luma(img.as_raw()));
         Ok(())
     })
     .unwrap();
@@ -58,12 +60,12 @@ fn decode(stream: &fcv::Stream) -> (Vec<Vec<u8>>, facecall::codec::stream::Decod
 
 fn face_ssim(decoded: &[Vec<u8>]) -> f64 {
     let an = analysis();
-    let masks = facecall::codec::bench::face_masks(an, None).unwrap();
+    let masks = facecall::codec::score::face_masks(an, None).unwrap();
     let mut src = open_source(&clip().to_string_lossy()).unwrap();
     let mut acc = facecall::codec::quality::Accumulator::new();
     for (i, d) in decoded.iter().enumerate() {
         let f = src.next_frame().unwrap().unwrap();
-        let y = facecall::codec::bench::luma(&f.rgba);
+        let y = facecall::codec::score::luma(&f.rgba);
         if let Some(Some(m)) = masks.get(i) {
             if let Some(s) =
                 facecall::codec::quality::frame_scores(&y, d, f.width, f.height, Some(m))
@@ -329,18 +331,22 @@ fn analysis_by_synthesis_finds_a_known_shift() {
 
 #[test]
 fn the_reference_is_the_most_typical_face_both_ways() {
-    // A file's pre-scan (`reference::typical_frame`) and a call's kept window
+    // A file's pre-scan (`clip::typical_frame`) and a call's kept window
     // (`Tracker::typical_in_window`) choose the same frame of the same clip.
     let spec = clip().to_string_lossy().into_owned();
     let n = 24;
     let mut src = open_source(&spec).unwrap();
-    let scanned = facecall::codec::reference::typical_frame(&CpuKernels, src.as_mut(), Some(n))
+    let scanned = facecall::pipeline::clip::typical_frame(&CpuKernels, src.as_mut(), Some(n))
         .unwrap()
         .expect("the sample has faces");
     let mut src = open_source(&spec).unwrap();
     let info = src.info().clone();
-    let mut t =
-        encoder::Tracker::new(&CpuKernels, &info, facecall::model::FaceModel::generic()).unwrap();
+    let mut t = facecall::pipeline::sender::Tracker::new(
+        &CpuKernels,
+        &info,
+        facecall::model::FaceModel::generic(),
+    )
+    .unwrap();
     t.typical_in_window();
     for _ in 0..n {
         let f = src.next_frame().unwrap().unwrap();

@@ -11,10 +11,10 @@ use egui_kittest::kittest::Queryable;
 use egui_kittest::Harness;
 use facecall::analysis::overlay::Seen;
 use facecall::capture::FrameSource;
-use facecall::codec::encoder::Tracker;
 use facecall::gpu::cpu::CpuKernels;
 use facecall::live::Source;
 use facecall::model::FaceModel;
+use facecall::pipeline::sender::Tracker;
 use facecall::ui::{AppOptions, FacecallApp, Start};
 
 /// The tests that run live pipelines take turns: two at once on a 2-core machine starve

@@ -6,8 +6,8 @@ pub mod eval;
 pub mod head;
 pub mod landmark_net;
 pub mod locate;
+pub mod mediapipe;
 pub mod overlay;
-pub mod run;
 pub mod templates;
 mod tracked;
 
@@ -349,7 +349,7 @@ impl Analyzer {
             .enumerate()
             .map(|(i, p)| (i as u32, p))
             .collect();
-        for (i, &m) in crate::model::mesh::FIDUCIAL_TO_MEDIAPIPE.iter().enumerate() {
+        for (i, &m) in mediapipe::FIDUCIAL_TO_MEDIAPIPE.iter().enumerate() {
             pts.insert(100 + i as u32, at(m));
         }
         // The vertices ride along in the smoother (ids from 1000) so the mesh and the points
@@ -401,21 +401,18 @@ impl Analyzer {
         self.process_thesis(k, rgba, index)
     }
 
-    /// Every stage of chapter 3, the net (or the templates) on the head they find.
-    fn process_thesis(&mut self, k: &dyn Kernels, rgba: &[u8], index: u64) -> FrameAnalysis {
-        let (w, h) = self.size;
-        let t0 = std::time::Instant::now();
-        let (planes, raw_y) = analysis_planes(k, rgba, w, h);
-        let planes_ms = t0.elapsed().as_secs_f32() * 1e3;
-        let obs = self.head.step(k, &planes, &planes.y, &raw_y);
-        let t1 = std::time::Instant::now();
-        // Which head to believe: a face detection; else, for a few frames, the last head
-        // (the detector misses turned or blurred faces); else a skin or motion head whose
-        // feature blobs form a symmetric eye pair with nose and mouth below.
-        let (head, source) = match (obs.detected, self.head.tracked_head(), self.since_confirmed) {
+    /// Which head to believe: a face detection; else, for a few frames, the last head (the
+    /// detector misses turned or blurred faces); else a skin or motion head (confirmed later
+    /// only if its feature blobs form a symmetric eye pair with nose and mouth below).
+    fn believed_head(
+        &self,
+        obs: &HeadObservation,
+        planes: &ColorPlanes,
+    ) -> (Option<Rect>, &'static str) {
+        match (obs.detected, self.head.tracked_head(), self.since_confirmed) {
             (Some(d), _, _) => (Some(d), "detector"),
             (None, Some(last), Some(n))
-                if n < HOLD_FRAMES && still_skin(&obs.skin, &planes, &last) =>
+                if n < HOLD_FRAMES && still_skin(&obs.skin, planes, &last) =>
             {
                 (Some(last), "tracked")
             }
@@ -427,7 +424,18 @@ impl Analyzer {
                     "motion"
                 },
             ),
-        };
+        }
+    }
+
+    /// Every stage of chapter 3, the net (or the templates) on the head they find.
+    fn process_thesis(&mut self, k: &dyn Kernels, rgba: &[u8], index: u64) -> FrameAnalysis {
+        let (w, h) = self.size;
+        let t0 = std::time::Instant::now();
+        let (planes, raw_y) = analysis_planes(k, rgba, w, h);
+        let planes_ms = t0.elapsed().as_secs_f32() * 1e3;
+        let obs = self.head.step(k, &planes, &planes.y, &raw_y);
+        let t1 = std::time::Instant::now();
+        let (head, source) = self.believed_head(&obs, &planes);
         let prior_angle = match source {
             "detector" => Some(obs.detected_angle),
             "tracked" => Some(self.last_angle),

@@ -17,7 +17,7 @@ use std::path::Path;
 pub use camera::{list_cameras, CameraSource};
 pub use image_seq::{ImageSequence, DEFAULT_FPS};
 pub use replay::Replay;
-pub use thread::{spawn_capture, CaptureHandle};
+pub use thread::{spawn_capture, CaptureHandle, LiveSource};
 pub use y4m::{Chroma, ColourRange, Y4mReader, Y4mWriter, YuvFrame, MAX_DIMENSION, MAX_PIXELS};
 
 /// One decoded picture.

@@ -198,6 +198,44 @@ fn panic_message(p: &Box<dyn std::any::Any + Send>) -> String {
         .unwrap_or_else(|| "unknown panic".to_string())
 }
 
+/// A live source (a camera) read through the capture thread: the analysis gets the newest
+/// frames and the ones it was too slow for are dropped and counted, instead of queueing up.
+pub struct LiveSource {
+    handle: CaptureHandle,
+    info: SourceInfo,
+}
+
+impl LiveSource {
+    pub fn new(source: Box<dyn FrameSource>) -> Self {
+        let info = source.info().clone();
+        Self {
+            handle: spawn_capture(source, 2, false),
+            info,
+        }
+    }
+
+    pub fn dropped_counter(&self) -> std::sync::Arc<std::sync::atomic::AtomicU64> {
+        self.handle.dropped_counter()
+    }
+}
+
+impl FrameSource for LiveSource {
+    fn info(&self) -> &SourceInfo {
+        &self.info
+    }
+
+    fn next_frame(&mut self) -> Result<Option<Frame>, CaptureError> {
+        match self.handle.frames.recv() {
+            Ok(r) => r.map(Some),
+            Err(_) => Ok(None),
+        }
+    }
+
+    fn is_live(&self) -> bool {
+        true
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -2,12 +2,10 @@
 //! coding, the packets, the sender and the receiver, and the comparison with H.264 / AV1.
 
 pub mod baseline;
-pub mod bench;
 pub mod bits;
 pub mod decoder;
 pub mod encoder;
 pub mod fcv;
-pub mod loopback;
 pub mod motion;
 pub mod packet;
 pub mod pca;
@@ -15,6 +13,7 @@ pub mod quality;
 pub mod reference;
 pub mod refine;
 pub mod residual;
+pub mod score;
 pub mod setup;
 pub mod stream;
 pub mod toi;

@@ -1,14 +1,9 @@
 //! Which frame the codec takes as its reference (the texture every frame is synthesised from).
 //! The thesis takes the first; a talker's first frame may laugh (franck's does) and then every
-//! later frame pays for it. `typical_frame` takes the clip's most typical face instead: the one
+//! later frame pays for it. `most_typical` picks the clip's most typical face instead (`pipeline::clip::typical_frame`): the one
 //! whose 68 points, aligned by a similarity, lie nearest the clip's mean shape.
 
-use anyhow::{bail, Result};
 use glam::Vec2;
-
-use crate::analysis::Analyzer;
-use crate::capture::FrameSource;
-use crate::gpu::kernels::Kernels;
 
 /// Points centred, scaled to unit norm (None: degenerate).
 fn normalise(p: &[Vec2]) -> Option<Vec<Vec2>> {
@@ -55,59 +50,6 @@ pub fn most_typical(shapes: &[Vec<Vec2>]) -> Option<usize> {
             .sum()
     };
     (0..aligned.len()).min_by(|&a, &b| dist(&aligned[a]).total_cmp(&dist(&aligned[b])))
-}
-
-/// Reads up to `max_frames` of `src` through the analysis alone and returns the most typical
-/// face frame (None: no frame with all 68 points).
-pub fn typical_frame(
-    k: &dyn Kernels,
-    src: &mut dyn FrameSource,
-    max_frames: Option<usize>,
-) -> Result<Option<usize>> {
-    let info = src.info().clone();
-    let mut analyzer = Analyzer::new(info.width, info.height);
-    if info.fps_num > 0 && info.fps_den > 0 {
-        analyzer.set_frame_rate(info.fps_num as f32 / info.fps_den as f32);
-    }
-    let (mut shapes, mut index) = (Vec::new(), Vec::new());
-    let mut i = 0usize;
-    while max_frames.is_none_or(|m| i < m) {
-        let Some(frame) = src.next_frame()? else {
-            break;
-        };
-        if frame.width != info.width || frame.height != info.height {
-            bail!("{}: frame {i} changes size", info.description);
-        }
-        let a = analyzer.process(k, &frame.rgba, i as u64);
-        if let Some(l) = &a.landmarks {
-            if l.points.len() == 68 {
-                shapes.push(l.points.values().map(|p| Vec2::new(p.0, p.1)).collect());
-                index.push(i);
-            }
-        }
-        i += 1;
-    }
-    Ok(most_typical(&shapes).map(|j| index[j]))
-}
-
-/// Where `encode` lets the reference start: 0, or (with `typical`) the most typical face
-/// frame of the clip's first `frames`, said on stderr.
-pub fn reference_from(
-    k: &dyn Kernels,
-    spec: &str,
-    typical: bool,
-    frames: Option<usize>,
-) -> Result<usize> {
-    if !typical {
-        return Ok(0);
-    }
-    let mut src = crate::capture::open_source(spec)?;
-    let i = typical_frame(k, src.as_mut(), frames)?;
-    match i {
-        Some(i) => eprintln!("encode: reference frame {i} (the clip's most typical face)"),
-        None => eprintln!("encode: no frame with all 68 points; the reference is the first face"),
-    }
-    Ok(i.unwrap_or(0))
 }
 
 #[cfg(test)]

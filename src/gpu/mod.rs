@@ -49,19 +49,4 @@ impl Choice {
             }
         }
     }
-
-    /// The wgpu mesh renderer; None (the CPU rasterizer) on the CPU or when no adapter opens.
-    pub fn renderer(self) -> Option<std::sync::Arc<crate::render::MeshRenderer>> {
-        let Choice::Gpu { software, .. } = self else {
-            return None;
-        };
-        let ctx = GpuContext::new(software).ok()?;
-        match crate::render::MeshRenderer::new(std::sync::Arc::new(ctx)) {
-            Ok(r) => Some(std::sync::Arc::new(r)),
-            Err(e) => {
-                tracing::warn!("render: {e}; drawing on the CPU");
-                None
-            }
-        }
-    }
 }

@@ -15,12 +15,13 @@ use image::RgbaImage;
 use super::{Event, Events, Latest, Sample, SideConfig, Source};
 use crate::analysis::overlay::Seen;
 use crate::capture::spawn_capture;
-use crate::codec::bench::{luma, mesh_mask};
 use crate::codec::decoder::Decoder;
-use crate::codec::encoder::{prepare, EncoderConfig, FrameCoder, Tracker};
+use crate::codec::encoder::EncoderConfig;
 use crate::codec::quality::frame_scores;
+use crate::codec::score::{luma, mesh_mask};
 use crate::net::impair::{Impairment, Rng};
 use crate::net::jitter::{JitterBuffer, JitterConfig, Playout};
+use crate::pipeline::sender::{Sender, Step};
 use crate::render::FaceScene;
 
 /// Packet sizes over the last two seconds: a media rate at the clip's frame rate.
@@ -172,23 +173,26 @@ fn run_source(
     let (w, h) = (info.width, info.height);
     let clip_fps = info.fps_num.max(1) as f64 / info.fps_den.max(1) as f64;
     let cap = spawn_capture(src, 2, true);
-    let mut tracker = Tracker::new(k.as_ref(), &info, cfg.side.model.clone())?;
-    tracker.typical_in_window();
-    // The self view alone keeps nothing for the bases.
-    tracker.keep = cfg.code;
+    let mut sender = if cfg.code {
+        Sender::new(
+            k.as_ref(),
+            &info,
+            cfg.side.model.clone(),
+            cfg.side.train_frames,
+            EncoderConfig::new(f32::from_bits(kbps.load(Ordering::Relaxed))),
+        )?
+    } else {
+        Sender::view_only(k.as_ref(), &info, cfg.side.model.clone())?
+    };
     let triangles = cfg.side.model.mesh.triangles.clone();
-    let mut coder: Option<(FrameCoder, Decoder)> = None;
+    let mut decoder: Option<Decoder> = None;
     let start = Instant::now();
-    let mut coded = 0usize;
-    let (mut sent, mut received) = (Rate::default(), Rate::default());
-    // The simulated path: packets on their way (arrival µs, seq, capture index, bytes), the
-    // receiver's jitter buffer, the originals the shown pictures are scored against.
-    let mut in_flight: Vec<(u64, u64, u64, Vec<u8>)> = Vec::new();
-    let mut jb = JitterBuffer::new(JitterConfig::for_fps(clip_fps));
-    let mut rng = Rng::new(1);
+    let mut coded = 0u64;
+    let mut sent = Rate::default();
+    let mut path = SimulatedPath::new(clip_fps);
+    // The originals the shown pictures are scored against.
     let mut originals: std::collections::BTreeMap<u64, (Vec<u8>, Option<Vec<bool>>)> =
         Default::default();
-    let mut recent_fates: std::collections::VecDeque<(u32, u32)> = Default::default();
     let mut frame_times: std::collections::VecDeque<Instant> = Default::default();
     ev.send(Event::Note(format!(
         "{}: {w}x{h} at {clip_fps:.1} fps{}",
@@ -202,9 +206,12 @@ fn run_source(
             Err(cb::RecvTimeoutError::Timeout) => continue,
             Err(cb::RecvTimeoutError::Disconnected) => anyhow::bail!("the source ended"),
         };
-        let t0 = Instant::now();
-        let mesh = tracker.track(k.as_ref(), &frame.rgba)?;
-        let analysis_ms = t0.elapsed().as_secs_f64() * 1e3;
+        sender.set_kbps(f32::from_bits(kbps.load(Ordering::Relaxed)));
+        let sent_frame = sender.frame(k.as_ref(), &frame.rgba, true)?;
+        let t2 = Instant::now();
+        let times = sent_frame.times;
+        let analysis_ms = (times.analysis + times.adaptation) as f64;
+        let mesh = sent_frame.mesh;
         let image = Arc::new(
             RgbaImage::from_raw(frame.width, frame.height, frame.rgba)
                 .ok_or_else(|| anyhow::anyhow!("a frame of a wrong size"))?,
@@ -212,7 +219,7 @@ fn run_source(
         out.seen.put(Seen {
             index: frame.pts,
             image: image.clone(),
-            marks: tracker.marks().clone(),
+            marks: sender.marks().clone(),
             mesh: mesh.clone(),
         });
         let now = Instant::now();
@@ -235,79 +242,130 @@ fn run_source(
             analysis_ms,
             ..Default::default()
         };
-        if !cfg.code {
-            ev.send(Event::Sample(sample));
-            continue;
-        }
-        let Some((c, d)) = coder.as_mut() else {
-            let faces = tracker.kept_faces();
-            if faces < cfg.side.train_frames {
+        let packet = match sent_frame.step {
+            Step::Viewed => {
+                ev.send(Event::Sample(sample));
+                continue;
+            }
+            Step::Training { faces } => {
                 if frame.pts.is_multiple_of(5) {
                     ev.send(Event::Note(if faces == 0 {
                         "no face in view yet: look at the camera".into()
                     } else {
                         format!(
                             "learning your face: {faces} of {} frames",
-                            cfg.side.train_frames
+                            sender.train_frames()
                         )
                     }));
                 }
                 ev.send(Event::Sample(sample));
                 continue;
             }
-            let an = tracker.take_analysis()?;
-            let c = prepare(
-                &an,
-                &EncoderConfig::new(f32::from_bits(kbps.load(Ordering::Relaxed))),
-            )?;
-            let d = Decoder::new(&c.setup_packet, cfg.side.compute.renderer())?;
-            ev.send(Event::Note(format!(
-                "coding at {:.1} kbit/s (setup {} kB, sent once)",
-                c.kbps(),
-                c.setup_packet.len() / 1000
-            )));
-            coder = Some((c, d));
+            Step::Setup(setup) => {
+                decoder = Some(Decoder::new(&setup, cfg.side.compute.renderer())?);
+                ev.send(Event::Note(format!(
+                    "coding at {:.1} kbit/s (setup {} kB, sent once)",
+                    sender.kbps(),
+                    setup.len() / 1000
+                )));
+                continue;
+            }
+            Step::Packet(p) => p,
+            Step::Waiting => continue,
+        };
+        let Some(d) = decoder.as_mut() else {
             continue;
         };
-        let target = f32::from_bits(kbps.load(Ordering::Relaxed));
-        if (target - c.kbps()).abs() > 0.05 {
-            c.set_kbps(target);
-        }
-        let t1 = Instant::now();
-        let packet = c.code(k.as_ref(), coded, image.as_raw(), mesh.as_deref())?;
-        let seq = coded as u64;
+        let seq = coded;
         coded += 1;
-        let t2 = Instant::now();
         sent.push(t2, packet.len() + 1);
-        // The simulated network: each copy of the packet arrives after its delay, or never.
-        let now_us = start.elapsed().as_micros() as u64;
         let plan = net.lock().map(|p| p.clone()).unwrap_or_default();
-        for delay in plan.fate(start.elapsed(), &mut rng) {
-            in_flight.push((
-                now_us + delay.as_micros() as u64,
-                seq,
-                frame.pts,
-                packet.clone(),
-            ));
-        }
+        path.send(&plan, start.elapsed(), seq, frame.pts, &packet);
         let mask = mesh.as_ref().map(|m| mesh_mask(m, &triangles, w, h));
         originals.insert(seq, (luma(image.as_raw()), mask));
         while originals.len() > 64 {
             originals.pop_first();
         }
-        in_flight.sort_by_key(|f| f.0);
-        while in_flight.first().is_some_and(|f| f.0 <= now_us) {
-            let (_, s, index, p) = in_flight.remove(0);
-            received.push(Instant::now(), p.len() + 1);
-            jb.push(now_us, s, index, p);
+        let shown = path.receive(k.as_ref(), d, start.elapsed(), out, ev);
+        let t3 = Instant::now();
+        // What arrived, per frame sent: the loss shows in the received rate.
+        sample.kbps_sent = sent.kbps(clip_fps, sent.0.len());
+        sample.kbps_received = path.received.kbps(clip_fps, sent.0.len());
+        sample.fps_received = fps;
+        sample.encode_ms = (times.motion + times.textures + times.rate) as f64;
+        sample.decode_ms = (t3 - t2).as_secs_f64() * 1e3;
+        sample.concealed = path.jitter.stats.lost;
+        sample.rtt_ms = 2.0 * (plan.delay.as_secs_f64() * 1e3);
+        sample.loss = path.loss();
+        if let Some((seq, picture)) = shown {
+            // Scored against the frame it stands for: a held picture pays for the loss.
+            if let Some((orig, Some(mask))) = originals.get(&seq) {
+                if let Some(s) = frame_scores(orig, &luma(picture.as_raw()), w, h, Some(mask)) {
+                    sample.psnr = Some(s.psnr);
+                    sample.ssim = Some(s.ssim);
+                }
+            }
+            out.decoded.put(Arc::new(picture));
         }
-        let mut shown: Option<(u64, RgbaImage)> = None;
+        ev.send(Event::Sample(sample));
+    }
+    Ok(())
+}
+
+/// The preview's network and receiver: each copy of a packet arrives after its simulated
+/// delay (or never) into the jitter buffer, which plays frames out to the decoder.
+struct SimulatedPath {
+    /// Packets on their way: arrival µs, seq, capture index, bytes.
+    in_flight: Vec<(u64, u64, u64, Vec<u8>)>,
+    jitter: JitterBuffer,
+    rng: Rng,
+    received: Rate,
+    /// Frames played and lost per poll, the last 50.
+    recent_fates: std::collections::VecDeque<(u32, u32)>,
+}
+
+impl SimulatedPath {
+    fn new(fps: f64) -> Self {
+        Self {
+            in_flight: Vec::new(),
+            jitter: JitterBuffer::new(JitterConfig::for_fps(fps)),
+            rng: Rng::new(1),
+            received: Rate::default(),
+            recent_fates: Default::default(),
+        }
+    }
+
+    fn send(&mut self, plan: &Impairment, now: Duration, seq: u64, index: u64, packet: &[u8]) {
+        let now_us = now.as_micros() as u64;
+        for delay in plan.fate(now, &mut self.rng) {
+            let at = now_us + delay.as_micros() as u64;
+            self.in_flight.push((at, seq, index, packet.to_vec()));
+        }
+    }
+
+    /// What arrived by `now` decoded; the picture shown last, with the frame it stands for.
+    fn receive(
+        &mut self,
+        k: &dyn crate::gpu::Kernels,
+        d: &mut Decoder,
+        now: Duration,
+        out: &Outputs,
+        ev: &Events,
+    ) -> Option<(u64, RgbaImage)> {
+        let now_us = now.as_micros() as u64;
+        self.in_flight.sort_by_key(|f| f.0);
+        while self.in_flight.first().is_some_and(|f| f.0 <= now_us) {
+            let (_, s, index, p) = self.in_flight.remove(0);
+            self.received.push(Instant::now(), p.len() + 1);
+            self.jitter.push(now_us, s, index, p);
+        }
+        let mut shown = None;
         let (mut played, mut lost) = (0u32, 0u32);
-        for p in jb.poll(now_us) {
+        for p in self.jitter.poll(now_us) {
             match p {
                 Playout::Frame { seq, packet, .. } => {
                     played += 1;
-                    let picture = match d.frame(k.as_ref(), &packet) {
+                    let picture = match d.frame(k, &packet) {
                         Ok((_, img)) => {
                             if let Some(s) = d.last_scene() {
                                 out.scene.put(s);
@@ -328,38 +386,23 @@ fn run_source(
                 }
             }
         }
-        let t3 = Instant::now();
-        // What arrived, per frame sent: the loss shows in the received rate.
-        sample.kbps_sent = sent.kbps(clip_fps, sent.0.len());
-        sample.kbps_received = received.kbps(clip_fps, sent.0.len());
-        sample.fps_received = fps;
-        sample.encode_ms = (t2 - t1).as_secs_f64() * 1e3;
-        sample.decode_ms = (t3 - t2).as_secs_f64() * 1e3;
-        sample.concealed = jb.stats.lost;
-        sample.rtt_ms = 2.0 * (plan.delay.as_secs_f64() * 1e3);
-        recent_fates.push_back((played, lost));
-        while recent_fates.len() > 50 {
-            recent_fates.pop_front();
+        self.recent_fates.push_back((played, lost));
+        while self.recent_fates.len() > 50 {
+            self.recent_fates.pop_front();
         }
-        let (p, l) = recent_fates
+        shown
+    }
+
+    /// The share of frames lost over the last 50 polls.
+    fn loss(&self) -> f64 {
+        let (p, l) = self
+            .recent_fates
             .iter()
             .fold((0u32, 0u32), |a, f| (a.0 + f.0, a.1 + f.1));
-        sample.loss = if p + l > 0 {
+        if p + l > 0 {
             l as f64 / (p + l) as f64
         } else {
             0.0
-        };
-        if let Some((seq, picture)) = shown {
-            // Scored against the frame it stands for: a held picture pays for the loss.
-            if let Some((orig, Some(mask))) = originals.get(&seq) {
-                if let Some(s) = frame_scores(orig, &luma(picture.as_raw()), w, h, Some(mask)) {
-                    sample.psnr = Some(s.psnr);
-                    sample.ssim = Some(s.ssim);
-                }
-            }
-            out.decoded.put(Arc::new(picture));
         }
-        ev.send(Event::Sample(sample));
     }
-    Ok(())
 }

@@ -7,6 +7,7 @@ pub mod enroll;
 pub mod individual;
 pub mod mesh;
 pub mod obj;
+pub mod overlay;
 pub mod synth;
 
 pub use individual::FaceModel;

@@ -31,7 +31,9 @@ pub struct Side {
     /// A clip (analysed and coded live) or a stream from `encode` (.fcv, sent as coded).
     pub input: String,
     pub record: Option<PathBuf>,
-    pub kbps: f32,
+    /// The coder's options; its `kbps` is the rate the call starts at (lowered when the path
+    /// carries less).
+    pub coder: EncoderConfig,
     pub frames: Option<u64>,
     /// Replay pace (1: the clip's own rate).
     pub speed: f64,
@@ -49,7 +51,7 @@ impl Side {
         Self {
             input: input.into(),
             record: None,
-            kbps: 8.0,
+            coder: EncoderConfig::new(8.0),
             frames: None,
             speed: 1.0,
             looped: false,
@@ -102,7 +104,7 @@ fn io(side: &Side) -> Result<(CallIo, CallOptions)> {
         screen,
     };
     let opts = CallOptions {
-        encoder: EncoderConfig::new(side.kbps),
+        encoder: side.coder.clone(),
         train_frames: side.train_frames,
         max_frames: side.frames,
         epoch: Instant::now(),

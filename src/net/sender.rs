@@ -1,5 +1,5 @@
-//! This side's face on its way out: capture → analysis → coder on one thread (or a coded
-//! stream replayed at its own pace), handing frame packets to the network without ever
+//! This side's face on its way out: capture → the frame pipeline's `Sender` on one thread (or
+//! a coded stream replayed at its own pace), handing frame packets to the network without ever
 //! waiting on it: a frame the network side cannot take is dropped and counted.
 
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
@@ -14,10 +14,10 @@ use super::call::CallOptions;
 use super::report::{us, SendTimes};
 use crate::analysis::overlay::Seen;
 use crate::capture::{spawn_capture, FrameSource, SourceInfo};
-use crate::codec::encoder::{prepare, FrameCoder, Tracker};
 use crate::codec::fcv::Stream;
 use crate::gpu::kernels::Kernels;
 use crate::model::FaceModel;
+use crate::pipeline::sender::{Sender, Step};
 
 /// What this side sends.
 pub enum Media {
@@ -117,11 +117,14 @@ pub(super) fn sender_pipeline(
     let period = Duration::from_secs_f64(paced.fps_den.max(1) as f64 / paced.fps_num.max(1) as f64);
     let cap = spawn_capture(source, 2, true);
     let dropped = cap.dropped_counter();
-    let mut tracker = Tracker::new(k.as_ref(), &info, model)?;
-    tracker.typical_in_window();
-    let mut coder: Option<FrameCoder> = None;
+    let mut sender = Sender::new(
+        k.as_ref(),
+        &info,
+        model,
+        opts.train_frames,
+        opts.encoder.clone(),
+    )?;
     let mut first: Option<(Instant, u64)> = None;
-    let mut coded = 0usize;
     let mut announced = false;
     let result = loop {
         if opts.stop.load(Ordering::Relaxed) {
@@ -140,14 +143,16 @@ pub(super) fn sender_pipeline(
             break Ok(());
         }
         let capture = (t0 + period * rel as u32).saturating_duration_since(opts.epoch);
-        let mesh = tracker.track(k.as_ref(), &frame.rgba)?;
-        let analysed = us(opts.epoch);
+        sender.set_kbps(f32::from_bits(net.rate.load(Ordering::Relaxed)));
+        let out = sender.frame(k.as_ref(), &frame.rgba, net.go())?;
+        let t = out.times;
+        let analysed = picked + ((t.analysis + t.adaptation) * 1e3) as u64;
         counters
             .analysis_us
             .store(analysed.saturating_sub(picked), Ordering::Relaxed);
         counters
             .faces
-            .store(tracker.kept_faces() as u64, Ordering::Relaxed);
+            .store(sender.faces() as u64, Ordering::Relaxed);
         if let Some(w) = &opts.watch {
             w.show_self(|| Seen {
                 index: rel,
@@ -155,59 +160,42 @@ pub(super) fn sender_pipeline(
                     image::RgbaImage::from_raw(frame.width, frame.height, frame.rgba.clone())
                         .unwrap_or_default(),
                 ),
-                marks: tracker.marks().clone(),
-                mesh: mesh.clone(),
+                marks: sender.marks().clone(),
+                mesh: out.mesh.clone(),
             });
         }
-        let c = match coder.as_mut() {
-            Some(c) => c,
-            None => {
+        match out.step {
+            Step::Training { faces } => {
                 counters.training.fetch_add(1, Ordering::Relaxed);
-                if tracker.kept_faces() < opts.train_frames {
-                    if !announced
-                        && tracker.kept_faces() == 0
-                        && rel as f64 > 10.0 / period.as_secs_f64()
-                    {
-                        announced = true;
-                        tracing::warn!("no face in view yet: the call starts when one is");
-                    }
-                    continue;
+                if !announced && faces == 0 && rel as f64 > 10.0 / period.as_secs_f64() {
+                    announced = true;
+                    tracing::warn!("no face in view yet: the call starts when one is");
                 }
-                let an = tracker.take_analysis()?;
-                let c = prepare(&an, &opts.encoder)?;
-                if net
-                    .tx
-                    .blocking_send(Outgoing::Setup(c.setup_packet.clone()))
-                    .is_err()
-                {
+            }
+            Step::Setup(setup) => {
+                counters.training.fetch_add(1, Ordering::Relaxed);
+                if net.tx.blocking_send(Outgoing::Setup(setup)).is_err() {
                     break Ok(());
                 }
-                coder = Some(c);
-                continue;
             }
-        };
-        if !net.go() {
-            counters.waiting.fetch_add(1, Ordering::Relaxed);
-            continue;
-        }
-        let target = f32::from_bits(net.rate.load(Ordering::Relaxed));
-        if (target - c.kbps()).abs() > 0.05 {
-            c.set_kbps(target);
-        }
-        let packet = c.code(k.as_ref(), coded, &frame.rgba, mesh.as_deref())?;
-        coded += 1;
-        counters
-            .encode_us
-            .store(us(opts.epoch).saturating_sub(analysed), Ordering::Relaxed);
-        let times = SendTimes {
-            capture: capture.as_micros() as u64,
-            picked,
-            analysed,
-            encoded: us(opts.epoch),
-            ..Default::default()
-        };
-        if !net.hand_over(rel, packet, times) {
-            break Ok(());
+            Step::Waiting | Step::Viewed => {
+                counters.waiting.fetch_add(1, Ordering::Relaxed);
+            }
+            Step::Packet(packet) => {
+                counters
+                    .encode_us
+                    .store(us(opts.epoch).saturating_sub(analysed), Ordering::Relaxed);
+                let times = SendTimes {
+                    capture: capture.as_micros() as u64,
+                    picked,
+                    analysed,
+                    encoded: us(opts.epoch),
+                    ..Default::default()
+                };
+                if !net.hand_over(rel, packet, times) {
+                    break Ok(());
+                }
+            }
         }
     };
     counters

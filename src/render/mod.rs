@@ -76,3 +76,22 @@ pub struct Rendered {
     pub image: RgbaImage,
     pub coverage: Vec<bool>,
 }
+
+// The renderer a compute choice implies lives with the renderer, so the kernels need not know
+// about drawing.
+impl crate::gpu::Choice {
+    /// The wgpu mesh renderer; None (the CPU rasterizer) on the CPU or when no adapter opens.
+    pub fn renderer(self) -> Option<std::sync::Arc<MeshRenderer>> {
+        let crate::gpu::Choice::Gpu { software, .. } = self else {
+            return None;
+        };
+        let ctx = crate::gpu::context::GpuContext::new(software).ok()?;
+        match MeshRenderer::new(std::sync::Arc::new(ctx)) {
+            Ok(r) => Some(std::sync::Arc::new(r)),
+            Err(e) => {
+                tracing::warn!("render: {e}; drawing on the CPU");
+                None
+            }
+        }
+    }
+}

@@ -37,7 +37,7 @@ pub const MIN_PRESENCE: f32 = 0.5;
 /// tracker gives up (and the head box must restart it).
 const GRACE_FRAMES: u32 = 2;
 
-/// Where each iBUG-68 point sits relative to its MediaPipe vertex (`model::mesh::IBUG_TO_MEDIAPIPE`),
+/// Where each iBUG-68 point sits relative to its MediaPipe vertex (`analysis::mediapipe::IBUG_TO_MEDIAPIPE`),
 /// in the eye frame: x along the outer-eye-corner line, y across it (down), in units of that
 /// distance. The two schemes annotate differently (iBUG's brow points sit lower and further
 /// out, its nose-base ends further in, its chin lower), the same way on every face.
@@ -70,7 +70,7 @@ pub const IBUG_OFFSETS: [[f32; 2]; 68] = [
 pub fn ibug_points(v: &[[f32; 3]]) -> Vec<(f32, f32)> {
     let (a, b) = (v[EYE_R], v[EYE_L]);
     let (ex, ey) = (b[0] - a[0], b[1] - a[1]);
-    crate::model::mesh::IBUG_TO_MEDIAPIPE
+    crate::analysis::mediapipe::IBUG_TO_MEDIAPIPE
         .iter()
         .zip(IBUG_OFFSETS)
         .map(|(&m, [u, w])| {

@@ -9,10 +9,10 @@ use anyhow::{Context, Result};
 use glam::Vec2;
 use image::RgbaImage;
 
-use super::bench::{face_masks, Quality, Scorer};
-use super::encoder::{Analysis, Encoded};
-use super::stream::{decode_stream, DecodeStats};
 use crate::capture::{open_source, Frame, Y4mWriter};
+use crate::codec::encoder::{Analysis, Encoded};
+use crate::codec::score::{face_masks, Quality, Scorer};
+use crate::codec::stream::{decode_stream, DecodeStats};
 use crate::gpu::kernels::Kernels;
 use crate::render::MeshRenderer;
 
@@ -36,7 +36,7 @@ pub fn run(
 ) -> Result<Loopback> {
     std::fs::create_dir_all(dir).with_context(|| format!("{}", dir.display()))?;
     let (w, h) = (an.info.width, an.info.height);
-    let stream = super::fcv::Stream {
+    let stream = crate::codec::fcv::Stream {
         setup: enc.setup.clone(),
         frames: enc.frames.clone(),
         trailing: 0,

@@ -1,10 +1,13 @@
-//! Running the analysis over a whole source: JSON lines out, debug overlays, progress.
+//! `analyze`: a whole source through the frame path's face state, as JSON lines (one
+//! `FrameRecord` a frame, with the adapted mesh where a model is given), debug overlays and
+//! progress.
 
-use super::head::CameraMode;
-use super::{overlay, Analyzer, FrameRecord};
-use crate::capture::{spawn_capture, CaptureError, CaptureHandle, Frame, FrameSource, SourceInfo};
+use super::face::{FaceFrame, FaceTracker};
+use crate::analysis::head::CameraMode;
+use crate::analysis::{self, overlay, Analyzer, FrameRecord};
+use crate::capture::FrameSource;
 use crate::gpu::Kernels;
-use crate::model::adapt::{AdaptedMesh, Adapter, EomOrder, Targets};
+use crate::model::adapt::AdaptedMesh;
 use std::io::Write;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -24,7 +27,7 @@ pub struct AnalyzeOptions {
     /// Run the thesis's §3.2–3.3 stages beside the net (`Analyzer::set_thesis_stages`).
     pub thesis_stages: bool,
     /// Where the points come from (None: the process default, the CLI's `--tracker`).
-    pub tracker: Option<super::LandmarkSource>,
+    pub tracker: Option<analysis::LandmarkSource>,
     /// Print progress lines on stderr.
     pub progress: bool,
     /// Adapt this face model to every face frame (thesis ch. 4).
@@ -36,7 +39,7 @@ pub struct AnalyzeOptions {
 pub struct AnalyzeSummary {
     pub records: Vec<FrameRecord>,
     /// Mean time a frame spent in each stage.
-    pub mean_times: super::StageTimes,
+    pub mean_times: analysis::StageTimes,
     pub seconds: f64,
 }
 
@@ -49,8 +52,8 @@ pub fn analyze_source(
     if info.width == 0 || info.height == 0 {
         anyhow::bail!("{}: zero-size frames", info.description);
     }
-    let mut analyzer = {
-        let mut cfg = super::head::HeadConfig::for_size(info.width, info.height);
+    let analyzer = {
+        let mut cfg = analysis::head::HeadConfig::for_size(info.width, info.height);
         if let Some(f) = opts.focal {
             cfg.intrinsics.f = f;
         }
@@ -60,7 +63,7 @@ pub fn analyze_source(
         if let Some(c) = opts.camera {
             cfg.camera = c;
         }
-        let loc = super::locate::LocateConfig {
+        let loc = analysis::locate::LocateConfig {
             use_prior: !opts.no_prior,
             ..Default::default()
         };
@@ -73,7 +76,7 @@ pub fn analyze_source(
         }
         a.set_thesis_stages(opts.thesis_stages);
         if opts.raw_points {
-            a.set_smoothing(super::templates::temporal::OneEuroParams {
+            a.set_smoothing(analysis::templates::temporal::OneEuroParams {
                 min_cutoff: f32::INFINITY,
                 ..Default::default()
             });
@@ -93,19 +96,14 @@ pub fn analyze_source(
     if let Some(d) = &opts.debug_dir {
         std::fs::create_dir_all(d).map_err(|e| anyhow::anyhow!("{}: {e}", d.display()))?;
     }
-    let adapter = opts.model.clone().map(|m| {
-        let order = if k.name() == "cpu" {
-            EomOrder::Sequential
-        } else {
-            EomOrder::Coloured
-        };
-        Adapter::new(m, order)
-    });
-    let mut prev_mesh: Option<AdaptedMesh> = None;
+    let mut face = FaceTracker::with_analyzer(analyzer);
+    if let Some(m) = &opts.model {
+        face = face.with_model(k, m.clone());
+    }
     let start = Instant::now();
     let mut last_report = Instant::now();
     let mut records = Vec::new();
-    let mut total_times = super::StageTimes::default();
+    let mut total_times = analysis::StageTimes::default();
     let total = info.frames.map(|n| opts.max_frames.map_or(n, |m| m.min(n)));
     while opts.max_frames.is_none_or(|m| (records.len() as u64) < m) {
         let Some(frame) = src.next_frame()? else {
@@ -122,21 +120,14 @@ pub fn analyze_source(
                 info.height
             );
         }
-        let mut a = analyzer.process(k, &frame.rgba, records.len() as u64);
-        let adapted = match (&adapter, &a.landmarks) {
-            (Some(ad), Some(f)) => ad.track(
-                k,
-                &a.planes.y,
-                Targets::Points(&f.points),
-                prev_mesh.as_ref(),
-            ),
-            _ => None,
-        };
-        prev_mesh = adapted.clone();
-        if let (Some(ad), Some(m)) = (&adapter, &adapted) {
+        let FaceFrame {
+            analysis: mut a,
+            adapted,
+        } = face.process(k, &frame.rgba, records.len() as u64);
+        if let (Some(model), Some(m)) = (face.model(), &adapted) {
             a.record.mesh = Some(mesh_json(m));
             a.record.mesh_points =
-                Some(super::templates::json::point_map(&m.mesh_points(&ad.model)));
+                Some(analysis::templates::json::point_map(&m.mesh_points(model)));
             total_times.adapt += m.stats.global_ms + m.stats.dm_ms + m.stats.eom_ms;
         }
         if let Some(j) = json.as_mut() {
@@ -145,15 +136,15 @@ pub fn analyze_source(
         }
         if let Some(d) = &opts.debug_dir {
             overlay::write(d, &frame.rgba, &a)?;
-            if let (Some(ad), Some(m)) = (&adapter, &adapted) {
+            if let (Some(model), Some(m)) = (face.model(), &adapted) {
                 let frame_img =
                     image::RgbaImage::from_raw(frame.width, frame.height, frame.rgba.clone())
                         .ok_or_else(|| anyhow::anyhow!("frame buffer has the wrong size"))?;
-                overlay::write_mesh(
+                crate::model::overlay::write_mesh(
                     d,
                     &frame_img,
                     a.record.frame,
-                    &ad.model,
+                    model,
                     m,
                     opts.renderer.as_deref(),
                 )?;
@@ -179,44 +170,6 @@ pub fn analyze_source(
         mean_times,
         seconds: start.elapsed().as_secs_f64(),
     })
-}
-
-/// A live source (a camera) read through the capture thread: the analysis gets the newest
-/// frames and the ones it was too slow for are dropped and counted, instead of queueing up.
-pub struct LiveSource {
-    handle: CaptureHandle,
-    info: SourceInfo,
-}
-
-impl LiveSource {
-    pub fn new(source: Box<dyn FrameSource>) -> Self {
-        let info = source.info().clone();
-        Self {
-            handle: spawn_capture(source, 2, false),
-            info,
-        }
-    }
-
-    pub fn dropped_counter(&self) -> std::sync::Arc<std::sync::atomic::AtomicU64> {
-        self.handle.dropped_counter()
-    }
-}
-
-impl FrameSource for LiveSource {
-    fn info(&self) -> &SourceInfo {
-        &self.info
-    }
-
-    fn next_frame(&mut self) -> Result<Option<Frame>, CaptureError> {
-        match self.handle.frames.recv() {
-            Ok(r) => r.map(Some),
-            Err(_) => Ok(None),
-        }
-    }
-
-    fn is_live(&self) -> bool {
-        true
-    }
 }
 
 /// The `mesh` field of a frame record.

@@ -1,0 +1,195 @@
+//! `facecall call`: a call, in the app's window or headless (a clip as the camera, the other
+//! side recorded).
+
+use std::path::PathBuf;
+
+use clap::Args;
+use facecall::net::headless::{dial, listen, Side};
+
+use super::common::{has_display, input_or_sample, Backend, CoderArgs, ModelSpec};
+
+#[derive(Args)]
+pub struct CallArgs {
+    /// The listener's CODE@HOST:PORT (omit with --listen).
+    target: Option<String>,
+    /// Wait for a caller on [ADDR:]PORT (port 0: any free port).
+    #[arg(long, conflicts_with = "target")]
+    listen: Option<String>,
+    /// No window: the input clip plays as the camera and the other side is recorded (without
+    /// it, the call opens in the app's window when there is a display).
+    #[arg(long)]
+    headless: bool,
+    /// A .y4m clip to send as the camera (default: the sample clip in assets/), or a
+    /// stream from `encode` (.fcv) to send as coded, at its own frame rate.
+    #[arg(long)]
+    input: Option<String>,
+    /// Record every frame shown of the other person to this .y4m.
+    #[arg(long)]
+    record: Option<PathBuf>,
+    /// Target rate of the frame packets, kbit/s (lowered when the path carries less).
+    #[arg(long, default_value_t = 8.0)]
+    kbps: f32,
+    #[command(flatten)]
+    coder: CoderArgs,
+    /// Hang up after this many captured frames.
+    #[arg(long)]
+    frames: Option<u64>,
+    /// A simulated bad network under QUIC, e.g. loss=0.2,reorder=0.05,jitter=100ms,
+    /// delay=80ms,dup=0.01,blackout=10s+3s,rate=3kbit@20s,queue=300ms.
+    #[arg(long)]
+    impair: Option<String>,
+    /// Replay the clip slower than its own rate (0.01..1), so a machine too slow for
+    /// real time codes every frame; the coder still codes at the clip's rate.
+    #[arg(long, default_value_t = 1.0)]
+    speed: f64,
+    /// Start the clip over at its end (a short clip for a long call).
+    #[arg(long = "loop")]
+    looped: bool,
+    /// The face model: a .fcm from `enroll`, "generic", or "auto" (enrolled from the
+    /// input's first frames; the default).
+    #[arg(long)]
+    model: Option<ModelSpec>,
+    /// Seed of the simulated network.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Frames a datagram may carry: 2 (the default) halves QUIC's per-packet cost at
+    /// the price of up to a frame period of waiting; 1 sends each frame at once.
+    #[arg(long, default_value_t = facecall::net::headless::DEFAULT_BUNDLE)]
+    bundle: usize,
+    #[command(flatten)]
+    backend: Backend,
+}
+
+/// Face frames a call's coder learns from before it starts, unless `--train-frames` says.
+const TRAIN_FRAMES: usize = 40;
+
+impl CallArgs {
+    pub fn run(self) -> anyhow::Result<()> {
+        let a = self;
+        let mut coder = a.coder.config(a.kbps)?;
+        let train_frames = coder.train_frames.unwrap_or(TRAIN_FRAMES).max(1);
+        // The call's analysis holds exactly the frames it trained on.
+        coder.train_frames = None;
+        let display = has_display();
+        if !a.headless && !display {
+            eprintln!(
+                "call: no display; running headless (the other side is recorded with --record)"
+            );
+        }
+        if !a.headless && display {
+            if a.input
+                .as_deref()
+                .is_some_and(|i| i.to_ascii_lowercase().ends_with(".fcv"))
+            {
+                anyhow::bail!("call: a coded stream (.fcv) is sent with --headless; the window sends a camera or a clip");
+            }
+            let link = facecall::net::link::LinkConfig {
+                impair: match &a.impair {
+                    Some(s) => facecall::net::impair::Impairment::parse(s)?,
+                    None => Default::default(),
+                },
+                seed: a.seed,
+                ..Default::default()
+            };
+            let opts = facecall::ui::AppOptions {
+                start: facecall::ui::Start::Home,
+                input: a.input.map(PathBuf::from),
+                model_path: match a.model {
+                    Some(ModelSpec::File(p)) => Some(p),
+                    _ => None,
+                },
+                listen: a.listen,
+                dial: a.target,
+                train_frames: Some(train_frames),
+                kbps: Some(a.kbps),
+                gpu_compute: a.backend.cpu.then_some(false),
+                link,
+                launched: super::LAUNCHED.get().copied(),
+                ..Default::default()
+            };
+            return facecall::ui::run(opts, a.backend.software_adapter, None);
+        }
+        let input = input_or_sample(a.input, "call: no --input given, sending")?;
+        let mut side = Side::new(input.clone());
+        side.record = a.record;
+        side.coder = coder;
+        side.frames = a.frames;
+        side.speed = a.speed;
+        side.looped = a.looped;
+        side.train_frames = train_frames;
+        side.compute = a.backend.choice();
+        side.link.seed = a.seed;
+        side.bundle = a.bundle.clamp(1, 8);
+        if let Some(spec) = &a.impair {
+            side.link.impair = facecall::net::impair::Impairment::parse(spec)?;
+        }
+        let spec = a.model.clone().unwrap_or(if input.ends_with(".fcv") {
+            ModelSpec::Generic
+        } else {
+            ModelSpec::Auto
+        });
+        side.model = match spec {
+            ModelSpec::Auto => spec.resolve(a.backend.kernels()?.as_ref(), &input, "call")?,
+            other => other.resolve(&facecall::gpu::cpu::CpuKernels, &input, "call")?,
+        };
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let rt = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(2)
+            .enable_all()
+            .build()?;
+        let report = rt.block_on(async {
+        let s2 = stop.clone();
+        tokio::spawn(async move {
+            if tokio::signal::ctrl_c().await.is_ok() {
+                eprintln!("call: hanging up");
+                s2.store(true, std::sync::atomic::Ordering::Relaxed);
+            }
+        });
+        match (&a.listen, &a.target) {
+            (Some(l), _) => {
+                let addr = facecall::net::link::parse_listen(l)?;
+                listen(&side, addr, None, Some(stop.clone()), |bound, code| {
+                    println!(
+                        "{}",
+                        serde_json::json!({"listening": bound.to_string(), "code": code.to_string()})
+                    );
+                    let host = if bound.ip().is_unspecified() {
+                        facecall::net::link::outward_ip().unwrap_or(bound.ip())
+                    } else {
+                        bound.ip()
+                    };
+                    eprintln!(
+                        "call: waiting for the other person. Give them: facecall call {code}@{}",
+                        std::net::SocketAddr::new(host, bound.port())
+                    );
+                })
+                .await
+            }
+            (None, Some(t)) => {
+                let (code, addr) = facecall::net::link::parse_peer(t)?;
+                eprintln!("call: calling {addr}");
+                dial(&side, &code, addr, None, Some(stop.clone())).await
+            }
+            (None, None) => anyhow::bail!("call: give CODE@HOST:PORT to call, or --listen PORT"),
+        }
+    })?;
+        eprintln!(
+            "call: {} after {:.1} s: sent {} frames, received {} ({} concealed, {:.1} % lost), \
+         {:.2} kbit/s media, {:.2} kbit/s on the wire, RTT {:.1} ms",
+            report.ended,
+            report.seconds,
+            report.sent_frames,
+            report.received_frames,
+            report.concealed_frames,
+            100.0 * report.loss,
+            report.kbps_media,
+            report.kbps_wire,
+            report.rtt_ms
+        );
+        println!("{}", report.json_line());
+        match report.ended.exit_code() {
+            0 => Ok(()),
+            code => Err(super::Exit(code).into()),
+        }
+    }
+}
