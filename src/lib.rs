@@ -2,6 +2,7 @@
 //! capture -> analysis -> model -> codec -> net -> render/ui.
 
 pub mod analysis;
+pub mod audio;
 pub mod capture;
 pub mod codec;
 pub mod gpu;

@@ -1,9 +1,10 @@
 //! The pipeline's modules import one way: each may use only those before it in `LAYERS`
-//! (capture → gpu → render → analysis → model → codec → pipeline → net → live → ui), so the
+//! (capture → audio → gpu → render → analysis → model → codec → pipeline → net → live → ui), so the
 //! tree reads as the data flows and no two modules depend on each other.
 
-const LAYERS: [&str; 10] = [
-    "capture", "gpu", "render", "analysis", "model", "codec", "pipeline", "net", "live", "ui",
+const LAYERS: [&str; 11] = [
+    "capture", "audio", "gpu", "render", "analysis", "model", "codec", "pipeline", "net", "live",
+    "ui",
 ];
 
 fn sources(dir: &std::path::Path, out: &mut Vec<std::path::PathBuf>) {

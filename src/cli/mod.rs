@@ -14,6 +14,7 @@ mod eval;
 mod info;
 mod score;
 mod synth;
+mod voice;
 
 use clap::{Parser, Subcommand};
 
@@ -69,6 +70,9 @@ enum Command {
     Score(score::ScoreArgs),
     /// Run `analyze` on every clip in DATA/clips and score it against DATA/landmarks.
     Eval(eval::EvalArgs),
+    /// Speech through the voice path alone (Opus, a simulated network, the play-out buffer)
+    /// into a WAV: what the other side of a call would hear.
+    Voice(voice::VoiceArgs),
 }
 
 impl Cli {
@@ -91,6 +95,7 @@ impl Cli {
             Command::Info(a) => a.run(),
             Command::Score(a) => a.run(),
             Command::Eval(a) => a.run(),
+            Command::Voice(a) => a.run(),
         }
     }
 }
