@@ -168,7 +168,9 @@ fn stages(c: &mut Criterion) {
     }
 }
 
-/// The face-mesh network on one 192×192 crop (CPU, this thread), and the crop's resampling.
+/// The face-mesh network on one 192×192 crop: the CPU interpreter (this thread) and the WGSL
+/// twin (lavapipe here, a real adapter with `FACECALL_BENCH_HARDWARE`), so one run gives
+/// their ratio; and the crop's resampling.
 fn face_mesh_net(c: &mut Criterion) {
     use facecall::analysis::landmark_net::{crop, FaceMeshNet, Roi, INPUT};
     let Ok(net) = FaceMeshNet::embedded() else {
@@ -185,7 +187,20 @@ fn face_mesh_net(c: &mut Criterion) {
         angle: 0.1,
     };
     let mut g = c.benchmark_group("face_mesh_net");
-    g.bench_function("infer", |b| b.iter(|| net.infer(&input)));
+    g.bench_function("infer", |b| b.iter(|| net.infer(&CpuKernels, &input)));
+    let software = std::env::var("FACECALL_BENCH_HARDWARE").is_err();
+    match facecall::gpu::context::GpuContext::new(software)
+        .map_err(|e| e.to_string())
+        .and_then(|ctx| GpuKernels::new(Arc::new(ctx)).map_err(|e| e.to_string()))
+    {
+        Ok(gpu) => {
+            g.bench_function("infer_gpu", |b| b.iter(|| net.infer(&gpu, &input)));
+            if gpu.fallback_count() > 0 {
+                eprintln!("face_mesh_net/infer_gpu: the GPU fell back to the CPU interpreter");
+            }
+        }
+        Err(e) => eprintln!("skipping face_mesh_net/infer_gpu: {e}"),
+    }
     g.bench_function("crop", |b| b.iter(|| crop(&rgba, w, h, &roi)));
     g.finish();
 }

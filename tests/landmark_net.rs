@@ -3,6 +3,7 @@
 
 use facecall::analysis::landmark_net::{crop, FaceMeshNet, MeshTracker, Roi, INPUT, VERTICES};
 use facecall::capture::open_source;
+use facecall::gpu::cpu::CpuKernels;
 
 /// The input `tests/data/face_landmark_pattern.json` was made from (with ai-edge-litert 2.4.1 on
 /// the original .tflite): a smooth pattern of x, y and the channel.
@@ -32,7 +33,7 @@ fn interpreter_matches_tensorflow_lite() {
         .iter()
         .map(|v| v.as_f64().expect("number") as f32)
         .collect();
-    let (got, logit) = net.infer(&pattern()).expect("runs");
+    let (got, logit) = net.infer(&CpuKernels, &pattern()).expect("runs");
     assert_eq!(got.len(), 3 * VERTICES);
     let worst = got
         .iter()
@@ -61,6 +62,7 @@ fn finds_the_face_of_the_sample_clip_and_tracks_it() {
         let f = src.next_frame().expect("reads").expect("a frame");
         let fit = tracker
             .step(
+                &CpuKernels,
                 net,
                 &f.rgba,
                 f.width,
@@ -100,7 +102,7 @@ fn no_face_and_odd_crops_are_handled() {
         size: 60.0,
         angle: 0.3,
     };
-    let fit = net.fit(&grey, w, h, &roi).expect("runs");
+    let fit = net.fit(&CpuKernels, &grey, w, h, &roi).expect("runs");
     assert!(
         fit.presence < 0.5,
         "presence {} on a grey frame",
@@ -109,7 +111,7 @@ fn no_face_and_odd_crops_are_handled() {
     let mut t = MeshTracker::default();
     let r = facecall::gpu::Rect::new(10, 10, 40, 40);
     assert!(t
-        .step(net, &grey, w, h, Some((&r, 0.0)))
+        .step(&CpuKernels, net, &grey, w, h, Some((&r, 0.0)))
         .expect("runs")
         .is_none());
     // A crop far outside the frame samples the border, it does not fail.

@@ -320,7 +320,7 @@ impl Analyzer {
                 return None;
             }
         };
-        let fit = match self.mesh_tracker.step(net, rgba, w, h, head) {
+        let fit = match self.mesh_tracker.step(k, net, rgba, w, h, head) {
             Ok(Some(f)) => f,
             Ok(None) => {
                 self.net_smoother.reset();

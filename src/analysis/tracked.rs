@@ -122,7 +122,7 @@ impl Analyzer {
         let (w, h) = self.size;
         let t0 = Instant::now();
         let (fit, source, detect_ms) = match FaceMeshNet::embedded() {
-            Ok(net) => self.track_or_acquire(net, rgba),
+            Ok(net) => self.track_or_acquire(k, net, rgba),
             Err(e) => {
                 tracing::error!("{e:#}");
                 (None, "none", 0.0)
@@ -171,6 +171,7 @@ impl Analyzer {
     /// new detection), and the detector's milliseconds.
     fn track_or_acquire(
         &mut self,
+        k: &dyn Kernels,
         net: &FaceMeshNet,
         rgba: &[u8],
     ) -> (Option<MeshFit>, &'static str, f32) {
@@ -181,7 +182,7 @@ impl Analyzer {
         };
         let fit = self
             .mesh_tracker
-            .track(net, rgba, w, h)
+            .track(k, net, rgba, w, h)
             .unwrap_or_else(report);
         // A face missed in its crop is looked for there again for a few frames (a hand
         // passing, a blur) before the detector takes over.
@@ -197,7 +198,7 @@ impl Analyzer {
         let detect_ms = t.elapsed().as_secs_f32() * 1e3;
         let fit = head.and_then(|r| {
             self.mesh_tracker
-                .acquire(net, rgba, w, h, &r, angle)
+                .acquire(k, net, rgba, w, h, &r, angle)
                 .unwrap_or_else(report)
         });
         (fit, "detector", detect_ms)

@@ -16,8 +16,10 @@ use std::time::Duration;
 
 use super::context::{GpuContext, GpuError};
 use super::cpu;
+use super::cpu::net::Graph;
 use super::kernels::HoughRadii;
 use super::kernels::{BlendParams, ColourSets, GrowParams, Kernels, Patch, WarpSample};
+use super::net_dispatch::{NetOnGpu, NetPrograms};
 use super::types::{
     Blob, CameraMotion, ColorPlanes, Components, DmParams, EomParams, FieldStack, Mask, Plane,
     ProbeBatch, Rect, Relaxed, SlotSum, SpringMesh,
@@ -40,20 +42,20 @@ const CCL_RECORD: usize = 10;
 const CCL_MAX_BATCH: u64 = 64;
 
 #[derive(Clone, Copy)]
-enum Bind {
+pub(super) enum Bind {
     Uniform,
     Read,
     ReadWrite,
 }
 
 /// One shader module: its bind group layout (shared by all its entry points) and pipelines.
-struct Program {
-    layout: wgpu::BindGroupLayout,
+pub(super) struct Program {
+    pub(super) layout: wgpu::BindGroupLayout,
     pipelines: Vec<(&'static str, wgpu::ComputePipeline)>,
 }
 
 impl Program {
-    fn new(
+    pub(super) fn new(
         device: &wgpu::Device,
         name: &str,
         src: &str,
@@ -108,7 +110,7 @@ impl Program {
         Self { layout, pipelines }
     }
 
-    fn pipeline(&self, entry: &str) -> Result<&wgpu::ComputePipeline, GpuError> {
+    pub(super) fn pipeline(&self, entry: &str) -> Result<&wgpu::ComputePipeline, GpuError> {
         self.pipelines
             .iter()
             .find(|(e, _)| *e == entry)
@@ -132,6 +134,7 @@ struct Programs {
     relax: Program,
     warp: Program,
     blend: Program,
+    net: NetPrograms,
 }
 
 impl Programs {
@@ -232,6 +235,7 @@ impl Programs {
                     "compact",
                 ],
             ),
+            net: NetPrograms::new(device),
         }
     }
 }
@@ -250,6 +254,8 @@ pub struct GpuKernels {
     programs: Programs,
     pool: Mutex<Pool>,
     fallbacks: AtomicU64,
+    /// Tensor graphs uploaded so far, by `Graph::id`.
+    nets: Mutex<HashMap<u64, Arc<NetOnGpu>>>,
 }
 
 impl std::fmt::Debug for GpuKernels {
@@ -272,6 +278,7 @@ impl GpuKernels {
             programs,
             pool: Mutex::new(Pool::default()),
             fallbacks: AtomicU64::new(0),
+            nets: Mutex::new(HashMap::new()),
         })
     }
 
@@ -1235,6 +1242,41 @@ impl Kernels for GpuKernels {
                 Ok(px)
             },
             fallback,
+        )
+    }
+
+    /// The whole graph in one submission (`net_dispatch`); the weights are uploaded on the
+    /// graph's first call and kept.
+    fn run_net(&self, net: &Graph, input: &[f32]) -> anyhow::Result<Vec<Vec<f32>>> {
+        let want = net.input_shape().len();
+        anyhow::ensure!(
+            input.len() == want,
+            "network input has {} values, expected {want}",
+            input.len()
+        );
+        let nets = || self.nets.lock().unwrap_or_else(|e| e.into_inner());
+        self.run(
+            "run_net",
+            |job| {
+                let cached = nets().get(&net.id()).cloned();
+                let gpu_net = match cached {
+                    Some(n) => n,
+                    None => {
+                        let n = Arc::new(NetOnGpu::load(&self.ctx, &self.programs.net, net)?);
+                        nets().insert(net.id(), n.clone());
+                        n
+                    }
+                };
+                gpu_net.record(&self.ctx.queue, &mut job.encoder, input)?;
+                let words = job.read(&gpu_net.outputs())?;
+                Ok(Ok(words.into_iter().map(words_to_f32).collect()))
+            },
+            || {
+                // A failed call may have left the graph's buffers half written or its upload
+                // incomplete: the next call uploads it again.
+                nets().remove(&net.id());
+                net.run(input)
+            },
         )
     }
 }

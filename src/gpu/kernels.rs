@@ -4,6 +4,7 @@
 //! `tests/gpu_vs_cpu.rs` run both on lavapipe and compare.
 
 pub use super::cpu::hough::HoughRadii;
+use super::cpu::net::Graph;
 pub use super::cpu::texture::{BlendParams, Patch, WarpSample};
 use super::types::{
     CameraMotion, ColorPlanes, Components, DmParams, EomParams, FieldStack, Mask, Plane,
@@ -152,6 +153,14 @@ pub trait Kernels: Send + Sync {
         params: &BlendParams,
     ) -> Vec<u8> {
         super::cpu::texture::blend_patches(base, width, height, patches, params)
+    }
+
+    /// A tensor graph (the face-mesh network, `cpu::net`) on an NHWC input of its
+    /// `input_shape()`: the outputs in file order, as `Graph::run` computes them (the GPU's
+    /// sums in another order, so within float rounding). Errors only for an input of the
+    /// wrong size.
+    fn run_net(&self, net: &Graph, input: &[f32]) -> anyhow::Result<Vec<Vec<f32>>> {
+        net.run(input)
     }
 }
 

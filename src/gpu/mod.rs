@@ -5,6 +5,7 @@ pub mod context;
 pub mod cpu;
 pub mod dispatch;
 pub mod kernels;
+mod net_dispatch;
 pub mod routed;
 pub mod types;
 

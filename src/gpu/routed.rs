@@ -9,6 +9,7 @@
 //! `TRIALS` calls and then sticks to the faster. The twins are exact (tests/gpu_vs_cpu.rs), so
 //! the route changes speed, not results.
 
+use super::cpu::net::{self, Graph};
 use super::cpu::CpuKernels;
 use super::dispatch::GpuKernels;
 use super::kernels::HoughRadii;
@@ -115,7 +116,8 @@ impl RoutedKernels {
     }
 
     /// Settles the frame-level kernels of the thesis stages on a synthetic frame of this size
-    /// (what the first frames of an analysis would do), so `describe_routing` has them all.
+    /// (what the first frames of an analysis would do), and the shipped face-mesh network on
+    /// one crop, so `describe_routing` has them all.
     pub fn calibrate(&self, w: u32, h: u32) {
         let rgba: Vec<u8> = (0..w * h)
             .flat_map(|i| {
@@ -146,6 +148,22 @@ impl RoutedKernels {
             self.erode(&m, 3);
             self.dilate(&m, 3);
             self.label_components(&m, true);
+        }
+        // The face-mesh network, on a smooth pattern (its cost does not depend on the values).
+        match net::face_mesh() {
+            Ok(g) => {
+                let s = g.input_shape();
+                let input: Vec<f32> = (0..s.len())
+                    .map(|i| 0.5 + 0.5 * (i as f32 * 0.013).sin())
+                    .collect();
+                for _ in 0..2 * TRIALS {
+                    if let Err(e) = self.run_net(g, &input) {
+                        tracing::error!("calibrating the face-mesh network: {e:#}");
+                        break;
+                    }
+                }
+            }
+            Err(e) => tracing::error!("{e:#}"),
         }
     }
 
@@ -300,6 +318,16 @@ impl Kernels for RoutedKernels {
             "relax_eom",
             |g| g.relax_eom(mesh, start, colours, params),
             |c| c.relax_eom(mesh, start, colours, params),
+        )
+    }
+
+    /// The face-mesh network: a crop's 34 M multiply-adds in one submission, timed on both
+    /// routes like the frame kernels (lavapipe loses to the interpreter's AVX2 GEMMs).
+    fn run_net(&self, net: &Graph, input: &[f32]) -> anyhow::Result<Vec<Vec<f32>>> {
+        self.route(
+            "face_mesh_net",
+            |g| g.run_net(net, input),
+            |c| c.run_net(net, input),
         )
     }
 

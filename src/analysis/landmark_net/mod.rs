@@ -9,17 +9,13 @@
 //! the chin 30 px high) are what the codec's quality then pays for. `--landmarks templates`
 //! keeps the thesis's path measurable.
 
-pub mod graph;
 pub mod iris;
-mod kernels;
 
-use crate::gpu::Rect;
+use crate::gpu::cpu::net::{self, Graph};
+use crate::gpu::{Kernels, Rect};
 use anyhow::{Context, Result};
-use graph::Graph;
+use std::borrow::Cow;
 use std::sync::OnceLock;
-
-/// The converted network (`tools/face_landmark_to_fcnet.py`).
-static FCNET: &[u8] = include_bytes!("../../../assets/face_landmark/face_landmark.fcnet");
 
 /// Input side of the network.
 pub const INPUT: usize = 192;
@@ -142,20 +138,29 @@ pub struct MeshFit {
 }
 
 pub struct FaceMeshNet {
-    graph: Graph,
+    /// The shipped graph is borrowed from `gpu::cpu::net`, which `RoutedKernels::calibrate`
+    /// also times; a graph parsed from other bytes is owned.
+    graph: Cow<'static, Graph>,
 }
 
 impl FaceMeshNet {
     /// The network shipped in the binary, parsed once.
     pub fn embedded() -> Result<&'static FaceMeshNet> {
         static NET: OnceLock<std::result::Result<FaceMeshNet, String>> = OnceLock::new();
-        NET.get_or_init(|| FaceMeshNet::parse(FCNET).map_err(|e| format!("{e:#}")))
-            .as_ref()
-            .map_err(|e| anyhow::anyhow!("the face-mesh network: {e}"))
+        NET.get_or_init(|| {
+            net::face_mesh()
+                .and_then(|g| FaceMeshNet::from_graph(Cow::Borrowed(g)))
+                .map_err(|e| format!("{e:#}"))
+        })
+        .as_ref()
+        .map_err(|e| anyhow::anyhow!("the face-mesh network: {e}"))
     }
 
     pub fn parse(bytes: &[u8]) -> Result<FaceMeshNet> {
-        let graph = Graph::parse(bytes)?;
+        FaceMeshNet::from_graph(Cow::Owned(Graph::parse(bytes)?))
+    }
+
+    fn from_graph(graph: Cow<'static, Graph>) -> Result<FaceMeshNet> {
         let s = graph.input_shape();
         anyhow::ensure!(
             (s.h, s.w, s.c) == (INPUT, INPUT, 3),
@@ -164,10 +169,15 @@ impl FaceMeshNet {
         Ok(FaceMeshNet { graph })
     }
 
-    /// Runs the network on an input tensor (192×192×3, RGB in 0..1): the raw landmark vector
-    /// (crop pixels) and the presence logit.
-    pub fn infer(&self, input: &[f32]) -> Result<(Vec<f32>, f32)> {
-        let out = self.graph.run(input)?;
+    /// The tensor graph, for `Kernels::run_net`.
+    pub fn graph(&self) -> &Graph {
+        &self.graph
+    }
+
+    /// Runs the network on an input tensor (192×192×3, RGB in 0..1) on `k`'s route for the
+    /// net: the raw landmark vector (crop pixels) and the presence logit.
+    pub fn infer(&self, k: &dyn Kernels, input: &[f32]) -> Result<(Vec<f32>, f32)> {
+        let out = k.run_net(&self.graph, input)?;
         let logit = out
             .iter()
             .find(|o| o.len() == 1)
@@ -179,8 +189,8 @@ impl FaceMeshNet {
         Ok((lm, logit))
     }
 
-    /// Fits the mesh in `roi` of an RGBA frame.
-    pub fn fit(&self, rgba: &[u8], w: u32, h: u32, roi: &Roi) -> Result<MeshFit> {
+    /// Fits the mesh in `roi` of an RGBA frame, the network run on `k`.
+    pub fn fit(&self, k: &dyn Kernels, rgba: &[u8], w: u32, h: u32, roi: &Roi) -> Result<MeshFit> {
         anyhow::ensure!(
             w > 0 && h > 0 && rgba.len() == (w as usize) * (h as usize) * 4,
             "face-mesh net: a {w}x{h} frame of {} bytes",
@@ -194,7 +204,7 @@ impl FaceMeshNet {
             "face-mesh net: crop {roi:?}"
         );
         let input = crop(rgba, w, h, roi);
-        let (lm, logit) = self.infer(&input)?;
+        let (lm, logit) = self.infer(k, &input)?;
         let s = roi.size / INPUT as f32;
         let vertices = lm
             .chunks_exact(3)
@@ -273,18 +283,19 @@ impl MeshTracker {
     /// from its own points). None when no crop shows a face.
     pub fn step(
         &mut self,
+        k: &dyn Kernels,
         net: &FaceMeshNet,
         rgba: &[u8],
         w: u32,
         h: u32,
         head: Option<(&Rect, f32)>,
     ) -> Result<Option<MeshFit>> {
-        if let Some(f) = self.track(net, rgba, w, h)? {
+        if let Some(f) = self.track(k, net, rgba, w, h)? {
             return Ok(Some(f));
         }
         self.prev = None;
         match head {
-            Some((r, angle)) => self.acquire(net, rgba, w, h, r, angle),
+            Some((r, angle)) => self.acquire(k, net, rgba, w, h, r, angle),
             None => Ok(None),
         }
     }
@@ -293,6 +304,7 @@ impl MeshTracker {
     /// (the crop is kept for `GRACE_FRAMES` such frames) or nothing is tracked.
     pub fn track(
         &mut self,
+        k: &dyn Kernels,
         net: &FaceMeshNet,
         rgba: &[u8],
         w: u32,
@@ -301,7 +313,7 @@ impl MeshTracker {
         let Some(roi) = self.prev else {
             return Ok(None);
         };
-        let f = net.fit(rgba, w, h, &roi)?;
+        let f = net.fit(k, rgba, w, h, &roi)?;
         if f.presence < MIN_PRESENCE {
             tracing::debug!("track: no face at presence {:.3}", f.presence);
             self.misses += 1;
@@ -317,8 +329,10 @@ impl MeshTracker {
 
     /// Starts tracking from a head box (and its in-plane angle): the net in the box's crop,
     /// then once more in the crop its own points give. None when either sees no face.
+    #[allow(clippy::too_many_arguments)]
     pub fn acquire(
         &mut self,
+        k: &dyn Kernels,
         net: &FaceMeshNet,
         rgba: &[u8],
         w: u32,
@@ -327,12 +341,12 @@ impl MeshTracker {
         angle: f32,
     ) -> Result<Option<MeshFit>> {
         self.reset();
-        let first = net.fit(rgba, w, h, &Roi::from_box(head, angle))?;
+        let first = net.fit(k, rgba, w, h, &Roi::from_box(head, angle))?;
         tracing::debug!("acquire: presence {:.3} in the head box", first.presence);
         if first.presence < MIN_PRESENCE {
             return Ok(None);
         }
-        let f = net.fit(rgba, w, h, &Roi::from_points(&first.vertices))?;
+        let f = net.fit(k, rgba, w, h, &Roi::from_points(&first.vertices))?;
         if f.presence < MIN_PRESENCE {
             return Ok(None);
         }

@@ -13,6 +13,7 @@ pub mod grow;
 pub mod hough;
 pub mod median;
 pub mod morphology;
+pub mod net;
 pub mod probes;
 pub mod projections;
 pub mod relax;

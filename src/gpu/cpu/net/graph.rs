@@ -7,6 +7,7 @@
 use super::kernels;
 use anyhow::{bail, ensure, Context, Result};
 use serde::Deserialize;
+use std::sync::atomic::{AtomicU64, Ordering};
 
 const MAGIC: &[u8; 8] = b"FCNET001";
 /// Bounds checked before anything is allocated.
@@ -53,14 +54,18 @@ pub struct Shape {
 }
 
 impl Shape {
-    pub(super) fn len(&self) -> usize {
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    pub fn len(&self) -> usize {
         self.h * self.w * self.c
     }
 }
 
 /// A convolution's weights and geometry (regular or depthwise).
 #[derive(Clone, Debug)]
-pub(super) struct Kernel {
+pub(crate) struct Kernel {
     /// Regular: [ky][kx][in][out] (transposed from TFLite's [out][ky][kx][in], so the weights
     /// are the right-hand matrix of the im2col product). Depthwise: [ky][kx][c].
     pub w: Vec<f32>,
@@ -72,7 +77,7 @@ pub(super) struct Kernel {
 }
 
 #[derive(Clone, Debug)]
-enum Op {
+pub(crate) enum Op {
     /// A regular convolution; `fuse` folds a following residual add and PReLU into it.
     Conv {
         x: usize,
@@ -111,7 +116,7 @@ enum Op {
 }
 
 impl Op {
-    fn output(&self) -> usize {
+    pub(crate) fn output(&self) -> usize {
         match *self {
             Op::Conv { out, .. }
             | Op::DwConv { out, .. }
@@ -123,7 +128,7 @@ impl Op {
     }
 
     /// The tensors an operator reads (one or two; no allocation, it runs per operator).
-    fn inputs(&self) -> impl Iterator<Item = usize> {
+    pub(crate) fn inputs(&self) -> impl Iterator<Item = usize> {
         let (a, b) = match *self {
             Op::Conv { x, residual, .. } => (x, residual),
             Op::DwConv { x, .. }
@@ -146,6 +151,8 @@ pub struct Graph {
     /// The index of the last operator reading each tensor (`usize::MAX` for the graph's
     /// input and outputs, which are never overwritten).
     last_use: Vec<usize>,
+    /// Unique to each parse (clones share it): what the GPU keys its uploaded weights by.
+    id: u64,
 }
 
 fn f16_to_f32(h: u16) -> f32 {
@@ -412,17 +419,46 @@ impl Graph {
         for &t in out.iter().chain([&input]) {
             last_use[t] = usize::MAX;
         }
+        static NEXT_ID: AtomicU64 = AtomicU64::new(0);
         Ok(Graph {
             ops,
             shapes,
             input,
             outputs: out,
             last_use,
+            id: NEXT_ID.fetch_add(1, Ordering::Relaxed),
         })
     }
 
     pub fn input_shape(&self) -> Shape {
         self.shapes[self.input]
+    }
+
+    /// The operators in run order, with the convolutions' chains folded in.
+    pub(crate) fn ops(&self) -> &[Op] {
+        &self.ops
+    }
+
+    /// Every tensor's shape, by tensor index (weights and unused tensors 0×0×0).
+    pub(crate) fn shapes(&self) -> &[Shape] {
+        &self.shapes
+    }
+
+    pub(crate) fn input(&self) -> usize {
+        self.input
+    }
+
+    pub(crate) fn outputs(&self) -> &[usize] {
+        &self.outputs
+    }
+
+    /// The index of the last operator reading each tensor (`usize::MAX`: never freed).
+    pub(crate) fn last_use(&self) -> &[usize] {
+        &self.last_use
+    }
+
+    pub(crate) fn id(&self) -> u64 {
+        self.id
     }
 
     /// Runs the graph on an NHWC input of `input_shape()`; returns the outputs in file order.
