@@ -407,3 +407,48 @@ fn gpu_net_matches_the_interpreter_on_real_crops() {
         crops.len()
     );
 }
+
+/// The routed kernels time the net on both routes and settle on one (on lavapipe, the CPU
+/// interpreter's); whichever answers, the result is the interpreter's.
+#[test]
+fn routed_net_settles_on_the_faster_route() {
+    let Some(k) = gpu() else {
+        return;
+    };
+    let Ok(ctx) = GpuContext::new(true) else {
+        return;
+    };
+    let routed =
+        facecall::gpu::RoutedKernels::new(GpuKernels::new(Arc::new(ctx)).expect("compiles"));
+    let net = FaceMeshNet::embedded().expect("the shipped network loads");
+    let input = crop(
+        &vec![128u8; 64 * 48 * 4],
+        64,
+        48,
+        &Roi {
+            cx: 32.0,
+            cy: 24.0,
+            size: 40.0,
+            angle: 0.0,
+        },
+    );
+    let (want, _) = net.infer(&CpuKernels, &input).expect("CPU runs");
+    for _ in 0..2 * facecall::gpu::routed::TRIALS {
+        let (got, _) = net.infer(&routed, &input).expect("routed runs");
+        let d = got
+            .iter()
+            .zip(&want)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(d < 0.05, "routed result differs by {d} px");
+    }
+    let trial = routed
+        .routing()
+        .get("face_mesh_net")
+        .cloned()
+        .expect("the net was timed");
+    assert!(trial.chosen.is_some(), "still measuring after {:?}", trial);
+    eprintln!("{}", routed.describe_routing());
+    assert_eq!(routed.gpu().fallback_count(), 0);
+    assert_eq!(k.fallback_count(), 0);
+}

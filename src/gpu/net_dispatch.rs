@@ -20,7 +20,7 @@ use super::dispatch::{Bind, Program};
 const CONV_OC: usize = 8;
 /// Output pixels one `net_conv.wgsl` invocation computes.
 const CONV_PX: usize = 4;
-/// Invocations per workgroup of every net shader.
+/// Invocations per workgroup of `net_conv.wgsl`.
 const WG: u32 = 64;
 /// Words of one operator's parameters (the largest `Params` struct is 12).
 const PARAM_WORDS: usize = 16;
@@ -73,7 +73,7 @@ impl NetPrograms {
 struct Step {
     pipeline: wgpu::ComputePipeline,
     bind: wgpu::BindGroup,
-    groups: (u32, u32),
+    groups: (u32, u32, u32),
 }
 
 /// A graph's weights, buffers and bind groups on one device.
@@ -168,24 +168,43 @@ fn plan_slots(graph: &Graph) -> (Vec<usize>, Vec<usize>) {
     (slot_of, sizes)
 }
 
-/// Workgroups for `invocations` one-dimensional invocations, folded into a second dimension
-/// past the device's per-dimension limit (the shaders index `x + y * groups.x * 64`).
-fn groups(invocations: usize, max: u32) -> Result<(u32, u32), GpuError> {
-    let n = invocations.div_ceil(WG as usize).max(1);
+/// How an operator's invocations are laid out.
+#[derive(Clone, Copy)]
+enum Invocations {
+    /// One dimension, folded into a second past the device's per-dimension limit (the
+    /// shader indexes `x + y * groups.x * 64`).
+    Linear(usize),
+    /// One a value of this shape, as (channel, column, row) in 16 x 4 x 1 workgroups.
+    Grid(Shape),
+    /// One per 4 channels x 4 columns of this shape, as (channel quad, column quad, row) in
+    /// 8 x 8 x 1 workgroups.
+    Quads(Shape),
+}
+use Invocations::{Grid, Linear, Quads};
+
+fn groups(inv: Invocations, max: u32) -> Result<(u32, u32, u32), GpuError> {
     let max = max.max(1) as usize;
-    let (gx, gy) = if n <= max {
-        (n, 1)
-    } else {
-        (max, n.div_ceil(max))
+    let g = match inv {
+        Linear(n) => {
+            let n = n.div_ceil(WG as usize).max(1);
+            if n <= max {
+                (n, 1, 1)
+            } else {
+                (max, n.div_ceil(max), 1)
+            }
+        }
+        Grid(s) => (s.c.div_ceil(16), s.w.div_ceil(4), s.h),
+        Quads(s) => (s.c.div_ceil(4 * 8), s.w.div_ceil(4 * 8), s.h),
     };
-    if gy > max {
+    let largest = g.0.max(g.1).max(g.2);
+    if largest > max {
         return Err(GpuError::TooLarge {
             what: "net workgroup count",
-            bytes: n as u64,
-            limit: (max * max) as u64,
+            bytes: largest as u64,
+            limit: max as u64,
         });
     }
-    Ok((gx as u32, gy as u32))
+    Ok((g.0 as u32, g.1 as u32, g.2 as u32))
 }
 
 /// A conv's weights as `net_conv.wgsl` reads them: [tap][in][out_pad], bias padded too.
@@ -231,7 +250,7 @@ impl NetOnGpu {
         let dummy = arena.push(&[0.0; 4], 4);
         let mut params = Arena::<u32>::new(limits.min_uniform_buffer_offset_alignment);
         // (program, entry, bindings after the uniform, params, invocations)
-        let mut plans: Vec<(&Program, &str, Vec<Src>, usize, usize)> = Vec::new();
+        let mut plans: Vec<(&Program, &str, Vec<Src>, usize, Invocations)> = Vec::new();
         let slot = |t: usize| Src::Slot(slot_of[t]);
         for op in graph.ops() {
             let so = shapes[op.output()];
@@ -282,7 +301,7 @@ impl NetOnGpu {
                         slot(*out),
                     ];
                     let inv = oc_blocks * (so.h * so.w).div_ceil(CONV_PX);
-                    (&programs.conv, "main", binds, param(&words), inv)
+                    (&programs.conv, "main", binds, param(&words), Linear(inv))
                 }
                 Op::DwConv { x, kernel, out } => {
                     let si: Shape = shapes[*x];
@@ -301,31 +320,31 @@ impl NetOnGpu {
                     ]
                     .map(|v| v as u32);
                     let binds = vec![slot(*x), Src::Arena(wo, wl), Src::Arena(bo, bl), slot(*out)];
-                    (&programs.depthwise, "main", binds, param(&words), so.len())
+                    (&programs.depthwise, "main", binds, param(&words), Quads(so))
                 }
                 Op::Prelu { x, alpha, out } => {
                     let (ao, al) = arena.push(alpha, alpha.len());
-                    let words = [so.len() as u32, so.c as u32, 0, 0];
+                    let words = [so.c, so.w, so.h, 0, 0].map(|v| v as u32);
                     let binds = vec![slot(*x), Src::Arena(ao, al), slot(*out)];
-                    (&programs.eltwise, "prelu", binds, param(&words), so.len())
+                    (&programs.eltwise, "prelu", binds, param(&words), Grid(so))
                 }
                 Op::Add { a, b, out } => {
-                    let words = [so.len() as u32, so.c as u32, 0, 0];
+                    let words = [so.c, so.w, so.h, 0, 0].map(|v| v as u32);
                     let binds = vec![slot(*a), slot(*b), slot(*out)];
-                    (&programs.eltwise, "add", binds, param(&words), so.len())
+                    (&programs.eltwise, "add", binds, param(&words), Grid(so))
                 }
                 Op::PadChannels { x, before, out } => {
                     let si = shapes[*x];
-                    let words = [so.len(), so.c, si.c, *before].map(|v| v as u32);
+                    let words = [so.c, so.w, so.h, si.c, *before].map(|v| v as u32);
                     let binds = vec![slot(*x), Src::Arena(dummy.0, dummy.1), slot(*out)];
                     let p = param(&words);
-                    (&programs.eltwise, "pad_channels", binds, p, so.len())
+                    (&programs.eltwise, "pad_channels", binds, p, Grid(so))
                 }
                 Op::MaxPool { x, k, stride, out } => {
                     let si = shapes[*x];
                     let words = [si.w, si.c, so.h, so.w, *k, *stride].map(|v| v as u32);
                     let binds = vec![slot(*x), slot(*out)];
-                    (&programs.pool, "maxpool", binds, param(&words), so.len())
+                    (&programs.pool, "maxpool", binds, param(&words), Grid(so))
                 }
             };
             plans.push(plan);
@@ -440,7 +459,7 @@ impl NetOnGpu {
         for s in &self.steps {
             pass.set_pipeline(&s.pipeline);
             pass.set_bind_group(0, &s.bind, &[]);
-            pass.dispatch_workgroups(s.groups.0, s.groups.1, 1);
+            pass.dispatch_workgroups(s.groups.0, s.groups.1, s.groups.2);
         }
         Ok(())
     }

@@ -105,15 +105,21 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
             }
         }
     } else {
+        // Each pixel's top-left tap; divided once, not once a tap.
+        var y0: array<i32, 4>;
+        var x0: array<i32, 4>;
+        for (var i = 0u; i < PX; i++) {
+            let oy = ms[i] / p.out_w;
+            y0[i] = i32(oy * p.stride) - i32(p.pad_y);
+            x0[i] = i32((ms[i] - oy * p.out_w) * p.stride) - i32(p.pad_x);
+        }
         for (var ky = 0u; ky < p.k; ky++) {
             for (var kx = 0u; kx < p.k; kx++) {
                 // Each pixel's input offset for this tap, or -1 in the zero padding.
                 var base: array<i32, 4>;
                 for (var i = 0u; i < PX; i++) {
-                    let oy = ms[i] / p.out_w;
-                    let ox = ms[i] % p.out_w;
-                    let iy = i32(oy * p.stride + ky) - i32(p.pad_y);
-                    let ix = i32(ox * p.stride + kx) - i32(p.pad_x);
+                    let iy = y0[i] + i32(ky);
+                    let ix = x0[i] + i32(kx);
                     let inside = iy >= 0 && iy < i32(p.in_h) && ix >= 0 && ix < i32(p.in_w);
                     base[i] = select(-1, (iy * i32(p.in_w) + ix) * i32(cin), inside);
                 }
