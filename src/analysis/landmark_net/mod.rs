@@ -1,6 +1,6 @@
 //! Learned face-mesh landmarks beside the thesis's templates: MediaPipe's face-mesh regressor
 //! (Kartynnik et al. 2019, Apache-2.0, `assets/face_landmark/`) run by our own interpreter
-//! (`graph`). It regresses the 468 vertices of the canonical mesh facecall's face model is
+//! (`gpu::cpu::net`) or its WGSL twin, wherever `Kernels::run_net` routes it. It regresses the 468 vertices of the canonical mesh facecall's face model is
 //! built on, from a 192×192 crop rotated upright; tracking crops each frame from the previous
 //! frame's points, as MediaPipe does, and starts from the Viola–Jones head box.
 //!
