@@ -448,6 +448,23 @@ fn routed_net_settles_on_the_faster_route() {
         .cloned()
         .expect("the net was timed");
     assert!(trial.chosen.is_some(), "still measuring after {:?}", trial);
+    // lavapipe is a CPU-type adapter: the net is not tried there, and the CPU's time is shown.
+    let software = routed.gpu().context().adapter_info.device_type == wgpu::DeviceType::Cpu;
+    if software {
+        assert!(trial.by_adapter && trial.gpu_ms.is_empty(), "{trial:?}");
+        assert_eq!(trial.chosen, Some(facecall::gpu::routed::Route::Cpu));
+        assert_eq!(
+            trial.cpu_ms.len(),
+            facecall::gpu::routed::TRIALS,
+            "{trial:?}"
+        );
+    } else {
+        assert_eq!(
+            trial.gpu_ms.len(),
+            facecall::gpu::routed::TRIALS,
+            "{trial:?}"
+        );
+    }
     eprintln!("{}", routed.describe_routing());
     assert_eq!(routed.gpu().fallback_count(), 0);
     assert_eq!(k.fallback_count(), 0);

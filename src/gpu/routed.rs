@@ -26,6 +26,9 @@ use std::time::Instant;
 /// counts, so a first call's shader compilation does not).
 pub const TRIALS: usize = 3;
 
+/// The face-mesh network's kind in the routing table.
+const NET: &str = "face_mesh_net";
+
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
 pub enum Route {
     Gpu,
@@ -38,6 +41,8 @@ pub struct Trial {
     pub gpu_ms: Vec<f32>,
     pub cpu_ms: Vec<f32>,
     pub chosen: Option<Route>,
+    /// Chosen by the adapter's type, not timed.
+    pub by_adapter: bool,
 }
 
 impl Trial {
@@ -48,6 +53,8 @@ impl Trial {
     /// The route of the next call, and whether it is a timed trial.
     fn next(&self) -> (Route, bool) {
         match self.chosen {
+            // Timed all the same, for the table `info` prints.
+            Some(r) if self.by_adapter && self.cpu_ms.len() < TRIALS => (r, true),
             Some(r) => (r, false),
             None if self.gpu_ms.len() <= self.cpu_ms.len() => (Route::Gpu, true),
             None => (Route::Cpu, true),
@@ -77,9 +84,23 @@ pub struct RoutedKernels {
 
 impl RoutedKernels {
     pub fn new(gpu: GpuKernels) -> Self {
+        let mut trials = BTreeMap::new();
+        // A software adapter runs the network's convolutions on the same cores as the CPU
+        // interpreter, without its hand-vectorised loops: 30-60x slower (issue 20's note), and
+        // three timed trials of it cost a short clip half a second. Not tried there.
+        if gpu.context().adapter_info.device_type == wgpu::DeviceType::Cpu {
+            trials.insert(
+                NET,
+                Trial {
+                    chosen: Some(Route::Cpu),
+                    by_adapter: true,
+                    ..Default::default()
+                },
+            );
+        }
         Self {
             gpu,
-            trials: Mutex::new(BTreeMap::new()),
+            trials: Mutex::new(trials),
         }
     }
 
@@ -103,6 +124,12 @@ impl RoutedKernels {
                     Some(Route::Cpu) => "CPU",
                     None => "measuring",
                 };
+                if t.by_adapter {
+                    return format!(
+                        "  {kind:<22} {route:<9} (a software adapter: not tried there; CPU {:.2} ms)",
+                        Trial::best(&t.cpu_ms)
+                    );
+                }
                 format!(
                     "  {kind:<22} {route:<9} (GPU {:.2} ms, CPU {:.2} ms, best of {}/{})",
                     Trial::best(&t.gpu_ms),
@@ -324,11 +351,7 @@ impl Kernels for RoutedKernels {
     /// The face-mesh network: a crop's 34 M multiply-adds in one submission, timed on both
     /// routes like the frame kernels (lavapipe loses to the interpreter's AVX2 GEMMs).
     fn run_net(&self, net: &Graph, input: &[f32]) -> anyhow::Result<Vec<Vec<f32>>> {
-        self.route(
-            "face_mesh_net",
-            |g| g.run_net(net, input),
-            |c| c.run_net(net, input),
-        )
+        self.route(NET, |g| g.run_net(net, input), |c| c.run_net(net, input))
     }
 
     /// Whole-frame work: on the GPU.
