@@ -127,6 +127,10 @@ impl AudioJitter {
             self.grow |= self.depth_us() < self.target_us;
             return;
         }
+        if self.held.contains_key(&seq) {
+            // A duplicate: its transit says nothing new.
+            return;
+        }
         if self.transits.len() == WINDOW {
             self.transits.pop_front();
         }
@@ -143,6 +147,22 @@ impl AudioJitter {
         while self.held.len() > (2 * MAX_DELAY_US / FRAME_US) as usize {
             self.held.pop_first();
         }
+    }
+
+    /// A redundant copy of an earlier frame (sent again beside a later one, for loss): fills
+    /// its hole if it is still to be played, and is no news otherwise (neither late nor a
+    /// transit sample: it was meant to come a frame later).
+    pub fn push_redundant(&mut self, seq: u64, capture_us: u64, payload: Vec<u8>) {
+        if self.next.is_some_and(|n| seq < n) || self.held.contains_key(&seq) {
+            return;
+        }
+        self.held.insert(
+            seq,
+            Held {
+                capture_us,
+                payload,
+            },
+        );
     }
 
     fn retarget(&mut self) {
@@ -410,5 +430,31 @@ mod tests {
         jb.push(1, FRAME_US, vec![5; 30], 200_000);
         assert_eq!(jb.stats.late, 2);
         assert!(seqs.windows(2).all(|w| w[0] < w[1]), "{seqs:?}");
+    }
+
+    #[test]
+    fn a_redundant_copy_fills_a_hole_and_is_no_news_otherwise() {
+        let mut jb = AudioJitter::new();
+        let mut played = Vec::new();
+        for i in 0..40u64 {
+            let now = i * FRAME_US + 10_000;
+            // Datagram i carries frame i and again frame i - 1; every fifth datagram is lost.
+            if i % 5 != 3 {
+                jb.push(i, i * FRAME_US, vec![9; 30], now);
+                if i > 0 {
+                    jb.push_redundant(i - 1, (i - 1) * FRAME_US, vec![9; 30]);
+                }
+            }
+            if let Some(p) = jb.pull(now) {
+                played.push(p);
+            }
+        }
+        let concealed = played
+            .iter()
+            .filter(|p| matches!(p, Play::Conceal { .. }))
+            .count();
+        assert_eq!(concealed, 0, "{:?}", jb.stats);
+        assert_eq!(jb.stats.late, 0, "{:?}", jb.stats);
+        assert_eq!(jb.target_ms(), 40.0);
     }
 }

@@ -11,12 +11,21 @@ use super::jitter::{AudioJitter, JitterStats, Play};
 use super::voice::{VoiceDecoder, VoiceEncoder};
 use super::{FRAME_MS, FRAME_SAMPLES, SAMPLE_RATE};
 
+/// Frames between sending one and hearing whether it arrived (a receiver report's delay),
+/// and the frames the loss is measured over.
+const REPORT_LAG: usize = 5;
+const REPORT_WINDOW: usize = 100;
+/// Marks a redundant copy among the frames in flight.
+const REDUNDANT: u64 = 1 << 63;
+
 #[derive(Debug, serde::Serialize)]
 pub struct VoiceReport {
     pub frames: usize,
     /// Opus payload rate.
     pub kbps: f64,
     pub dtx_frames: usize,
+    /// Frames that also went again beside the next one.
+    pub redundant_frames: usize,
     pub jitter: JitterStats,
     /// The play-out delay the buffer settled on, ms.
     pub target_ms: f32,
@@ -33,7 +42,12 @@ pub fn run(
     fate: &mut dyn FnMut(Duration) -> Vec<Duration>,
 ) -> Result<(Vec<f32>, VoiceReport)> {
     let frame = Duration::from_millis(FRAME_MS as u64);
-    let mut enc = VoiceEncoder::new(kbps, 10)?;
+    // The path's loss as the receiver would report it (a frame's fate known `REPORT_LAG`
+    // frames later), which sets Opus's FEC and turns the redundant copy on.
+    let mut enc = VoiceEncoder::new(kbps, 0)?;
+    let mut fates: std::collections::VecDeque<bool> = Default::default();
+    let mut prev: Option<Vec<u8>> = None;
+    let mut redundant_frames = 0usize;
     let mut dec = VoiceDecoder::new()?;
     let mut jb = AudioJitter::new();
     // (arrival µs, seq, capture µs, payload), in flight.
@@ -53,22 +67,42 @@ pub fn run(
         if tick < frames {
             let mut f = x[tick * FRAME_SAMPLES..((tick + 1) * FRAME_SAMPLES).min(x.len())].to_vec();
             f.resize(FRAME_SAMPLES, 0.0);
+            let reported = fates.len().saturating_sub(REPORT_LAG);
+            let loss =
+                fates.iter().take(reported).filter(|&&l| l).count() as f32 / reported.max(1) as f32;
+            // With the redundant copy a frame is lost only with both datagrams: tell Opus the
+            // loss that is left, or it trades quality for robustness twice.
+            let redundant = loss >= super::voice::REDUNDANCY_LOSS;
+            let left = if redundant { loss * loss } else { loss };
+            enc.set_loss((left * 100.0).round() as u8)?;
             let p = enc.encode(&f)?;
-            bytes += p.len();
+            let spare = prev.take().filter(|_| redundant);
+            bytes += p.len() + spare.as_ref().map_or(0, Vec::len);
+            redundant_frames += usize::from(spare.is_some());
             dtx += usize::from(p.len() <= super::voice::DTX_MAX_BYTES);
-            for d in fate(now) {
-                flight.push((
-                    now_us + d.as_micros() as u64,
-                    tick as u64,
-                    now_us,
-                    p.clone(),
-                ));
+            let copies = fate(now);
+            fates.push_back(copies.is_empty());
+            if fates.len() > REPORT_WINDOW + REPORT_LAG {
+                fates.pop_front();
             }
+            let cap_prev = now_us.saturating_sub(frame.as_micros() as u64);
+            for d in copies {
+                let at = now_us + d.as_micros() as u64;
+                flight.push((at, tick as u64, now_us, p.clone()));
+                if let Some(r) = &spare {
+                    flight.push((at, REDUNDANT | (tick as u64 - 1), cap_prev, r.clone()));
+                }
+            }
+            prev = Some(p);
         }
         flight.sort_by_key(|f| f.0);
         let due = flight.partition_point(|f| f.0 <= now_us);
         for (at, seq, cap, p) in flight.drain(..due) {
-            jb.push(seq, cap, p, at);
+            if seq & REDUNDANT != 0 {
+                jb.push_redundant(seq & !REDUNDANT, cap, p);
+            } else {
+                jb.push(seq, cap, p, at);
+            }
         }
         let samples = match jb.pull(now_us) {
             None => {
@@ -104,6 +138,7 @@ pub fn run(
             frames,
             kbps: bytes as f64 * 8.0 / seconds.max(1e-9) / 1000.0,
             dtx_frames: dtx,
+            redundant_frames,
             jitter: jb.stats,
             target_ms: jb.target_ms(),
             longest_gap_ms: longest * FRAME_MS,

@@ -13,6 +13,10 @@ pub const MIN_KBPS: f32 = 6.0;
 pub const DEFAULT_KBPS: f32 = 12.0;
 /// Largest packet a frame can make at these rates (Opus's own bound is 1275 bytes).
 const MAX_PACKET: usize = 1275;
+/// From this loss on, each frame also goes again beside the next: Opus's own FEC needs
+/// 14-18 kbit/s before it spends any bits at 10 % loss (libopus `decide_fec`), so at voice
+/// rates below that a lost frame would otherwise only be concealed.
+pub const REDUNDANCY_LOSS: f32 = 0.02;
 /// A DTX packet (silence, 1–2 bytes): nothing worth sending but the fact of silence.
 pub const DTX_MAX_BYTES: usize = 2;
 

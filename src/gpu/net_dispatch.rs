@@ -235,6 +235,116 @@ fn padded(v: &[f32], len: usize) -> Vec<f32> {
     v
 }
 
+/// What one operator binds and dispatches: (program, entry point, bindings after the
+/// uniform, its parameters' offset, invocations); its weights appended to `arena`.
+type Plan<'p> = (&'p Program, &'static str, Vec<Src>, usize, Invocations);
+
+fn plan_op<'p>(
+    programs: &'p NetPrograms,
+    op: &Op,
+    shapes: &[Shape],
+    slot_of: &[usize],
+    arena: &mut Arena<f32>,
+    params: &mut Arena<u32>,
+    dummy: (usize, usize),
+) -> Plan<'p> {
+    let slot = |t: usize| Src::Slot(slot_of[t]);
+    let so = shapes[op.output()];
+    let mut param = |words: &[u32]| params.push(words, PARAM_WORDS).0;
+    match op {
+        Op::Conv {
+            x,
+            kernel,
+            residual,
+            prelu,
+            out,
+        } => {
+            let si = shapes[*x];
+            let (w, b, pad) = conv_weights(kernel, si.c, so.c);
+            let (wo, wl) = arena.push(&w, w.len());
+            let (bo, bl) = arena.push(&b, pad);
+            let alpha = match prelu {
+                Some(a) => {
+                    let (o, l) = arena.push(&padded(a, pad), pad);
+                    Src::Arena(o, l)
+                }
+                None => Src::Arena(dummy.0, dummy.1),
+            };
+            let res = residual.map_or(Src::Arena(dummy.0, dummy.1), slot);
+            let flags = residual.is_some() as u32 | (prelu.is_some() as u32) << 1;
+            let oc_blocks = pad / CONV_OC;
+            let words = [
+                si.h,
+                si.w,
+                si.c,
+                so.h,
+                so.w,
+                so.c,
+                kernel.k,
+                kernel.stride,
+                kernel.pad.0,
+                kernel.pad.1,
+                flags as usize,
+                oc_blocks,
+            ]
+            .map(|v| v as u32);
+            let binds = vec![
+                slot(*x),
+                Src::Arena(wo, wl),
+                Src::Arena(bo, bl),
+                alpha,
+                res,
+                slot(*out),
+            ];
+            let inv = oc_blocks * (so.h * so.w).div_ceil(CONV_PX);
+            (&programs.conv, "main", binds, param(&words), Linear(inv))
+        }
+        Op::DwConv { x, kernel, out } => {
+            let si: Shape = shapes[*x];
+            let (wo, wl) = arena.push(&kernel.w, kernel.w.len());
+            let (bo, bl) = arena.push(&kernel.b, kernel.b.len());
+            let words = [
+                si.h,
+                si.w,
+                si.c,
+                so.h,
+                so.w,
+                kernel.k,
+                kernel.stride,
+                kernel.pad.0,
+                kernel.pad.1,
+            ]
+            .map(|v| v as u32);
+            let binds = vec![slot(*x), Src::Arena(wo, wl), Src::Arena(bo, bl), slot(*out)];
+            (&programs.depthwise, "main", binds, param(&words), Quads(so))
+        }
+        Op::Prelu { x, alpha, out } => {
+            let (ao, al) = arena.push(alpha, alpha.len());
+            let words = [so.c, so.w, so.h, 0, 0].map(|v| v as u32);
+            let binds = vec![slot(*x), Src::Arena(ao, al), slot(*out)];
+            (&programs.eltwise, "prelu", binds, param(&words), Grid(so))
+        }
+        Op::Add { a, b, out } => {
+            let words = [so.c, so.w, so.h, 0, 0].map(|v| v as u32);
+            let binds = vec![slot(*a), slot(*b), slot(*out)];
+            (&programs.eltwise, "add", binds, param(&words), Grid(so))
+        }
+        Op::PadChannels { x, before, out } => {
+            let si = shapes[*x];
+            let words = [so.c, so.w, so.h, si.c, *before].map(|v| v as u32);
+            let binds = vec![slot(*x), Src::Arena(dummy.0, dummy.1), slot(*out)];
+            let p = param(&words);
+            (&programs.eltwise, "pad_channels", binds, p, Grid(so))
+        }
+        Op::MaxPool { x, k, stride, out } => {
+            let si = shapes[*x];
+            let words = [si.w, si.c, so.h, so.w, *k, *stride].map(|v| v as u32);
+            let binds = vec![slot(*x), slot(*out)];
+            (&programs.pool, "maxpool", binds, param(&words), Grid(so))
+        }
+    }
+}
+
 impl NetOnGpu {
     /// Uploads `graph` and records what each of its operators binds.
     pub(super) fn load(
@@ -249,104 +359,17 @@ impl NetOnGpu {
         // What an absent residual or a pad's unused operand binds: never read.
         let dummy = arena.push(&[0.0; 4], 4);
         let mut params = Arena::<u32>::new(limits.min_uniform_buffer_offset_alignment);
-        // (program, entry, bindings after the uniform, params, invocations)
-        let mut plans: Vec<(&Program, &str, Vec<Src>, usize, Invocations)> = Vec::new();
-        let slot = |t: usize| Src::Slot(slot_of[t]);
+        let mut plans: Vec<Plan> = Vec::new();
         for op in graph.ops() {
-            let so = shapes[op.output()];
-            let mut param = |words: &[u32]| params.push(words, PARAM_WORDS).0;
-            let plan = match op {
-                Op::Conv {
-                    x,
-                    kernel,
-                    residual,
-                    prelu,
-                    out,
-                } => {
-                    let si = shapes[*x];
-                    let (w, b, pad) = conv_weights(kernel, si.c, so.c);
-                    let (wo, wl) = arena.push(&w, w.len());
-                    let (bo, bl) = arena.push(&b, pad);
-                    let alpha = match prelu {
-                        Some(a) => {
-                            let (o, l) = arena.push(&padded(a, pad), pad);
-                            Src::Arena(o, l)
-                        }
-                        None => Src::Arena(dummy.0, dummy.1),
-                    };
-                    let res = residual.map_or(Src::Arena(dummy.0, dummy.1), slot);
-                    let flags = residual.is_some() as u32 | (prelu.is_some() as u32) << 1;
-                    let oc_blocks = pad / CONV_OC;
-                    let words = [
-                        si.h,
-                        si.w,
-                        si.c,
-                        so.h,
-                        so.w,
-                        so.c,
-                        kernel.k,
-                        kernel.stride,
-                        kernel.pad.0,
-                        kernel.pad.1,
-                        flags as usize,
-                        oc_blocks,
-                    ]
-                    .map(|v| v as u32);
-                    let binds = vec![
-                        slot(*x),
-                        Src::Arena(wo, wl),
-                        Src::Arena(bo, bl),
-                        alpha,
-                        res,
-                        slot(*out),
-                    ];
-                    let inv = oc_blocks * (so.h * so.w).div_ceil(CONV_PX);
-                    (&programs.conv, "main", binds, param(&words), Linear(inv))
-                }
-                Op::DwConv { x, kernel, out } => {
-                    let si: Shape = shapes[*x];
-                    let (wo, wl) = arena.push(&kernel.w, kernel.w.len());
-                    let (bo, bl) = arena.push(&kernel.b, kernel.b.len());
-                    let words = [
-                        si.h,
-                        si.w,
-                        si.c,
-                        so.h,
-                        so.w,
-                        kernel.k,
-                        kernel.stride,
-                        kernel.pad.0,
-                        kernel.pad.1,
-                    ]
-                    .map(|v| v as u32);
-                    let binds = vec![slot(*x), Src::Arena(wo, wl), Src::Arena(bo, bl), slot(*out)];
-                    (&programs.depthwise, "main", binds, param(&words), Quads(so))
-                }
-                Op::Prelu { x, alpha, out } => {
-                    let (ao, al) = arena.push(alpha, alpha.len());
-                    let words = [so.c, so.w, so.h, 0, 0].map(|v| v as u32);
-                    let binds = vec![slot(*x), Src::Arena(ao, al), slot(*out)];
-                    (&programs.eltwise, "prelu", binds, param(&words), Grid(so))
-                }
-                Op::Add { a, b, out } => {
-                    let words = [so.c, so.w, so.h, 0, 0].map(|v| v as u32);
-                    let binds = vec![slot(*a), slot(*b), slot(*out)];
-                    (&programs.eltwise, "add", binds, param(&words), Grid(so))
-                }
-                Op::PadChannels { x, before, out } => {
-                    let si = shapes[*x];
-                    let words = [so.c, so.w, so.h, si.c, *before].map(|v| v as u32);
-                    let binds = vec![slot(*x), Src::Arena(dummy.0, dummy.1), slot(*out)];
-                    let p = param(&words);
-                    (&programs.eltwise, "pad_channels", binds, p, Grid(so))
-                }
-                Op::MaxPool { x, k, stride, out } => {
-                    let si = shapes[*x];
-                    let words = [si.w, si.c, so.h, so.w, *k, *stride].map(|v| v as u32);
-                    let binds = vec![slot(*x), slot(*out)];
-                    (&programs.pool, "maxpool", binds, param(&words), Grid(so))
-                }
-            };
+            let plan = plan_op(
+                programs,
+                op,
+                shapes,
+                &slot_of,
+                &mut arena,
+                &mut params,
+                dummy,
+            );
             plans.push(plan);
         }
 

@@ -183,18 +183,7 @@ fn out_size(input: usize, k: usize, stride: usize, same: bool) -> Option<(usize,
 
 impl Graph {
     pub fn parse(bytes: &[u8]) -> Result<Graph> {
-        ensure!(
-            bytes.len() >= 12 && &bytes[..8] == MAGIC,
-            "not a facecall network (.fcnet): bad magic"
-        );
-        let n = u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize;
-        ensure!(
-            n <= MAX_HEADER && 12 + n <= bytes.len(),
-            "network header of {n} bytes does not fit the file"
-        );
-        let header: Header =
-            serde_json::from_slice(&bytes[12..12 + n]).context("network header")?;
-        let blob = &bytes[12 + n..];
+        let (header, blob) = read_header(bytes)?;
         ensure!(blob.len().is_multiple_of(2), "network weights cut short");
         let halves = blob.len() / 2;
         ensure!(
@@ -258,69 +247,7 @@ impl Graph {
                     let wt = tensor(*d.inputs.get(1).context("missing weights")?)?;
                     let bt = tensor(*d.inputs.get(2).context("missing bias")?)?;
                     let (w, b) = (weights(wt)?, weights(bt)?);
-                    let [o, kh, kw, i] = wt.shape[..] else {
-                        bail!("weights of rank {}", wt.shape.len())
-                    };
-                    ensure!(kh == kw && kh > 0, "non-square kernel {kh}x{kw}");
-                    let k = kh as usize;
-                    let (oh, ph) = out_size(s.h, k, d.stride, d.same).context("kernel")?;
-                    let (ow, pw) = out_size(s.w, k, d.stride, d.same).context("kernel")?;
-                    if d.op == "conv" {
-                        let (o, i) = (o as usize, i as usize);
-                        ensure!(
-                            i == s.c && w.len() == o * k * k * i && b.len() == o,
-                            "conv shapes"
-                        );
-                        let mut t = vec![0f32; w.len()];
-                        for oc in 0..o {
-                            for ky in 0..k {
-                                for kx in 0..k {
-                                    for ic in 0..i {
-                                        t[((ky * k + kx) * i + ic) * o + oc] =
-                                            w[((oc * k + ky) * k + kx) * i + ic];
-                                    }
-                                }
-                            }
-                        }
-                        let op = Op::Conv {
-                            x,
-                            kernel: Kernel {
-                                w: t,
-                                b,
-                                k,
-                                stride: d.stride,
-                                pad: (ph, pw),
-                            },
-                            residual: None,
-                            prelu: None,
-                            out: d.output,
-                        };
-                        (op, Shape { h: oh, w: ow, c: o })
-                    } else {
-                        ensure!(
-                            o == 1 && i as usize == s.c && w.len() == k * k * s.c && b.len() == s.c,
-                            "depthwise conv shapes"
-                        );
-                        let op = Op::DwConv {
-                            x,
-                            kernel: Kernel {
-                                w,
-                                b,
-                                k,
-                                stride: d.stride,
-                                pad: (ph, pw),
-                            },
-                            out: d.output,
-                        };
-                        (
-                            op,
-                            Shape {
-                                h: oh,
-                                w: ow,
-                                c: s.c,
-                            },
-                        )
-                    }
+                    conv_op(d, x, s, &wt.shape, w, b)?
                 }
                 "prelu" => {
                     let (x, s) = act(0)?;
@@ -397,8 +324,19 @@ impl Graph {
             shapes[d.output] = Some(shape);
             ops.push(op);
         }
+        Self::assemble(ops, shapes, input, &header.outputs)
+    }
+
+    /// The parsed operators as a graph: outputs checked, convolutions fused with the add and
+    /// PReLU after them, each tensor's last use (for reusing its buffer).
+    fn assemble(
+        ops: Vec<Op>,
+        shapes: Vec<Option<Shape>>,
+        input: usize,
+        outputs: &[usize],
+    ) -> Result<Graph> {
         let mut out = Vec::new();
-        for &o in &header.outputs {
+        for &o in outputs {
             ensure!(
                 shapes.get(o).copied().flatten().is_some(),
                 "output tensor {o} is never computed"
@@ -643,6 +581,95 @@ fn fuse(ops: Vec<Op>, outputs: &[usize], tensors: usize) -> Vec<Op> {
         });
     }
     slots.into_iter().flatten().collect()
+}
+
+/// The file's JSON header and the f16 weight blob after it.
+fn read_header(bytes: &[u8]) -> Result<(Header, &[u8])> {
+    ensure!(
+        bytes.len() >= 12 && &bytes[..8] == MAGIC,
+        "not a facecall network (.fcnet): bad magic"
+    );
+    let n = u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize;
+    ensure!(
+        n <= MAX_HEADER && 12 + n <= bytes.len(),
+        "network header of {n} bytes does not fit the file"
+    );
+    let header: Header = serde_json::from_slice(&bytes[12..12 + n]).context("network header")?;
+    Ok((header, &bytes[12 + n..]))
+}
+
+/// A convolution's operator (full or depthwise) from its declaration: the shapes checked, a
+/// full convolution's weights re-laid [ky][kx][in][out] for the im2col GEMM.
+fn conv_op(
+    d: &OpDecl,
+    x: usize,
+    s: Shape,
+    wshape: &[i64],
+    w: Vec<f32>,
+    b: Vec<f32>,
+) -> Result<(Op, Shape)> {
+    let [o, kh, kw, i] = wshape[..] else {
+        bail!("weights of rank {}", wshape.len())
+    };
+    ensure!(kh == kw && kh > 0, "non-square kernel {kh}x{kw}");
+    let k = kh as usize;
+    let (oh, ph) = out_size(s.h, k, d.stride, d.same).context("kernel")?;
+    let (ow, pw) = out_size(s.w, k, d.stride, d.same).context("kernel")?;
+    if d.op == "conv" {
+        let (o, i) = (o as usize, i as usize);
+        ensure!(
+            i == s.c && w.len() == o * k * k * i && b.len() == o,
+            "conv shapes"
+        );
+        let mut t = vec![0f32; w.len()];
+        for oc in 0..o {
+            for ky in 0..k {
+                for kx in 0..k {
+                    for ic in 0..i {
+                        t[((ky * k + kx) * i + ic) * o + oc] = w[((oc * k + ky) * k + kx) * i + ic];
+                    }
+                }
+            }
+        }
+        let op = Op::Conv {
+            x,
+            kernel: Kernel {
+                w: t,
+                b,
+                k,
+                stride: d.stride,
+                pad: (ph, pw),
+            },
+            residual: None,
+            prelu: None,
+            out: d.output,
+        };
+        Ok((op, Shape { h: oh, w: ow, c: o }))
+    } else {
+        ensure!(
+            o == 1 && i as usize == s.c && w.len() == k * k * s.c && b.len() == s.c,
+            "depthwise conv shapes"
+        );
+        let op = Op::DwConv {
+            x,
+            kernel: Kernel {
+                w,
+                b,
+                k,
+                stride: d.stride,
+                pad: (ph, pw),
+            },
+            out: d.output,
+        };
+        Ok((
+            op,
+            Shape {
+                h: oh,
+                w: ow,
+                c: s.c,
+            },
+        ))
+    }
 }
 
 #[cfg(test)]
