@@ -8,7 +8,7 @@ use facecall::analysis::head::CameraMode;
 use facecall::capture::{self, LiveSource};
 use facecall::pipeline::analyze::{analyze_source, AnalyzeOptions};
 
-use super::common::{input_or_sample, Backend, ModelSpec};
+use super::common::{input_or_sample, AnalysisArgs, Backend, ModelSpec};
 
 #[derive(Args)]
 pub struct AnalyzeArgs {
@@ -33,18 +33,8 @@ pub struct AnalyzeArgs {
     /// Camera motion: "estimate" (default), "still", or "known:ALPHA,GAMMA" (radians a frame).
     #[arg(long, value_parser = parse_camera)]
     camera: Option<CameraMode>,
-    /// Organ windows from the thesis's blob localization alone, without the face-proportion
-    /// prior of the detected head box.
-    #[arg(long)]
-    no_prior: bool,
-    /// Report the templates' points as fitted, without the temporal smoothing.
-    #[arg(long)]
-    raw_points: bool,
-    /// Also run the thesis's head tracking and organ localization (§3.2–3.3) beside the
-    /// net, for the JSON's "windows", "loc", "symmetry", "motion_head" and "camera" and
-    /// the debug panels (implied by --debug-dir and --tracker templates).
-    #[arg(long)]
-    thesis_stages: bool,
+    #[command(flatten)]
+    analysis: AnalysisArgs,
     /// Adapt this face model to every face frame and add "mesh" and "mesh_points" to the
     /// JSON: a .fcm from `enroll`, "generic", or "auto" (enroll from the input's first
     /// frames).
@@ -78,14 +68,14 @@ impl AnalyzeArgs {
         };
         let opts = AnalyzeOptions {
             json: self.json,
-            thesis_stages: self.thesis_stages || self.debug_dir.is_some(),
+            thesis_stages: self.analysis.thesis_stages || self.debug_dir.is_some(),
             debug_dir: self.debug_dir,
             max_frames: self.frames,
             focal: self.focal,
             theta: self.theta,
             camera: self.camera,
-            no_prior: self.no_prior,
-            raw_points: self.raw_points,
+            no_prior: self.analysis.no_prior,
+            raw_points: self.analysis.raw_points,
             tracker: None,
             progress: true,
             model,

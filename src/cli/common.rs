@@ -48,6 +48,24 @@ impl Backend {
     }
 }
 
+/// How the analysis runs, the same for `analyze` and `eval`.
+#[derive(Args, Clone, Copy, Debug)]
+pub struct AnalysisArgs {
+    /// Organ windows from the thesis's blob localization alone, without the face-proportion
+    /// prior of the detected head box.
+    #[arg(long)]
+    pub no_prior: bool,
+    /// Report the templates' points as fitted, without the temporal smoothing.
+    #[arg(long)]
+    pub raw_points: bool,
+    /// Also run the thesis's head tracking and organ localization (§3.2–3.3) beside the
+    /// net, for the JSON's "windows", "loc", "symmetry", "motion_head" and "camera" and
+    /// the debug panels (implied by --debug-dir and --tracker templates; `eval`'s
+    /// organ-window columns need them).
+    #[arg(long)]
+    pub thesis_stages: bool,
+}
+
 /// `--model`: "auto" (enrolled from the input's first frames), "generic", or a .fcm file.
 #[derive(Clone, Debug, PartialEq)]
 pub enum ModelSpec {

@@ -8,7 +8,7 @@ use facecall::analysis::eval;
 use facecall::capture;
 use facecall::pipeline::analyze::{analyze_source, AnalyzeOptions};
 
-use super::common::{Backend, ModelSpec};
+use super::common::{AnalysisArgs, Backend, ModelSpec};
 
 #[derive(Args)]
 pub struct EvalArgs {
@@ -21,15 +21,8 @@ pub struct EvalArgs {
     /// Keep each clip's JSON lines in this folder.
     #[arg(long)]
     out: Option<PathBuf>,
-    /// See `analyze --no-prior`.
-    #[arg(long)]
-    no_prior: bool,
-    /// See `analyze --raw-points`.
-    #[arg(long)]
-    raw_points: bool,
-    /// See `analyze --thesis-stages` (the organ-window columns need them).
-    #[arg(long)]
-    thesis_stages: bool,
+    #[command(flatten)]
+    analysis: AnalysisArgs,
     /// Also enroll each clip's person from its first frames, adapt the model to every
     /// frame and score the mesh's landmark vertices ("mesh_points") the same way.
     #[arg(long)]
@@ -44,9 +37,7 @@ impl EvalArgs {
             data,
             only,
             out,
-            no_prior,
-            raw_points,
-            thesis_stages,
+            analysis,
             mesh,
             backend,
         } = self;
@@ -96,9 +87,9 @@ impl EvalArgs {
             let mut src = capture::open_source(&clip)?;
             let opts = AnalyzeOptions {
                 json: Some(json.clone()),
-                no_prior,
-                raw_points,
-                thesis_stages,
+                no_prior: analysis.no_prior,
+                raw_points: analysis.raw_points,
+                thesis_stages: analysis.thesis_stages,
                 model,
                 ..Default::default()
             };
