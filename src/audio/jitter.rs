@@ -74,6 +74,12 @@ pub struct AudioJitter {
     /// A packet came after its turn with the buffer below its target: play out one frame
     /// later from now on.
     grow: bool,
+    /// The newest frame pushed, and how far back the redundant copies reach (with the last
+    /// frame that had one): a copy k frames back arrives k frames late, so the delay must
+    /// cover it.
+    newest: Option<u64>,
+    redundancy: u64,
+    last_redundant: u64,
     pub stats: JitterStats,
 }
 
@@ -94,6 +100,9 @@ impl AudioJitter {
             last_silent: true,
             last_arrival_us: None,
             grow: false,
+            newest: None,
+            redundancy: 0,
+            last_redundant: 0,
             stats: JitterStats::default(),
         }
     }
@@ -131,6 +140,10 @@ impl AudioJitter {
             // A duplicate: its transit says nothing new.
             return;
         }
+        self.newest = Some(self.newest.map_or(seq, |n| n.max(seq)));
+        if seq.saturating_sub(self.last_redundant) > WINDOW as u64 {
+            self.redundancy = 0;
+        }
         if self.transits.len() == WINDOW {
             self.transits.pop_front();
         }
@@ -153,7 +166,21 @@ impl AudioJitter {
     /// its hole if it is still to be played, and is no news otherwise (neither late nor a
     /// transit sample: it was meant to come a frame later).
     pub fn push_redundant(&mut self, seq: u64, capture_us: u64, payload: Vec<u8>) {
-        if self.next.is_some_and(|n| seq < n) || self.held.contains_key(&seq) {
+        if let Some(n) = self.newest {
+            let back = n.saturating_sub(seq).min(MAX_DELAY_US / FRAME_US);
+            if back > self.redundancy {
+                self.redundancy = back;
+                self.retarget();
+            }
+            self.last_redundant = n;
+        }
+        if self.next.is_some_and(|n| seq < n) {
+            // Copies come late by design; one that comes late with the buffer below its target
+            // says the target has not been reached yet.
+            self.grow |= self.depth_us() < self.target_us;
+            return;
+        }
+        if self.held.contains_key(&seq) {
             return;
         }
         self.held.insert(
@@ -168,10 +195,18 @@ impl AudioJitter {
     fn retarget(&mut self) {
         let mut t: Vec<i64> = self.transits.iter().copied().collect();
         t.sort_unstable();
-        let fastest = t[0];
+        let Some(&fastest) = t.first() else {
+            return;
+        };
         let p95 = t[((t.len() - 1) as f32 * 0.95).round() as usize];
         let spread = (p95 - fastest).max(0) as u64;
-        self.target_us = (spread + MIN_DELAY_US).clamp(MIN_DELAY_US, MAX_DELAY_US);
+        // The first redundant copy arrives when the frame after a lost one does, which the
+        // two-frame floor covers; each further one a frame later. The jitter's margin covers
+        // them too where it is wider.
+        let floor = MIN_DELAY_US + self.redundancy.saturating_sub(1) * FRAME_US;
+        self.target_us = (spread + MIN_DELAY_US)
+            .max(floor)
+            .clamp(MIN_DELAY_US, MAX_DELAY_US);
     }
 
     /// The next 20 ms, pulled by the device clock at `now_us`; None while buffering (play
@@ -456,5 +491,29 @@ mod tests {
         assert_eq!(concealed, 0, "{:?}", jb.stats);
         assert_eq!(jb.stats.late, 0, "{:?}", jb.stats);
         assert_eq!(jb.target_ms(), 40.0);
+    }
+
+    #[test]
+    fn two_redundant_copies_cover_two_datagrams_lost_in_a_row() {
+        let mut jb = AudioJitter::new();
+        let mut concealed = 0;
+        for i in 0..100u64 {
+            let now = i * FRAME_US + 10_000;
+            // Datagram i carries frames i, i - 1 and i - 2; datagrams 10k+3 and 10k+4 are lost.
+            if !matches!(i % 10, 3 | 4) {
+                jb.push(i, i * FRAME_US, vec![9; 30], now);
+                for back in 1..=2 {
+                    if i >= back {
+                        jb.push_redundant(i - back, (i - back) * FRAME_US, vec![9; 30]);
+                    }
+                }
+            }
+            if let Some(Play::Conceal { .. }) = jb.pull(now) {
+                concealed += 1;
+            }
+        }
+        // The first pair is lost before the buffer knows copies come two frames back.
+        assert!(concealed <= 2, "{concealed} concealed, {:?}", jb.stats);
+        assert_eq!(jb.target_ms(), 60.0);
     }
 }

@@ -24,7 +24,7 @@ pub struct VoiceReport {
     /// Opus payload rate.
     pub kbps: f64,
     pub dtx_frames: usize,
-    /// Frames that also went again beside the next one.
+    /// Copies of earlier frames sent beside later ones.
     pub redundant_frames: usize,
     pub jitter: JitterStats,
     /// The play-out delay the buffer settled on, ms.
@@ -43,10 +43,11 @@ pub fn run(
 ) -> Result<(Vec<f32>, VoiceReport)> {
     let frame = Duration::from_millis(FRAME_MS as u64);
     // The path's loss as the receiver would report it (a frame's fate known `REPORT_LAG`
-    // frames later), which sets Opus's FEC and turns the redundant copy on.
+    // frames later), which sets Opus's FEC and how many earlier frames go again beside each.
     let mut enc = VoiceEncoder::new(kbps, 0)?;
     let mut fates: std::collections::VecDeque<bool> = Default::default();
-    let mut prev: Option<Vec<u8>> = None;
+    // The last packets sent (seq, capture µs, bytes), for the redundant copies.
+    let mut history: std::collections::VecDeque<(u64, u64, Vec<u8>)> = Default::default();
     let mut redundant_frames = 0usize;
     let mut dec = VoiceDecoder::new()?;
     let mut jb = AudioJitter::new();
@@ -70,30 +71,31 @@ pub fn run(
             let reported = fates.len().saturating_sub(REPORT_LAG);
             let loss =
                 fates.iter().take(reported).filter(|&&l| l).count() as f32 / reported.max(1) as f32;
-            // With the redundant copy a frame is lost only with both datagrams: tell Opus the
-            // loss that is left, or it trades quality for robustness twice.
-            let redundant = loss >= super::voice::REDUNDANCY_LOSS;
-            let left = if redundant { loss * loss } else { loss };
-            enc.set_loss((left * 100.0).round() as u8)?;
+            // With k redundant copies a frame is lost only with all k + 1 datagrams: tell Opus
+            // the loss that is left, or it trades quality for robustness twice.
+            let k = super::voice::redundancy_for(loss);
+            enc.set_loss((loss.powi(k as i32 + 1) * 100.0).round() as u8)?;
             let p = enc.encode(&f)?;
-            let spare = prev.take().filter(|_| redundant);
-            bytes += p.len() + spare.as_ref().map_or(0, Vec::len);
-            redundant_frames += usize::from(spare.is_some());
+            let spares: Vec<(u64, u64, Vec<u8>)> = history.iter().rev().take(k).cloned().collect();
+            bytes += p.len() + spares.iter().map(|s| s.2.len()).sum::<usize>();
+            redundant_frames += spares.len();
             dtx += usize::from(p.len() <= super::voice::DTX_MAX_BYTES);
             let copies = fate(now);
             fates.push_back(copies.is_empty());
             if fates.len() > REPORT_WINDOW + REPORT_LAG {
                 fates.pop_front();
             }
-            let cap_prev = now_us.saturating_sub(frame.as_micros() as u64);
             for d in copies {
                 let at = now_us + d.as_micros() as u64;
                 flight.push((at, tick as u64, now_us, p.clone()));
-                if let Some(r) = &spare {
-                    flight.push((at, REDUNDANT | (tick as u64 - 1), cap_prev, r.clone()));
+                for (seq, cap, r) in &spares {
+                    flight.push((at, REDUNDANT | seq, *cap, r.clone()));
                 }
             }
-            prev = Some(p);
+            history.push_back((tick as u64, now_us, p));
+            if history.len() > super::voice::MAX_REDUNDANCY {
+                history.pop_front();
+            }
         }
         flight.sort_by_key(|f| f.0);
         let due = flight.partition_point(|f| f.0 <= now_us);

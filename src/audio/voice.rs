@@ -13,10 +13,23 @@ pub const MIN_KBPS: f32 = 6.0;
 pub const DEFAULT_KBPS: f32 = 12.0;
 /// Largest packet a frame can make at these rates (Opus's own bound is 1275 bytes).
 const MAX_PACKET: usize = 1275;
-/// From this loss on, each frame also goes again beside the next: Opus's own FEC needs
-/// 14-18 kbit/s before it spends any bits at 10 % loss (libopus `decide_fec`), so at voice
-/// rates below that a lost frame would otherwise only be concealed.
-pub const REDUNDANCY_LOSS: f32 = 0.02;
+/// Earlier frames each packet carries again at a loss rate: none on a clean path, the last
+/// one from 2 % and the last two from 5 % (10 % random loss then leaves 0.1 %). Opus's own
+/// FEC does not help at voice rates: libopus (`decide_fec`) spends nothing on it below
+/// 14-18 kbit/s at 10 % loss, so a lost frame would only be concealed.
+pub fn redundancy_for(loss: f32) -> usize {
+    if loss >= 0.05 {
+        2
+    } else if loss >= 0.02 {
+        1
+    } else {
+        0
+    }
+}
+
+/// The most earlier frames a packet carries again.
+pub const MAX_REDUNDANCY: usize = 2;
+
 /// A DTX packet (silence, 1–2 bytes): nothing worth sending but the fact of silence.
 pub const DTX_MAX_BYTES: usize = 2;
 
@@ -281,6 +294,14 @@ mod tests {
         let fec = aligned_snr(&clean.samples, &at(&mut enc_fec.samples));
         let plc = aligned_snr(&clean.samples, &concealed.samples);
         assert!(fec > plc, "FEC {fec:.1} dB vs concealment {plc:.1} dB");
+    }
+
+    #[test]
+    fn redundancy_follows_the_reported_loss() {
+        assert_eq!(redundancy_for(0.0), 0);
+        assert_eq!(redundancy_for(0.019), 0);
+        assert_eq!(redundancy_for(0.03), 1);
+        assert_eq!(redundancy_for(0.1), MAX_REDUNDANCY);
     }
 
     #[test]
