@@ -516,4 +516,18 @@ mod tests {
         assert!(concealed <= 2, "{concealed} concealed, {:?}", jb.stats);
         assert_eq!(jb.target_ms(), 60.0);
     }
+
+    #[test]
+    fn losses_do_not_push_the_play_out_later_and_later() {
+        // Two datagrams lost in a row every 50: each pair is concealed where it falls, and
+        // the delay at the end is the delay at the start.
+        let (_, _, lat) = run(1000, &|_| true, &|i| {
+            (!matches!(i % 50, 20 | 21)).then_some(30_000)
+        });
+        let (first, last) = (lat[10], lat[lat.len() - 10]);
+        assert_eq!(
+            first, last,
+            "latency {first} µs at the start, {last} µs at the end"
+        );
+    }
 }
