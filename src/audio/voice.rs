@@ -11,8 +11,9 @@ use super::{FRAME_SAMPLES, SAMPLE_RATE};
 pub const MIN_KBPS: f32 = 6.0;
 /// The default voice rate: wideband speech with FEC headroom.
 pub const DEFAULT_KBPS: f32 = 12.0;
-/// Largest packet a frame can make at these rates (Opus's own bound is 1275 bytes).
-const MAX_PACKET: usize = 1275;
+/// Largest packet a frame may make: what a one-byte length on the wire says (at 64 kbit/s a
+/// 20-ms frame is 160 bytes; Opus's own bound is 1275).
+pub const MAX_PACKET: usize = 255;
 /// Earlier frames each packet carries again at a loss rate: none on a clean path, the last
 /// one from 2 % and the last two from 5 % (10 % random loss then leaves 0.1 %). Opus's own
 /// FEC does not help at voice rates: libopus (`decide_fec`) spends nothing on it below

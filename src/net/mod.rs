@@ -16,4 +16,5 @@ pub mod receiver;
 pub mod report;
 pub mod sender;
 pub mod socket;
+pub mod voice_wire;
 pub mod watch;
