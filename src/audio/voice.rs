@@ -286,13 +286,12 @@ mod tests {
     fn a_lost_frame_is_rebuilt_from_the_next_ones_fec_better_than_concealed() {
         let x = vowels(3.0);
         let every_tenth = |i: usize| i % 10 == 5;
-        let mut enc_fec = round_trip(&x, 16.0, &every_tenth).unwrap();
+        let fec_run = round_trip(&x, 16.0, &every_tenth).unwrap();
         // The same losses with the next packet lost too: concealment alone.
         let pairs = |i: usize| i % 10 == 5 || i % 10 == 6;
         let concealed = round_trip(&x, 16.0, &pairs).unwrap();
         let clean = round_trip(&x, 16.0, &|_| false).unwrap();
-        let at = |v: &mut Vec<f32>| std::mem::take(v);
-        let fec = aligned_snr(&clean.samples, &at(&mut enc_fec.samples));
+        let fec = aligned_snr(&clean.samples, &fec_run.samples);
         let plc = aligned_snr(&clean.samples, &concealed.samples);
         assert!(fec > plc, "FEC {fec:.1} dB vs concealment {plc:.1} dB");
     }

@@ -43,11 +43,15 @@ pub struct BenchCodecArgs {
 impl BenchCodecArgs {
     pub fn run(self) -> anyhow::Result<()> {
         let k = self.backend.kernels()?;
-        let mut coder = None;
-        for &rate in &self.kbps {
-            coder = Some(self.coder.config(rate)?);
+        // Every rate is checked; the benchmark sets its own rate on the configuration.
+        let first = *self
+            .kbps
+            .first()
+            .context("--kbps: give at least one rate")?;
+        let coder = self.coder.config(first)?;
+        for &rate in &self.kbps[1..] {
+            self.coder.config(rate)?;
         }
-        let coder = coder.context("--kbps: give at least one rate")?;
         let opts = BenchOptions {
             rates: self.kbps,
             landmarks: self.landmarks,
