@@ -3,7 +3,8 @@
 //! latency per stage (frames A sends, as B shows them, and the other way).
 //!
 //! cargo run --release --example call_pair -- CLIP_A.y4m CLIP_B.y4m --out /tmp/pair \
-//!     [--kbps 8] [--frames 480] [--speed 0.2] [--loop] [--impair loss=0.2,jitter=100ms]
+//!     [--kbps 8] [--frames 480] [--speed 0.2] [--loop] [--impair loss=0.2,jitter=100ms] \
+//!     [--audio A.wav B.wav]
 
 use std::path::PathBuf;
 
@@ -32,6 +33,11 @@ struct Args {
     impair: Option<String>,
     #[arg(long, default_value_t = facecall::net::headless::DEFAULT_BUNDLE)]
     bundle: usize,
+    /// Speech each side sends (A's, B's), recorded as received beside the clips.
+    #[arg(long, num_args = 2)]
+    audio: Vec<PathBuf>,
+    #[arg(long, default_value_t = facecall::audio::voice::DEFAULT_KBPS)]
+    audio_kbps: f32,
     /// Lavapipe (or a real GPU) instead of the CPU kernels.
     #[arg(long)]
     gpu: bool,
@@ -51,6 +57,11 @@ fn main() -> anyhow::Result<()> {
     let make = |input: &str, name: &str, seed: u64| {
         let mut s = Side::new(input);
         s.record = Some(a.out.join(format!("{name}_received.y4m")));
+        if let Some(speech) = a.audio.get(usize::from(name == "b")) {
+            s.audio_input = Some(speech.clone());
+            s.record_audio = Some(a.out.join(format!("{name}_received.wav")));
+            s.audio_kbps = a.audio_kbps;
+        }
         s.coder.kbps = a.kbps;
         s.frames = a.frames;
         s.speed = a.speed;

@@ -80,6 +80,8 @@ pub struct AudioJitter {
     newest: Option<u64>,
     redundancy: u64,
     last_redundant: u64,
+    /// A delay the caller asks for on top (lip sync: the picture comes later than the sound).
+    floor_us: u64,
     pub stats: JitterStats,
 }
 
@@ -103,6 +105,7 @@ impl AudioJitter {
             newest: None,
             redundancy: 0,
             last_redundant: 0,
+            floor_us: 0,
             stats: JitterStats::default(),
         }
     }
@@ -110,6 +113,52 @@ impl AudioJitter {
     /// The play-out delay the buffer aims at now (above the fastest packet's transit).
     pub fn target_ms(&self) -> f32 {
         self.target_us as f32 / 1000.0
+    }
+
+    /// Holds at least `us` of audio ahead of play from now on (reached by stretching silence,
+    /// left by skipping it, so never audibly).
+    pub fn set_floor_us(&mut self, us: u64) {
+        self.floor_us = us.min(MAX_DELAY_US);
+        self.retarget();
+    }
+
+    /// The next frame to play (None before play starts).
+    pub fn next_seq(&self) -> Option<u64> {
+        self.next
+    }
+
+    /// The end of the stream, `end` frames sent in all: what is held plays in order, the
+    /// holes to `end` concealed (a bounded number: a claim of millions is not played out).
+    pub fn finish(&mut self, end: u64) -> Vec<Play> {
+        let mut out = Vec::new();
+        let mut next = match self.next {
+            Some(n) => n,
+            None => match self.held.keys().next() {
+                Some(&k) => k,
+                None => return out,
+            },
+        };
+        let end = end.min(next + 2 * MAX_DELAY_US / FRAME_US);
+        while next < end {
+            match self.held.remove(&next) {
+                Some(h) => {
+                    self.stats.played += 1;
+                    out.push(Play::Packet {
+                        seq: next,
+                        capture_us: h.capture_us,
+                        payload: h.payload,
+                    });
+                }
+                None => {
+                    self.stats.concealed += 1;
+                    out.push(Play::Conceal { seq: next });
+                }
+            }
+            next += 1;
+        }
+        self.next = Some(next);
+        self.held.clear();
+        out
     }
 
     /// The audio the buffer covers ahead of play, in µs: from the next frame to the newest
@@ -203,7 +252,8 @@ impl AudioJitter {
         // The first redundant copy arrives when the frame after a lost one does, which the
         // two-frame floor covers; each further one a frame later. The jitter's margin covers
         // them too where it is wider.
-        let floor = MIN_DELAY_US + self.redundancy.saturating_sub(1) * FRAME_US;
+        let floor =
+            (MIN_DELAY_US + self.redundancy.saturating_sub(1) * FRAME_US).max(self.floor_us);
         self.target_us = (spread + MIN_DELAY_US)
             .max(floor)
             .clamp(MIN_DELAY_US, MAX_DELAY_US);

@@ -1,8 +1,13 @@
 //! Voice: speech in and out of WAV files (any rate and channel count, resampled to the codec's
-//! rate), the Opus voice coder, and the receiver's adaptive play-out buffer. The audio
-//! devices (cpal) and the call's wire format build on these.
+//! rate), the Opus voice coder, the receiver's adaptive play-out buffer, the echo canceller,
+//! the sound devices (cpal, on their own threads behind lock-free rings), and the two traits a
+//! call's loop polls for sound in and out (`io`; files there, devices in `live`).
 
+pub mod device;
+pub mod echo;
+pub mod io;
 pub mod jitter;
+pub mod live;
 pub mod loopback;
 pub mod voice;
 pub mod wav;

@@ -29,6 +29,17 @@ pub struct CallArgs {
     /// Target rate of the frame packets, kbit/s (lowered when the path carries less).
     #[arg(long, default_value_t = 8.0)]
     kbps: f32,
+    /// Speech to send as the microphone (a WAV of any rate and channel count; looped with
+    /// --loop). Headless without it, this side sends no sound.
+    #[arg(long)]
+    audio_input: Option<PathBuf>,
+    /// Record the other person's voice to this WAV (48 kHz mono, one sample per sample they
+    /// captured from their first frame, concealment included).
+    #[arg(long)]
+    record_audio: Option<PathBuf>,
+    /// The voice's rate, kbit/s (Opus, 6 and up; given way to last when the path narrows).
+    #[arg(long, default_value_t = facecall::audio::voice::DEFAULT_KBPS)]
+    audio_kbps: f32,
     #[command(flatten)]
     coder: CoderArgs,
     /// Hang up after this many captured frames.
@@ -120,6 +131,16 @@ impl CallArgs {
         side.compute = a.backend.choice();
         side.link.seed = a.seed;
         side.bundle = a.bundle.clamp(1, 8);
+        side.audio_input = a.audio_input;
+        side.record_audio = a.record_audio;
+        if !(a.audio_kbps.is_finite() && a.audio_kbps >= facecall::audio::voice::MIN_KBPS) {
+            anyhow::bail!(
+                "call: --audio-kbps {}: give {} or more",
+                a.audio_kbps,
+                facecall::audio::voice::MIN_KBPS
+            );
+        }
+        side.audio_kbps = a.audio_kbps;
         if let Some(spec) = &a.impair {
             side.link.impair = facecall::net::impair::Impairment::parse(spec)?;
         }
@@ -175,7 +196,7 @@ impl CallArgs {
     })?;
         eprintln!(
             "call: {} after {:.1} s: sent {} frames, received {} ({} concealed, {:.1} % lost), \
-         {:.2} kbit/s media, {:.2} kbit/s on the wire, RTT {:.1} ms",
+         {:.2} kbit/s media, {:.2} kbit/s voice, {:.2} kbit/s on the wire, RTT {:.1} ms",
             report.ended,
             report.seconds,
             report.sent_frames,
@@ -183,9 +204,22 @@ impl CallArgs {
             report.concealed_frames,
             100.0 * report.loss,
             report.kbps_media,
+            report.kbps_audio,
             report.kbps_wire,
             report.rtt_ms
         );
+        if report.audio_sent_frames + report.audio_received_frames > 0 {
+            eprintln!(
+                "call: voice sent {} frames, received {} ({} ms concealed, longest gap {} ms); \
+                 lip sync {:+.0} ms median, {:.0} ms p95",
+                report.audio_sent_frames,
+                report.audio_received_frames,
+                report.audio_concealed_ms,
+                report.audio_longest_gap_ms,
+                report.av_offset_ms.median,
+                report.av_offset_ms.p95_abs
+            );
+        }
         println!("{}", report.json_line());
         match report.ended.exit_code() {
             0 => Ok(()),

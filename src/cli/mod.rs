@@ -8,6 +8,7 @@ mod call;
 mod common;
 mod compare;
 mod decode;
+mod echo;
 mod encode;
 mod enroll;
 mod eval;
@@ -73,6 +74,9 @@ enum Command {
     /// Speech through the voice path alone (Opus, a simulated network, the play-out buffer)
     /// into a WAV: what the other side of a call would hear.
     Voice(voice::VoiceArgs),
+    /// The echo canceller on a simulated laptop call: the near talker plus the far talker
+    /// through a room into the microphone; writes the cleaned capture, prints the ERLE.
+    Echo(echo::EchoArgs),
 }
 
 impl Cli {
@@ -96,6 +100,7 @@ impl Cli {
             Command::Score(a) => a.run(),
             Command::Eval(a) => a.run(),
             Command::Voice(a) => a.run(),
+            Command::Echo(a) => a.run(),
         }
     }
 }

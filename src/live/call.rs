@@ -186,19 +186,20 @@ async fn run(
         }
         Err(e) => return Err(e),
     };
-    let io = CallIo {
-        media: Media::Live {
+    let io = CallIo::silent(
+        Media::Live {
             source,
             codec_info,
             kernels: cfg.side.compute.kernels()?,
             model: Box::new(cfg.side.model.clone()),
         },
-        decode_kernels: cfg.side.compute.kernels()?,
-        renderer: cfg.side.compute.renderer(),
-        screen: Box::new(screen),
-    };
+        cfg.side.compute.kernels()?,
+        cfg.side.compute.renderer(),
+        Box::new(screen),
+    );
     let opts = CallOptions {
         encoder: EncoderConfig::new(cfg.side.kbps),
+        voice_kbps: crate::audio::voice::DEFAULT_KBPS,
         train_frames: cfg.side.train_frames,
         max_frames: None,
         epoch: Instant::now(),

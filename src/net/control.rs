@@ -26,11 +26,18 @@ pub enum Control {
         /// The queue building up on the path, as the receiver's transit times show it.
         queue_ms: u16,
     },
-    /// Hang-up: the sender's last frame count, so the tail that never came is concealed.
-    Bye { sent: u64 },
+    /// Hang-up: the sender's video and voice frame counts, so the tail that never came is
+    /// concealed.
+    Bye { sent: u64, voice_sent: u64 },
     /// The sender's frame period on the wall clock, µs (the clip's own, or slower when a
     /// replayed clip is paced down).
     Pace { period_us: u32 },
+    /// Video frame `index` was captured `at_us` after voice frame 0 (on the sender's clock):
+    /// what the receiver shows the picture against the sound by.
+    Clock { index: u64, at_us: i64 },
+    /// The receiver's view of the voice: frames heard of (the newest + 1) and those that did
+    /// not arrive first-hand, cumulative; sets how much goes again.
+    Heard { frames: u64, lost: u64 },
 }
 
 impl Control {
@@ -59,8 +66,22 @@ impl Control {
                 b.extend_from_slice(&queue_ms.to_le_bytes());
                 (5, b)
             }
-            Control::Bye { sent } => (6, sent.to_le_bytes().to_vec()),
+            Control::Bye { sent, voice_sent } => {
+                let mut b = sent.to_le_bytes().to_vec();
+                b.extend_from_slice(&voice_sent.to_le_bytes());
+                (6, b)
+            }
             Control::Pace { period_us } => (7, period_us.to_le_bytes().to_vec()),
+            Control::Clock { index, at_us } => {
+                let mut b = index.to_le_bytes().to_vec();
+                b.extend_from_slice(&at_us.to_le_bytes());
+                (8, b)
+            }
+            Control::Heard { frames, lost } => {
+                let mut b = frames.to_le_bytes().to_vec();
+                b.extend_from_slice(&lost.to_le_bytes());
+                (9, b)
+            }
         };
         let mut out = vec![tag];
         out.extend_from_slice(&(body.len() as u16).to_le_bytes());
@@ -124,13 +145,30 @@ impl Control {
                 }
             }
             6 => {
-                exact(8)?;
-                Control::Bye { sent: u64_at(0)? }
+                exact(16)?;
+                Control::Bye {
+                    sent: u64_at(0)?,
+                    voice_sent: u64_at(8)?,
+                }
             }
             7 => {
                 exact(4)?;
                 Control::Pace {
                     period_us: u32::from_le_bytes([body[0], body[1], body[2], body[3]]),
+                }
+            }
+            8 => {
+                exact(16)?;
+                Control::Clock {
+                    index: u64_at(0)?,
+                    at_us: u64_at(8)? as i64,
+                }
+            }
+            9 => {
+                exact(16)?;
+                Control::Heard {
+                    frames: u64_at(0)?,
+                    lost: u64_at(8)?,
                 }
             }
             t => bail!("unknown control message {t}"),
@@ -159,8 +197,19 @@ mod tests {
                 delay_ms: 40,
                 queue_ms: 5,
             },
-            Control::Bye { sent: 77 },
+            Control::Bye {
+                sent: 77,
+                voice_sent: 1_000,
+            },
             Control::Pace { period_us: 40_000 },
+            Control::Clock {
+                index: 3,
+                at_us: -20_000,
+            },
+            Control::Heard {
+                frames: 500,
+                lost: 12,
+            },
         ];
         for m in all {
             let b = m.encode();
@@ -171,6 +220,6 @@ mod tests {
         assert!(Control::body_len([1, 0xff, 0xff]).is_err());
         assert!(Control::decode(1, &[1, 2]).is_err());
         assert!(Control::decode(99, &[]).is_err());
-        assert!(Control::decode(6, &[0; 7]).is_err());
+        assert!(Control::decode(6, &[0; 8]).is_err());
     }
 }

@@ -14,6 +14,7 @@ use image::RgbaImage;
 use super::call::{self, CallIo, CallOptions, CallReport, Media, Recorder, Screen, Shown};
 use super::link::{self, LinkConfig, Listener};
 use super::pairing::PairingCode;
+use crate::audio::io::{Silent, SpeechFile, SpeechRecorder, VoiceSink, VoiceSource};
 use crate::capture::Replay;
 use crate::codec::encoder::EncoderConfig;
 use crate::codec::packet::open_setup;
@@ -44,6 +45,11 @@ pub struct Side {
     pub compute: Choice,
     /// Frames a datagram may carry.
     pub bundle: usize,
+    /// Speech to send (any WAV; None: this side sends no sound), the peer's as received, and
+    /// the voice's rate.
+    pub audio_input: Option<PathBuf>,
+    pub record_audio: Option<PathBuf>,
+    pub audio_kbps: f32,
 }
 
 impl Side {
@@ -60,6 +66,9 @@ impl Side {
             link: LinkConfig::default(),
             compute: Choice::Cpu,
             bundle: DEFAULT_BUNDLE,
+            audio_input: None,
+            record_audio: None,
+            audio_kbps: crate::audio::voice::DEFAULT_KBPS,
         }
     }
 }
@@ -97,14 +106,25 @@ fn io(side: &Side) -> Result<(CallIo, CallOptions)> {
         Some(p) => Box::new(Recorder::new(p)),
         None => Box::new(Nowhere),
     };
+    let voice_source: Option<Box<dyn VoiceSource>> = match &side.audio_input {
+        Some(p) => Some(Box::new(SpeechFile::open(p, side.looped)?)),
+        None => None,
+    };
+    let voice_sink: Box<dyn VoiceSink> = match &side.record_audio {
+        Some(p) => Box::new(SpeechRecorder::create(p)?),
+        None => Box::new(Silent::default()),
+    };
     let io = CallIo {
         media,
         decode_kernels: side.compute.kernels()?,
         renderer: side.compute.renderer(),
         screen,
+        voice_source,
+        voice_sink,
     };
     let opts = CallOptions {
         encoder: side.coder.clone(),
+        voice_kbps: side.audio_kbps,
         train_frames: side.train_frames,
         max_frames: side.frames,
         epoch: Instant::now(),

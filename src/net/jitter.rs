@@ -165,9 +165,19 @@ impl JitterBuffer {
 
     /// Frames (and losses) whose play-out time has come, in order.
     pub fn poll(&mut self, now: u64) -> Vec<Playout> {
+        self.poll_while(|b, index| now >= b.due(index))
+    }
+
+    /// Frames (and losses) up to capture index `last`, in order: play-out on another clock
+    /// (the sound's, for lip sync).
+    pub fn poll_to_index(&mut self, last: u64) -> Vec<Playout> {
+        self.poll_while(|_, index| index <= last)
+    }
+
+    fn poll_while(&mut self, due: impl Fn(&Self, u64) -> bool) -> Vec<Playout> {
         let mut out = Vec::new();
         while let Some((&seq, &(index, _))) = self.frames.first_key_value() {
-            if now < self.due(index) {
+            if !due(self, index) {
                 break;
             }
             while self.next < seq {

@@ -4,6 +4,7 @@
 //! (`link`, `socket`) with the call's tasks (`call`) around them.
 
 pub mod call;
+pub mod call_state;
 pub mod control;
 pub mod headless;
 pub mod impair;
@@ -16,5 +17,6 @@ pub mod receiver;
 pub mod report;
 pub mod sender;
 pub mod socket;
+pub mod voice_link;
 pub mod voice_wire;
 pub mod watch;

@@ -95,7 +95,7 @@ impl Screen for Recorder {
     }
 }
 
-pub(super) enum Inbound {
+pub enum Inbound {
     Setup(Box<Setup>),
     Play {
         seq: u64,
@@ -107,7 +107,7 @@ pub(super) enum Inbound {
     End,
 }
 
-pub(super) enum FromScreen {
+pub enum FromScreen {
     Ready,
     Refresh,
 }

@@ -75,6 +75,23 @@ pub struct CallReport {
     pub lowest_target_kbps: f64,
     pub peak_queue_ms: u32,
     pub jitter_delay_ms: f64,
+    /// Captured frames left uncoded to lower the frame rate on a narrow path.
+    pub skipped_for_rate: u64,
+    /// The voice: Opus payload sent (copies included) per second of sound, the frames sent,
+    /// the peer's frames that arrived first-hand, how much of the peer's sound was concealed,
+    /// the longest concealed stretch, and the voice play-out delay at the end.
+    pub kbps_audio: f64,
+    pub audio_sent_frames: u64,
+    pub audio_received_frames: u64,
+    pub audio_concealed_ms: u64,
+    pub audio_longest_gap_ms: u32,
+    pub audio_delay_ms: f64,
+    pub audio_redundant_frames: u64,
+    /// Voice datagrams that rode in front of a video datagram, and those sent alone.
+    pub audio_with_video: u64,
+    pub audio_alone: u64,
+    /// Lip sync: the shown picture's capture time minus the sound's heard with it, ms.
+    pub av_offset_ms: AvOffset,
     /// What the peer reported of our frames: (played, lost, late).
     pub peer_view: (u64, u64, u64),
     pub seconds: f64,
@@ -84,6 +101,46 @@ pub struct CallReport {
     pub send_times: Vec<SendTimes>,
     #[serde(skip)]
     pub recv_times: Vec<RecvTimes>,
+}
+
+/// The lip-sync offsets of a call's shown frames (ms): median and the 95th percentile of
+/// their size, over `frames` frames shown while sound played.
+#[derive(Clone, Copy, Debug, Default, serde::Serialize)]
+pub struct AvOffset {
+    pub median: f64,
+    pub p95_abs: f64,
+    pub frames: u64,
+}
+
+/// Joins the frames shown (`recv`, by sequence) with their capture times on the peer's voice
+/// clock (`video`: seq, capture µs) and the sound heard at the time (`audio`: when heard,
+/// its capture µs, in time order).
+pub fn av_offsets(video: &[(u64, u64)], audio: &[(u64, u64)], recv: &[RecvTimes]) -> AvOffset {
+    let captures: std::collections::HashMap<u64, u64> = video.iter().copied().collect();
+    let mut d: Vec<f64> = recv
+        .iter()
+        .filter_map(|r| {
+            let v = *captures.get(&r.seq)?;
+            let k = audio.partition_point(|a| a.0 <= r.shown).checked_sub(1)?;
+            let (at, c) = audio[k];
+            // Sound plays in 20-ms frames: beyond its frame (and a margin) none was playing.
+            let since = r.shown - at;
+            (since <= 40_000).then(|| (v as f64 - (c + since) as f64) / 1e3)
+        })
+        .collect();
+    if d.is_empty() {
+        return AvOffset::default();
+    }
+    d.sort_by(f64::total_cmp);
+    let median = d[d.len() / 2];
+    let mut a: Vec<f64> = d.iter().map(|x| x.abs()).collect();
+    a.sort_by(f64::total_cmp);
+    let p95 = a[((a.len() - 1) as f64 * 0.95).round() as usize];
+    AvOffset {
+        median: (median * 10.0).round() / 10.0,
+        p95_abs: (p95 * 10.0).round() / 10.0,
+        frames: d.len() as u64,
+    }
 }
 
 /// How a call ended. A hang-up, ours or theirs, is a call that worked; the rest are failures,
@@ -146,6 +203,26 @@ impl CallReport {
         }
     }
 
+    /// The voice figures from the call's state at its end.
+    pub(super) fn voice(&mut self, st: &super::call_state::CallState) {
+        if let Some(v) = st.voice_out() {
+            let s = v.stats;
+            let secs = s.frames as f64 * super::voice_link::FRAME_US as f64 / 1e6;
+            if secs > 0.0 {
+                self.kbps_audio = s.payload_bytes as f64 * 8.0 / secs / 1e3;
+            }
+            self.audio_sent_frames = s.frames;
+            self.audio_redundant_frames = s.redundant_frames;
+            self.audio_with_video = s.with_video;
+            self.audio_alone = s.alone;
+        }
+        let i = st.voice_in().stats();
+        self.audio_received_frames = i.received;
+        self.audio_concealed_ms = i.jitter.concealed * super::voice_link::FRAME_US / 1000;
+        self.audio_longest_gap_ms = i.longest_gap_ms;
+        self.audio_delay_ms = st.voice_in().target_ms() as f64;
+    }
+
     /// The contract's JSON stats line.
     pub fn json_line(&self) -> String {
         let mut v = serde_json::to_value(self).unwrap_or_default();
@@ -160,6 +237,8 @@ impl CallReport {
                 "target_kbps",
                 "lowest_target_kbps",
                 "jitter_delay_ms",
+                "kbps_audio",
+                "audio_delay_ms",
             ] {
                 if let Some(x) = o.get(k).and_then(|x| x.as_f64()) {
                     o.insert(k.into(), serde_json::json!((x * 100.0).round() / 100.0));

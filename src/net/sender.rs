@@ -60,6 +60,7 @@ pub(super) struct SenderCounters {
     pub(super) waiting: AtomicU64,
     pub(super) queue_full: AtomicU64,
     pub(super) capture_dropped: AtomicU64,
+    pub(super) rate_skipped: AtomicU64,
     pub(super) media_bytes: AtomicU64,
     /// Face frames the coder has to train on so far, and the last frame's analysis and
     /// coding times (µs): the app's live figures.
@@ -73,6 +74,8 @@ pub(super) struct SenderCounters {
 pub(super) struct ToNet {
     pub(super) tx: mpsc::Sender<Outgoing>,
     pub(super) rate: Arc<AtomicU32>,
+    /// Code every n-th captured frame (the rate control's lower frame rate).
+    pub(super) step: Arc<AtomicU32>,
     pub(super) go: Arc<AtomicBool>,
     pub(super) counters: Arc<SenderCounters>,
 }
@@ -143,6 +146,12 @@ pub(super) fn sender_pipeline(
             break Ok(());
         }
         let capture = (t0 + period * rel as u32).saturating_duration_since(opts.epoch);
+        let step = net.step.load(Ordering::Relaxed).max(1) as u64;
+        if step > 1 && net.go() && rel % step != 0 {
+            // A narrow path: fewer frames (the receiver holds the picture in between).
+            counters.rate_skipped.fetch_add(1, Ordering::Relaxed);
+            continue;
+        }
         sender.set_kbps(f32::from_bits(net.rate.load(Ordering::Relaxed)));
         let out = sender.frame(k.as_ref(), &frame.rgba, net.go())?;
         let t = out.times;

@@ -1,0 +1,1208 @@
+//! The call's protocol as a state machine in the quinn-proto manner: events go in with the
+//! time they happened (`handle`, `handle_timeout`), what is to be sent comes out
+//! (`poll_transmit`), as do the frames due on the screen (`poll_screen`) and the sound due at
+//! the loudspeaker (`pull_audio`); `poll_timeout` says when it next needs the clock. No I/O,
+//! no threads, no wall clock: `call::run` is the shell that feeds it from quinn and the
+//! pipelines, and the tests below drive it on a fake clock.
+//!
+//! Order of events: both sides train their coder on their first face frames, send the setup
+//! (a reliable stream) and their frame pacing; each starts sending frames once the other says
+//! it decoded the setup (`Ready`). Voice needs no setup: it flows from the start. Either side
+//! hanging up sends `Bye` with its frame counts: the other stops its own sending, plays out
+//! what is still on the way, conceals the tail that never came, and says `Bye` back.
+//!
+//! Voice goes first: a voice part waiting when a video datagram leaves rides in front of it,
+//! and a voice part due alone is queued before any video. When the path narrows the video
+//! gives way first (a lower rate, then a lower frame rate), the voice last ([`share`]).
+
+use std::collections::{HashMap, VecDeque};
+
+use anyhow::Result;
+
+use super::control::Control;
+use super::jitter::{JitterBuffer, JitterConfig, Playout};
+use super::media::{self, Body, Reassembler};
+use super::rate::{PathSample, RateControl, FLOOR_KBPS};
+use super::receiver::{FromScreen, Inbound};
+use super::report::{Ending, SendTimes};
+use super::voice_link::{LipSync, Pulled, VoiceIn, VoiceOut, FRAME_US};
+use super::voice_wire::{self, TAG_VOICE};
+use crate::audio::voice::MIN_KBPS;
+use crate::codec::packet::{frame_bits, frame_from_bits, open_setup};
+use crate::codec::setup::Setup;
+
+pub struct CallConfig {
+    /// The video's rate, kbit/s, and the voice's (None: this side sends no sound).
+    pub video_kbps: f32,
+    pub voice_kbps: Option<f32>,
+    /// This side's frame period on the wall clock, µs.
+    pub pace_us: u32,
+    /// Frames a datagram may carry, and how long the first waits for the rest.
+    pub bundle: usize,
+    pub bundle_wait_us: u64,
+}
+
+pub enum Event {
+    /// This side's setup, its coded frames, and its pipeline's end (`Err`: why it failed).
+    LocalSetup(Vec<u8>),
+    LocalFrame {
+        index: u64,
+        packet: Vec<u8>,
+        times: SendTimes,
+    },
+    LocalEnd(Result<(), String>),
+    /// One captured 20-ms voice frame.
+    Voice(Vec<f32>),
+    Datagram(Vec<u8>),
+    PeerSetup(Vec<u8>),
+    Control(Control),
+    /// The control stream failed or ended (before the peer's Bye: the link is gone).
+    ControlEnded(Ending),
+    Screen(FromScreen),
+    /// The connection closed, as the shell read its reason.
+    LinkClosed(Ending),
+}
+
+#[derive(Debug, PartialEq)]
+pub enum Transmit {
+    Datagram(Vec<u8>),
+    Control(Control),
+    Setup(Vec<u8>),
+}
+
+/// What the shell reads off the connection for the rate and the datagram size.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct PathStats {
+    pub rtt_us: u64,
+    pub min_rtt_us: u64,
+    pub cwnd_bytes: u64,
+    pub max_datagram: usize,
+    /// Datagrams dropped unsent so far (cumulative).
+    pub send_drops: u64,
+}
+
+/// How a total rate is split between the picture and the sound.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Share {
+    pub video_kbps: f32,
+    pub voice_kbps: Option<f32>,
+    /// Code every `frame_step`-th captured frame (1: all).
+    pub frame_step: u32,
+}
+
+/// The video gives way first: its rate down to twice its floor, then half the frames at
+/// that floor and below; only when the video is at its floor does the voice go down, to
+/// Opus's lowest, and below that a quarter of the frames.
+pub fn share(total: f32, voice_user: Option<f32>) -> Share {
+    let Some(voice) = voice_user else {
+        return Share {
+            video_kbps: total.max(FLOOR_KBPS),
+            voice_kbps: None,
+            frame_step: 1,
+        };
+    };
+    let video = total - voice;
+    if video >= 2.0 * FLOOR_KBPS {
+        return Share {
+            video_kbps: video,
+            voice_kbps: Some(voice),
+            frame_step: 1,
+        };
+    }
+    if video >= FLOOR_KBPS {
+        return Share {
+            video_kbps: video,
+            voice_kbps: Some(voice),
+            frame_step: 2,
+        };
+    }
+    let voice_now = (total - FLOOR_KBPS).clamp(MIN_KBPS.min(voice), voice);
+    Share {
+        video_kbps: FLOOR_KBPS,
+        voice_kbps: Some(voice_now),
+        frame_step: if total - FLOOR_KBPS < MIN_KBPS { 4 } else { 2 },
+    }
+}
+
+/// Counts for the report that only the protocol sees.
+#[derive(Clone, Debug, Default)]
+pub struct StateCounts {
+    pub late_frames: u64,
+    pub damaged_frames: u64,
+    pub peer_view: (u64, u64, u64),
+    pub peak_queue_ms: u32,
+    pub lowest_target_kbps: f64,
+    pub setup_bytes_sent: u64,
+    pub setup_bytes_received: u64,
+    pub frames_skipped_for_rate: u64,
+}
+
+pub struct CallState {
+    cfg: CallConfig,
+    go: bool,
+    my_ready: bool,
+    my_setup: Option<Vec<u8>>,
+    local_done: bool,
+    local_error: Option<String>,
+    bye_sent_at: Option<u64>,
+    /// The peer's Bye: its video and voice frame counts, and when it came.
+    peer_bye: Option<(u64, u64, u64)>,
+    peer_done: bool,
+    closed: Option<Ending>,
+    ended: Option<Ending>,
+    transmits: VecDeque<Transmit>,
+    incoming: Incoming,
+    outbox: Outbox,
+    voice_out: Option<VoiceOut>,
+    voice_in: VoiceIn,
+    sync: LipSync,
+    /// The peer's video frame `index` captured at `at_us` on its voice clock.
+    peer_clock: Option<(u64, i64)>,
+    clock_sent: bool,
+    rc: RateControl,
+    share: Share,
+    path: PathStats,
+    last_rate_us: u64,
+    last_report_us: u64,
+    last_heard_us: u64,
+    /// The voice loss the peer last reported (frames, lost), for the difference.
+    heard_prev: (u64, u64),
+    peer_queue_ms: u32,
+    /// The latest decode time of a frame, µs (the picture is released that much early).
+    pub decode_us: u64,
+    pub counts: StateCounts,
+    /// Per released video frame: (seq, capture on the peer's voice clock); per frame pulled
+    /// for the loudspeaker: (when heard, its capture time). Joined into the lip-sync figures.
+    pub video_log: Vec<(u64, u64)>,
+    pub audio_log: Vec<(u64, u64)>,
+}
+
+/// After our Bye, how long the peer has to answer before we give up on it.
+const BYE_TIMEOUT_US: u64 = 15_000_000;
+const LOG_MAX: usize = 1_000_000;
+
+impl CallState {
+    pub fn new(cfg: CallConfig) -> Result<Self> {
+        let voice_out = cfg.voice_kbps.map(VoiceOut::new).transpose()?;
+        let total = cfg.video_kbps + cfg.voice_kbps.unwrap_or(0.0);
+        let outbox = Outbox::new(cfg.bundle.clamp(1, media::MAX_BUNDLE), cfg.bundle_wait_us);
+        Ok(Self {
+            share: share(total, cfg.voice_kbps),
+            rc: RateControl::new(total),
+            cfg,
+            go: false,
+            my_ready: false,
+            my_setup: None,
+            local_done: false,
+            local_error: None,
+            bye_sent_at: None,
+            peer_bye: None,
+            peer_done: false,
+            closed: None,
+            ended: None,
+            transmits: VecDeque::new(),
+            incoming: Incoming::default(),
+            outbox,
+            voice_out,
+            voice_in: VoiceIn::new()?,
+            sync: LipSync::default(),
+            peer_clock: None,
+            clock_sent: false,
+            path: PathStats::default(),
+            last_rate_us: 0,
+            last_report_us: 0,
+            last_heard_us: 0,
+            heard_prev: (0, 0),
+            peer_queue_ms: 0,
+            decode_us: 0,
+            counts: StateCounts {
+                lowest_target_kbps: total as f64,
+                ..Default::default()
+            },
+            video_log: Vec::new(),
+            audio_log: Vec::new(),
+        })
+    }
+
+    /// Whether the peer can decode our frames (before, nothing is coded for nobody).
+    pub fn go(&self) -> bool {
+        self.go
+    }
+
+    /// Both setups are through: the media phase.
+    pub fn media_started(&self) -> bool {
+        self.go && self.my_ready
+    }
+
+    pub fn setup_sent(&self) -> bool {
+        self.my_setup.is_some()
+    }
+
+    /// The pipeline should stop (the peer hung up, or we did).
+    pub fn stopping(&self) -> bool {
+        self.peer_bye.is_some() || self.local_done || self.ended.is_some()
+    }
+
+    pub fn local_done(&self) -> bool {
+        self.local_done
+    }
+
+    pub fn bye_sent(&self) -> bool {
+        self.bye_sent_at.is_some()
+    }
+
+    pub fn ended(&self) -> Option<&Ending> {
+        self.ended.as_ref()
+    }
+
+    pub fn share(&self) -> Share {
+        self.share
+    }
+
+    pub fn target_kbps(&self) -> f32 {
+        self.rc.target()
+    }
+
+    pub fn set_user_kbps(&mut self, video_kbps: f32) {
+        self.rc
+            .set_user(video_kbps + self.cfg.voice_kbps.unwrap_or(0.0));
+    }
+
+    /// Video frames sent (the next sequence number), datagrams dropped, the send log.
+    pub fn sent_frames(&self) -> u64 {
+        self.outbox.sent
+    }
+
+    pub fn take_send_log(&mut self) -> Vec<SendTimes> {
+        std::mem::take(&mut self.outbox.log)
+    }
+
+    pub fn first_last_frame(&self) -> Option<(u64, u64)> {
+        self.outbox.first.map(|f| (f, self.outbox.last))
+    }
+
+    pub fn voice_out(&self) -> Option<&VoiceOut> {
+        self.voice_out.as_ref()
+    }
+
+    pub fn voice_in(&self) -> &VoiceIn {
+        &self.voice_in
+    }
+
+    pub fn video_jitter(&self) -> Option<&JitterBuffer> {
+        self.incoming.jitter.as_ref()
+    }
+
+    pub fn poll_transmit(&mut self) -> Option<Transmit> {
+        self.transmits.pop_front()
+    }
+
+    pub fn poll_screen(&mut self) -> Option<Inbound> {
+        self.incoming.to_screen.pop_front()
+    }
+
+    /// The screen could not take a frame that was due (counted late).
+    pub fn screen_busy(&mut self) {
+        self.counts.late_frames += 1;
+    }
+
+    /// The next time `handle_timeout` has something to do.
+    pub fn poll_timeout(&self, now: u64) -> u64 {
+        let mut t = now + 250_000;
+        if let Some(s) = self.outbox.due_at() {
+            t = t.min(s);
+        }
+        if let Some(v) = self.voice_out.as_ref().and_then(VoiceOut::due_at) {
+            t = t.min(v);
+        }
+        if let Some(d) = self.incoming.jitter.as_ref().and_then(|j| j.next_due()) {
+            t = t.min(d);
+        }
+        t.max(now)
+    }
+
+    pub fn handle(&mut self, ev: Event, now: u64) -> Result<()> {
+        match ev {
+            Event::LocalSetup(bytes) => {
+                self.counts.setup_bytes_sent = bytes.len() as u64;
+                self.my_setup = Some(bytes.clone());
+                self.transmits.push_back(Transmit::Control(Control::Pace {
+                    period_us: self.cfg.pace_us,
+                }));
+                self.transmits.push_back(Transmit::Setup(bytes));
+            }
+            Event::LocalFrame {
+                index,
+                packet,
+                times,
+            } => {
+                if !self.go || self.local_done {
+                    return Ok(());
+                }
+                if !self.clock_sent {
+                    if let Some(v) = &self.voice_out {
+                        // The first frame's capture against the first voice frame's.
+                        self.clock_sent = true;
+                        let voice0 = self.voice_start_us(now, v.sent());
+                        self.transmits.push_back(Transmit::Control(Control::Clock {
+                            index,
+                            at_us: times.capture as i64 - voice0 as i64,
+                        }));
+                    }
+                }
+                let max = self.path.max_datagram;
+                if let Some(ds) = self.outbox.push(index, &packet, times, now, max) {
+                    self.send_video(ds, now);
+                }
+            }
+            Event::LocalEnd(r) => {
+                if let Some(ds) = self.outbox.flush(now, self.path.max_datagram) {
+                    self.send_video(ds, now);
+                }
+                self.flush_voice(now);
+                self.local_done = true;
+                if let Err(e) = r {
+                    tracing::error!("{e}");
+                    self.local_error = Some(e);
+                }
+            }
+            Event::Voice(pcm) => {
+                if let Some(v) = self.voice_out.as_mut() {
+                    if !self.local_done {
+                        v.push(&pcm, now)?;
+                    }
+                }
+            }
+            Event::Datagram(d) => self.datagram(&d, now),
+            Event::PeerSetup(bytes) => match self.incoming.setup(&bytes) {
+                Ok(()) => self.counts.setup_bytes_received = bytes.len() as u64,
+                Err(e) => {
+                    tracing::warn!("the other side's setup is unreadable: {e}; asking again");
+                    self.transmits
+                        .push_back(Transmit::Control(Control::Refresh));
+                }
+            },
+            Event::Control(c) => self.control(c, now)?,
+            Event::ControlEnded(e) => {
+                if self.peer_bye.is_none() && self.closed.is_none() {
+                    self.closed = Some(e);
+                }
+            }
+            Event::Screen(FromScreen::Ready) => {
+                self.my_ready = true;
+                self.transmits.push_back(Transmit::Control(Control::Ready));
+            }
+            Event::Screen(FromScreen::Refresh) => {
+                self.transmits
+                    .push_back(Transmit::Control(Control::Refresh));
+            }
+            Event::LinkClosed(e) => {
+                // After the peer's Bye its close is the normal end; what is buffered plays.
+                if self.peer_bye.is_none() && self.closed.is_none() {
+                    self.closed = Some(e);
+                }
+            }
+        }
+        self.check_end(now);
+        Ok(())
+    }
+
+    /// Where voice frame 0 was captured, seen from `now` with `sent` frames captured since
+    /// (the latest frame just finished).
+    fn voice_start_us(&self, now: u64, sent: u64) -> u64 {
+        now.saturating_sub(sent * FRAME_US)
+    }
+
+    fn control(&mut self, c: Control, now: u64) -> Result<()> {
+        match c {
+            Control::Ready => self.go = true,
+            Control::Pace { period_us } => {
+                self.incoming.peer_period_us = Some(period_us.clamp(1_000, 10_000_000))
+            }
+            Control::Refresh => {
+                if let Some(s) = &self.my_setup {
+                    self.transmits.push_back(Transmit::Setup(s.clone()));
+                }
+            }
+            Control::Report {
+                played,
+                lost,
+                late,
+                queue_ms,
+                ..
+            } => {
+                self.counts.peer_view = (played, lost, late);
+                self.peer_queue_ms = queue_ms as u32;
+                self.counts.peak_queue_ms = self.counts.peak_queue_ms.max(queue_ms as u32);
+            }
+            Control::Bye { sent, voice_sent } => {
+                if self.peer_bye.is_none() {
+                    self.peer_bye = Some((sent, voice_sent, now));
+                }
+            }
+            Control::Clock { index, at_us } => self.peer_clock = Some((index, at_us)),
+            Control::Heard { frames, lost } => {
+                let (f0, l0) = self.heard_prev;
+                self.heard_prev = (frames, lost);
+                let n = frames.saturating_sub(f0);
+                if n > 0 {
+                    let loss = lost.saturating_sub(l0).min(n) as f32 / n as f32;
+                    if let Some(v) = self.voice_out.as_mut() {
+                        v.set_loss(loss)?;
+                    }
+                }
+            }
+            m => tracing::warn!("unexpected control message {m:?}"),
+        }
+        Ok(())
+    }
+
+    fn datagram(&mut self, d: &[u8], now: u64) {
+        let mut rest = d;
+        if d.first() == Some(&TAG_VOICE) {
+            match voice_wire::parse_prefix(d) {
+                Ok((v, used)) => {
+                    self.voice_in.datagram(&v, now);
+                    rest = &d[used..];
+                }
+                Err(_) => {
+                    self.voice_in.damaged();
+                    return;
+                }
+            }
+            if rest.is_empty() {
+                return;
+            }
+        }
+        let arrivals_before = self.incoming.arrived_frames;
+        if !self.incoming.datagram(rest, now) {
+            self.counts.damaged_frames += 1;
+        }
+        // Each new whole frame's transit on the voice clock, for the sound's wait.
+        if self.incoming.arrived_frames > arrivals_before {
+            if let Some(c) = self.video_capture(self.incoming.last_index) {
+                self.sync.video_arrived(c, now);
+            }
+        }
+    }
+
+    /// Capture time of the peer's video frame `index` on its voice clock.
+    fn video_capture(&self, index: u64) -> Option<u64> {
+        let (i0, at) = self.peer_clock?;
+        let period = self.incoming.peer_period_us? as i64;
+        let t = at + (index as i64 - i0 as i64) * period;
+        u64::try_from(t).ok()
+    }
+
+    /// The video frames the sound has reached: the last capture index due (None: no sound
+    /// to follow, the video keeps its own clock).
+    fn video_due_index(&self, now: u64) -> Option<u64> {
+        let clock = self.voice_in.audio_clock(now)?;
+        let (i0, at) = self.peer_clock?;
+        let period = self.incoming.peer_period_us? as i64;
+        let until = (clock + self.decode_us) as i64 - at;
+        if until < 0 {
+            return Some(i0.saturating_sub(1).min(i0));
+        }
+        Some(i0 + (until / period) as u64)
+    }
+
+    fn send_video(&mut self, datagrams: Vec<Vec<u8>>, _now: u64) {
+        let max = self.path.max_datagram;
+        let mut ds = datagrams.into_iter();
+        if let Some(first) = ds.next() {
+            let voice = self.voice_out.as_mut().and_then(|v| {
+                let room = max.saturating_sub(first.len());
+                v.take(true, room)
+            });
+            match voice {
+                Some(mut v) => {
+                    v.extend_from_slice(&first);
+                    self.transmits.push_back(Transmit::Datagram(v));
+                }
+                None => {
+                    // Whatever voice did not fit goes alone, before the picture.
+                    self.flush_voice(_now);
+                    self.transmits.push_back(Transmit::Datagram(first));
+                }
+            }
+        }
+        self.transmits.extend(ds.map(Transmit::Datagram));
+    }
+
+    fn flush_voice(&mut self, _now: u64) {
+        let max = self.path.max_datagram.max(200);
+        if let Some(d) = self.voice_out.as_mut().and_then(|v| v.take(false, max)) {
+            self.transmits.push_back(Transmit::Datagram(d));
+        }
+    }
+
+    /// The next 20 ms for the loudspeaker, heard `latency_us` from now.
+    pub fn pull_audio(&mut self, now: u64, latency_us: u64) -> Result<Option<Pulled>> {
+        let p = self.voice_in.pull(now, latency_us)?;
+        if let Some(Pulled { seq: Some(s), .. }) = &p {
+            if self.audio_log.len() < LOG_MAX {
+                self.audio_log.push((now + latency_us, s * FRAME_US));
+            }
+        }
+        Ok(p)
+    }
+
+    /// The shell's latest view of the connection.
+    pub fn set_path(&mut self, p: PathStats) {
+        self.path = p;
+    }
+
+    pub fn handle_timeout(&mut self, now: u64) -> Result<()> {
+        if self.outbox.due(now) {
+            if let Some(ds) = self.outbox.flush(now, self.path.max_datagram) {
+                self.send_video(ds, now);
+            }
+        }
+        if self.voice_out.as_ref().is_some_and(|v| v.due(now)) {
+            self.flush_voice(now);
+        }
+        self.play_video(now);
+        if let Some((n, _, at)) = self.peer_bye {
+            // What is still on the way gets the play-out delay and half a second.
+            let grace = self.incoming.delay_us() + 500_000;
+            if !self.peer_done && (self.incoming.next_seq() >= n || now > at + grace) {
+                self.incoming.end(Some(n), now);
+                self.peer_done = true;
+            }
+        }
+        if now >= self.last_rate_us + 250_000 {
+            self.last_rate_us = now;
+            self.rate_step(now)?;
+        }
+        self.reports(now);
+        if let Some(f) = self.sync.floor_us(
+            now,
+            self.voice_in.audio_clock(now),
+            self.decode_us,
+            (self.voice_in.target_ms() * 1000.0) as u64,
+        ) {
+            self.voice_in.set_floor_us(f);
+        }
+        self.check_end(now);
+        Ok(())
+    }
+
+    fn play_video(&mut self, now: u64) {
+        let due = self.video_due_index(now);
+        let Some(jb) = self.incoming.jitter.as_mut() else {
+            return;
+        };
+        let played = match due {
+            Some(last) => jb.poll_to_index(last),
+            None => jb.poll(now),
+        };
+        let next = jb.next_seq();
+        for p in played {
+            if let Playout::Frame { seq, index, .. } = &p {
+                if let Some(c) = self.video_capture(*index) {
+                    if self.video_log.len() < LOG_MAX {
+                        self.video_log.push((*seq, c));
+                    }
+                }
+            }
+            let m = self.incoming.play(p, now);
+            self.incoming.to_screen.push_back(m);
+        }
+        self.incoming.reasm.forget_before(next);
+    }
+
+    fn rate_step(&mut self, now: u64) -> Result<()> {
+        let p = self.path;
+        let t = self.rc.update(
+            now,
+            &PathSample {
+                rtt_us: p.rtt_us,
+                cwnd_bytes: p.cwnd_bytes,
+                send_drops: p.send_drops,
+                queue_ms: self.peer_queue_ms,
+                rtt_excess_ms: (p.rtt_us.saturating_sub(p.min_rtt_us) / 1000) as u32,
+            },
+        );
+        self.counts.lowest_target_kbps = self.counts.lowest_target_kbps.min(t as f64);
+        self.share = share(t, self.cfg.voice_kbps);
+        if let (Some(v), Some(k)) = (self.voice_out.as_mut(), self.share.voice_kbps) {
+            v.set_kbps(k)?;
+        }
+        Ok(())
+    }
+
+    fn reports(&mut self, now: u64) {
+        // The receiver's view every few seconds; four times a second while a queue shows,
+        // so that the sender's rate follows a bottleneck within a second.
+        let queue_ms = self
+            .incoming
+            .jitter
+            .as_ref()
+            .map_or(0, |j| j.queue_us(now) / 1000);
+        let every = if queue_ms > 60 { 250_000 } else { 5_000_000 };
+        if now >= self.last_report_us + every {
+            self.last_report_us = now;
+            if let Some(jb) = &self.incoming.jitter {
+                let s = &jb.stats;
+                self.transmits.push_back(Transmit::Control(Control::Report {
+                    played: s.played,
+                    lost: s.lost,
+                    late: s.late,
+                    delay_ms: s.delay_ms.min(65_535.0) as u16,
+                    queue_ms: queue_ms.min(65_535) as u16,
+                }));
+            }
+        }
+        // The voice's loss once a second while the peer talks: its copies follow it.
+        if now >= self.last_heard_us + 1_000_000 && self.voice_in.heard() > 0 {
+            self.last_heard_us = now;
+            let frames = self.voice_in.heard();
+            let lost = frames.saturating_sub(self.voice_in.stats().received);
+            self.transmits
+                .push_back(Transmit::Control(Control::Heard { frames, lost }));
+        }
+    }
+
+    fn check_end(&mut self, now: u64) {
+        if self.ended.is_some() {
+            return;
+        }
+        if self.local_done && self.bye_sent_at.is_none() {
+            self.bye_sent_at = Some(now);
+            self.transmits.push_back(Transmit::Control(Control::Bye {
+                sent: self.outbox.sent,
+                voice_sent: self.voice_out.as_ref().map_or(0, VoiceOut::sent),
+            }));
+        }
+        let failed = self.local_error.clone().map(Ending::SideFailed);
+        if let Some(bye) = self.bye_sent_at {
+            if self.peer_done {
+                let theirs_first = self.peer_bye.is_some_and(|(_, _, p)| p < bye);
+                self.ended = Some(failed.unwrap_or(if theirs_first {
+                    Ending::PeerHungUp
+                } else {
+                    Ending::HungUp
+                }));
+                return;
+            }
+            if now > bye + BYE_TIMEOUT_US {
+                self.ended = Some(failed.unwrap_or(Ending::HangUpUnanswered));
+                return;
+            }
+        }
+        if let Some(c) = &self.closed {
+            self.ended = Some(failed.unwrap_or(c.clone()));
+        }
+    }
+
+    /// The call is over: what is still buffered is played, what never came before the end
+    /// concealed; the frames for the screen, the sound's tail for the loudspeaker.
+    pub fn finish(&mut self, now: u64) -> Result<Vec<Pulled>> {
+        if !self.peer_done {
+            self.incoming.end(self.peer_bye.map(|(n, _, _)| n), now);
+            self.peer_done = true;
+        }
+        let end = self.peer_bye.map_or(0, |(_, v, _)| v);
+        if self.voice_in.heard() > 0 || end > 0 {
+            self.voice_in.finish(end)
+        } else {
+            Ok(Vec::new())
+        }
+    }
+}
+
+/// The other direction's video as it arrives: datagrams put back into frames, the jitter
+/// buffer, and when each frame came (for the latency figures); what is due goes to the
+/// screen thread.
+#[derive(Default)]
+struct Incoming {
+    jitter: Option<JitterBuffer>,
+    peer_period_us: Option<u32>,
+    reasm: Reassembler,
+    seq_hi: u64,
+    index_hi: u64,
+    heard: bool,
+    arrivals: HashMap<u64, u64>,
+    arrived_frames: u64,
+    last_index: u64,
+    to_screen: VecDeque<Inbound>,
+}
+
+impl Incoming {
+    /// The peer's setup (parsed here, once, for its frame rate and for the decoder): the
+    /// jitter buffer runs at its pace from now on.
+    fn setup(&mut self, bytes: &[u8]) -> Result<()> {
+        let setup = Setup::from_bytes(&open_setup(bytes)?)?;
+        let period = self.peer_period_us.map_or(1e6 / setup.fps(), |p| p as f64);
+        if self.peer_period_us.is_none() {
+            self.peer_period_us = Some(period.round().clamp(1_000.0, 1e7) as u32);
+        }
+        if self.jitter.is_none() {
+            self.jitter = Some(JitterBuffer::new(JitterConfig::for_fps(1e6 / period)));
+        }
+        self.to_screen.push_back(Inbound::Setup(Box::new(setup)));
+        Ok(())
+    }
+
+    /// One media datagram; false if it does not parse. Nothing is taken before the setup.
+    fn datagram(&mut self, d: &[u8], arrived: u64) -> bool {
+        if self.jitter.is_none() {
+            return true;
+        }
+        let Ok(p) = media::parse(d) else {
+            return false;
+        };
+        let seq = media::extend(self.seq_hi, p.seq);
+        let index = media::extend(self.index_hi, p.index);
+        match p.body {
+            Body::Whole(b) => self.frame(seq, index, b, arrived),
+            Body::Part { part, count, bytes } => {
+                if let Some(f) = self.reasm.add(seq, index, part, count, bytes) {
+                    self.frame(seq, index, &f, arrived);
+                }
+            }
+            Body::Bundle(items) => {
+                for (k, (off, b)) in items.into_iter().enumerate() {
+                    self.frame(seq + k as u64, index + off, b, arrived);
+                }
+            }
+        }
+        true
+    }
+
+    /// One whole frame's bits into the jitter buffer.
+    fn frame(&mut self, seq: u64, index: u64, bits: &[u8], arrived: u64) {
+        let Some(jb) = self.jitter.as_mut() else {
+            return;
+        };
+        self.seq_hi = self.seq_hi.max(seq);
+        self.index_hi = self.index_hi.max(index);
+        self.heard = true;
+        self.arrived_frames += 1;
+        self.last_index = index;
+        if self.arrivals.len() < 4096 {
+            self.arrivals.insert(seq, arrived);
+        }
+        // The codec's own framing back on (QUIC vouched for the bytes).
+        jb.push(arrived, seq, index, frame_from_bits(seq as u8, bits));
+    }
+
+    fn next_seq(&self) -> u64 {
+        self.jitter.as_ref().map_or(0, |j| j.next_seq())
+    }
+
+    fn delay_us(&self) -> u64 {
+        self.jitter.as_ref().map_or(0, |j| j.delay_us())
+    }
+
+    fn play(&mut self, p: Playout, now: u64) -> Inbound {
+        let (seq, index, packet) = match p {
+            Playout::Frame { seq, index, packet } => (seq, Some(index), Some(packet)),
+            Playout::Lost { seq } => (seq, None, None),
+        };
+        Inbound::Play {
+            seq,
+            index,
+            packet,
+            arrived: self.arrivals.remove(&seq).unwrap_or(now),
+            played: now,
+        }
+    }
+
+    /// The end of the peer's stream (`end` frames sent, where it said so): what is buffered
+    /// is shown and what never came is concealed.
+    fn end(&mut self, end: Option<u64>, now: u64) {
+        let heard = if self.heard { self.seq_hi + 1 } else { 0 };
+        let Some(jb) = self.jitter.as_mut() else {
+            return;
+        };
+        let end = end.unwrap_or(jb.next_seq().max(heard));
+        for p in jb.finish(end) {
+            let m = self.play(p, now);
+            self.to_screen.push_back(m);
+        }
+    }
+}
+
+/// This side's frames on their way into datagrams: up to `bundle` consecutive ones share one,
+/// the first waiting at most `wait` for the rest.
+struct Outbox {
+    pending: Vec<(u64, Vec<u8>, SendTimes)>,
+    since: u64,
+    bundle: usize,
+    wait_us: u64,
+    /// Frames sent (the next sequence number).
+    sent: u64,
+    first: Option<u64>,
+    last: u64,
+    log: Vec<SendTimes>,
+}
+
+impl Outbox {
+    fn new(bundle: usize, wait_us: u64) -> Self {
+        Self {
+            pending: Vec::new(),
+            since: 0,
+            bundle,
+            wait_us,
+            sent: 0,
+            first: None,
+            last: 0,
+            log: Vec::new(),
+        }
+    }
+
+    /// A coded frame; the datagrams to send when it completes a bundle.
+    fn push(
+        &mut self,
+        index: u64,
+        packet: &[u8],
+        times: SendTimes,
+        now: u64,
+        max: usize,
+    ) -> Option<Vec<Vec<u8>>> {
+        match frame_bits(packet) {
+            Ok(bits) => {
+                if self.pending.is_empty() {
+                    self.since = now;
+                }
+                self.pending.push((index, bits.to_vec(), times));
+            }
+            Err(e) => tracing::warn!("frame not sent: {e}"),
+        }
+        self.first.get_or_insert(now);
+        self.last = now;
+        if self.pending.len() >= self.bundle {
+            self.flush(now, max)
+        } else {
+            None
+        }
+    }
+
+    fn due_at(&self) -> Option<u64> {
+        (!self.pending.is_empty()).then_some(self.since + self.wait_us)
+    }
+
+    /// Whether the oldest waiting frame has waited long enough.
+    fn due(&self, now: u64) -> bool {
+        self.due_at().is_some_and(|t| now >= t)
+    }
+
+    /// What waits, as datagrams (two or more frames as a bundle where they fit in one).
+    fn flush(&mut self, now: u64, max: usize) -> Option<Vec<Vec<u8>>> {
+        if self.pending.is_empty() {
+            return None;
+        }
+        let seq = self.sent;
+        let frames: Vec<(u64, &[u8])> = self.pending.iter().map(|(i, b, _)| (*i, &b[..])).collect();
+        let datagrams: Vec<Vec<u8>> = match media::bundle(seq, &frames, max) {
+            Some(d) => vec![d],
+            None => self
+                .pending
+                .iter()
+                .enumerate()
+                .flat_map(|(k, (index, bits, _))| {
+                    media::packetize(seq + k as u64, *index, bits, max).unwrap_or_else(|e| {
+                        tracing::warn!("frame {} not sent: {e}", seq + k as u64);
+                        Vec::new()
+                    })
+                })
+                .collect(),
+        };
+        self.sent = seq + self.pending.len() as u64;
+        for (k, (_, _, mut t)) in self.pending.drain(..).enumerate() {
+            t.seq = seq + k as u64;
+            t.sent = now;
+            if self.log.len() < LOG_MAX {
+                self.log.push(t);
+            }
+        }
+        Some(datagrams)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cfg(voice: bool) -> CallConfig {
+        CallConfig {
+            video_kbps: 8.0,
+            voice_kbps: voice.then_some(12.0),
+            pace_us: 33_333,
+            bundle: 2,
+            bundle_wait_us: 36_000,
+        }
+    }
+
+    fn state(voice: bool) -> CallState {
+        let mut s = CallState::new(cfg(voice)).unwrap();
+        s.set_path(PathStats {
+            rtt_us: 20_000,
+            min_rtt_us: 20_000,
+            cwnd_bytes: 100_000,
+            max_datagram: 1_200,
+            send_drops: 0,
+        });
+        s
+    }
+
+    fn drain(s: &mut CallState) -> Vec<Transmit> {
+        std::iter::from_fn(|| s.poll_transmit()).collect()
+    }
+
+    fn frame(i: u64) -> Event {
+        // A codec packet: its one-byte framing (sequence) then the bits.
+        let mut packet = crate::codec::packet::frame_from_bits(i as u8, &[i as u8; 30]);
+        packet.shrink_to_fit();
+        Event::LocalFrame {
+            index: i,
+            packet,
+            times: SendTimes {
+                capture: i * 33_333,
+                ..Default::default()
+            },
+        }
+    }
+
+    fn speech() -> Vec<f32> {
+        (0..crate::audio::FRAME_SAMPLES)
+            .map(|n| 0.3 * (n as f32 * 0.05).sin())
+            .collect()
+    }
+
+    #[test]
+    fn the_video_gives_way_before_the_voice() {
+        // Room for both.
+        assert_eq!(
+            share(20.0, Some(12.0)),
+            Share {
+                video_kbps: 8.0,
+                voice_kbps: Some(12.0),
+                frame_step: 1
+            }
+        );
+        // The video's rate down first, then its frame rate, then the voice.
+        assert_eq!(share(15.0, Some(12.0)).voice_kbps, Some(12.0));
+        assert_eq!(share(15.0, Some(12.0)).frame_step, 1);
+        let s = share(14.0, Some(12.0));
+        assert_eq!((s.voice_kbps, s.frame_step), (Some(12.0), 2));
+        let s = share(10.0, Some(12.0));
+        assert_eq!(s.video_kbps, FLOOR_KBPS);
+        assert_eq!(s.voice_kbps, Some(10.0 - FLOOR_KBPS));
+        let s = share(5.0, Some(12.0));
+        assert_eq!((s.voice_kbps, s.frame_step), (Some(MIN_KBPS), 4));
+        assert_eq!(share(5.0, None).video_kbps, 5.0);
+    }
+
+    #[test]
+    fn no_frame_before_the_peer_is_ready_and_the_setup_goes_with_the_pace() {
+        let mut s = state(false);
+        s.handle(Event::LocalSetup(vec![1, 2, 3]), 0).unwrap();
+        assert_eq!(
+            drain(&mut s),
+            vec![
+                Transmit::Control(Control::Pace { period_us: 33_333 }),
+                Transmit::Setup(vec![1, 2, 3])
+            ]
+        );
+        s.handle(frame(0), 10).unwrap();
+        s.handle(frame(1), 20).unwrap();
+        assert!(drain(&mut s).is_empty());
+        s.handle(Event::Control(Control::Ready), 30).unwrap();
+        s.handle(frame(2), 40).unwrap();
+        s.handle(frame(3), 50).unwrap();
+        let t = drain(&mut s);
+        assert_eq!(t.len(), 1, "two frames, one bundle");
+        // A lost setup is sent again when asked.
+        s.handle(Event::Control(Control::Refresh), 60).unwrap();
+        assert_eq!(drain(&mut s), vec![Transmit::Setup(vec![1, 2, 3])]);
+    }
+
+    #[test]
+    fn voice_rides_in_front_of_the_video_and_goes_alone_when_none_comes() {
+        let mut s = state(true);
+        s.handle(Event::Control(Control::Ready), 0).unwrap();
+        // Voice from the start, before any video: alone once the oldest frame has waited.
+        for k in 0..3u64 {
+            s.handle(Event::Voice(speech()), (k + 1) * FRAME_US)
+                .unwrap();
+        }
+        // The oldest (captured 0..20 ms, complete at 20 ms) may wait until 80 ms of it.
+        s.handle_timeout(75_000).unwrap();
+        assert!(drain(&mut s).is_empty());
+        s.handle_timeout(80_000).unwrap();
+        let t = drain(&mut s);
+        assert!(
+            matches!(&t[..], [Transmit::Datagram(d)] if d[0] == TAG_VOICE),
+            "{t:?}"
+        );
+        // Voice waiting when a video bundle leaves: one datagram, the voice first.
+        s.handle(Event::Voice(speech()), 100_000).unwrap();
+        s.handle(frame(0), 101_000).unwrap();
+        s.handle(frame(1), 110_000).unwrap();
+        let t = drain(&mut s);
+        let ds: Vec<&Vec<u8>> = t
+            .iter()
+            .filter_map(|x| match x {
+                Transmit::Datagram(d) => Some(d),
+                _ => None,
+            })
+            .collect();
+        assert_eq!(ds.len(), 1, "{t:?}");
+        let (v, used) = voice_wire::parse_prefix(ds[0]).unwrap();
+        assert_eq!(v.fresh, 1);
+        assert!(matches!(
+            media::parse(&ds[0][used..]).unwrap().body,
+            Body::Bundle(_)
+        ));
+        // The first video frame also told the peer where it sits on the voice clock.
+        assert!(t
+            .iter()
+            .any(|x| matches!(x, Transmit::Control(Control::Clock { index: 0, .. }))));
+    }
+
+    #[test]
+    fn a_hang_up_waits_for_the_peers_bye_or_gives_up_after_fifteen_seconds() {
+        let mut s = state(true);
+        s.handle(Event::LocalEnd(Ok(())), 1_000).unwrap();
+        assert!(drain(&mut s).contains(&Transmit::Control(Control::Bye {
+            sent: 0,
+            voice_sent: 0
+        })));
+        s.handle_timeout(2_000_000).unwrap();
+        assert_eq!(s.ended(), None);
+        s.handle_timeout(16_100_000).unwrap();
+        assert_eq!(s.ended(), Some(&Ending::HangUpUnanswered));
+
+        // The peer's Bye first: ours follows when our pipeline stops, and the call ends
+        // once what the peer sent has played out.
+        let mut s = state(true);
+        s.handle(
+            Event::Control(Control::Bye {
+                sent: 0,
+                voice_sent: 0,
+            }),
+            1_000,
+        )
+        .unwrap();
+        assert!(s.stopping());
+        s.handle(Event::LocalEnd(Ok(())), 50_000).unwrap();
+        s.handle_timeout(600_000).unwrap();
+        assert_eq!(s.ended(), Some(&Ending::PeerHungUp));
+    }
+
+    #[test]
+    fn a_link_that_drops_ends_the_call_and_a_close_after_the_peers_bye_does_not() {
+        let mut s = state(false);
+        s.handle(
+            Event::LinkClosed(Ending::LinkDropped("timed out".into())),
+            5,
+        )
+        .unwrap();
+        assert!(s.ended().is_some_and(Ending::failed));
+        let mut s = state(false);
+        s.handle(
+            Event::Control(Control::Bye {
+                sent: 0,
+                voice_sent: 0,
+            }),
+            5,
+        )
+        .unwrap();
+        s.handle(Event::LinkClosed(Ending::PeerHungUp), 6).unwrap();
+        s.handle(Event::LocalEnd(Ok(())), 7).unwrap();
+        s.handle_timeout(700_000).unwrap();
+        assert_eq!(s.ended(), Some(&Ending::PeerHungUp));
+    }
+
+    /// Two states wired back to back, datagrams through `link` (None: lost), on a fake clock
+    /// of 5-ms steps; each side sends voice, the loudspeaker pulls every 20 ms.
+    fn voice_call(ms: u64, link: &mut dyn FnMut(u64) -> Option<u64>) -> (CallState, Vec<Pulled>) {
+        let mut a = state(true);
+        let mut b = state(true);
+        let mut flight: Vec<(u64, Vec<u8>)> = Vec::new();
+        let mut heard = Vec::new();
+        let mut now = 0;
+        while now < ms * 1000 {
+            if now % FRAME_US == 0 {
+                a.handle(Event::Voice(speech()), now).unwrap();
+                if let Some(p) = b.pull_audio(now, 0).unwrap() {
+                    heard.push(p);
+                }
+            }
+            a.handle_timeout(now).unwrap();
+            b.handle_timeout(now).unwrap();
+            while let Some(t) = a.poll_transmit() {
+                match t {
+                    Transmit::Datagram(d) => {
+                        if let Some(delay) = link(now) {
+                            flight.push((now + delay, d));
+                        }
+                    }
+                    Transmit::Control(c) => b.handle(Event::Control(c), now + 20_000).unwrap(),
+                    Transmit::Setup(_) => {}
+                }
+            }
+            while let Some(Transmit::Control(c)) = b.poll_transmit() {
+                a.handle(Event::Control(c), now + 20_000).unwrap();
+            }
+            flight.sort_by_key(|f| f.0);
+            let due = flight.partition_point(|f| f.0 <= now);
+            for (_, d) in flight.drain(..due) {
+                b.handle(Event::Datagram(d), now).unwrap();
+            }
+            now += 5_000;
+        }
+        (b, heard)
+    }
+
+    #[test]
+    fn voice_plays_through_on_a_clean_link_and_resumes_after_a_blackout() {
+        let (b, heard) = voice_call(4_000, &mut |_| Some(30_000));
+        let played = heard
+            .iter()
+            .filter(|p| p.seq.is_some() && !p.concealed)
+            .count();
+        assert!(
+            played as f64 >= 0.98 * heard.len() as f64 - 5.0,
+            "{played} of {}",
+            heard.len()
+        );
+        assert_eq!(b.voice_in().stats().jitter.concealed, 0);
+
+        // Three seconds of nothing from 1 s on: sound is back within half a second after.
+        let (_, heard) = voice_call(6_000, &mut |t| {
+            (!(1_000_000..4_000_000).contains(&t)).then_some(30_000)
+        });
+        let back = heard
+            .iter()
+            .position(|p| p.seq.is_some_and(|s| s * FRAME_US >= 4_000_000) && !p.concealed)
+            .unwrap();
+        // Pulls are 20 ms apart from 0: the index is the time.
+        assert!(
+            back as u64 * FRAME_US <= 4_500_000,
+            "resumed at {} ms",
+            back * 20
+        );
+    }
+
+    #[test]
+    fn the_sender_copies_frames_once_the_peer_reports_loss() {
+        let mut n = 0u64;
+        let (b, heard) = voice_call(6_000, &mut |_| {
+            n += 1;
+            (n % 10 != 0).then_some(30_000)
+        });
+        let tail: Vec<&Pulled> = heard[heard.len() / 2..].iter().collect();
+        let concealed = tail.iter().filter(|p| p.concealed).count();
+        assert!(b.voice_in().stats().received > 0);
+        // One datagram in ten lost; after the first report the copies fill nearly all.
+        assert!(
+            concealed * 100 <= tail.len() * 2,
+            "{concealed} of {}",
+            tail.len()
+        );
+    }
+}
