@@ -255,6 +255,79 @@ fn a_coded_stream_arrives_as_decoded_locally() {
     }
 }
 
+/// Speech both ways beside a coded stream on a clean loopback: nearly every voice frame
+/// plays first-hand, the recording holds the peer's words where its input has them (Opus's
+/// 6.5-ms delay aside), and the pictures are shown in step with the sound.
+#[test]
+fn a_call_carries_speech_both_ways_in_sync_with_the_face() {
+    let d = tmp("voice");
+    let (path, _) = coded_sample();
+    let speech = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("assets/sample_cap12.wav");
+    let coded = path.to_string_lossy().into_owned();
+    let make = |name: &str| {
+        let mut s = Side::new(coded.clone());
+        s.looped = true;
+        s.frames = Some(150);
+        s.audio_input = Some(speech.clone());
+        s.record_audio = Some(d.join(format!("{name}.wav")));
+        s
+    };
+    let (ra, rb) = pair_on_loopback(&make("a"), &make("b")).unwrap();
+    let sent = facecall::audio::wav::read_speech(&speech).unwrap();
+    for (name, me, peer) in [("a", &ra, &rb), ("b", &rb, &ra)] {
+        let line: serde_json::Value = serde_json::from_str(&me.json_line()).unwrap();
+        for k in [
+            "kbps_audio",
+            "audio_sent_frames",
+            "audio_received_frames",
+            "audio_concealed_ms",
+            "av_offset_ms",
+        ] {
+            assert!(line.get(k).is_some(), "{name}: stats line lacks {k}");
+        }
+        assert!(peer.audio_sent_frames > 200, "{}", peer.json_line());
+        assert!(
+            me.audio_received_frames as f64 >= 0.98 * peer.audio_sent_frames as f64 - 5.0,
+            "{name}: {} of {} voice frames",
+            me.audio_received_frames,
+            peer.audio_sent_frames
+        );
+        assert!(
+            me.kbps_audio > 4.0 && me.kbps_audio < 16.0,
+            "{}",
+            me.json_line()
+        );
+        let av = me.av_offset_ms;
+        assert!(av.frames > 50, "{av:?}");
+        assert!(
+            av.median.abs() <= 40.0 && av.p95_abs <= 80.0,
+            "{name}: lip sync {av:?}"
+        );
+        let got = facecall::audio::wav::read_speech(&d.join(format!("{name}.wav"))).unwrap();
+        // One sample per sample the peer captured (its last frames may not have played).
+        let n = peer.audio_sent_frames as usize * facecall::audio::FRAME_SAMPLES;
+        assert!(
+            got.len() <= n && got.len() + 20 * 960 >= n,
+            "{} of {n}",
+            got.len()
+        );
+        // The words line up with the input (looped), behind by the codec's delay only.
+        let lag = 312;
+        let (mut xy, mut xx, mut yy) = (0.0f64, 0.0f64, 0.0f64);
+        for i in 0..(3 * 48_000).min(got.len() - lag) {
+            let (x, y) = (sent[i % sent.len()] as f64, got[i + lag] as f64);
+            xy += x * y;
+            xx += x * x;
+            yy += y * y;
+        }
+        let r = xy / (xx * yy).sqrt().max(1e-12);
+        assert!(
+            r > 0.7,
+            "{name}: the recording correlates {r:.3} with the peer's speech"
+        );
+    }
+}
+
 fn rt() -> tokio::runtime::Runtime {
     tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)

@@ -28,10 +28,10 @@ fuzz_target!(|data: &[u8]| {
         *last = seq;
         for (back, f) in d.frames.iter().enumerate() {
             let s = seq.saturating_sub(back as u64);
-            if back == 0 {
+            if back < d.fresh {
                 jb.push(s, s * 20_000, f.to_vec(), *now);
             } else {
-                jb.push_redundant(s, s * 20_000, f.to_vec());
+                jb.push_redundant(s, s * 20_000, f.to_vec(), *now);
             }
         }
     }

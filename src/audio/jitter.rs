@@ -80,6 +80,9 @@ pub struct AudioJitter {
     newest: Option<u64>,
     redundancy: u64,
     last_redundant: u64,
+    /// Arrival minus capture of the recent redundant copies: under loss the delay covers
+    /// them too, jitter included, or they come after their turn and fill nothing.
+    copy_transits: VecDeque<i64>,
     /// A delay the caller asks for on top (lip sync: the picture comes later than the sound).
     floor_us: u64,
     pub stats: JitterStats,
@@ -105,6 +108,7 @@ impl AudioJitter {
             newest: None,
             redundancy: 0,
             last_redundant: 0,
+            copy_transits: VecDeque::with_capacity(WINDOW),
             floor_us: 0,
             stats: JitterStats::default(),
         }
@@ -192,6 +196,7 @@ impl AudioJitter {
         self.newest = Some(self.newest.map_or(seq, |n| n.max(seq)));
         if seq.saturating_sub(self.last_redundant) > WINDOW as u64 {
             self.redundancy = 0;
+            self.copy_transits.clear();
         }
         if self.transits.len() == WINDOW {
             self.transits.pop_front();
@@ -214,7 +219,12 @@ impl AudioJitter {
     /// A redundant copy of an earlier frame (sent again beside a later one, for loss): fills
     /// its hole if it is still to be played, and is no news otherwise (neither late nor a
     /// transit sample: it was meant to come a frame later).
-    pub fn push_redundant(&mut self, seq: u64, capture_us: u64, payload: Vec<u8>) {
+    pub fn push_redundant(&mut self, seq: u64, capture_us: u64, payload: Vec<u8>, now_us: u64) {
+        if self.copy_transits.len() == WINDOW {
+            self.copy_transits.pop_front();
+        }
+        self.copy_transits
+            .push_back(now_us as i64 - capture_us as i64);
         if let Some(n) = self.newest {
             let back = n.saturating_sub(seq).min(MAX_DELAY_US / FRAME_US);
             if back > self.redundancy {
@@ -254,7 +264,17 @@ impl AudioJitter {
         // them too where it is wider.
         let floor =
             (MIN_DELAY_US + self.redundancy.saturating_sub(1) * FRAME_US).max(self.floor_us);
+        // A copy is in time if it arrives a frame before its turn.
+        let copies = if self.copy_transits.is_empty() {
+            0
+        } else {
+            let mut c: Vec<i64> = self.copy_transits.iter().copied().collect();
+            c.sort_unstable();
+            let p95 = c[((c.len() - 1) as f32 * 0.95).round() as usize];
+            (p95 - fastest).max(0) as u64 + FRAME_US
+        };
         self.target_us = (spread + MIN_DELAY_US)
+            .max(copies)
             .max(floor)
             .clamp(MIN_DELAY_US, MAX_DELAY_US);
     }
@@ -527,7 +547,7 @@ mod tests {
             if i % 5 != 3 {
                 jb.push(i, i * FRAME_US, vec![9; 30], now);
                 if i > 0 {
-                    jb.push_redundant(i - 1, (i - 1) * FRAME_US, vec![9; 30]);
+                    jb.push_redundant(i - 1, (i - 1) * FRAME_US, vec![9; 30], now);
                 }
             }
             if let Some(p) = jb.pull(now) {
@@ -554,7 +574,7 @@ mod tests {
                 jb.push(i, i * FRAME_US, vec![9; 30], now);
                 for back in 1..=2 {
                     if i >= back {
-                        jb.push_redundant(i - back, (i - back) * FRAME_US, vec![9; 30]);
+                        jb.push_redundant(i - back, (i - back) * FRAME_US, vec![9; 30], now);
                     }
                 }
             }

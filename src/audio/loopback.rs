@@ -101,7 +101,7 @@ pub fn run(
         let due = flight.partition_point(|f| f.0 <= now_us);
         for (at, seq, cap, p) in flight.drain(..due) {
             if seq & REDUNDANT != 0 {
-                jb.push_redundant(seq & !REDUNDANT, cap, p);
+                jb.push_redundant(seq & !REDUNDANT, cap, p, at);
             } else {
                 jb.push(seq, cap, p, at);
             }

@@ -44,6 +44,13 @@ pub fn read_speech(path: &Path) -> Result<Vec<f32>> {
     resample(&mono, spec.sample_rate, SAMPLE_RATE)
 }
 
+/// The speech that goes with a clip: a WAV of the same name beside it (the sample clip's is
+/// `assets/sample_cap12.wav`).
+pub fn speech_track_for(clip: &Path) -> Option<std::path::PathBuf> {
+    let w = clip.with_extension("wav");
+    (w != clip && w.is_file()).then_some(w)
+}
+
 /// `x` from rate `from` to rate `to` (the whole signal, delay trimmed).
 pub fn resample(x: &[f32], from: u32, to: u32) -> Result<Vec<f32>> {
     if from == to || x.is_empty() {

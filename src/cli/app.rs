@@ -78,9 +78,11 @@ impl AppArgs {
                 Some(p) => p.to_string_lossy().into_owned(),
                 None => capture::sample_clip()?.to_string_lossy().into_owned(),
             };
+            let speech = facecall::audio::wav::speech_track_for(std::path::Path::new(&input));
             eprintln!(
             "facecall: no display, so no window: running the loopback preview headless on {input}; \
-             writing out/preview/decoded.y4m, side_by_side.png and stats.json"
+             writing out/preview/decoded.y4m, side_by_side.png and stats.json{}",
+            if speech.is_some() { ", and its voice to out/preview/voice.wav" } else { "" }
         );
             let mut argv = vec![
                 "facecall".to_string(),
@@ -102,7 +104,19 @@ impl AppArgs {
             } else if a.cpu {
                 argv.push("--cpu".into());
             }
-            return super::Cli::parse_from(argv).run();
+            super::Cli::parse_from(argv).run()?;
+            if let Some(speech) = speech {
+                // The voice through its own loopback: Opus, the play-out buffer, the decoder.
+                super::Cli::parse_from([
+                    "facecall".to_string(),
+                    "voice".into(),
+                    speech.to_string_lossy().into_owned(),
+                    "-o".into(),
+                    "out/preview/voice.wav".into(),
+                ])
+                .run()?;
+            }
+            return Ok(());
         }
         let opts = facecall::ui::AppOptions {
             start,

@@ -131,7 +131,11 @@ impl CallArgs {
         side.compute = a.backend.choice();
         side.link.seed = a.seed;
         side.bundle = a.bundle.clamp(1, 8);
-        side.audio_input = a.audio_input;
+        side.audio_input = a.audio_input.or_else(|| {
+            let t = facecall::audio::wav::speech_track_for(std::path::Path::new(&input))?;
+            eprintln!("call: sending {} as the voice", t.display());
+            Some(t)
+        });
         side.record_audio = a.record_audio;
         if !(a.audio_kbps.is_finite() && a.audio_kbps >= facecall::audio::voice::MIN_KBPS) {
             anyhow::bail!(

@@ -13,6 +13,7 @@ use image::RgbaImage;
 
 use super::{Event, Events, Latest, SideConfig, Source};
 use crate::analysis::overlay::Seen;
+use crate::audio::live::SoundControls;
 use crate::codec::encoder::EncoderConfig;
 use crate::net::call::{self, CallIo, CallOptions, Media, Screen, Shown};
 use crate::net::link::{self, LinkConfig, Listener};
@@ -26,10 +27,14 @@ pub enum Role {
     Dial { code: PairingCode, addr: SocketAddr },
 }
 
-#[derive(Clone, Debug)]
+#[derive(Clone)]
 pub struct CallConfig {
     pub side: SideConfig,
     pub link: LinkConfig,
+    /// The sound devices (None: the defaults) and the controls the app shares with the call.
+    pub microphone: Option<String>,
+    pub speaker: Option<String>,
+    pub sound: Arc<SoundControls>,
 }
 
 /// A running call; dropping it hangs up.
@@ -186,17 +191,29 @@ async fn run(
         }
         Err(e) => return Err(e),
     };
-    let io = CallIo::silent(
-        Media::Live {
+    // Sound: a device missing now or lost later leaves the call silent that way, with a
+    // warning, until it is back.
+    let (mic, speaker, missing) = crate::audio::live::open(
+        cfg.microphone.clone(),
+        cfg.speaker.clone(),
+        cfg.sound.clone(),
+    );
+    if !missing.is_empty() {
+        ev.send(Event::Warning(missing.join("; ")));
+    }
+    let io = CallIo {
+        media: Media::Live {
             source,
             codec_info,
             kernels: cfg.side.compute.kernels()?,
             model: Box::new(cfg.side.model.clone()),
         },
-        cfg.side.compute.kernels()?,
-        cfg.side.compute.renderer(),
-        Box::new(screen),
-    );
+        decode_kernels: cfg.side.compute.kernels()?,
+        renderer: cfg.side.compute.renderer(),
+        screen: Box::new(screen),
+        voice_source: Some(Box::new(mic)),
+        voice_sink: Box::new(speaker),
+    };
     let opts = CallOptions {
         encoder: EncoderConfig::new(cfg.side.kbps),
         voice_kbps: crate::audio::voice::DEFAULT_KBPS,

@@ -165,8 +165,11 @@ pub struct CallState {
     last_rate_us: u64,
     last_report_us: u64,
     last_heard_us: u64,
-    /// The voice loss the peer last reported (frames, lost), for the difference.
+    /// The voice loss the peer last reported (frames, lost), for the difference, and the
+    /// differences of the last reports: one second holds a dozen datagrams, too few to tell
+    /// 10 % loss from none.
     heard_prev: (u64, u64),
+    heard_window: VecDeque<(u64, u64)>,
     peer_queue_ms: u32,
     /// The latest decode time of a frame, µs (the picture is released that much early).
     pub decode_us: u64,
@@ -180,6 +183,8 @@ pub struct CallState {
 /// After our Bye, how long the peer has to answer before we give up on it.
 const BYE_TIMEOUT_US: u64 = 15_000_000;
 const LOG_MAX: usize = 1_000_000;
+/// The voice loss is measured over this many of the peer's reports (seconds).
+const HEARD_REPORTS: usize = 8;
 
 impl CallState {
     pub fn new(cfg: CallConfig) -> Result<Self> {
@@ -213,6 +218,7 @@ impl CallState {
             last_report_us: 0,
             last_heard_us: 0,
             heard_prev: (0, 0),
+            heard_window: VecDeque::new(),
             peer_queue_ms: 0,
             decode_us: 0,
             counts: StateCounts {
@@ -352,14 +358,14 @@ impl CallState {
                 }
                 let max = self.path.max_datagram;
                 if let Some(ds) = self.outbox.push(index, &packet, times, now, max) {
-                    self.send_video(ds, now);
+                    self.send_video(ds);
                 }
             }
             Event::LocalEnd(r) => {
                 if let Some(ds) = self.outbox.flush(now, self.path.max_datagram) {
-                    self.send_video(ds, now);
+                    self.send_video(ds);
                 }
-                self.flush_voice(now);
+                self.flush_voice();
                 self.local_done = true;
                 if let Err(e) = r {
                     tracing::error!("{e}");
@@ -446,9 +452,17 @@ impl CallState {
                 self.heard_prev = (frames, lost);
                 let n = frames.saturating_sub(f0);
                 if n > 0 {
-                    let loss = lost.saturating_sub(l0).min(n) as f32 / n as f32;
+                    self.heard_window
+                        .push_back((n, lost.saturating_sub(l0).min(n)));
+                    if self.heard_window.len() > HEARD_REPORTS {
+                        self.heard_window.pop_front();
+                    }
+                    let (n, l) = self
+                        .heard_window
+                        .iter()
+                        .fold((0, 0), |(n, l), &(a, b)| (n + a, l + b));
                     if let Some(v) = self.voice_out.as_mut() {
-                        v.set_loss(loss)?;
+                        v.set_loss(l as f32 / n.max(1) as f32)?;
                     }
                 }
             }
@@ -507,7 +521,7 @@ impl CallState {
         Some(i0 + (until / period) as u64)
     }
 
-    fn send_video(&mut self, datagrams: Vec<Vec<u8>>, _now: u64) {
+    fn send_video(&mut self, datagrams: Vec<Vec<u8>>) {
         let max = self.path.max_datagram;
         let mut ds = datagrams.into_iter();
         if let Some(first) = ds.next() {
@@ -522,7 +536,7 @@ impl CallState {
                 }
                 None => {
                     // Whatever voice did not fit goes alone, before the picture.
-                    self.flush_voice(_now);
+                    self.flush_voice();
                     self.transmits.push_back(Transmit::Datagram(first));
                 }
             }
@@ -530,7 +544,7 @@ impl CallState {
         self.transmits.extend(ds.map(Transmit::Datagram));
     }
 
-    fn flush_voice(&mut self, _now: u64) {
+    fn flush_voice(&mut self) {
         let max = self.path.max_datagram.max(200);
         if let Some(d) = self.voice_out.as_mut().and_then(|v| v.take(false, max)) {
             self.transmits.push_back(Transmit::Datagram(d));
@@ -556,11 +570,11 @@ impl CallState {
     pub fn handle_timeout(&mut self, now: u64) -> Result<()> {
         if self.outbox.due(now) {
             if let Some(ds) = self.outbox.flush(now, self.path.max_datagram) {
-                self.send_video(ds, now);
+                self.send_video(ds);
             }
         }
         if self.voice_out.as_ref().is_some_and(|v| v.due(now)) {
-            self.flush_voice(now);
+            self.flush_voice();
         }
         self.play_video(now);
         if let Some((n, _, at)) = self.peer_bye {
@@ -654,7 +668,11 @@ impl CallState {
                 }));
             }
         }
-        // The voice's loss once a second while the peer talks: its copies follow it.
+        // The voice's loss once a second while the peer talks (the first after half a
+        // second): its copies follow it.
+        if self.voice_in.heard() > 0 && self.last_heard_us == 0 {
+            self.last_heard_us = now.saturating_sub(500_000).max(1);
+        }
         if now >= self.last_heard_us + 1_000_000 && self.voice_in.heard() > 0 {
             self.last_heard_us = now;
             let frames = self.voice_in.heard();
@@ -1189,20 +1207,27 @@ mod tests {
     }
 
     #[test]
-    fn the_sender_copies_frames_once_the_peer_reports_loss() {
-        let mut n = 0u64;
-        let (b, heard) = voice_call(6_000, &mut |_| {
-            n += 1;
-            (n % 10 != 0).then_some(30_000)
+    fn under_ten_percent_loss_and_jitter_the_copies_leave_almost_nothing_to_conceal() {
+        let plan = crate::net::impair::Impairment::parse("loss=0.1,jitter=60ms").unwrap();
+        let mut rng = crate::net::impair::Rng::new(7);
+        let (b, heard) = voice_call(20_000, &mut |t| {
+            plan.fate(std::time::Duration::from_micros(t), &mut rng)
+                .first()
+                .map(|d| d.as_micros() as u64)
         });
-        let tail: Vec<&Pulled> = heard[heard.len() / 2..].iter().collect();
-        let concealed = tail.iter().filter(|p| p.concealed).count();
-        assert!(b.voice_in().stats().received > 0);
-        // One datagram in ten lost; after the first report the copies fill nearly all.
+        let s = b.voice_in().stats();
+        // A tenth of the datagrams lost, yet the copies (the previous two datagrams' frames)
+        // arrive in time: under 1 % of the frames concealed, no gap over 60 ms.
+        assert!(s.received < 950, "{s:?}");
+        let concealed = heard
+            .iter()
+            .filter(|p| p.concealed && p.seq.is_some())
+            .count();
         assert!(
-            concealed * 100 <= tail.len() * 2,
-            "{concealed} of {}",
-            tail.len()
+            concealed * 100 <= heard.len(),
+            "{concealed} of {}: {s:?}",
+            heard.len()
         );
+        assert!(s.longest_gap_ms <= 60, "{s:?}");
     }
 }

@@ -90,6 +90,9 @@ pub struct CallReport {
     /// Voice datagrams that rode in front of a video datagram, and those sent alone.
     pub audio_with_video: u64,
     pub audio_alone: u64,
+    /// The voice play-out buffer's counts (played, rebuilt, concealed, late, skipped and
+    /// added silent frames, jumps).
+    pub audio_jitter: crate::audio::jitter::JitterStats,
     /// Lip sync: the shown picture's capture time minus the sound's heard with it, ms.
     pub av_offset_ms: AvOffset,
     /// What the peer reported of our frames: (played, lost, late).
@@ -218,6 +221,7 @@ impl CallReport {
         }
         let i = st.voice_in().stats();
         self.audio_received_frames = i.received;
+        self.audio_jitter = i.jitter;
         self.audio_concealed_ms = i.jitter.concealed * super::voice_link::FRAME_US / 1000;
         self.audio_longest_gap_ms = i.longest_gap_ms;
         self.audio_delay_ms = st.voice_in().target_ms() as f64;

@@ -56,7 +56,9 @@ impl VoiceOut {
             pending: Vec::new(),
             since_us: 0,
             groups: VecDeque::new(),
-            copies: 0,
+            // Until the peer's first report the loss is unknown: protect the call's first
+            // words (a second of doubled voice on a clean path).
+            copies: 1,
             stats: VoiceOutStats::default(),
         })
     }
@@ -77,8 +79,10 @@ impl VoiceOut {
         Ok(())
     }
 
-    /// The loss the peer reports: how many earlier datagrams' frames go again, and what Opus
-    /// is told of the loss that is left after them.
+    /// The loss the peer reports: how many earlier datagrams' frames go again (none below
+    /// 2 %, the last datagram's from 2 %, the last two's from 5 %: at 10 % loss one copy still
+    /// leaves 1 % of datagrams, three or four frames each, to concealment, which speech
+    /// quality measures hear), and what Opus is told of the loss that is left after them.
     pub fn set_loss(&mut self, loss: f32) -> Result<()> {
         let k = redundancy_for(loss);
         self.copies = k;
@@ -244,7 +248,8 @@ impl VoiceIn {
                 self.stats.received += 1;
                 self.jitter.push(seq, seq * FRAME_US, payload, now_us);
             } else {
-                self.jitter.push_redundant(seq, seq * FRAME_US, payload);
+                self.jitter
+                    .push_redundant(seq, seq * FRAME_US, payload, now_us);
             }
         }
     }
@@ -260,7 +265,13 @@ impl VoiceIn {
             return Ok(None);
         };
         let at = now_us + out_latency_us;
-        let pulled = self.play(p)?;
+        // Concealment that did not move play on (the buffer growing, or waiting out a stall)
+        // stands for no frame of the sender's: the frame comes after it.
+        let inserted = matches!(p, Play::Conceal { seq } if self.jitter.next_seq() == Some(seq));
+        let mut pulled = self.play(p)?;
+        if inserted {
+            pulled.seq = None;
+        }
         match pulled.seq {
             Some(s) => self.clock = Some((at, s * FRAME_US)),
             // Added silence: the clock stands still for a frame.

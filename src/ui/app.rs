@@ -130,6 +130,10 @@ pub struct FacecallApp {
     pub alert: Option<String>,
     history: History,
     cameras: Vec<(u32, String)>,
+    /// The sound devices cpal lists, and the controls a running call shares (mute, the echo
+    /// canceller, the microphone's level).
+    sound_devices: crate::audio::device::DeviceList,
+    sound: Arc<crate::audio::live::SoundControls>,
     peer_input: String,
     started: Instant,
     /// Seconds from start to the first self-view frame.
@@ -228,6 +232,8 @@ impl FacecallApp {
             warning: None,
             history: History::default(),
             cameras: crate::capture::list_cameras(),
+            sound_devices: crate::audio::device::list_devices(),
+            sound: Arc::new(crate::audio::live::SoundControls::default()),
             peer_input: String::new(),
             started: opts.launched.unwrap_or_else(Instant::now),
             first_frame_s: None,
@@ -383,10 +389,36 @@ impl FacecallApp {
     }
 
     fn call_config(&self) -> CallConfig {
+        let s = &self.settings.sound;
+        self.sound
+            .echo_cancel
+            .store(s.echo_cancel, std::sync::atomic::Ordering::Relaxed);
         CallConfig {
             side: self.side_config(),
             link: self.opts.link.clone(),
+            microphone: s.microphone.clone(),
+            speaker: s.speaker.clone(),
+            sound: self.sound.clone(),
         }
+    }
+
+    /// Mutes or unmutes this side's voice (the button, the M key).
+    pub fn toggle_mute(&mut self) {
+        use std::sync::atomic::Ordering::Relaxed;
+        let m = !self.sound.muted.load(Relaxed);
+        self.sound.muted.store(m, Relaxed);
+        self.set_status(
+            if m {
+                "microphone muted (M to unmute)"
+            } else {
+                "microphone on"
+            },
+            Level::Info,
+        );
+    }
+
+    pub fn muted(&self) -> bool {
+        self.sound.muted.load(std::sync::atomic::Ordering::Relaxed)
     }
 
     pub fn listen(&mut self, spec: &str) {
@@ -747,6 +779,41 @@ impl FacecallApp {
                     }
                 }
             });
+            ui.menu_button("Sound", |ui| {
+                let d = &self.sound_devices;
+                let pick =
+                    |ui: &mut egui::Ui, what: &str, names: &[String], cur: &mut Option<String>| {
+                        ui.label(what);
+                        if ui
+                            .selectable_label(cur.is_none(), "System default")
+                            .clicked()
+                        {
+                            *cur = None;
+                        }
+                        for n in names {
+                            if ui.selectable_label(cur.as_deref() == Some(n), n).clicked() {
+                                *cur = Some(n.clone());
+                            }
+                        }
+                    };
+                let snd = &mut self.settings.sound;
+                pick(ui, "Microphone", &d.inputs, &mut snd.microphone);
+                ui.separator();
+                pick(ui, "Loudspeaker", &d.outputs, &mut snd.speaker);
+                ui.separator();
+                if ui
+                    .checkbox(&mut snd.echo_cancel, "Cancel echo (loudspeakers)")
+                    .changed()
+                {
+                    self.sound
+                        .echo_cancel
+                        .store(snd.echo_cancel, std::sync::atomic::Ordering::Relaxed);
+                }
+                ui.label(RichText::new("Devices take effect at the next call.").small());
+                if ui.button("Look for devices again").clicked() {
+                    self.sound_devices = crate::audio::device::list_devices();
+                }
+            });
             ui.menu_button("Overlays", |ui| {
                 let o = &mut self.settings.overlays;
                 ui.checkbox(&mut o.windows, "Head box and organ windows");
@@ -792,8 +859,40 @@ impl FacecallApp {
             }
         }
         if in_call {
-            if ui.button("Hang up").clicked() {
-                self.hang_up();
+            ui.horizontal(|ui| {
+                if ui.button("Hang up").clicked() {
+                    self.hang_up();
+                }
+                let label = if self.muted() {
+                    "Unmute (M)"
+                } else {
+                    "Mute (M)"
+                };
+                if ui.button(label).clicked() {
+                    self.toggle_mute();
+                }
+            });
+            use std::sync::atomic::Ordering::Relaxed;
+            if self.sound.mic_up.load(Relaxed) {
+                // -60..0 dBFS as the bar's length.
+                let db = self.sound.level_db();
+                let fill = ((db + 60.0) / 60.0).clamp(0.0, 1.0);
+                ui.add(
+                    egui::ProgressBar::new(if self.muted() { 0.0 } else { fill })
+                        .desired_height(8.0)
+                        .text(RichText::new(format!("mic {db:.0} dBFS")).small()),
+                );
+            } else {
+                ui.label(colored(
+                    "no microphone: the other side does not hear you",
+                    Level::Warning,
+                ));
+            }
+            if !self.sound.speaker_up.load(Relaxed) {
+                ui.label(colored(
+                    "no loudspeaker: the call is silent",
+                    Level::Warning,
+                ));
             }
         } else {
             ui.horizontal(|ui| {
@@ -1021,6 +1120,12 @@ impl eframe::App for FacecallApp {
         self.views_w = full.x - right_w - 24.0;
         self.pump(&ctx);
         self.count_ui_frame();
+        if matches!(self.session, Session::Call(_))
+            && !ctx.egui_wants_keyboard_input()
+            && ctx.input(|i| i.key_pressed(egui::Key::M))
+        {
+            self.toggle_mute();
+        }
         egui::Panel::top("menu").show(ui, |ui| self.menu_bar(ui));
         egui::Panel::bottom("status").show(ui, |ui| {
             ui.horizontal(|ui| {

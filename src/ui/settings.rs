@@ -1,5 +1,5 @@
 //! What the app remembers between runs (eframe's persistence): the camera, the bitrate, the
-//! overlays, the last peer.
+//! overlays, the last peer, the sound devices.
 
 use crate::live::Source;
 
@@ -17,6 +17,26 @@ pub struct Settings {
     pub train_frames: usize,
     /// The preview's simulated network.
     pub network: Network,
+    pub sound: Sound,
+}
+
+/// The sound devices (None: the system's default) and what a call does with them.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
+pub struct Sound {
+    pub microphone: Option<String>,
+    pub speaker: Option<String>,
+    pub echo_cancel: bool,
+}
+
+impl Default for Sound {
+    fn default() -> Self {
+        Self {
+            microphone: None,
+            speaker: None,
+            echo_cancel: true,
+        }
+    }
 }
 
 /// The loopback preview's simulated network.
@@ -50,6 +70,7 @@ impl Default for Settings {
             listen: "7000".into(),
             train_frames: 40,
             network: Network::default(),
+            sound: Sound::default(),
         }
     }
 }
