@@ -288,6 +288,19 @@ fn two_apps_call_each_other_by_code_and_hang_up() {
             "{s}"
         );
     }
+    // The voice's controls: mute from the button (and back with the M key); with no sound
+    // card here the panel says the other side does not hear you.
+    assert!(!a.state().muted());
+    a.get_by_label("Mute (M)").click();
+    a.run_steps(2);
+    assert!(a.state().muted());
+    assert!(a.query_by_label("Unmute (M)").is_some());
+    a.key_press(egui::Key::M);
+    a.run_steps(2);
+    assert!(!a.state().muted());
+    if let Ok(img) = a.render() {
+        let _ = img.save(da.join("in_call.png"));
+    }
     a.get_by_label("Hang up").click();
     let ended = |h: &FacecallApp| h.session_name() != "call";
     let t0 = Instant::now();

@@ -88,17 +88,21 @@ pub fn open(
     let mut m = Reconnecting::new(move || Microphone::open(mic.as_deref()), every);
     let mut s = Reconnecting::new(move || Speaker::open(speaker.as_deref()), every);
     let mut missing = Vec::new();
-    if m.poll(0).is_none() {
-        missing.push(format!(
-            "{}: the call goes on without your voice until one is plugged in",
-            m.last_error().unwrap_or("no microphone")
-        ));
-    }
-    if s.poll(0).is_none() {
-        missing.push(format!(
-            "{}: the call goes on silent until one is plugged in",
-            s.last_error().unwrap_or("no loudspeaker")
-        ));
+    let (mic_up, spk_up) = (m.poll(0).is_some(), s.poll(0).is_some());
+    match (mic_up, spk_up) {
+        (false, false) => missing.push(format!(
+            "no microphone or loudspeaker ({}): the call goes on silent until they are plugged in",
+            m.last_error().unwrap_or("none found")
+        )),
+        (false, true) => missing.push(format!(
+            "no microphone ({}): the other side does not hear you until one is plugged in",
+            m.last_error().unwrap_or("none found")
+        )),
+        (true, false) => missing.push(format!(
+            "no loudspeaker ({}): you do not hear the other side until one is plugged in",
+            s.last_error().unwrap_or("none found")
+        )),
+        (true, true) => {}
     }
     controls.mic_up.store(m.is_connected(), Ordering::Relaxed);
     controls

@@ -6,6 +6,7 @@
 pub mod call;
 pub mod enroll;
 pub mod preview;
+pub mod voice_preview;
 
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
@@ -120,6 +121,11 @@ pub struct Sample {
     /// Face-region PSNR (dB) and SSIM of the decoded frame against the camera's (preview).
     pub psnr: Option<f64>,
     pub ssim: Option<f64>,
+    /// The voice: its rate (kbit/s), play-out delay (ms) and the share of its frames
+    /// concealed (where there is a voice).
+    pub kbps_voice: Option<f64>,
+    pub voice_delay_ms: Option<f64>,
+    pub voice_concealed: Option<f64>,
 }
 
 /// What a session tells the UI.

@@ -248,6 +248,8 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
     let mut user_kbps_now = user_kbps;
     let mut live = LiveSampler::default();
     let mut sink_error: Option<String> = None;
+    // The voice figures' previous sample: (when, payload bytes, frames heard, concealed).
+    let mut voice_prev: Option<(Instant, u64, u64, u64)> = None;
 
     let ended = loop {
         if let Some(e) = st.ended() {
@@ -343,8 +345,25 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
                             }
                         };
                         live.sample(w, phase, &s, st.sent_frames(), &screen_counters, &send_counters);
-                        let t = st.target_kbps() as f64;
-                        w.update(|x| x.target_kbps = t);
+                        let share = st.share();
+                        let vin = st.voice_in().stats();
+                        let bytes = st.voice_out().map_or(0, |v| v.stats.payload_bytes);
+                        let heard = vin.jitter.played + vin.jitter.recovered + vin.jitter.concealed;
+                        let (t0, b0, h0, c0) = *voice_prev.get_or_insert((Instant::now(), bytes, heard, vin.jitter.concealed));
+                        let dt = t0.elapsed().as_secs_f64();
+                        if dt >= 0.5 {
+                            voice_prev = Some((Instant::now(), bytes, heard, vin.jitter.concealed));
+                            let delay = st.voice_in().target_ms() as f64;
+                            w.update(|x| {
+                                x.kbps_voice = (bytes - b0) as f64 * 8.0 / dt / 1e3;
+                                x.voice_delay_ms = delay;
+                                x.voice_concealed = (vin.jitter.concealed - c0) as f64 / (heard - h0).max(1) as f64;
+                            });
+                        }
+                        w.update(|x| {
+                            x.target_kbps = share.video_kbps as f64;
+                            x.target_voice_kbps = share.voice_kbps.unwrap_or(0.0) as f64;
+                        });
                     }
                 }
                 st.handle_timeout(now)?;

@@ -47,6 +47,12 @@ pub struct LiveStats {
     pub analysis_ms: f64,
     pub encode_ms: f64,
     pub decode_ms: f64,
+    /// This side's voice payload rate, what the rate control gives it, the play-out delay of
+    /// the other side's voice and the share of it concealed (kbit/s, ms, 0..1).
+    pub kbps_voice: f64,
+    pub target_voice_kbps: f64,
+    pub voice_delay_ms: f64,
+    pub voice_concealed: f64,
 }
 
 /// Live figures and steering for one call (see the module note).

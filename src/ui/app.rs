@@ -134,6 +134,8 @@ pub struct FacecallApp {
     /// canceller, the microphone's level).
     sound_devices: crate::audio::device::DeviceList,
     sound: Arc<crate::audio::live::SoundControls>,
+    /// The loopback preview's voice (muted unless "hear yourself" is on).
+    voice_preview: Option<crate::live::voice_preview::VoicePreview>,
     peer_input: String,
     started: Instant,
     /// Seconds from start to the first self-view frame.
@@ -234,6 +236,7 @@ impl FacecallApp {
             cameras: crate::capture::list_cameras(),
             sound_devices: crate::audio::device::list_devices(),
             sound: Arc::new(crate::audio::live::SoundControls::default()),
+            voice_preview: None,
             peer_input: String::new(),
             started: opts.launched.unwrap_or_else(Instant::now),
             first_frame_s: None,
@@ -333,6 +336,7 @@ impl FacecallApp {
     }
 
     fn stop_session(&mut self) {
+        self.voice_preview = None;
         match std::mem::replace(&mut self.session, Session::Idle) {
             // A call winds down with the other side (its Bye, up to seconds on a dead link)
             // and an enrollment finishes its frame: off the UI thread. Both let go of the
@@ -375,6 +379,38 @@ impl FacecallApp {
                 self.session = Session::Preview(p)
             }
             Err(e) => self.alert = Some(format!("the preview did not start: {e:#}")),
+        }
+        if code {
+            self.start_voice_preview();
+        }
+    }
+
+    /// The preview's voice: the sample clip's speech track with the sample clip (or a clip's
+    /// own beside it), the microphone with a camera.
+    fn start_voice_preview(&mut self) {
+        use crate::live::voice_preview::{VoiceInput, VoicePreview};
+        let track = match &self.settings.source {
+            Source::Sample => crate::capture::sample_clip()
+                .ok()
+                .and_then(|c| crate::audio::wav::speech_track_for(&c)),
+            Source::File(p) => crate::audio::wav::speech_track_for(p),
+            _ => None,
+        };
+        let input = match track {
+            Some(t) => VoiceInput::File(t),
+            None => VoiceInput::Devices {
+                microphone: self.settings.sound.microphone.clone(),
+                speaker: self.settings.sound.speaker.clone(),
+            },
+        };
+        match VoicePreview::start(input, self.sound.clone()) {
+            Ok(v) => {
+                if let Ok(mut n) = v.net.lock() {
+                    *n = self.settings.network.plan();
+                }
+                self.voice_preview = Some(v);
+            }
+            Err(e) => self.warning = Some(format!("no voice in the preview: {e:#}")),
         }
     }
 
@@ -486,6 +522,11 @@ impl FacecallApp {
         if let Session::Preview(p) = &self.session {
             p.set_network(n.plan());
         }
+        if let Some(v) = &self.voice_preview {
+            if let Ok(mut m) = v.net.lock() {
+                *m = n.plan();
+            }
+        }
     }
 
     /// The newest plot point.
@@ -564,7 +605,17 @@ impl FacecallApp {
             match e {
                 Event::Note(s) => self.set_status(s, Level::Info),
                 Event::Warning(s) => self.warning = Some(s),
-                Event::Sample(s) => self.history.push(s),
+                Event::Sample(mut s) => {
+                    if let Some(v) = &self.voice_preview {
+                        let f = v.figures();
+                        if !f.source.is_empty() {
+                            s.kbps_voice = Some(f.kbps);
+                            s.voice_delay_ms = Some(f.delay_ms);
+                            s.voice_concealed = Some(f.concealed);
+                        }
+                    }
+                    self.history.push(s)
+                }
                 Event::Listening { addr, code } => {
                     if self.opts.listen.is_some() {
                         // A scripted listener: the code for whoever starts the other side.
@@ -615,6 +666,9 @@ impl FacecallApp {
                     dropped: s.dropped,
                     psnr: None,
                     ssim: None,
+                    kbps_voice: Some(s.kbps_voice),
+                    voice_delay_ms: Some(s.voice_delay_ms),
+                    voice_concealed: Some(s.voice_concealed),
                 });
             }
         }
@@ -959,6 +1013,26 @@ impl FacecallApp {
                 self.set_network(n);
             }
         }
+        if let Some(v) = &self.voice_preview {
+            ui.separator();
+            let f = v.figures();
+            let mut hear = v.hear.load(std::sync::atomic::Ordering::Relaxed);
+            if ui
+                .checkbox(&mut hear, "Hear yourself (headphones)")
+                .changed()
+            {
+                v.hear.store(hear, std::sync::atomic::Ordering::Relaxed);
+            }
+            ui.label(
+                RichText::new(format!(
+                    "voice from {}: {:.1} kbit/s, {:.0} ms buffer",
+                    if f.source.is_empty() { "…" } else { f.source },
+                    f.kbps,
+                    f.delay_ms
+                ))
+                .small(),
+            );
+        }
         ui.separator();
         ui.heading("Now");
         if let Some(s) = self.history.last() {
@@ -971,6 +1045,9 @@ impl FacecallApp {
                 row("sent", format!("{:.1} kbit/s", s.kbps_sent));
                 row("received", format!("{:.1} kbit/s", s.kbps_received));
                 row("pipeline", format!("{:.1} fps", s.fps_sent));
+                if let (Some(k), Some(d)) = (s.kbps_voice, s.voice_delay_ms) {
+                    row("voice", format!("{k:.1} kbit/s, {d:.0} ms"));
+                }
                 row("UI", format!("{:.0} fps", self.ui_fps));
                 row(
                     "analysis / code / decode",

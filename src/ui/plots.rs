@@ -77,6 +77,7 @@ impl History {
                     "received",
                     self.series(|s| Some(s.kbps_received)),
                 ));
+                p.line(Line::new("voice", self.series(|s| s.kbps_voice)));
             });
             plot("fps", "frames/s").show(ui, |p| {
                 p.line(Line::new("pipeline", self.series(|s| Some(s.fps_sent))));
