@@ -37,6 +37,31 @@ pub trait VoiceSink: Send {
     }
 }
 
+/// A device's 20-ms clock kept from the caller's: due once per frame period from the first
+/// look (a loudspeaker that is not there still keeps the call's time).
+#[derive(Default)]
+pub struct FrameClock {
+    next_us: Option<u64>,
+}
+
+impl FrameClock {
+    /// Whether a frame is due by `now` (one per call: ask again until false).
+    pub fn due(&mut self, now_us: u64) -> bool {
+        let next = *self.next_us.get_or_insert(now_us);
+        if now_us >= next {
+            self.next_us = Some(next + FRAME_US);
+            true
+        } else {
+            false
+        }
+    }
+
+    /// Start again from the next look (a real device took over the timing meanwhile).
+    pub fn reset(&mut self) {
+        self.next_us = None;
+    }
+}
+
 /// A speech file replayed as a microphone: frame `n` is captured once `n + 1` frame periods
 /// have passed since the first call.
 pub struct SpeechFile {
@@ -99,7 +124,7 @@ pub struct SpeechRecorder {
     path: PathBuf,
     w: hound::WavWriter<std::io::BufWriter<std::fs::File>>,
     written: u64,
-    next_us: Option<u64>,
+    clock: FrameClock,
 }
 
 impl SpeechRecorder {
@@ -119,7 +144,7 @@ impl SpeechRecorder {
             path: path.to_path_buf(),
             w,
             written: 0,
-            next_us: None,
+            clock: FrameClock::default(),
         })
     }
 
@@ -131,13 +156,7 @@ impl SpeechRecorder {
 
 impl VoiceSink for SpeechRecorder {
     fn wants(&mut self, now_us: u64) -> bool {
-        let next = *self.next_us.get_or_insert(now_us);
-        if now_us >= next {
-            self.next_us = Some(next + FRAME_US);
-            true
-        } else {
-            false
-        }
+        self.clock.due(now_us)
     }
 
     fn play(&mut self, seq: Option<u64>, samples: &[f32]) -> Result<()> {
@@ -174,18 +193,12 @@ impl VoiceSink for SpeechRecorder {
 /// sends sound but records none still plays the other's, for the figures).
 #[derive(Default)]
 pub struct Silent {
-    next_us: Option<u64>,
+    clock: FrameClock,
 }
 
 impl VoiceSink for Silent {
     fn wants(&mut self, now_us: u64) -> bool {
-        let next = *self.next_us.get_or_insert(now_us);
-        if now_us >= next {
-            self.next_us = Some(next + FRAME_US);
-            true
-        } else {
-            false
-        }
+        self.clock.due(now_us)
     }
 
     fn play(&mut self, _: Option<u64>, _: &[f32]) -> Result<()> {

@@ -14,10 +14,9 @@ use anyhow::Result;
 
 use super::device::{Microphone, Reconnecting, Speaker, FRAME};
 use super::echo::EchoCanceller;
-use super::io::{VoiceSink, VoiceSource};
-use super::{FRAME_MS, SAMPLE_RATE};
+use super::io::{FrameClock, VoiceSink, VoiceSource};
+use super::SAMPLE_RATE;
 
-const FRAME_US: u64 = FRAME_MS as u64 * 1000;
 /// The echo path the canceller covers (a laptop in a room: well under this).
 const ECHO_TAIL_MS: u32 = 250;
 /// What the loudspeaker is kept fed with, ahead of play: three frames.
@@ -70,7 +69,7 @@ pub struct SpeakerSink {
     speaker: Reconnecting<Speaker>,
     reference: Reference,
     controls: Arc<SoundControls>,
-    next_us: Option<u64>,
+    clock: FrameClock,
     played: Vec<f32>,
     /// What the loudspeaker had queued at the last look, µs.
     queued_us: u64,
@@ -121,7 +120,7 @@ pub fn open(
             speaker: s,
             reference,
             controls,
-            next_us: None,
+            clock: FrameClock::default(),
             played: vec![0.0; FRAME],
             queued_us: 0,
         },
@@ -158,25 +157,13 @@ impl VoiceSource for MicSource {
     }
 }
 
-impl SpeakerSink {
-    fn keep_time(&mut self, now_us: u64) -> bool {
-        let next = *self.next_us.get_or_insert(now_us);
-        if now_us >= next {
-            self.next_us = Some(next + FRAME_US);
-            true
-        } else {
-            false
-        }
-    }
-}
-
 impl VoiceSink for SpeakerSink {
     fn wants(&mut self, now_us: u64) -> bool {
         let up = self.speaker.poll(now_us).is_some();
         self.controls.speaker_up.store(up, Ordering::Relaxed);
         let Some(s) = self.speaker.get() else {
             self.queued_us = 0;
-            return self.keep_time(now_us);
+            return self.clock.due(now_us);
         };
         // The reference: what went out since the last look.
         loop {
@@ -189,7 +176,7 @@ impl VoiceSink for SpeakerSink {
             let over = r.len().saturating_sub(REFERENCE_MAX);
             r.drain(..over);
         }
-        self.next_us = None;
+        self.clock.reset();
         let q = s.queued_ms();
         self.queued_us = (q.max(0.0) * 1000.0) as u64;
         q < SPEAKER_AHEAD_MS
