@@ -447,3 +447,54 @@ fn a_call_whose_link_drops_exits_with_link_dropped() {
     );
     assert!(lj["received_frames"].as_u64().unwrap() > 0, "{lj}");
 }
+
+/// Speech that is not speech, handed to the commands that take it: one line, exit 1, before
+/// anything else runs (a call does not enrol a face first).
+#[test]
+fn speech_files_that_are_not_are_refused_in_one_line() {
+    let d = tmp("speech");
+    let not_wav = d.join("not.wav");
+    std::fs::write(&not_wav, b"this is not a WAV file").unwrap();
+    let cut = d.join("cut.wav");
+    std::fs::write(&cut, b"RIFF\x10\x00\x00\x00WAVEfmt ").unwrap();
+    let eight = d.join("eight.wav");
+    let spec = hound::WavSpec {
+        channels: 1,
+        sample_rate: 8000,
+        bits_per_sample: 8,
+        sample_format: hound::SampleFormat::Int,
+    };
+    let mut w = hound::WavWriter::create(&eight, spec).unwrap();
+    for i in 0..800 {
+        w.write_sample((i % 100) as i8).unwrap();
+    }
+    w.finalize().unwrap();
+    for bad in [&not_wav, &cut, &eight] {
+        let bad = bad.to_string_lossy().into_owned();
+        let out = d.join("o.wav").to_string_lossy().into_owned();
+        let cases: [Vec<&str>; 2] = [
+            vec!["voice", &bad, "-o", &out],
+            vec![
+                "call",
+                "--headless",
+                "--listen",
+                "127.0.0.1:0",
+                "--audio-input",
+                &bad,
+            ],
+        ];
+        for args in cases {
+            let t0 = std::time::Instant::now();
+            let o = run(bin().args(&args));
+            let e = stderr(&o);
+            assert_eq!(o.status.code(), Some(1), "{args:?}: {e}");
+            assert_eq!(e.trim().lines().count(), 1, "{args:?}: {e}");
+            assert!(e.contains(&bad), "{args:?}: {e}");
+            assert!(
+                t0.elapsed() < Duration::from_secs(10),
+                "{args:?} took {:?}",
+                t0.elapsed()
+            );
+        }
+    }
+}

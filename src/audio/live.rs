@@ -139,9 +139,13 @@ impl VoiceSource for MicSource {
         self.controls
             .level_db
             .store(m.level().to_bits(), Ordering::Relaxed);
-        // What the loudspeaker played over the same 20 ms (silence where it played none).
+        // What the loudspeaker played over the same 20 ms (silence where it played none). A
+        // backlog would make the reference older than the echo it explains, which no causal
+        // filter can follow: keep at most a frame beyond this one, the newest.
         {
             let mut r = self.reference.lock().unwrap_or_else(|e| e.into_inner());
+            let over = r.len().saturating_sub(2 * FRAME);
+            r.drain(..over);
             for x in self.far.iter_mut() {
                 *x = r.pop_front().unwrap_or(0.0);
             }

@@ -120,6 +120,10 @@ impl CallArgs {
             };
             return facecall::ui::run(opts, a.backend.software_adapter, None);
         }
+        if let Some(p) = &a.audio_input {
+            // A speech file that is not one is refused now, not after the enrolment.
+            facecall::audio::wav::read_speech(p)?;
+        }
         let input = input_or_sample(a.input, "call: no --input given, sending")?;
         let mut side = Side::new(input.clone());
         side.record = a.record;

@@ -504,21 +504,27 @@ impl CallState {
     fn video_capture(&self, index: u64) -> Option<u64> {
         let (i0, at) = self.peer_clock?;
         let period = self.incoming.peer_period_us? as i64;
-        let t = at + (index as i64 - i0 as i64) * period;
+        // The peer's figures are not trusted to stay in range.
+        let frames = i64::try_from(index)
+            .ok()?
+            .checked_sub(i64::try_from(i0).ok()?)?;
+        let t = at.checked_add(frames.checked_mul(period)?)?;
         u64::try_from(t).ok()
     }
 
-    /// The video frames the sound has reached: the last capture index due (None: no sound
-    /// to follow, the video keeps its own clock).
+    /// The video frames the sound has reached: the first capture index not yet due (None: no
+    /// sound to follow, the video keeps its own clock).
     fn video_due_index(&self, now: u64) -> Option<u64> {
         let clock = self.voice_in.audio_clock(now)?;
         let (i0, at) = self.peer_clock?;
         let period = self.incoming.peer_period_us? as i64;
-        let until = (clock + self.decode_us) as i64 - at;
+        let until = i64::try_from(clock.saturating_add(self.decode_us))
+            .ok()?
+            .checked_sub(at)?;
         if until < 0 {
-            return Some(i0.saturating_sub(1).min(i0));
+            return Some(i0);
         }
-        Some(i0 + (until / period) as u64)
+        Some(i0.saturating_add((until / period.max(1)) as u64 + 1))
     }
 
     fn send_video(&mut self, datagrams: Vec<Vec<u8>>) {
@@ -608,7 +614,7 @@ impl CallState {
             return;
         };
         let played = match due {
-            Some(last) => jb.poll_to_index(last),
+            Some(end) => jb.poll_before_index(end),
             None => jb.poll(now),
         };
         let next = jb.next_seq();
@@ -1204,6 +1210,53 @@ mod tests {
             "resumed at {} ms",
             back * 20
         );
+    }
+
+    #[test]
+    fn hostile_datagrams_neither_panic_nor_stop_the_voice() {
+        // Junk, truncations and mutations of real voice and video datagrams, then the real
+        // thing: the state takes them all and still plays the sound that follows.
+        let mut a = state(true);
+        let mut b = state(true);
+        let mut rng = crate::net::impair::Rng::new(3);
+        let mut real = Vec::new();
+        for k in 0..40u64 {
+            a.handle(Event::Voice(speech()), k * FRAME_US).unwrap();
+            a.handle_timeout(k * FRAME_US + 1).unwrap();
+            while let Some(t) = a.poll_transmit() {
+                if let Transmit::Datagram(d) = t {
+                    real.push(d);
+                }
+            }
+        }
+        assert!(!real.is_empty());
+        let mut now = 0;
+        for i in 0..20_000u64 {
+            let mut d = real[(i as usize) % real.len()].clone();
+            match i % 4 {
+                0 => d.truncate((rng.uniform() * d.len() as f64) as usize),
+                1 => {
+                    let at = (rng.uniform() * d.len() as f64) as usize % d.len();
+                    d[at] = (rng.uniform() * 256.0) as u8;
+                }
+                2 => {
+                    d = (0..(rng.uniform() * 64.0) as usize)
+                        .map(|_| (rng.uniform() * 256.0) as u8)
+                        .collect();
+                    if let Some(x) = d.first_mut() {
+                        *x = TAG_VOICE;
+                    }
+                }
+                _ => {}
+            }
+            b.handle(Event::Datagram(d), now).unwrap();
+            if i % 50 == 0 {
+                b.handle_timeout(now).unwrap();
+                let _ = b.pull_audio(now, 0).unwrap();
+                now += FRAME_US;
+            }
+        }
+        assert!(b.voice_in().stats().damaged > 0);
     }
 
     #[test]

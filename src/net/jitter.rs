@@ -168,10 +168,10 @@ impl JitterBuffer {
         self.poll_while(|b, index| now >= b.due(index))
     }
 
-    /// Frames (and losses) up to capture index `last`, in order: play-out on another clock
+    /// Frames (and losses) of capture index below `end`, in order: play-out on another clock
     /// (the sound's, for lip sync).
-    pub fn poll_to_index(&mut self, last: u64) -> Vec<Playout> {
-        self.poll_while(|_, index| index <= last)
+    pub fn poll_before_index(&mut self, end: u64) -> Vec<Playout> {
+        self.poll_while(|_, index| index < end)
     }
 
     fn poll_while(&mut self, due: impl Fn(&Self, u64) -> bool) -> Vec<Playout> {

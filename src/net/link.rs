@@ -21,7 +21,8 @@ use super::pairing::{
 };
 use super::socket;
 
-pub const ALPN: &[u8] = b"facecall/1";
+/// 2: voice (its datagrams, `Bye` with the voice count, `Clock`, `Heard`).
+pub const ALPN: &[u8] = b"facecall/2";
 /// Application close codes.
 pub const CLOSE_BYE: u32 = 0;
 pub const CLOSE_WRONG_CODE: u32 = 1;

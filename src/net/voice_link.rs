@@ -360,11 +360,6 @@ impl LipSync {
         self.transits.push_back(now_us as i64 - capture_us as i64);
     }
 
-    /// The video frames due at `now`: those captured up to the returned time.
-    pub fn video_due_until(audio_clock_us: u64, decode_us: u64) -> u64 {
-        audio_clock_us + decode_us
-    }
-
     /// Every half second: the play-out floor that lets the picture keep up with the sound.
     /// `audio_clock` is what is audible now, `target_us` the voice buffer's current aim.
     pub fn floor_us(
