@@ -32,6 +32,8 @@ pub struct SoundControls {
     level_db: AtomicU32,
     pub mic_up: AtomicBool,
     pub speaker_up: AtomicBool,
+    /// The voice comes from a speech file (a clip's track), not the microphone.
+    pub from_file: AtomicBool,
 }
 
 impl Default for SoundControls {
@@ -42,6 +44,7 @@ impl Default for SoundControls {
             level_db: AtomicU32::new((-100.0f32).to_bits()),
             mic_up: AtomicBool::new(false),
             speaker_up: AtomicBool::new(false),
+            from_file: AtomicBool::new(false),
         }
     }
 }

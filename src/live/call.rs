@@ -198,9 +198,31 @@ async fn run(
         cfg.speaker.clone(),
         cfg.sound.clone(),
     );
-    if !missing.is_empty() {
-        ev.send(Event::Warning(missing.join("; ")));
-    }
+    // A clip sent as the camera sends its speech track as the microphone.
+    let track = cfg
+        .side
+        .source
+        .speech_track()
+        .and_then(|t| crate::audio::io::SpeechFile::open(&t, true).ok());
+    cfg.sound
+        .from_file
+        .store(track.is_some(), Ordering::Relaxed);
+    let voice_source: Box<dyn crate::audio::io::VoiceSource> = match track {
+        Some(t) => {
+            if !cfg.sound.speaker_up.load(Ordering::Relaxed) {
+                ev.send(Event::Warning(
+                    "no loudspeaker: you do not hear the other side until one is plugged in".into(),
+                ));
+            }
+            Box::new(t)
+        }
+        None => {
+            if !missing.is_empty() {
+                ev.send(Event::Warning(missing.join("; ")));
+            }
+            Box::new(mic)
+        }
+    };
     let io = CallIo {
         media: Media::Live {
             source,
@@ -211,7 +233,7 @@ async fn run(
         decode_kernels: cfg.side.compute.kernels()?,
         renderer: cfg.side.compute.renderer(),
         screen: Box::new(screen),
-        voice_source: Some(Box::new(mic)),
+        voice_source: Some(voice_source),
         voice_sink: Box::new(speaker),
     };
     let opts = CallOptions {

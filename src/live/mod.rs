@@ -70,6 +70,19 @@ impl Source {
         }
     }
 
+    /// The speech that goes with a clip (its `NAME.wav`; the sample clip has one): what a
+    /// session sends as the voice in place of a microphone, as it sends the clip in place of
+    /// a camera.
+    pub fn speech_track(&self) -> Option<PathBuf> {
+        match self {
+            Source::Sample => crate::capture::sample_clip()
+                .ok()
+                .and_then(|c| crate::audio::wav::speech_track_for(&c)),
+            Source::File(p) => crate::audio::wav::speech_track_for(p),
+            Source::Camera(_) => None,
+        }
+    }
+
     /// The source opened, and the frame size and rate the coder codes at.
     pub fn open(&self) -> Result<(Box<dyn FrameSource>, SourceInfo)> {
         let replay = |p: &std::path::Path| -> Result<(Box<dyn FrameSource>, SourceInfo)> {
@@ -126,6 +139,9 @@ pub struct Sample {
     pub kbps_voice: Option<f64>,
     pub voice_delay_ms: Option<f64>,
     pub voice_concealed: Option<f64>,
+    /// In a call: what the rate control gives the picture and the voice (kbit/s).
+    pub target_video_kbps: Option<f64>,
+    pub target_voice_kbps: Option<f64>,
 }
 
 /// What a session tells the UI.

@@ -389,14 +389,7 @@ impl FacecallApp {
     /// own beside it), the microphone with a camera.
     fn start_voice_preview(&mut self) {
         use crate::live::voice_preview::{VoiceInput, VoicePreview};
-        let track = match &self.settings.source {
-            Source::Sample => crate::capture::sample_clip()
-                .ok()
-                .and_then(|c| crate::audio::wav::speech_track_for(&c)),
-            Source::File(p) => crate::audio::wav::speech_track_for(p),
-            _ => None,
-        };
-        let input = match track {
+        let input = match self.settings.source.speech_track() {
             Some(t) => VoiceInput::File(t),
             None => VoiceInput::Devices {
                 microphone: self.settings.sound.microphone.clone(),
@@ -669,6 +662,8 @@ impl FacecallApp {
                     kbps_voice: Some(s.kbps_voice),
                     voice_delay_ms: Some(s.voice_delay_ms),
                     voice_concealed: Some(s.voice_concealed),
+                    target_video_kbps: Some(s.target_kbps),
+                    target_voice_kbps: Some(s.target_voice_kbps),
                 });
             }
         }
@@ -927,7 +922,9 @@ impl FacecallApp {
                 }
             });
             use std::sync::atomic::Ordering::Relaxed;
-            if self.sound.mic_up.load(Relaxed) {
+            if self.sound.from_file.load(Relaxed) {
+                ui.label(RichText::new("voice: the clip's speech track").small());
+            } else if self.sound.mic_up.load(Relaxed) {
                 // -60..0 dBFS as the bar's length.
                 let db = self.sound.level_db();
                 let fill = ((db + 60.0) / 60.0).clamp(0.0, 1.0);
@@ -1045,6 +1042,9 @@ impl FacecallApp {
                 row("sent", format!("{:.1} kbit/s", s.kbps_sent));
                 row("received", format!("{:.1} kbit/s", s.kbps_received));
                 row("pipeline", format!("{:.1} fps", s.fps_sent));
+                if let (Some(v), Some(a)) = (s.target_video_kbps, s.target_voice_kbps) {
+                    row("targets", format!("face {v:.1}, voice {a:.1} kbit/s"));
+                }
                 if let (Some(k), Some(d)) = (s.kbps_voice, s.voice_delay_ms) {
                     row("voice", format!("{k:.1} kbit/s, {d:.0} ms"));
                 }
