@@ -14,7 +14,7 @@ use crate::audio::io::{Silent, SpeechFile, VoiceSink, VoiceSource};
 use crate::audio::live::SoundControls;
 use crate::audio::voice::DEFAULT_KBPS;
 use crate::net::impair::{Impairment, Rng};
-use crate::net::voice_link::{VoiceIn, VoiceOut};
+use crate::net::voice_link::{LossWindow, VoiceIn, VoiceOut};
 use crate::net::voice_wire;
 
 /// What the plots show of the voice.
@@ -135,8 +135,7 @@ fn run(
     let mut flight: Vec<(u64, Vec<u8>)> = Vec::new();
     let (mut last, mut bytes0, mut played0, mut concealed0) = (0u64, 0u64, 0u64, 0u64);
     // The loss the receiver sees, told to the sender as a call's reports do.
-    let (mut heard0, mut received0) = (0u64, 0u64);
-    let mut window: std::collections::VecDeque<(u64, u64)> = Default::default();
+    let mut loss = LossWindow::default();
     while !stop.load(Ordering::Relaxed) {
         let now = us();
         while let Some(f) = source.next_frame(now) {
@@ -185,18 +184,10 @@ fn run(
                 *g = f;
             }
             (last, bytes0, played0, concealed0) = (now, bytes, played, s.jitter.concealed);
-            let (heard, received) = (inn.heard(), s.received);
-            let n = heard.saturating_sub(heard0);
-            if n > 0 {
-                // Over the last eight seconds, as the call measures it.
-                window.push_back((n, n.saturating_sub(received.saturating_sub(received0))));
-                if window.len() > 8 {
-                    window.pop_front();
-                }
-                let (n, l) = window.iter().fold((0, 0), |(a, b), &(n, l)| (a + n, b + l));
-                out.set_loss(l as f32 / n.max(1) as f32)?;
+            let heard = inn.heard();
+            if let Some(l) = loss.update(heard, heard.saturating_sub(s.received)) {
+                out.set_loss(l)?;
             }
-            (heard0, received0) = (heard, received);
         }
         std::thread::sleep(Duration::from_millis(5));
     }

@@ -25,7 +25,7 @@ use super::media::{self, Body, Reassembler};
 use super::rate::{PathSample, RateControl, FLOOR_KBPS};
 use super::receiver::{FromScreen, Inbound};
 use super::report::{Ending, SendTimes};
-use super::voice_link::{LipSync, Pulled, VoiceIn, VoiceOut, FRAME_US};
+use super::voice_link::{LipSync, LossWindow, Pulled, VoiceIn, VoiceOut, FRAME_US};
 use super::voice_wire::{self, TAG_VOICE};
 use crate::audio::voice::MIN_KBPS;
 use crate::codec::packet::{frame_bits, frame_from_bits, open_setup};
@@ -165,11 +165,8 @@ pub struct CallState {
     last_rate_us: u64,
     last_report_us: u64,
     last_heard_us: u64,
-    /// The voice loss the peer last reported (frames, lost), for the difference, and the
-    /// differences of the last reports: one second holds a dozen datagrams, too few to tell
-    /// 10 % loss from none.
-    heard_prev: (u64, u64),
-    heard_window: VecDeque<(u64, u64)>,
+    /// The voice loss the peer reports.
+    heard: LossWindow,
     peer_queue_ms: u32,
     /// The latest decode time of a frame, µs (the picture is released that much early).
     pub decode_us: u64,
@@ -183,8 +180,6 @@ pub struct CallState {
 /// After our Bye, how long the peer has to answer before we give up on it.
 const BYE_TIMEOUT_US: u64 = 15_000_000;
 const LOG_MAX: usize = 1_000_000;
-/// The voice loss is measured over this many of the peer's reports (seconds).
-const HEARD_REPORTS: usize = 8;
 
 impl CallState {
     pub fn new(cfg: CallConfig) -> Result<Self> {
@@ -217,8 +212,7 @@ impl CallState {
             last_rate_us: 0,
             last_report_us: 0,
             last_heard_us: 0,
-            heard_prev: (0, 0),
-            heard_window: VecDeque::new(),
+            heard: LossWindow::default(),
             peer_queue_ms: 0,
             decode_us: 0,
             counts: StateCounts {
@@ -448,22 +442,10 @@ impl CallState {
             }
             Control::Clock { index, at_us } => self.peer_clock = Some((index, at_us)),
             Control::Heard { frames, lost } => {
-                let (f0, l0) = self.heard_prev;
-                self.heard_prev = (frames, lost);
-                let n = frames.saturating_sub(f0);
-                if n > 0 {
-                    self.heard_window
-                        .push_back((n, lost.saturating_sub(l0).min(n)));
-                    if self.heard_window.len() > HEARD_REPORTS {
-                        self.heard_window.pop_front();
-                    }
-                    let (n, l) = self
-                        .heard_window
-                        .iter()
-                        .fold((0, 0), |(n, l), &(a, b)| (n + a, l + b));
-                    if let Some(v) = self.voice_out.as_mut() {
-                        v.set_loss(l as f32 / n.max(1) as f32)?;
-                    }
+                if let (Some(loss), Some(v)) =
+                    (self.heard.update(frames, lost), self.voice_out.as_mut())
+                {
+                    v.set_loss(loss)?;
                 }
             }
             m => tracing::warn!("unexpected control message {m:?}"),
@@ -727,12 +709,7 @@ impl CallState {
             self.incoming.end(self.peer_bye.map(|(n, _, _)| n), now);
             self.peer_done = true;
         }
-        let end = self.peer_bye.map_or(0, |(_, v, _)| v);
-        if self.voice_in.heard() > 0 || end > 0 {
-            self.voice_in.finish(end)
-        } else {
-            Ok(Vec::new())
-        }
+        self.voice_in.finish(self.peer_bye.map_or(0, |(_, v, _)| v))
     }
 }
 

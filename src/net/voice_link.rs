@@ -166,6 +166,37 @@ impl VoiceOut {
     }
 }
 
+/// The voice loss the receiver sees, from its cumulative counts (frames heard of, frames that
+/// did not arrive first-hand), over its last [`LOSS_REPORTS`] reports: one second holds a
+/// dozen datagrams, too few to tell 10 % loss from none.
+#[derive(Default)]
+pub struct LossWindow {
+    prev: (u64, u64),
+    window: VecDeque<(u64, u64)>,
+}
+
+pub const LOSS_REPORTS: usize = 8;
+
+impl LossWindow {
+    /// The loss over the window, once a report brings frames.
+    pub fn update(&mut self, frames: u64, lost: u64) -> Option<f32> {
+        let (f0, l0) = std::mem::replace(&mut self.prev, (frames, lost));
+        let n = frames.saturating_sub(f0);
+        if n == 0 {
+            return None;
+        }
+        self.window.push_back((n, lost.saturating_sub(l0).min(n)));
+        if self.window.len() > LOSS_REPORTS {
+            self.window.pop_front();
+        }
+        let (n, l) = self
+            .window
+            .iter()
+            .fold((0, 0), |(n, l), &(a, b)| (n + a, l + b));
+        Some(l as f32 / n.max(1) as f32)
+    }
+}
+
 /// One frame's turn at the loudspeaker: its samples, and which of the sender's frames they
 /// stand for (None: silence added to grow the buffer).
 pub struct Pulled {
@@ -243,7 +274,7 @@ impl VoiceIn {
             let Some(seq) = newest.checked_sub(k as u64) else {
                 break;
             };
-            let payload = if f.is_empty() { vec![0u8] } else { f.to_vec() };
+            let payload = f.to_vec();
             if k < v.fresh {
                 self.stats.received += 1;
                 self.jitter.push(seq, seq * FRAME_US, payload, now_us);
@@ -286,15 +317,8 @@ impl VoiceIn {
 
     fn play(&mut self, p: Play) -> Result<Pulled> {
         let (seq, samples, concealed) = match p {
-            Play::Packet { seq, payload, .. } => {
-                let x = if payload.len() <= DTX_MAX_BYTES {
-                    // Left out by DTX: Opus's comfort noise continues.
-                    self.dec.decode(&[])?
-                } else {
-                    self.dec.decode(&payload)?
-                };
-                (Some(seq), x, false)
-            }
+            // A frame DTX left out (empty) decodes as Opus's comfort noise.
+            Play::Packet { seq, payload, .. } => (Some(seq), self.dec.decode(&payload)?, false),
             Play::Fec { seq, next } => (Some(seq), self.dec.recover(&next)?, false),
             Play::Conceal { seq } => (Some(seq), self.dec.conceal()?, true),
             Play::Stretch => (None, vec![0.0; FRAME_SAMPLES], false),
