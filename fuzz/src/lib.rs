@@ -4,6 +4,7 @@
 
 use facecall::codec::motion::{MotionBasis, MotionCoder, POSE};
 use facecall::codec::packet::{self, FaceParams, FrameParams, TextureCode};
+use facecall::codec::novelty::{Base, Block, Novelty};
 use facecall::codec::residual::Residual;
 use facecall::codec::pca::Basis;
 use facecall::codec::setup::{quantize_vertex, AreaCoder, Setup};
@@ -176,6 +177,7 @@ pub fn setup_with(kind: MotionBasis) -> (Setup, bool) {
         areas,
         blend: BlendParams::default(),
         residual: true,
+        novelty: true,
     };
     (setup, from_place)
 }
@@ -185,10 +187,50 @@ pub fn sealed_setup() -> Vec<u8> {
     packet::seal_setup(&setup().0.to_bytes())
 }
 
+/// A few novelty blocks of each kind (none without the layer).
+fn novelty_blocks(layout: &packet::FrameLayout, which: usize) -> Novelty {
+    let Some(grid) = &layout.novelty else {
+        return Novelty::default();
+    };
+    let last = grid.len() as u32 - 1;
+    let mut out = vec![Block {
+        index: (which as u32).min(last),
+        base: Base::Shown,
+        residual: None,
+    }];
+    for (i, base) in [(which as u32 + 2, Base::Synthesis), (last, Base::Shown)] {
+        if i > out[out.len() - 1].index && i <= last {
+            out.push(Block {
+                index: i,
+                base,
+                residual: Some(Residual {
+                    step: which as u8,
+                    coeffs: vec![(0, -4), (1, 1), (7, 2)],
+                }),
+            });
+        }
+    }
+    if which % 2 == 1 {
+        // A release to the synthesis.
+        let i = out[out.len() - 1].index + 1;
+        if i <= last {
+            out.push(Block {
+                index: i,
+                base: Base::Synthesis,
+                residual: None,
+            });
+        }
+    }
+    Novelty {
+        refresh: (which > 1).then(|| which as u32 % grid.rows()),
+        blocks: out,
+    }
+}
+
 /// A few valid frame packets for `layout`.
 pub fn frames(layout: &packet::FrameLayout) -> Vec<Vec<u8>> {
     let n_areas = layout.area_coeffs.len();
-    let mut out = vec![FrameParams { seq: 0, face: None }
+    let mut out = vec![FrameParams::default()
         .write(layout)
         .expect("empty frame")];
     let variants: [([i32; 6], i32, usize); 4] = [
@@ -233,6 +275,7 @@ pub fn frames(layout: &packet::FrameLayout) -> Vec<Vec<u8>> {
                     motion,
                     textures,
                 }),
+                novelty: novelty_blocks(layout, which),
             }
             .write(layout)
             .expect("valid frame"),

@@ -195,6 +195,10 @@ pub struct CoderArgs {
     /// against the reference, which needs no basis.
     #[arg(long)]
     pub no_residual: bool,
+    /// The model's synthesis only (the thesis); by default blocks of the frame it does not
+    /// explain (a hand, hair, the room) are sent over it, most error removed per bit first.
+    #[arg(long)]
+    pub no_novelty: bool,
     /// The reference frame every frame is synthesised from (files; a call takes the most
     /// typical of its training frames).
     #[arg(long, value_enum, default_value_t = Reference::Typical)]
@@ -230,6 +234,7 @@ impl CoderArgs {
         };
         cfg.fill = !self.no_fill;
         cfg.residual = !self.no_residual;
+        cfg.novelty = !self.no_novelty;
         Ok(cfg)
     }
 

@@ -18,6 +18,11 @@ use super::toi;
 use crate::gpu::kernels::{Kernels, Patch};
 use crate::render::{FaceScene, MeshRenderer};
 
+/// Face radii (half extents of the reference mesh) within which the head region moves with
+/// the face, and beyond which it is the still background.
+pub const HEAD_INNER: f32 = 1.3;
+pub const HEAD_OUTER: f32 = 2.2;
+
 pub struct Decoder {
     pub setup: Setup,
     layout: FrameLayout,
@@ -40,6 +45,10 @@ pub struct Decoder {
     before: RgbaImage,
     /// What `last` was drawn from (a window draws it again on its own device).
     last_scene: Option<Arc<FaceScene>>,
+    /// The nodes `last` was drawn at (empty: no face).
+    last_positions: Vec<Vec3>,
+    /// Per novelty block: whether it holds its own picture (`novelty::Grid::hold`).
+    held: Vec<bool>,
 }
 
 /// Decodes the reference JPEG, refusing sizes other than the setup's before allocating.
@@ -108,7 +117,7 @@ impl Decoder {
                 .reference_textures(reference.as_raw())
                 .into_iter()
                 .zip(&setup.areas)
-                .map(|(x, a)| (x, residual::scan(&a.placement)))
+                .map(|(x, a)| (x, residual::scan(a.placement.size)))
                 .collect()
         } else {
             Vec::new()
@@ -127,6 +136,8 @@ impl Decoder {
             triangles: Arc::new(triangles),
             renderer,
             last_scene: None,
+            last_positions: Vec::new(),
+            held: Vec::new(),
         })
     }
 
@@ -148,6 +159,17 @@ impl Decoder {
         self.last.clone()
     }
 
+    /// Per novelty block: whether it holds its own picture after the newest frame.
+    pub fn held(&self) -> &[bool] {
+        &self.held
+    }
+
+    /// Takes the novelty blocks' hold after a frame the encoder coded (its copy of the
+    /// receiver).
+    pub fn set_held(&mut self, held: Vec<bool>) {
+        self.held = held;
+    }
+
     /// The last good output before the newest decoded frame: what frames lost just before
     /// it show.
     pub fn hold_before(&self) -> RgbaImage {
@@ -158,10 +180,58 @@ impl Decoder {
     pub fn frame(&mut self, k: &dyn Kernels, packet: &[u8]) -> Result<(u8, RgbaImage)> {
         let p = FrameParams::read(packet, &self.layout)?;
         let scene = self.scene(k, &p)?;
-        let img = self.render(&scene)?;
-        self.last_scene = Some(Arc::new(scene));
-        self.before = std::mem::replace(&mut self.last, img.clone());
+        let synthesis = self.render(&scene)?;
+        let (img, held) = match &self.layout.novelty {
+            Some(grid) => {
+                let held = grid.hold(&self.held, &p.novelty);
+                let img = if p.novelty.uses_shown(&held) {
+                    let moved = self.moved(&scene)?;
+                    grid.composite(&synthesis, &moved, &p.novelty.blocks, &held)
+                } else {
+                    grid.composite(&synthesis, &synthesis, &p.novelty.blocks, &held)
+                };
+                (img, held)
+            }
+            None => (synthesis, Vec::new()),
+        };
+        // With novelty blocks the picture is more than the scene: a window shows the image.
+        let window = !held.iter().any(|h| *h);
+        self.held = held;
+        self.show(img.clone(), scene, window);
         Ok((p.seq, img))
+    }
+
+    /// The picture shown for the frame before, moved by the motion from its scene to `scene`
+    /// (the grid's and the mesh's nodes): what a novelty block of `Base::Shown` predicts
+    /// from. Still where either frame has no face.
+    pub fn moved(&self, scene: &FaceScene) -> Result<RgbaImage> {
+        if scene.positions.is_empty() || scene.positions.len() != self.last_positions.len() {
+            return Ok(self.last.clone());
+        }
+        let size = Vec2::new(self.setup.width as f32, self.setup.height as f32);
+        let uvs: Vec<Vec2> = self
+            .last_positions
+            .iter()
+            .map(|p| (p.truncate() + Vec2::splat(0.5)) / size)
+            .collect();
+        let last = Arc::new(self.last.clone());
+        self.render(&FaceScene {
+            positions: scene.positions.clone(),
+            uvs: Arc::new(uvs),
+            triangles: self.triangles.clone(),
+            texture: last.clone(),
+            background: last,
+        })
+    }
+
+    /// Takes `img` as the picture shown for the newest frame, drawn from `scene` (what the
+    /// next frame's blocks may predict from); `window`: the scene alone draws it, so a window
+    /// may draw it on its own device. The encoder's copy of the receiver calls it as the
+    /// receiver does.
+    pub fn show(&mut self, img: RgbaImage, scene: FaceScene, window: bool) {
+        self.last_positions = scene.positions.clone();
+        self.last_scene = window.then(|| Arc::new(scene));
+        self.before = std::mem::replace(&mut self.last, img);
     }
 
     /// The decoded mesh of a frame (image positions and depth).
@@ -198,7 +268,7 @@ impl Decoder {
                     let Some((base, scan)) = self.residual_base.get(a) else {
                         continue;
                     };
-                    let d = residual::inverse(pl, &residual::dequantize(r, scan, base.len()));
+                    let d = residual::inverse(pl.size, &residual::dequantize(r, scan, base.len()));
                     base.iter().zip(d).map(|(b, d)| b + d).collect()
                 }
             };
@@ -264,7 +334,7 @@ impl Decoder {
         })
     }
 
-    fn render(&self, scene: &FaceScene) -> Result<RgbaImage> {
+    pub fn render(&self, scene: &FaceScene) -> Result<RgbaImage> {
         if scene.positions.is_empty() {
             return Ok((*scene.background).clone());
         }
@@ -276,9 +346,28 @@ impl Decoder {
         Ok(rendered.image)
     }
 
+    /// The pixels where the head region's warp ends (`HEAD_OUTER` face radii from the
+    /// reference face's centre), a one-pixel contour: where a seam would show.
+    pub fn warp_boundary(&self) -> Vec<u32> {
+        let (w, h) = (self.setup.width, self.setup.height);
+        let c = self.setup.motion.centre;
+        let r = |x: u32, y: u32| ((Vec2::new(x as f32, y as f32) - c) / self.reach).length();
+        let mut out = Vec::new();
+        for y in 0..h.saturating_sub(1) {
+            for x in 0..w.saturating_sub(1) {
+                let inside = r(x, y) < HEAD_OUTER;
+                if inside != (r(x + 1, y) < HEAD_OUTER) || inside != (r(x, y + 1) < HEAD_OUTER) {
+                    out.push(y * w + x);
+                }
+            }
+        }
+        out
+    }
+
     /// The head around the mesh (hair, ears, neck) carried by the frame's motion, fading to the
     /// still background: the nodes of a grid over the frame (at depth `z`) moved by
-    /// w·(S(p) − p + d(p)), w = 1 within 1.3 face radii of the face centre and 0 beyond 2.2.
+    /// w·(S(p) − p + d(p)), w = 1 within `HEAD_INNER` face radii of the face centre and 0
+    /// beyond `HEAD_OUTER`.
     /// S is the pose; d the outline vertices' motion beyond it (their depth under a turn, the
     /// jaw), interpolated by inverse squared distance. Without the grid the mesh's edge is a
     /// seam between a moving face and a frozen head; without d, a seam wherever the outline
@@ -302,7 +391,7 @@ impl Decoder {
             .map(|uv| {
                 let p = *uv * Vec2::new(w, h) - Vec2::splat(0.5);
                 let r = ((p - c) / self.reach).length();
-                let t = ((2.2 - r) / (2.2 - 1.3)).clamp(0.0, 1.0);
+                let t = ((HEAD_OUTER - r) / (HEAD_OUTER - HEAD_INNER)).clamp(0.0, 1.0);
                 let wgt = t * t * (3.0 - 2.0 * t);
                 if wgt == 0.0 {
                     return p.extend(z);

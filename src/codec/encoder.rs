@@ -12,7 +12,9 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use glam::Vec2;
 
+use super::allocate;
 use super::motion::{MotionBasis, MotionCoder};
+use super::novelty;
 use super::packet::{seal_setup, FaceParams, FrameParams, TextureCode, FRAME_OVERHEAD};
 use super::pca::{dequantize, quantize, Basis, COEFF_BITS};
 use super::residual;
@@ -65,6 +67,13 @@ pub struct EncoderConfig {
     /// Action units fitted by analysis by synthesis (default), or the PCA of the tracked
     /// meshes (the person-specific basis; see the codec issue's note for both measured).
     pub motion_basis: MotionBasis,
+    /// Blocks of the frame where the synthesis misses it (`codec::novelty`, default); off:
+    /// the model's synthesis only, as the thesis.
+    pub novelty: bool,
+    /// Bound how long a lost frame's picture can linger in blocks kept from it: each frame
+    /// one row of blocks is predicted from the synthesis (a call over a lossy link); off: a
+    /// stream that arrives whole (a file).
+    pub refresh: bool,
 }
 
 impl EncoderConfig {
@@ -82,6 +91,8 @@ impl EncoderConfig {
             residual: true,
             refine: true,
             motion_basis: MotionBasis::ActionUnits,
+            novelty: true,
+            refresh: false,
         }
     }
 
@@ -137,6 +148,11 @@ pub struct Report {
     pub peak_kbps_1s: f64,
     pub setup_reference_bytes: usize,
     pub setup_bases_bytes: usize,
+    /// Mean bits a frame of novelty blocks, and blocks a frame: sent, and holding their own
+    /// picture (sent now or before).
+    pub novelty_bits: f64,
+    pub novelty_blocks: f64,
+    pub novelty_kept: f64,
 }
 
 fn jpeg(rgba: &[u8], w: u32, h: u32, quality: u8) -> Result<Vec<u8>> {
@@ -301,6 +317,7 @@ pub fn prepare(an: &Analysis, cfg: &EncoderConfig) -> Result<FrameCoder> {
         areas,
         blend,
         residual: cfg.residual && cfg.textures != TextureMode::Off,
+        novelty: cfg.novelty,
     };
     let body = setup.to_bytes();
     let setup_packet = seal_setup(&body);
@@ -312,7 +329,7 @@ pub fn prepare(an: &Analysis, cfg: &EncoderConfig) -> Result<FrameCoder> {
         setup
             .areas
             .iter()
-            .map(|a| super::residual::scan(&a.placement))
+            .map(|a| super::residual::scan(a.placement.size))
             .collect()
     } else {
         Vec::new()
@@ -343,7 +360,14 @@ pub fn prepare(an: &Analysis, cfg: &EncoderConfig) -> Result<FrameCoder> {
             .sum(),
         ..Default::default()
     };
+    let receiver = setup
+        .novelty
+        .then(|| super::decoder::Decoder::from_setup(setup.clone(), None))
+        .transpose()?;
     Ok(FrameCoder {
+        receiver,
+        floor: 0.0,
+        coded: 0,
         last_ms: Default::default(),
         setup_packet,
         layout,
@@ -383,6 +407,13 @@ pub struct SenderTimes {
 }
 
 pub struct FrameCoder {
+    /// With the novelty layer: the receiver as it will be, to draw what it will show.
+    receiver: Option<super::decoder::Decoder>,
+    /// The error a bit the last frame's novelty blocks bought at the margin: the areas'
+    /// textures must buy as much.
+    floor: f64,
+    /// Frames coded (the refresh's row).
+    coded: u64,
     last_ms: SenderTimes,
     pub setup_packet: Vec<u8>,
     /// The setup as the decoder reads it back (the encoder codes with these numbers).
@@ -440,7 +471,11 @@ impl FrameCoder {
         let seq = (i % 256) as u8;
         let layout = &self.layout;
         let Some(mesh) = mesh else {
-            let bytes = FrameParams { seq, face: None }.write(layout)?;
+            let p = FrameParams {
+                seq,
+                ..Default::default()
+            };
+            let bytes = self.add_novelty(k, rgba, p)?;
             self.credit -= 8.0 * (bytes.len() + 1) as f64;
             return Ok(bytes);
         };
@@ -504,6 +539,7 @@ impl FrameCoder {
             &self.cfg,
             &self.x_ref_orig,
             room,
+            self.floor,
             &mut self.report,
         );
         let p = FrameParams {
@@ -513,23 +549,70 @@ impl FrameCoder {
                 motion: coeffs,
                 textures,
             }),
+            novelty: Default::default(),
         };
-        let bytes = p.write(layout)?;
+        let textured = 8.0 * (p.write(&self.layout)?.len() + 1) as f64;
+        let bytes = self.add_novelty(k, rgba, p)?;
         // One byte of container length a packet (they are under 128 bytes at these rates).
         let spent = 8.0 * (bytes.len() + 1) as f64;
         self.credit -= spent;
         self.report.face_frames += 1;
         self.report.motion_bits += motion_bits as f64;
-        self.report.texture_bits += spent - mandatory;
+        self.report.texture_bits += textured - mandatory;
         self.last_ms.motion = (t1 - t0).as_secs_f32() * 1e3;
         self.last_ms.textures = (t2 - t1).as_secs_f32() * 1e3;
         self.last_ms.rate = t2.elapsed().as_secs_f32() * 1e3;
         Ok(bytes)
     }
 
+    /// Frame `p` with the novelty blocks the bits left buy, as its packet; the receiver's
+    /// copy shows it.
+    fn add_novelty(&mut self, k: &dyn Kernels, rgba: &[u8], mut p: FrameParams) -> Result<Vec<u8>> {
+        let bytes = p.write(&self.layout)?;
+        self.coded += 1;
+        let (Some(rx), Some(grid)) = (&mut self.receiver, &self.layout.novelty) else {
+            return Ok(bytes);
+        };
+        let scene = rx.scene(k, &p)?;
+        let synthesis = rx.render(&scene)?;
+        let moved = rx.moved(&scene)?;
+        let refresh = self
+            .cfg
+            .refresh
+            .then(|| (self.coded % grid.rows().max(1) as u64) as u32);
+        let options = grid.options(rgba, synthesis.as_raw(), moved.as_raw(), rx.held(), refresh);
+        // The margin the blocks would reach with all of this frame's room: the areas must do
+        // as well next frame (one frame late, a Lagrangian shared by both layers).
+        let room = (self.credit - 8.0 * (FRAME_OVERHEAD + 2) as f64).max(0.0);
+        self.floor = novelty::margin(&options, room);
+        let left = self.credit - 8.0 * (bytes.len() + 1) as f64;
+        p.novelty = novelty::Novelty {
+            refresh,
+            blocks: novelty::choose(options, left),
+        };
+        let held = grid.hold(rx.held(), &p.novelty);
+        let bytes = if p.novelty.is_empty() {
+            bytes
+        } else {
+            let with = p.write(&self.layout)?;
+            self.report.novelty_bits += 8.0 * (with.len() - bytes.len()) as f64;
+            self.report.novelty_blocks += p.novelty.blocks.len() as f64;
+            with
+        };
+        self.report.novelty_kept += held.iter().filter(|h| **h).count() as f64;
+        let img = grid.composite(&synthesis, &moved, &p.novelty.blocks, &held);
+        rx.set_held(held);
+        rx.show(img, scene, false);
+        Ok(bytes)
+    }
+
     /// The report over the packets coded.
     pub fn finish(&self, frames: &[Vec<u8>]) -> Report {
         let mut r = self.report.clone();
+        let n = r.frames.max(1) as f64;
+        r.novelty_bits /= n;
+        r.novelty_blocks /= n;
+        r.novelty_kept /= n;
         if r.face_frames > 0 {
             r.motion_bits /= r.face_frames as f64;
             r.texture_bits /= r.face_frames as f64;
@@ -553,7 +636,8 @@ impl FrameCoder {
 /// and the squared error it removes (weighted by the pixels the area covers): its first j
 /// eigen coefficients, and its residual at each quantizer step. Greedily, within `room` bits,
 /// the change of one area's option that removes the most error per added bit is taken, first
-/// among the active areas, then, with `cfg.fill`, among all.
+/// among the active areas, then, with `cfg.fill`, among all; none that removes less than
+/// `floor` error a bit (what the novelty layer's blocks bought last frame).
 #[allow(clippy::too_many_arguments)]
 fn choose_textures(
     setup: &Setup,
@@ -563,6 +647,7 @@ fn choose_textures(
     cfg: &EncoderConfig,
     x_ref_orig: &[Vec<f32>],
     room: f64,
+    floor: f64,
     report: &mut Report,
 ) -> Vec<Option<TextureCode>> {
     let na = setup.areas.len();
@@ -619,7 +704,7 @@ fn choose_textures(
         }
         if let Some(scan) = scans.get(a) {
             let d: Vec<f32> = tex[a].iter().zip(&x_ref[a]).map(|(x, r)| x - r).collect();
-            let c = residual::forward(pl, &d);
+            let c = residual::forward(pl.size, &d);
             let total: f64 = c.iter().map(|v| (*v as f64).powi(2)).sum();
             for step in 0..residual::STEPS.len() as u8 {
                 let q = residual::quantize(&c, scan, step);
@@ -634,34 +719,14 @@ fn choose_textures(
             }
         }
     }
+    let costs: Vec<Vec<(f64, f64)>> = options
+        .iter()
+        .map(|o| o.iter().map(|&(c, g, _)| (c, g)).collect())
+        .collect();
     let mut chosen = vec![0usize; na];
-    let mut left = room;
-    let mut only_active = true;
-    loop {
-        let mut best: Option<(f64, usize, usize)> = None;
-        for a in (0..na).filter(|&a| active[a] || !only_active) {
-            let (c0, g0, _) = options[a][chosen[a]];
-            for (o, &(c, g, _)) in options[a].iter().enumerate() {
-                let (dc, dg) = (c - c0, g - g0);
-                if dc > left || dg <= 0.0 {
-                    continue;
-                }
-                // Less error for no more bits beats any trade.
-                let ratio = if dc <= 0.0 { f64::INFINITY } else { dg / dc };
-                if best.is_none_or(|b| ratio > b.0) {
-                    best = Some((ratio, a, o));
-                }
-            }
-        }
-        let Some((_, a, o)) = best else {
-            if only_active && cfg.fill {
-                only_active = false;
-                continue;
-            }
-            break;
-        };
-        left -= options[a][o].0 - options[a][chosen[a]].0;
-        chosen[a] = o;
+    let (left, _) = allocate::greedy(&costs, &mut chosen, room, |a| active[a], floor);
+    if cfg.fill {
+        allocate::greedy(&costs, &mut chosen, left, |_| true, floor);
     }
     options
         .into_iter()

@@ -15,6 +15,7 @@ use std::io::Read;
 use anyhow::{anyhow, bail, Result};
 
 use super::bits::{BitReader, BitWriter};
+use super::novelty::{Grid, Novelty};
 use super::residual::{self, Residual};
 
 pub const VERSION: u8 = 1;
@@ -189,6 +190,9 @@ pub fn open_setup(packet: &[u8]) -> Result<Vec<u8>> {
 pub struct FrameParams {
     pub seq: u8,
     pub face: Option<FaceParams>,
+    /// Blocks of the frame drawn over the synthesis (`codec::novelty`; streams whose setup
+    /// has no novelty layer have none).
+    pub novelty: Novelty,
 }
 
 #[derive(Clone, Debug, PartialEq, Eq, Default)]
@@ -220,6 +224,8 @@ pub struct FrameLayout {
     pub area_coeffs: Vec<u8>,
     pub residual: bool,
     pub area_dims: Vec<u32>,
+    /// The frame's blocks, when the setup has the novelty layer.
+    pub novelty: Option<Grid>,
 }
 
 impl FrameLayout {
@@ -289,6 +295,13 @@ impl FrameParams {
                 }
             }
         }
+        match &layout.novelty {
+            Some(grid) => grid.write(&mut w, &self.novelty)?,
+            None if !self.novelty.is_empty() => {
+                bail!("novelty blocks in a stream without the novelty layer")
+            }
+            None => {}
+        }
         let mut out = vec![kind_byte(KIND_FRAME), self.seq];
         out.extend(w.finish());
         let crc = crc32fast::hash(&out) as u16;
@@ -350,7 +363,11 @@ impl FrameParams {
         } else {
             None
         };
-        Ok(FrameParams { seq, face })
+        let novelty = match &layout.novelty {
+            Some(grid) => grid.read(&mut r)?,
+            None => Novelty::default(),
+        };
+        Ok(FrameParams { seq, face, novelty })
     }
 }
 
@@ -365,6 +382,7 @@ mod tests {
             area_coeffs: vec![25, 0, 12],
             residual: false,
             area_dims: vec![600, 150, 96],
+            novelty: None,
         }
     }
 
@@ -389,6 +407,7 @@ mod tests {
                     })),
                 ],
             }),
+            novelty: Novelty::default(),
         };
         // Without residuals in the setup they are refused, and the area without a basis has
         // no flag.
@@ -419,6 +438,7 @@ mod tests {
                 motion: vec![17, -2, 0],
                 textures: vec![Some(TextureCode::Eigen(vec![16, 31, 0])), None, None],
             }),
+            novelty: Novelty::default(),
         };
         let bytes = f.write(&layout()).unwrap();
         assert_eq!(FrameParams::read(&bytes, &layout()).unwrap(), f);
@@ -431,7 +451,10 @@ mod tests {
             );
         }
         assert!(FrameParams::read(&bytes[..bytes.len() - 1], &layout()).is_err());
-        let none = FrameParams { seq: 1, face: None };
+        let none = FrameParams {
+            seq: 1,
+            ..Default::default()
+        };
         let b = none.write(&layout()).unwrap();
         assert_eq!(b.len(), FRAME_OVERHEAD + 1);
         assert_eq!(FrameParams::read(&b, &layout()).unwrap(), none);

@@ -12,7 +12,6 @@
 use anyhow::{bail, Result};
 
 use super::bits::{BitReader, BitWriter};
-use super::toi::Placement;
 
 /// Quantizer steps in grey levels, indexed by 3 bits.
 pub const STEPS: [f32; 8] = [2.5, 3.5, 5.0, 7.0, 10.0, 14.0, 20.0, 28.0];
@@ -32,9 +31,19 @@ pub struct Residual {
     pub coeffs: Vec<(u32, i32)>,
 }
 
-/// The planes of an area's vector: offset, width, height.
-fn planes(pl: &Placement) -> [(usize, usize, usize); 3] {
-    let (w, h) = (pl.size[0] as usize, pl.size[1] as usize);
+/// The size (width, height, both even) of a vector's Y plane: an area's grid
+/// (`Placement::size`) or a block of the frame (`codec::novelty`).
+pub type Size = [u32; 2];
+
+/// Samples of a vector of `size`: Y, then U and V at a quarter each.
+pub fn dim(size: Size) -> usize {
+    let n = (size[0] * size[1]) as usize;
+    n + n / 2
+}
+
+/// The planes of a vector: offset, width, height.
+fn planes(size: Size) -> [(usize, usize, usize); 3] {
+    let (w, h) = (size[0] as usize, size[1] as usize);
     let n = w * h;
     [(0, w, h), (n, w / 2, h / 2), (n + n / 4, w / 2, h / 2)]
 }
@@ -62,9 +71,9 @@ fn matrices() -> &'static [[[f32; BLOCK]; BLOCK]; BLOCK + 1] {
 }
 
 /// Every block of every plane: (plane offset, plane width, x, y, block width, block height).
-fn blocks(pl: &Placement) -> Vec<(usize, usize, usize, usize, usize, usize)> {
+fn blocks(size: Size) -> Vec<(usize, usize, usize, usize, usize, usize)> {
     let mut out = Vec::new();
-    for (off, w, h) in planes(pl) {
+    for (off, w, h) in planes(size) {
         for y in (0..h).step_by(BLOCK) {
             for x in (0..w).step_by(BLOCK) {
                 out.push((off, w, x, y, (w - x).min(BLOCK), (h - y).min(BLOCK)));
@@ -75,10 +84,10 @@ fn blocks(pl: &Placement) -> Vec<(usize, usize, usize, usize, usize, usize)> {
 }
 
 /// The 2-D transform of every block in place of its samples (`inverse`: back).
-fn transform(pl: &Placement, x: &[f32], inverse: bool) -> Vec<f32> {
+fn transform(size: Size, x: &[f32], inverse: bool) -> Vec<f32> {
     let m = matrices();
     let mut out = vec![0f32; x.len()];
-    for (off, w, bx, by, bw, bh) in blocks(pl) {
+    for (off, w, bx, by, bw, bh) in blocks(size) {
         let (mw, mh) = (&m[bw], &m[bh]);
         let at = |i: usize, j: usize| off + (by + j) * w + bx + i;
         // Rows, then columns: t[j][u] = Σ_i M(u, i) x[j][i] (or its transpose).
@@ -107,22 +116,23 @@ fn transform(pl: &Placement, x: &[f32], inverse: bool) -> Vec<f32> {
     out
 }
 
-/// The DCT coefficients of an area's vector, each block's at its samples' places.
-pub fn forward(pl: &Placement, x: &[f32]) -> Vec<f32> {
-    transform(pl, x, false)
+/// The DCT coefficients of a vector of `size`, each block's at its samples' places.
+pub fn forward(size: Size, x: &[f32]) -> Vec<f32> {
+    transform(size, x, false)
 }
 
 /// The vector of DCT coefficients laid out as `forward` gives them.
-pub fn inverse(pl: &Placement, c: &[f32]) -> Vec<f32> {
-    transform(pl, c, true)
+pub fn inverse(size: Size, c: &[f32]) -> Vec<f32> {
+    transform(size, c, true)
 }
 
 /// The scan: the coefficient array's indices, lowest frequency (u + v, then u) first, planes
 /// Y, U, V within one frequency, blocks in raster order within one plane.
-pub fn scan(pl: &Placement) -> Vec<u32> {
-    let mut entries: Vec<((usize, usize, usize), u32)> = Vec::with_capacity(pl.dim());
-    for (off, w, bx, by, bw, bh) in blocks(pl) {
-        let p = usize::from(off > 0) + usize::from(off > pl.texels());
+pub fn scan(size: Size) -> Vec<u32> {
+    let texels = (size[0] * size[1]) as usize;
+    let mut entries: Vec<((usize, usize, usize), u32)> = Vec::with_capacity(dim(size));
+    for (off, w, bx, by, bw, bh) in blocks(size) {
+        let p = usize::from(off > 0) + usize::from(off > texels);
         for v in 0..bh {
             for u in 0..bw {
                 entries.push(((u + v, u, p), (off + (by + v) * w + bx + u) as u32));
@@ -243,25 +253,16 @@ pub fn read(r: &mut BitReader, len: usize) -> Result<Residual> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::codec::toi::Area;
-
-    fn area(w: u32, h: u32) -> Placement {
-        Placement {
-            area: Area::Mouth,
-            rect: [0.0, 0.0, w as f32, h as f32],
-            size: [w, h],
-        }
-    }
 
     #[test]
     fn the_transform_is_orthonormal_on_partial_blocks_and_the_scan_visits_every_coefficient() {
         // 22×14: blocks of 8, 8, 6 by 8, 6 in Y and 8, 3 by 7 in chroma.
-        let pl = area(22, 14);
-        let x: Vec<f32> = (0..pl.dim())
+        let pl: Size = [22, 14];
+        let x: Vec<f32> = (0..dim(pl))
             .map(|i| ((i * 37) % 101) as f32 - 50.0)
             .collect();
-        let c = forward(&pl, &x);
-        let back = inverse(&pl, &c);
+        let c = forward(pl, &x);
+        let back = inverse(pl, &c);
         let worst = x
             .iter()
             .zip(&back)
@@ -271,25 +272,25 @@ mod tests {
         let e = |v: &[f32]| v.iter().map(|a| (*a as f64).powi(2)).sum::<f64>();
         assert!((e(&x) - e(&c)).abs() < 1e-3 * e(&x), "energy not kept");
         // A constant block is one DC coefficient of 8 × its value.
-        let flat = vec![10f32; pl.dim()];
-        let cf = forward(&pl, &flat);
+        let flat = vec![10f32; dim(pl)];
+        let cf = forward(pl, &flat);
         assert!((cf[0] - 80.0).abs() < 1e-3 && cf[1].abs() < 1e-4);
-        let mut s = scan(&pl);
+        let mut s = scan(pl);
         // The DCs of Y's six blocks come first, in raster order, then U's and V's.
         assert_eq!(&s[..3], &[0, 8, 16]);
         assert_eq!(s[3], 8 * 22);
         s.sort_unstable();
-        assert_eq!(s, (0..pl.dim() as u32).collect::<Vec<_>>());
+        assert_eq!(s, (0..dim(pl) as u32).collect::<Vec<_>>());
     }
 
     #[test]
     fn residuals_round_trip_and_the_error_is_the_samples_error() {
-        let pl = area(16, 8);
-        let x: Vec<f32> = (0..pl.dim())
+        let pl: Size = [16, 8];
+        let x: Vec<f32> = (0..dim(pl))
             .map(|i| 30.0 * ((i as f32) * 0.3).sin() + if i < 64 { 12.0 } else { 0.0 })
             .collect();
-        let c = forward(&pl, &x);
-        let sc = scan(&pl);
+        let c = forward(pl, &x);
+        let sc = scan(pl);
         let total: f64 = c.iter().map(|v| (*v as f64).powi(2)).sum();
         let mut last = 0.0;
         for step in (0..STEPS.len() as u8).rev() {
@@ -299,7 +300,7 @@ mod tests {
             assert_eq!(w.len_bits(), bits(&r));
             let bytes = w.finish();
             assert_eq!(read(&mut BitReader::new(&bytes), sc.len()).unwrap(), r);
-            let y = inverse(&pl, &dequantize(&r, &sc, pl.dim()));
+            let y = inverse(pl, &dequantize(&r, &sc, dim(pl)));
             let err: f64 = x
                 .iter()
                 .zip(&y)

@@ -76,6 +76,57 @@ pub struct Quality {
     pub face: Scores,
     pub frame: Scores,
     pub face_frames: usize,
+    /// The decoded pictures' luma gradient along the head region's outer boundary (where the
+    /// warp ends, `Decoder::warp_boundary`) over the original's: above 1, an edge the
+    /// original does not have (0: not measured).
+    pub seam: f64,
+    /// The same across the 16-pixel block grid's lines (the novelty layer's block edges).
+    pub block_edges: f64,
+}
+
+/// Sums of luma gradient magnitude, decoded and original, at the boundary's pixels and across
+/// the block grid's lines.
+#[derive(Clone, Debug, Default)]
+struct Edges {
+    boundary: Vec<u32>,
+    sums: [f64; 4],
+}
+
+/// Central-difference gradient magnitude of a luma plane at pixel `i` (0 on the border).
+fn gradient(y: &[u8], w: usize, i: usize) -> f64 {
+    let (x, r) = (i % w, i / w);
+    if x == 0 || x + 1 >= w || r == 0 || (r + 1) * w >= y.len() {
+        return 0.0;
+    }
+    let gx = y[i + 1] as f64 - y[i - 1] as f64;
+    let gy = y[i + w] as f64 - y[i - w] as f64;
+    (gx * gx + gy * gy).sqrt()
+}
+
+/// Sum of absolute steps across the lines between 16-pixel blocks.
+fn block_steps(y: &[u8], w: usize) -> f64 {
+    let b = crate::codec::novelty::BLOCK as usize;
+    let h = y.len() / w.max(1);
+    let mut s = 0.0;
+    for r in 0..h {
+        for x in (b..w).step_by(b) {
+            s += (y[r * w + x] as f64 - y[r * w + x - 1] as f64).abs();
+        }
+    }
+    for r in (b..h).step_by(b) {
+        for x in 0..w {
+            s += (y[r * w + x] as f64 - y[(r - 1) * w + x] as f64).abs();
+        }
+    }
+    s
+}
+
+fn ratio(a: f64, b: f64) -> f64 {
+    if b > 0.0 {
+        a / b
+    } else {
+        0.0
+    }
 }
 
 /// Scores decoded frames (as they come) against the original clip, frame by frame.
@@ -85,6 +136,7 @@ pub struct Scorer<'a> {
     face: Accumulator,
     frame: Accumulator,
     index: usize,
+    edges: Edges,
 }
 
 impl<'a> Scorer<'a> {
@@ -95,7 +147,14 @@ impl<'a> Scorer<'a> {
             face: Accumulator::new(),
             frame: Accumulator::new(),
             index: 0,
+            edges: Edges::default(),
         })
+    }
+
+    /// Also measures the seam along `boundary` (pixel indices) and the block edges.
+    pub fn with_boundary(mut self, boundary: Vec<u32>) -> Self {
+        self.edges.boundary = boundary;
+        self
     }
 
     pub fn push(&mut self, decoded_rgba: &[u8]) -> Result<()> {
@@ -106,6 +165,17 @@ impl<'a> Scorer<'a> {
         let (a, b) = (luma(&orig.rgba), luma(decoded_rgba));
         if let Some(s) = frame_scores(&a, &b, w, h, None) {
             self.frame.push(s);
+        }
+        if a.len() == b.len() {
+            let e = &mut self.edges;
+            for &i in &e.boundary {
+                if (i as usize) < a.len() {
+                    e.sums[0] += gradient(&b, w as usize, i as usize);
+                    e.sums[1] += gradient(&a, w as usize, i as usize);
+                }
+            }
+            e.sums[2] += block_steps(&b, w as usize);
+            e.sums[3] += block_steps(&a, w as usize);
         }
         if let Some(Some(m)) = self.masks.get(self.index) {
             if let Some(s) = frame_scores(&a, &b, w, h, Some(m)) {
@@ -121,6 +191,8 @@ impl<'a> Scorer<'a> {
             face_frames: self.face.count(),
             face: self.face.mean().unwrap_or_default(),
             frame: self.frame.mean().unwrap_or_default(),
+            seam: ratio(self.edges.sums[0], self.edges.sums[1]),
+            block_edges: ratio(self.edges.sums[2], self.edges.sums[3]),
         }
     }
 }
@@ -207,5 +279,6 @@ pub fn compare(
         face_frames: face.count(),
         face: face.mean().unwrap_or_default(),
         frame: frame.mean().unwrap_or_default(),
+        ..Default::default()
     })
 }

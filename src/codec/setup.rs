@@ -68,6 +68,9 @@ pub struct Setup {
     /// Frames may send any area's texture as a residual against the reference
     /// (`codec::residual`); streams written before residuals have none.
     pub residual: bool,
+    /// Frames may carry blocks of the frame over the synthesis (`codec::novelty`); streams
+    /// written before the layer have none.
+    pub novelty: bool,
 }
 
 /// Eigen-texture rows travel on ±15 steps of their own scale (5 bits): their rounding moves
@@ -110,6 +113,9 @@ impl Setup {
             motion_k,
             area_coeffs: self.areas.iter().map(|a| a.coeffs).collect(),
             residual: self.residual,
+            novelty: self
+                .novelty
+                .then(|| super::novelty::Grid::new(self.width, self.height)),
             area_dims: self
                 .areas
                 .iter()
@@ -202,6 +208,7 @@ impl Setup {
         b.u8(self.blend.smooth_border as u8);
         b.f32(self.blend.spread);
         b.u8(self.residual as u8);
+        b.u8(self.novelty as u8);
         b
     }
 
@@ -356,6 +363,15 @@ impl Setup {
                 v => bail!("setup: residual flag {v}"),
             },
         };
+        // And before the novelty layer, here.
+        let novelty = match r.remaining() {
+            0 => false,
+            _ => match r.u8()? {
+                0 => false,
+                1 => true,
+                v => bail!("setup: novelty flag {v}"),
+            },
+        };
         if r.remaining() != 0 {
             bail!("setup: {} bytes past its end", r.remaining());
         }
@@ -371,6 +387,7 @@ impl Setup {
             areas,
             blend,
             residual,
+            novelty,
         })
     }
 }

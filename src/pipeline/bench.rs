@@ -54,7 +54,8 @@ fn decode_scored(
     original: &Path,
     masks: &[Option<Vec<bool>>],
 ) -> Result<(Quality, DecodeStats)> {
-    let mut scorer = Scorer::new(original, masks)?;
+    let boundary = crate::codec::decoder::Decoder::new(&stream.setup, None)?.warp_boundary();
+    let mut scorer = Scorer::new(original, masks)?.with_boundary(boundary);
     let stats = decode_stream(k, renderer, stream, &mut |img: RgbaImage| {
         scorer.push(img.as_raw())
     })?;
@@ -108,6 +109,8 @@ pub fn run(
         }
         modes.push((opts.coder.textures, "facecall"));
         let mut total_bytes = 0u64;
+        // Where facecall's warp ends: the baselines' pictures are measured there too.
+        let mut boundary = Vec::new();
         for &(mode, name) in &modes {
             let cfg = EncoderConfig {
                 kbps: rate,
@@ -130,18 +133,22 @@ pub fn run(
                 quality: q,
             };
             eprintln!(
-                "bench-codec: {name} @ {rate} kbit/s: setup {setup_bytes} B (bases {} B, reference {} B), motion {:.1} bit/frame ({:.2} px rms, refined by {:.2}), textures {:.1} bit/frame, peak {:.2} kbit/s over 1 s",
+                "bench-codec: {name} @ {rate} kbit/s: setup {setup_bytes} B (bases {} B, reference {} B), motion {:.1} bit/frame ({:.2} px rms, refined by {:.2}), textures {:.1} bit/frame, novelty {:.1} bit/frame ({:.1} blocks, {:.1} kept), peak {:.2} kbit/s over 1 s",
                 enc.report.setup_bases_bytes,
                 enc.report.setup_reference_bytes,
                 enc.report.motion_bits,
                 enc.report.motion_rms_px,
                 enc.report.refine_shift_px,
                 enc.report.texture_bits,
+                enc.report.novelty_bits,
+                enc.report.novelty_blocks,
+                enc.report.novelty_kept,
                 enc.report.peak_kbps_1s
             );
             emit(row, &mut rows);
             if mode == opts.coder.textures {
                 total_bytes = file.len() as u64;
+                boundary = crate::codec::decoder::Decoder::new(&enc.setup, None)?.warp_boundary();
                 if let Some(p) = opts.loss {
                     let lossy = fcv::Stream {
                         setup: stream.setup.clone(),
@@ -188,7 +195,7 @@ pub fn run(
                     continue;
                 }
             };
-            let mut scorer = Scorer::new(&clip, &masks)?;
+            let mut scorer = Scorer::new(&clip, &masks)?.with_boundary(boundary.clone());
             let mut dec = Y4mReader::open(&run.decoded)?;
             while let Some(f) = dec.next_frame()? {
                 scorer.push(&f.rgba)?;
@@ -210,8 +217,18 @@ pub fn run(
 
 pub fn print_table(rows: &[Row]) {
     println!(
-        "{:<34} {:>6} {:>8} {:>10} | {:>9} {:>8} {:>8} | {:>9} {:>8}",
-        "codec", "target", "kbit/s", "kbit/s all", "face PSNR", "SSIM", "SNR", "frame PSNR", "SSIM"
+        "{:<34} {:>6} {:>8} {:>10} | {:>9} {:>8} {:>8} | {:>9} {:>8} | {:>5} {:>6}",
+        "codec",
+        "target",
+        "kbit/s",
+        "kbit/s all",
+        "face PSNR",
+        "SSIM",
+        "SNR",
+        "frame PSNR",
+        "SSIM",
+        "seam",
+        "blocks"
     );
     for r in rows {
         let q = &r.quality;
@@ -223,7 +240,7 @@ pub fn print_table(rows: &[Row]) {
             }
         };
         println!(
-            "{:<34} {:>6} {:>8} {:>10} | {:>9.2} {:>8.4} {:>8.2} | {:>9.2} {:>8.4}",
+            "{:<34} {:>6} {:>8} {:>10} | {:>9.2} {:>8.4} {:>8.2} | {:>9.2} {:>8.4} | {:>5.2} {:>6.2}",
             r.codec,
             r.target_kbps,
             rate(r.kbps),
@@ -232,7 +249,9 @@ pub fn print_table(rows: &[Row]) {
             q.face.ssim,
             q.face.snr,
             q.frame.psnr,
-            q.frame.ssim
+            q.frame.ssim,
+            q.seam,
+            q.block_edges
         );
     }
 }
