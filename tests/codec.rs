@@ -497,3 +497,109 @@ fn resealed_mutated_setups_decode_boundedly_or_are_refused() {
     println!("re-sealed mutated setups: {decoded} decoded, {refused} refused");
     assert!(decoded > 0 && refused > 0);
 }
+
+/// The sample clip's frames with a hand-like object (skin-coloured, textured) raised over the
+/// mouth from frame 4 on, where the tracked mesh still sees the face: what the model cannot
+/// explain.
+struct Painted {
+    info: facecall::capture::SourceInfo,
+    frames: std::vec::IntoIter<facecall::capture::Frame>,
+}
+
+impl FrameSource for Painted {
+    fn info(&self) -> &facecall::capture::SourceInfo {
+        &self.info
+    }
+    fn next_frame(
+        &mut self,
+    ) -> Result<Option<facecall::capture::Frame>, facecall::capture::CaptureError> {
+        Ok(self.frames.next())
+    }
+}
+
+/// The painted frames, and per frame the hand's pixels.
+fn painted() -> (Vec<facecall::capture::Frame>, Vec<Vec<bool>>) {
+    let an = analysis();
+    let mut src = open_source(&clip().to_string_lossy()).unwrap();
+    let (mut frames, mut hands) = (Vec::new(), Vec::new());
+    for i in 0..FRAMES {
+        let mut f = src.next_frame().unwrap().unwrap();
+        let mut hand = vec![false; (f.width * f.height) as usize];
+        if let (true, Some(m)) = (i >= 4, an.meshes[i].as_ref()) {
+            let lo = m.iter().fold(glam::Vec2::MAX, |a, p| a.min(*p));
+            let hi = m.iter().fold(glam::Vec2::MIN, |a, p| a.max(*p));
+            let (c, r) = (
+                glam::Vec2::new(0.5 * (lo.x + hi.x), lo.y + 0.8 * (hi.y - lo.y)),
+                glam::Vec2::new(0.3 * (hi.x - lo.x), 0.25 * (hi.y - lo.y)),
+            );
+            for y in 0..f.height {
+                for x in 0..f.width {
+                    let d = (glam::Vec2::new(x as f32, y as f32) - c) / r;
+                    if d.length() < 1.0 {
+                        let k = ((y * f.width + x) * 4) as usize;
+                        let crease = if (x / 3) % 2 == 0 { 12 } else { 0 };
+                        f.rgba[k..k + 3].copy_from_slice(&[205 + crease, 150 + crease, 120]);
+                        hand[(y * f.width + x) as usize] = true;
+                    }
+                }
+            }
+        }
+        frames.push(f);
+        hands.push(hand);
+    }
+    (frames, hands)
+}
+
+#[test]
+fn a_hand_over_the_face_is_drawn_by_the_novelty_layer_and_not_by_the_model() {
+    let (frames, hands) = painted();
+    let code = |novelty: bool, textures: TextureMode| {
+        let mut cfg = EncoderConfig::new(32.0);
+        cfg.novelty = novelty;
+        cfg.textures = textures;
+        let mut src = Painted {
+            info: open_source(&clip().to_string_lossy())
+                .unwrap()
+                .info()
+                .clone(),
+            frames: frames.clone().into_iter(),
+        };
+        let enc = facecall::pipeline::clip::encode(&CpuKernels, analysis(), &mut src, &cfg, false)
+            .unwrap();
+        let mut file = Vec::new();
+        fcv::write(&mut file, &enc.setup, &enc.frames).unwrap();
+        (decode(&fcv::parse(&file).unwrap()).0, enc.report)
+    };
+    // Mean absolute luma error over the hand in the last frames (it came in at frame 4).
+    let hand_error = |decoded: &[Vec<u8>]| {
+        let (mut sum, mut n) = (0.0, 0usize);
+        for i in FRAMES - 3..FRAMES {
+            let y = facecall::codec::score::luma(&frames[i].rgba);
+            for (k, _) in hands[i].iter().enumerate().filter(|(_, h)| **h) {
+                sum += (y[k] as f64 - decoded[i][k] as f64).abs();
+                n += 1;
+            }
+        }
+        sum / n.max(1) as f64
+    };
+    let (with, report) = code(true, TextureMode::Seam);
+    let (without, _) = code(false, TextureMode::Seam);
+    let (alone, _) = code(true, TextureMode::Off);
+    let (e_with, e_without, e_alone) =
+        (hand_error(&with), hand_error(&without), hand_error(&alone));
+    println!(
+        "hand: mean |error| {e_with:.1} with the novelty layer ({:.1} blocks a frame, {:.0} bits), {e_without:.1} without, {e_alone:.1} with it alone (no area textures)",
+        report.novelty_blocks, report.novelty_bits
+    );
+    assert!(report.novelty_blocks > 0.0 && report.novelty_bits > 0.0);
+    // Alone, the blocks draw the hand; beside the areas' textures, which take most of the
+    // bits (their gain is reckoned per frame, the blocks' is held), less of it.
+    assert!(
+        e_alone < 0.3 * e_without,
+        "{e_alone:.1} alone, {e_without:.1} without"
+    );
+    assert!(
+        e_with < 0.75 * e_without,
+        "{e_with:.1} with, {e_without:.1} without"
+    );
+}

@@ -4,6 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::Args;
+use facecall::codec::baseline::Baseline;
 use facecall::pipeline::bench::{self, BenchOptions};
 
 use super::common::{Backend, CoderArgs};
@@ -76,6 +77,7 @@ impl BenchCodecArgs {
             },
         )?;
         bench::print_table(&rows);
+        bench::print_crossovers(&rows, Baseline::Aom.name());
         if let Some(j) = self.json {
             std::fs::write(&j, serde_json::to_string_pretty(&rows)?)
                 .with_context(|| format!("{}", j.display()))?;

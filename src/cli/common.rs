@@ -199,6 +199,10 @@ pub struct CoderArgs {
     /// explain (a hand, hair, the room) are sent over it, most error removed per bit first.
     #[arg(long)]
     pub no_novelty: bool,
+    /// JPEG quality of the reference frame in the setup (1–100): lower starts a call sooner,
+    /// and the novelty layer sends what it loses where it shows.
+    #[arg(long, default_value_t = 85, value_parser = clap::value_parser!(u8).range(1..=100))]
+    pub reference_quality: u8,
     /// The reference frame every frame is synthesised from (files; a call takes the most
     /// typical of its training frames).
     #[arg(long, value_enum, default_value_t = Reference::Typical)]
@@ -235,6 +239,7 @@ impl CoderArgs {
         cfg.fill = !self.no_fill;
         cfg.residual = !self.no_residual;
         cfg.novelty = !self.no_novelty;
+        cfg.jpeg_quality = self.reference_quality;
         Ok(cfg)
     }
 

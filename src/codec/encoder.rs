@@ -368,6 +368,10 @@ pub fn prepare(an: &Analysis, cfg: &EncoderConfig) -> Result<FrameCoder> {
         receiver,
         floor: 0.0,
         coded: 0,
+        texture_gain: 1.0,
+        predicted: 0.0,
+        held_ema: 0.0,
+        sent_ema: 0.0,
         last_ms: Default::default(),
         setup_packet,
         layout,
@@ -414,6 +418,15 @@ pub struct FrameCoder {
     floor: f64,
     /// Frames coded (the refresh's row).
     coded: u64,
+    /// What the areas' textures removed of the picture's error over what their options
+    /// reckoned (in their texture, before the blend spreads and the mesh moves them): their
+    /// gains count at this share against the novelty blocks' (a running mean).
+    texture_gain: f64,
+    /// This frame's textures' reckoned gain.
+    predicted: f64,
+    /// Running means of the novelty blocks held and sent a frame.
+    held_ema: f64,
+    sent_ema: f64,
     last_ms: SenderTimes,
     pub setup_packet: Vec<u8>,
     /// The setup as the decoder reads it back (the encoder codes with these numbers).
@@ -531,7 +544,7 @@ impl FrameCoder {
             .count();
         let mandatory = (fixed_bits + motion_bits as usize + flags) as f64;
         let room = (self.credit - mandatory).max(0.0);
-        let textures = choose_textures(
+        let (textures, predicted) = choose_textures(
             &self.setup,
             &self.scans,
             &tex,
@@ -540,8 +553,10 @@ impl FrameCoder {
             &self.x_ref_orig,
             room,
             self.floor,
+            self.texture_gain,
             &mut self.report,
         );
+        self.predicted = predicted;
         let p = FrameParams {
             seq,
             face: Some(FaceParams {
@@ -576,6 +591,21 @@ impl FrameCoder {
         let scene = rx.scene(k, &p)?;
         let synthesis = rx.render(&scene)?;
         let moved = rx.moved(&scene)?;
+        let textured = p
+            .face
+            .as_ref()
+            .is_some_and(|f| f.textures.iter().any(|t| t.is_some()));
+        // What the textures do in the picture (not under blocks held over them), found below.
+        // Every fourth frame: a render is a fifth of a frame's coding time.
+        let plain = (textured && self.predicted > 0.0 && self.coded % 4 == 0)
+            .then(|| {
+                let mut plain = p.clone();
+                if let Some(f) = &mut plain.face {
+                    f.textures.iter_mut().for_each(|t| *t = None);
+                }
+                rx.render(&rx.scene(k, &plain)?)
+            })
+            .transpose()?;
         let refresh = self
             .cfg
             .refresh
@@ -584,7 +614,10 @@ impl FrameCoder {
         // The margin the blocks would reach with all of this frame's room: the areas must do
         // as well next frame (one frame late, a Lagrangian shared by both layers).
         let room = (self.credit - 8.0 * (FRAME_OVERHEAD + 2) as f64).max(0.0);
-        self.floor = novelty::margin(&options, room);
+        // A block sent is held for frames after at no cost; an area's texture is sent again
+        // every frame: the blocks' margin counts for as many frames as blocks are held.
+        let persistence = (self.held_ema / self.sent_ema.max(0.1)).clamp(1.0, 25.0);
+        self.floor = persistence * novelty::margin(&options, room);
         let left = self.credit - 8.0 * (bytes.len() + 1) as f64;
         p.novelty = novelty::Novelty {
             refresh,
@@ -599,8 +632,17 @@ impl FrameCoder {
             self.report.novelty_blocks += p.novelty.blocks.len() as f64;
             with
         };
-        self.report.novelty_kept += held.iter().filter(|h| **h).count() as f64;
+        let held_now = held.iter().filter(|h| **h).count() as f64;
+        self.report.novelty_kept += held_now;
+        self.held_ema = 0.9 * self.held_ema + 0.1 * held_now;
+        self.sent_ema = 0.9 * self.sent_ema + 0.1 * p.novelty.blocks.len() as f64;
         let img = grid.composite(&synthesis, &moved, &p.novelty.blocks, &held);
+        if let Some(plain) = plain {
+            let without = grid.composite(&plain, &moved, &p.novelty.blocks, &held);
+            let removed = grid.error(rgba, without.as_raw()) - grid.error(rgba, img.as_raw());
+            let share = (removed / self.predicted).clamp(0.02, 1.5);
+            self.texture_gain = 0.8 * self.texture_gain + 0.2 * share;
+        }
         rx.set_held(held);
         rx.show(img, scene, false);
         Ok(bytes)
@@ -648,8 +690,9 @@ fn choose_textures(
     x_ref_orig: &[Vec<f32>],
     room: f64,
     floor: f64,
+    scale: f64,
     report: &mut Report,
-) -> Vec<Option<TextureCode>> {
+) -> (Vec<Option<TextureCode>>, f64) {
     let na = setup.areas.len();
     // options[a]: (bits, error removed, code); the first is sending nothing.
     let mut options: Vec<Vec<(f64, f64, Option<TextureCode>)>> = vec![vec![(0.0, 0.0, None)]; na];
@@ -662,7 +705,7 @@ fn choose_textures(
             continue;
         }
         report.active[a] += active[a] as usize;
-        let weight = pl.pixels() as f64 / pl.dim() as f64;
+        let weight = scale * pl.pixels() as f64 / pl.dim() as f64;
         let eigen = setup.basis_of(a);
         if let Some((basis, mirrored)) = eigen {
             let n = setup.areas[a].coeffs as usize;
@@ -728,7 +771,13 @@ fn choose_textures(
     if cfg.fill {
         allocate::greedy(&costs, &mut chosen, left, |_| true, floor);
     }
-    options
+    let predicted = chosen
+        .iter()
+        .zip(&options)
+        .map(|(&o, opts)| opts[o].1)
+        .sum::<f64>()
+        / scale;
+    let codes = options
         .into_iter()
         .zip(chosen)
         .enumerate()
@@ -740,5 +789,6 @@ fn choose_textures(
             }
             code
         })
-        .collect()
+        .collect();
+    (codes, predicted)
 }

@@ -25,8 +25,14 @@ use crate::gpu::cpu::texture::{rgb_to_yuv, yuv_to_rgb};
 
 /// Side of a block, pixels.
 pub const BLOCK: u32 = 16;
+/// The pixels a sample of a block's vector stands for: errors in the frame's units, as the
+/// areas' (`Placement::pixels` over `dim`).
+const WEIGHT: f64 = 2.0 / 3.0;
 /// Bits a block's place is reckoned at while choosing (its gap to the one before, Exp-Golomb).
 const PLACE_BITS: f64 = 3.0;
+/// The quantizer steps a block is tried at (every other one of `residual::STEPS`: the
+/// options are reckoned every frame, and a step between two chosen ones buys little).
+const STEPS: [u8; 4] = [1, 3, 5, 7];
 /// Mean squared difference per vector sample below which a block is not looked at (about one
 /// grey level and a half).
 const QUIET: f64 = 2.0;
@@ -135,6 +141,20 @@ impl Grid {
         out
     }
 
+    /// The squared error of `img` against `frame` over every block, in the options' units.
+    pub fn error(&self, frame: &[u8], img: &[u8]) -> f64 {
+        (0..self.len() as u32)
+            .map(|b| {
+                let (x, y) = (self.vector(frame, b), self.vector(img, b));
+                x.iter()
+                    .zip(&y)
+                    .map(|(p, q)| ((p - q) as f64).powi(2))
+                    .sum::<f64>()
+            })
+            .sum::<f64>()
+            * WEIGHT
+    }
+
     /// Writes an eq. 5.6 vector into block `b` of an RGBA image.
     fn paint(&self, rgba: &mut [u8], b: u32, x: &[f32]) {
         let ([x0, y0], [w, h]) = (self.origin(b), self.size(b));
@@ -236,8 +256,7 @@ impl Grid {
         held: &[bool],
         refresh: Option<u32>,
     ) -> Vec<Vec<(f64, f64, Option<Block>)>> {
-        // The pixels a sample stands for: errors in the frame's units, as the areas'.
-        let weight = 2.0 / 3.0;
+        let weight = WEIGHT;
         (0..self.len() as u32)
             .map(|b| {
                 let may_keep = refresh != Some(self.row(b));
@@ -283,13 +302,18 @@ impl Grid {
                 }
                 let size = self.size(b);
                 let scan = self.scan(size);
-                let bases = [(Base::Synthesis, Some(&s)), (Base::Shown, keep.as_ref())];
+                // The shown picture predicts only where it is the closer of the two.
+                let shown_closer = e_shown.is_some_and(|e| e < e_synth);
+                let bases = [
+                    (Base::Synthesis, Some(&s)),
+                    (Base::Shown, keep.as_ref().filter(|_| shown_closer)),
+                ];
                 for (base, p) in bases {
                     let Some(p) = p else { continue };
                     let d: Vec<f32> = x.iter().zip(p.iter()).map(|(x, p)| x - p).collect();
                     let c = residual::forward(size, &d);
                     let total: f64 = c.iter().map(|v| (*v as f64).powi(2)).sum();
-                    for step in 0..residual::STEPS.len() as u8 {
+                    for &step in &STEPS {
                         let q = residual::quantize(&c, scan, step);
                         if q.coeffs.is_empty() {
                             continue;

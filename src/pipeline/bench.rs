@@ -28,6 +28,8 @@ pub struct Row {
     /// Everything, the setup included.
     pub kbps_total: f64,
     pub quality: Quality,
+    /// The clip's length.
+    pub seconds: f64,
 }
 
 pub struct BenchOptions {
@@ -131,6 +133,7 @@ pub fn run(
                 kbps: frame_bytes as f64 * 8.0 / seconds / 1000.0,
                 kbps_total: file.len() as f64 * 8.0 / seconds / 1000.0,
                 quality: q,
+                seconds,
             };
             eprintln!(
                 "bench-codec: {name} @ {rate} kbit/s: setup {setup_bytes} B (bases {} B, reference {} B), motion {:.1} bit/frame ({:.2} px rms, refined by {:.2}), textures {:.1} bit/frame, novelty {:.1} bit/frame ({:.1} blocks, {:.1} kept), peak {:.2} kbit/s over 1 s",
@@ -169,6 +172,7 @@ pub fn run(
                             kbps: f64::NAN,
                             kbps_total: f64::NAN,
                             quality: q,
+                            seconds,
                         },
                         &mut rows,
                     );
@@ -207,12 +211,93 @@ pub fn run(
                     kbps: run.kbps,
                     kbps_total: run.kbps,
                     quality: scorer.finish(),
+                    seconds,
                 },
                 &mut rows,
             );
         }
     }
     Ok(rows)
+}
+
+/// Where facecall overtakes a baseline in a call of some length: its setup is paid once, its
+/// frames by the second, and the baseline's rate for the same face SSIM is read off the
+/// baseline's rows (log-linear between them).
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct Crossover {
+    pub target_kbps: f32,
+    pub face_ssim: f64,
+    /// The baseline's total rate at facecall's face SSIM; None: below its lowest row, whose
+    /// rate `floor_kbps` is.
+    pub baseline_kbps: Option<f64>,
+    pub floor_kbps: f64,
+    /// Call length past which facecall's bytes (setup included) are fewer than the
+    /// baseline's at `baseline_kbps` (or, below it, at its floor); None: never.
+    pub seconds: Option<f64>,
+}
+
+/// Crossovers of the facecall rows with `baseline`'s rows.
+pub fn crossovers(rows: &[Row], baseline: &str) -> Vec<Crossover> {
+    let mut base: Vec<(f64, f64)> = rows
+        .iter()
+        .filter(|r| r.codec == baseline && r.kbps_total.is_finite())
+        .map(|r| (r.kbps_total, r.quality.face.ssim))
+        .collect();
+    base.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let Some(&(floor, floor_ssim)) = base.first() else {
+        return Vec::new();
+    };
+    rows.iter()
+        .filter(|r| r.codec == "facecall" && r.kbps_total.is_finite())
+        .map(|r| {
+            let s = r.quality.face.ssim;
+            let (top, top_ssim) = base[base.len() - 1];
+            // Below the lowest row the baseline's rate is not known (at most its floor); above
+            // the highest, at least its top rate.
+            let rate = if s <= floor_ssim {
+                None
+            } else if s > top_ssim {
+                Some(top)
+            } else {
+                base.windows(2)
+                    .find(|w| w[0].1 < s && s <= w[1].1)
+                    .map(|w| {
+                        let t = (s - w[0].1) / (w[1].1 - w[0].1).max(1e-12);
+                        (w[0].0.ln() + t * (w[1].0.ln() - w[0].0.ln())).exp()
+                    })
+            };
+            let setup_kbits = (r.kbps_total - r.kbps) * r.seconds;
+            let versus = rate.unwrap_or(floor);
+            Crossover {
+                target_kbps: r.target_kbps,
+                face_ssim: s,
+                baseline_kbps: rate,
+                floor_kbps: floor,
+                seconds: (versus > r.kbps).then(|| setup_kbits / (versus - r.kbps)),
+            }
+        })
+        .collect()
+}
+
+/// One line a facecall row: where it overtakes `baseline`.
+pub fn print_crossovers(rows: &[Row], baseline: &str) {
+    for c in crossovers(rows, baseline) {
+        let rate = match c.baseline_kbps {
+            Some(r) => format!("{baseline} needs {r:.2} kbit/s for it"),
+            None => format!(
+                "{baseline} does better at its lowest rate measured, {:.2} kbit/s",
+                c.floor_kbps
+            ),
+        };
+        let when = match c.seconds {
+            Some(t) => format!("facecall's bytes, setup included, are fewer past {t:.0} s of call"),
+            None => "facecall's frames alone cost more: it never overtakes".into(),
+        };
+        println!(
+            "crossover @ {} kbit/s: face SSIM {:.4}; {rate}; {when}",
+            c.target_kbps, c.face_ssim
+        );
+    }
 }
 
 pub fn print_table(rows: &[Row]) {
@@ -253,5 +338,51 @@ pub fn print_table(rows: &[Row]) {
             q.seam,
             q.block_edges
         );
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(codec: &str, kbps: f64, total: f64, ssim: f64) -> Row {
+        let mut quality = Quality::default();
+        quality.face.ssim = ssim;
+        Row {
+            codec: codec.into(),
+            target_kbps: kbps as f32,
+            kbps,
+            kbps_total: total,
+            quality,
+            seconds: 30.0,
+        }
+    }
+
+    #[test]
+    fn facecall_overtakes_where_its_setup_is_paid_at_the_baselines_rate_for_its_quality() {
+        let rows = [
+            // 8 kbit/s of frames and 30 kB of setup over 30 s: 16 kbit/s in all.
+            row("facecall", 8.0, 16.0, 0.93),
+            row("facecall", 4.0, 12.0, 0.85),
+            row("facecall", 20.0, 28.0, 0.99),
+            row("facecall", 16.0, 24.0, 0.92),
+            row("av1-aom", 10.0, 10.0, 0.90),
+            row("av1-aom", 20.0, 20.0, 0.96),
+        ];
+        let c = crossovers(&rows, "av1-aom");
+        assert_eq!(c.len(), 4);
+        // 0.93 lies halfway: √(10·20) kbit/s; the setup's 240 kbit at √200 − 8 a second.
+        let r = c[0].baseline_kbps.unwrap();
+        assert!((r - 200f64.sqrt()).abs() < 1e-9);
+        assert!((c[0].seconds.unwrap() - 240.0 / (r - 8.0)).abs() < 1e-9);
+        // Below AV1's lowest row: compared at its floor, 10 kbit/s.
+        assert_eq!(c[1].baseline_kbps, None);
+        assert!((c[1].seconds.unwrap() - 240.0 / 6.0).abs() < 1e-9);
+        // Above its highest: at least its top rate, and 20 kbit/s of frames never overtake it.
+        assert_eq!(c[2].baseline_kbps, Some(20.0));
+        assert_eq!(c[2].seconds, None);
+        // Frames at more than the baseline's whole rate never overtake.
+        assert!(c[3].baseline_kbps.unwrap() < 16.0);
+        assert_eq!(c[3].seconds, None);
     }
 }

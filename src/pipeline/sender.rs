@@ -304,10 +304,13 @@ impl Sender {
         info: &SourceInfo,
         model: FaceModel,
         train_frames: usize,
-        config: EncoderConfig,
+        mut config: EncoderConfig,
     ) -> Result<Self> {
         let mut tracker = Tracker::new(k, info, model)?;
         tracker.typical_in_window();
+        // A live sender's packets cross a link that loses some: bound how long a lost frame's
+        // novelty blocks can differ between the two ends.
+        config.refresh = true;
         Ok(Self {
             tracker,
             coder: None,

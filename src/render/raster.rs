@@ -50,6 +50,14 @@ pub fn rasterize(mesh: &MeshDraw, texture: &RgbaImage, background: &RgbaImage) -
         if min_x > max_x || min_y > max_y {
             continue;
         }
+        // A triangle drawn where its texture lies (the still background of the head region's
+        // grid) samples texel centres: the texel itself, without the filter's arithmetic.
+        let (tw, th) = texture.dimensions();
+        let still = (tw, th) == (w, h)
+            && (0..3).all(|i| {
+                (uv[i].x * w as f32 - 0.5 - p[i].x).abs() < 1e-3
+                    && (uv[i].y * h as f32 - 0.5 - p[i].y).abs() < 1e-3
+            });
         for y in min_y as u32..=max_y as u32 {
             for x in min_x as u32..=max_x as u32 {
                 let (fx, fy) = (x as f32, y as f32);
@@ -68,6 +76,10 @@ pub fn rasterize(mesh: &MeshDraw, texture: &RgbaImage, background: &RgbaImage) -
                 }
                 depth[k] = d;
                 coverage[k] = true;
+                if still {
+                    image.put_pixel(x, y, *texture.get_pixel(x, y));
+                    continue;
+                }
                 let u = uv[0] * b0 + uv[1] * b1 + uv[2] * b2;
                 image.put_pixel(x, y, image::Rgba(sample_bilinear(texture, u)));
             }
