@@ -119,8 +119,10 @@ fn texture_updates_help_on_the_sample_clip() {
 fn residuals_spend_the_rate_and_help_where_the_thesis_sends_nothing() {
     // The sample clip is calm: the thesis's thresholds find little active, and only the
     // active areas get eigen textures. Residuals need no basis.
-    let (file_on, on) = stream_8k();
+    // The area layer alone: the novelty blocks would spend what either leaves.
     let mut cfg = EncoderConfig::new(8.0);
+    cfg.novelty = false;
+    let (file_on, on) = &encoded(&cfg);
     cfg.residual = false;
     let (file_off, off) = encoded(&cfg);
     let kbps = |e: &encoder::Encoded| {
@@ -208,7 +210,9 @@ fn lost_and_damaged_packets_are_concealed_without_losing_frames() {
 
 #[test]
 fn damaged_streams_are_errors_or_concealed_never_panics() {
-    let (file, _) = stream_8k();
+    let (file, enc) = stream_8k();
+    // The packets carry novelty blocks, so the damage below reaches their fields too.
+    assert!(enc.report.novelty_blocks > 0.0, "{:?}", enc.report);
     let s = fcv::parse(file).unwrap();
     let dec = facecall::codec::decoder::Decoder::new(&s.setup, None).unwrap();
     // Every single-byte flip of a frame packet is caught by its checksum or its parser.
@@ -232,7 +236,7 @@ fn damaged_streams_are_errors_or_concealed_never_panics() {
         seed
     };
     let (mut ok, mut refused) = (0, 0);
-    for _ in 0..300 {
+    for _ in 0..1000 {
         let p = &s.frames[next() as usize % s.frames.len()];
         let mut bits = facecall::codec::packet::frame_bits(p).unwrap().to_vec();
         match next() % 3 {

@@ -185,7 +185,7 @@ impl Decoder {
             Some(grid) => {
                 let held = grid.hold(&self.held, &p.novelty);
                 let img = if p.novelty.uses_shown(&held) {
-                    let moved = self.moved(&scene)?;
+                    let moved = self.moved(&scene, Some(&grid.mask(&held)))?;
                     grid.composite(&synthesis, &moved, &p.novelty.blocks, &held)
                 } else {
                     grid.composite(&synthesis, &synthesis, &p.novelty.blocks, &held)
@@ -203,8 +203,9 @@ impl Decoder {
 
     /// The picture shown for the frame before, moved by the motion from its scene to `scene`
     /// (the grid's and the mesh's nodes): what a novelty block of `Base::Shown` predicts
-    /// from. Still where either frame has no face.
-    pub fn moved(&self, scene: &FaceScene) -> Result<RgbaImage> {
+    /// from. Still where either frame has no face. `within`: the pixels needed (the CPU
+    /// raster draws only those; the others are the last picture).
+    pub fn moved(&self, scene: &FaceScene, within: Option<&[bool]>) -> Result<RgbaImage> {
         if scene.positions.is_empty() || scene.positions.len() != self.last_positions.len() {
             return Ok(self.last.clone());
         }
@@ -215,13 +216,23 @@ impl Decoder {
             .map(|p| (p.truncate() + Vec2::splat(0.5)) / size)
             .collect();
         let last = Arc::new(self.last.clone());
-        self.render(&FaceScene {
+        let scene = FaceScene {
             positions: scene.positions.clone(),
             uvs: Arc::new(uvs),
             triangles: self.triangles.clone(),
             texture: last.clone(),
             background: last,
-        })
+        };
+        match (&self.renderer, within) {
+            (None, Some(m)) => Ok(crate::render::raster::rasterize_within(
+                &scene.draw(),
+                &scene.texture,
+                &scene.background,
+                Some(m),
+            )
+            .image),
+            _ => self.render(&scene),
+        }
     }
 
     /// Takes `img` as the picture shown for the newest frame, drawn from `scene` (what the

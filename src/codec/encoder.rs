@@ -590,14 +590,14 @@ impl FrameCoder {
         };
         let scene = rx.scene(k, &p)?;
         let synthesis = rx.render(&scene)?;
-        let moved = rx.moved(&scene)?;
+        let moved = rx.moved(&scene, None)?;
         let textured = p
             .face
             .as_ref()
             .is_some_and(|f| f.textures.iter().any(|t| t.is_some()));
         // What the textures do in the picture (not under blocks held over them), found below.
         // Every fourth frame: a render is a fifth of a frame's coding time.
-        let plain = (textured && self.predicted > 0.0 && self.coded % 4 == 0)
+        let plain = (textured && self.predicted > 0.0 && self.coded.is_multiple_of(4))
             .then(|| {
                 let mut plain = p.clone();
                 if let Some(f) = &mut plain.face {

@@ -61,6 +61,7 @@ pub struct Block {
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Grid {
     width: u32,
+    height: u32,
     cols: u32,
     rows: u32,
     even: [u32; 2],
@@ -75,6 +76,7 @@ impl Grid {
         let rows = even[1].div_ceil(BLOCK);
         let mut g = Grid {
             width,
+            height,
             cols,
             rows,
             even,
@@ -139,6 +141,19 @@ impl Grid {
             }
         }
         out
+    }
+
+    /// The pixels of the blocks `blocks` marks, as a row-major mask of the frame.
+    pub fn mask(&self, blocks: &[bool]) -> Vec<bool> {
+        let mut m = vec![false; (self.width * self.height) as usize];
+        for (b, _) in blocks.iter().enumerate().filter(|(_, on)| **on) {
+            let ([x0, y0], [w, bh]) = (self.origin(b as u32), self.size(b as u32));
+            for y in y0..y0 + bh {
+                let o = (y * self.width + x0) as usize;
+                m[o..o + w as usize].iter_mut().for_each(|v| *v = true);
+            }
+        }
+        m
     }
 
     /// The squared error of `img` against `frame` over every block, in the options' units.
@@ -244,10 +259,12 @@ impl Grid {
     }
 
     /// Every block's options for the rate control, from the camera's frame, this frame's
-    /// synthesis and the shown picture moved (`Base::Shown`): (bits, squared error removed
-    /// against the synthesis alone, the block), the first sending nothing (which keeps a block
-    /// `held` and leaves the others to the synthesis). `refresh`: the row whose blocks go back
-    /// to the synthesis and may not predict from the shown picture.
+    /// synthesis and the shown picture moved (`Base::Shown`):
+    /// (bits, squared error removed against the synthesis alone, the block), the first sending
+    /// nothing (which keeps a held block and leaves the others to the synthesis). A held block
+    /// may be refined against the shown picture or released, another kept from it; any block
+    /// may be sent against the synthesis or the shown picture. `refresh`: the row whose blocks
+    /// go back to the synthesis and may not predict from the shown picture.
     pub fn options(
         &self,
         frame: &[u8],

@@ -8,7 +8,19 @@ use super::{MeshDraw, Rendered};
 
 /// Draws `mesh` textured with `texture` over `background` (whose size is the output's).
 pub fn rasterize(mesh: &MeshDraw, texture: &RgbaImage, background: &RgbaImage) -> Rendered {
+    rasterize_within(mesh, texture, background, None)
+}
+
+/// `rasterize`, drawing only the pixels `within` marks (a row-major mask of the output; the
+/// others keep the background): what a caller that reads a few blocks of the picture pays.
+pub fn rasterize_within(
+    mesh: &MeshDraw,
+    texture: &RgbaImage,
+    background: &RgbaImage,
+    within: Option<&[bool]>,
+) -> Rendered {
     let (w, h) = background.dimensions();
+    let within = within.filter(|m| m.len() == (w * h) as usize);
     let mut image = background.clone();
     let mut depth = vec![f32::INFINITY; (w * h) as usize];
     let mut coverage = vec![false; (w * h) as usize];
@@ -60,6 +72,9 @@ pub fn rasterize(mesh: &MeshDraw, texture: &RgbaImage, background: &RgbaImage) -
             });
         for y in min_y as u32..=max_y as u32 {
             for x in min_x as u32..=max_x as u32 {
+                if within.is_some_and(|m| !m[(y * w + x) as usize]) {
+                    continue;
+                }
                 let (fx, fy) = (x as f32, y as f32);
                 let e = |a: usize, b: usize| {
                     ((p[b].x - p[a].x) * (fy - p[a].y) - (fx - p[a].x) * (p[b].y - p[a].y)) / area
