@@ -4,12 +4,13 @@
 //! again. The error is in one unit everywhere (squared 8-bit levels of the eq. 5.6 vector,
 //! weighted to the frame's pixels it covers), so areas and blocks compete on one scale.
 
-/// `options[u]`: unit u's (bits, error removed), the first sending nothing (0, 0); `chosen[u]`:
+/// `options[u]`: unit u's (bits, error removed, what it sends), the first sending nothing
+/// (0, 0, _); `chosen[u]`:
 /// the option taken, updated. Only units `eligible` admits change, and only by a ratio of at
 /// least `floor` error a bit. Returns the bits left and the lowest ratio taken (infinite if
 /// nothing was).
-pub fn greedy(
-    options: &[Vec<(f64, f64)>],
+pub fn greedy<T>(
+    options: &[Vec<(f64, f64, T)>],
     chosen: &mut [usize],
     mut left: f64,
     eligible: impl Fn(usize) -> bool,
@@ -19,8 +20,8 @@ pub fn greedy(
     loop {
         let mut best: Option<(f64, usize, usize)> = None;
         for (u, opts) in options.iter().enumerate().filter(|(u, _)| eligible(*u)) {
-            let (c0, g0) = opts[chosen[u]];
-            for (o, &(c, g)) in opts.iter().enumerate() {
+            let (c0, g0) = (opts[chosen[u]].0, opts[chosen[u]].1);
+            for (o, &(c, g, _)) in opts.iter().enumerate() {
                 let (dc, dg) = (c - c0, g - g0);
                 if dc > left || dg <= 0.0 {
                     continue;
@@ -49,8 +50,8 @@ mod tests {
     fn the_best_error_per_bit_goes_first_within_the_bits_and_the_floor() {
         // Unit 0: 10 bits remove 100, 20 remove 120. Unit 1: 10 bits remove 50.
         let options = vec![
-            vec![(0.0, 0.0), (10.0, 100.0), (20.0, 120.0)],
-            vec![(0.0, 0.0), (10.0, 50.0)],
+            vec![(0.0, 0.0, ()), (10.0, 100.0, ()), (20.0, 120.0, ())],
+            vec![(0.0, 0.0, ()), (10.0, 50.0, ())],
         ];
         let mut chosen = vec![0, 0];
         let (left, lowest) = greedy(&options, &mut chosen, 20.0, |_| true, 0.0);

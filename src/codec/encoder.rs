@@ -369,7 +369,6 @@ pub fn prepare(an: &Analysis, cfg: &EncoderConfig) -> Result<FrameCoder> {
         floor: 0.0,
         coded: 0,
         texture_gain: 1.0,
-        predicted: 0.0,
         held_ema: 0.0,
         sent_ema: 0.0,
         last_ms: Default::default(),
@@ -422,8 +421,6 @@ pub struct FrameCoder {
     /// reckoned (in their texture, before the blend spreads and the mesh moves them): their
     /// gains count at this share against the novelty blocks' (a running mean).
     texture_gain: f64,
-    /// This frame's textures' reckoned gain.
-    predicted: f64,
     /// Running means of the novelty blocks held and sent a frame.
     held_ema: f64,
     sent_ema: f64,
@@ -488,7 +485,7 @@ impl FrameCoder {
                 seq,
                 ..Default::default()
             };
-            let bytes = self.add_novelty(k, rgba, p)?;
+            let (bytes, _) = self.add_novelty(k, rgba, p, 0.0)?;
             self.credit -= 8.0 * (bytes.len() + 1) as f64;
             return Ok(bytes);
         };
@@ -556,7 +553,6 @@ impl FrameCoder {
             self.texture_gain,
             &mut self.report,
         );
-        self.predicted = predicted;
         let p = FrameParams {
             seq,
             face: Some(FaceParams {
@@ -566,8 +562,8 @@ impl FrameCoder {
             }),
             novelty: Default::default(),
         };
-        let textured = 8.0 * (p.write(&self.layout)?.len() + 1) as f64;
-        let bytes = self.add_novelty(k, rgba, p)?;
+        let (bytes, plain_len) = self.add_novelty(k, rgba, p, predicted)?;
+        let textured = 8.0 * (plain_len + 1) as f64;
         // One byte of container length a packet (they are under 128 bytes at these rates).
         let spent = 8.0 * (bytes.len() + 1) as f64;
         self.credit -= spent;
@@ -580,13 +576,21 @@ impl FrameCoder {
         Ok(bytes)
     }
 
-    /// Frame `p` with the novelty blocks the bits left buy, as its packet; the receiver's
-    /// copy shows it.
-    fn add_novelty(&mut self, k: &dyn Kernels, rgba: &[u8], mut p: FrameParams) -> Result<Vec<u8>> {
+    /// Frame `p` with the novelty blocks the bits left buy, as its packet, and the packet's
+    /// length without them; the receiver's copy shows it. `predicted`: the gain its area
+    /// textures reckoned.
+    fn add_novelty(
+        &mut self,
+        k: &dyn Kernels,
+        rgba: &[u8],
+        mut p: FrameParams,
+        predicted: f64,
+    ) -> Result<(Vec<u8>, usize)> {
         let bytes = p.write(&self.layout)?;
+        let plain_len = bytes.len();
         self.coded += 1;
         let (Some(rx), Some(grid)) = (&mut self.receiver, &self.layout.novelty) else {
-            return Ok(bytes);
+            return Ok((bytes, plain_len));
         };
         let scene = rx.scene(k, &p)?;
         let synthesis = rx.render(&scene)?;
@@ -597,7 +601,7 @@ impl FrameCoder {
             .is_some_and(|f| f.textures.iter().any(|t| t.is_some()));
         // What the textures do in the picture (not under blocks held over them), found below.
         // Every fourth frame: a render is a fifth of a frame's coding time.
-        let plain = (textured && self.predicted > 0.0 && self.coded.is_multiple_of(4))
+        let plain = (textured && predicted > 0.0 && self.coded.is_multiple_of(4))
             .then(|| {
                 let mut plain = p.clone();
                 if let Some(f) = &mut plain.face {
@@ -640,12 +644,12 @@ impl FrameCoder {
         if let Some(plain) = plain {
             let without = grid.composite(&plain, &moved, &p.novelty.blocks, &held);
             let removed = grid.error(rgba, without.as_raw()) - grid.error(rgba, img.as_raw());
-            let share = (removed / self.predicted).clamp(0.02, 1.5);
+            let share = (removed / predicted).clamp(0.02, 1.5);
             self.texture_gain = 0.8 * self.texture_gain + 0.2 * share;
         }
         rx.set_held(held);
         rx.show(img, scene, false);
-        Ok(bytes)
+        Ok((bytes, plain_len))
     }
 
     /// The report over the packets coded.
@@ -762,14 +766,10 @@ fn choose_textures(
             }
         }
     }
-    let costs: Vec<Vec<(f64, f64)>> = options
-        .iter()
-        .map(|o| o.iter().map(|&(c, g, _)| (c, g)).collect())
-        .collect();
     let mut chosen = vec![0usize; na];
-    let (left, _) = allocate::greedy(&costs, &mut chosen, room, |a| active[a], floor);
+    let (left, _) = allocate::greedy(&options, &mut chosen, room, |a| active[a], floor);
     if cfg.fill {
-        allocate::greedy(&costs, &mut chosen, left, |_| true, floor);
+        allocate::greedy(&options, &mut chosen, left, |_| true, floor);
     }
     let predicted = chosen
         .iter()

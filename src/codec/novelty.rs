@@ -456,13 +456,9 @@ impl Novelty {
 type Options = [Vec<(f64, f64, Option<Block>)>];
 
 fn allocate(options: &Options, room: f64) -> (Vec<usize>, f64) {
-    let costs: Vec<Vec<(f64, f64)>> = options
-        .iter()
-        .map(|o| o.iter().map(|&(c, g, _)| (c, g)).collect())
-        .collect();
     let mut chosen = vec![0usize; options.len()];
     // One bit of the count is there with no block.
-    let (_, lowest) = super::allocate::greedy(&costs, &mut chosen, room - 1.0, |_| true, 0.0);
+    let (_, lowest) = super::allocate::greedy(options, &mut chosen, room - 1.0, |_| true, 0.0);
     (chosen, lowest)
 }
 

@@ -84,6 +84,18 @@ pub fn quantize_vertex(v: f32) -> f32 {
     (v / VERTEX_STEP).round().clamp(-32768.0, 32767.0) * VERTEX_STEP
 }
 
+/// A flag byte a newer setup ends with (false where an older one ends before it).
+fn trailing_flag(r: &mut Reader, name: &str) -> Result<bool> {
+    if r.remaining() == 0 {
+        return Ok(false);
+    }
+    match r.u8()? {
+        0 => Ok(false),
+        1 => Ok(true),
+        v => bail!("setup: {name} flag {v}"),
+    }
+}
+
 impl Setup {
     pub fn fps(&self) -> f64 {
         self.fps_num as f64 / self.fps_den.max(1) as f64
@@ -354,24 +366,9 @@ impl Setup {
         if !(blend.spread.is_finite() && (0.0..=64.0).contains(&blend.spread)) {
             bail!("setup: a blend spread of {} texels", blend.spread);
         }
-        // Streams from before residuals ended here.
-        let residual = match r.remaining() {
-            0 => false,
-            _ => match r.u8()? {
-                0 => false,
-                1 => true,
-                v => bail!("setup: residual flag {v}"),
-            },
-        };
-        // And before the novelty layer, here.
-        let novelty = match r.remaining() {
-            0 => false,
-            _ => match r.u8()? {
-                0 => false,
-                1 => true,
-                v => bail!("setup: novelty flag {v}"),
-            },
-        };
+        // Streams from before residuals ended here, and from before the novelty layer after.
+        let residual = trailing_flag(&mut r, "residual")?;
+        let novelty = trailing_flag(&mut r, "novelty")?;
         if r.remaining() != 0 {
             bail!("setup: {} bytes past its end", r.remaining());
         }

@@ -55,9 +55,9 @@ fn decode_scored(
     stream: &fcv::Stream,
     original: &Path,
     masks: &[Option<Vec<bool>>],
+    boundary: &[u32],
 ) -> Result<(Quality, DecodeStats)> {
-    let boundary = crate::codec::decoder::Decoder::new(&stream.setup, None)?.warp_boundary();
-    let mut scorer = Scorer::new(original, masks)?.with_boundary(boundary);
+    let mut scorer = Scorer::new(original, masks)?.with_boundary(boundary.to_vec());
     let stats = decode_stream(k, renderer, stream, &mut |img: RgbaImage| {
         scorer.push(img.as_raw())
     })?;
@@ -111,7 +111,8 @@ pub fn run(
         }
         modes.push((opts.coder.textures, "facecall"));
         let mut total_bytes = 0u64;
-        // Where facecall's warp ends: the baselines' pictures are measured there too.
+        // Where facecall's warp ends (the configured coder's, the last mode): the baselines'
+        // pictures are measured there too.
         let mut boundary = Vec::new();
         for &(mode, name) in &modes {
             let cfg = EncoderConfig {
@@ -126,7 +127,8 @@ pub fn run(
             let setup_bytes = fcv::record_len(&enc.setup) + 4;
             let frame_bytes: usize = enc.frames.iter().map(|f| fcv::record_len(f)).sum();
             let stream = fcv::parse(&file)?;
-            let (q, _) = decode_scored(k, renderer.clone(), &stream, &clip, &masks)?;
+            boundary = crate::codec::decoder::Decoder::new(&enc.setup, None)?.warp_boundary();
+            let (q, _) = decode_scored(k, renderer.clone(), &stream, &clip, &masks, &boundary)?;
             let row = Row {
                 codec: name.to_string(),
                 target_kbps: rate,
@@ -151,14 +153,14 @@ pub fn run(
             emit(row, &mut rows);
             if mode == opts.coder.textures {
                 total_bytes = file.len() as u64;
-                boundary = crate::codec::decoder::Decoder::new(&enc.setup, None)?.warp_boundary();
                 if let Some(p) = opts.loss {
                     let lossy = fcv::Stream {
                         setup: stream.setup.clone(),
                         frames: drop_packets(&stream.frames, p, 1),
                         trailing: 0,
                     };
-                    let (q, st) = decode_scored(k, renderer.clone(), &lossy, &clip, &masks)?;
+                    let (q, st) =
+                        decode_scored(k, renderer.clone(), &lossy, &clip, &masks, &boundary)?;
                     eprintln!(
                         "bench-codec: {:.0} % of frame packets dropped: {} frames concealed of {}",
                         p * 100.0,
