@@ -10,8 +10,24 @@ use super::common::{has_display, input_or_sample, Backend, CoderArgs, ModelSpec}
 
 #[derive(Args)]
 pub struct CallArgs {
-    /// The listener's CODE@HOST:PORT (omit with --listen).
+    /// The listener's CODE@HOST:PORT (omit with --listen, or with --relay).
     target: Option<String>,
+    /// A room call through this relay (`facecall relay`), HOST:PORT: with --create or
+    /// --join CODE. Two to four people, each behind any NAT.
+    #[arg(long, conflicts_with_all = ["target", "listen"])]
+    relay: Option<String>,
+    /// Make a room on the relay and print {"room": "CODE"} first: give the others the code.
+    #[arg(long, requires = "relay", conflicts_with = "join")]
+    create: bool,
+    /// Join the room of this code on the relay.
+    #[arg(long, requires = "relay")]
+    join: Option<String>,
+    /// Your name, as the others see it (default: the user's login name).
+    #[arg(long)]
+    name: Option<String>,
+    /// Record each other participant's face and voice to DIR/<id>.y4m and DIR/<id>.wav.
+    #[arg(long)]
+    record_dir: Option<PathBuf>,
     /// Wait for a caller on [ADDR:]PORT (port 0: any free port).
     #[arg(long, conflicts_with = "target")]
     listen: Option<String>,
@@ -162,6 +178,17 @@ impl CallArgs {
             other => other.resolve(&facecall::gpu::cpu::CpuKernels, &input, "call")?,
         };
         let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        if let Some(relay) = &a.relay {
+            return room_call(
+                relay,
+                a.create,
+                a.join.as_deref(),
+                a.name.clone(),
+                a.record_dir.clone(),
+                &side,
+                stop,
+            );
+        }
         let rt = tokio::runtime::Builder::new_multi_thread()
             .worker_threads(2)
             .enable_all()
@@ -234,4 +261,76 @@ impl CallArgs {
             code => Err(super::Exit(code).into()),
         }
     }
+}
+
+/// A headless call in a room on a relay: the first stdout line gives the room's code
+/// (with --create), the last the report.
+fn room_call(
+    relay: &str,
+    create: bool,
+    join: Option<&str>,
+    name: Option<String>,
+    record_dir: Option<PathBuf>,
+    side: &Side,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+) -> anyhow::Result<()> {
+    use facecall::net::room::{call, link::RoomLink, RoomCode};
+    use std::net::ToSocketAddrs;
+    let addr = relay
+        .to_socket_addrs()
+        .map_err(|e| anyhow::anyhow!("call: --relay {relay}: {e}"))?
+        .next()
+        .ok_or_else(|| anyhow::anyhow!("call: --relay {relay}: no address"))?;
+    let code = match (create, join) {
+        (true, _) => RoomCode::generate()?,
+        (false, Some(c)) => {
+            RoomCode::parse(c).map_err(|e| anyhow::anyhow!("call: --join {c}: {e}"))?
+        }
+        (false, None) => anyhow::bail!("call: with --relay, give --create or --join CODE"),
+    };
+    let name = name
+        .or_else(|| std::env::var("USER").ok())
+        .unwrap_or_else(|| "someone".into());
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?;
+    let report = rt.block_on(async {
+        let s2 = stop.clone();
+        tokio::spawn(async move {
+            if tokio::signal::ctrl_c().await.is_ok() {
+                eprintln!("call: leaving the room");
+                s2.store(true, std::sync::atomic::Ordering::Relaxed);
+            }
+        });
+        let link = RoomLink::join(addr, &code, std::time::Instant::now()).await?;
+        if create {
+            println!("{}", serde_json::json!({"room": code.to_string()}));
+            eprintln!("call: room made on {addr}. Give the others: facecall call --relay {relay} --join {code}");
+        } else {
+            eprintln!("call: joined the room on {addr}");
+        }
+        let wait = (!create).then_some(call::JOIN_WAIT);
+        let mut r = call::run(link, side, name, record_dir, wait, stop).await?;
+        r.room = code.room();
+        anyhow::Ok(r)
+    })?;
+    for p in &report.peers {
+        eprintln!(
+            "call: {} ({}): received {} frames ({} concealed), {} voice frames ({} concealed), {:.2} kbit/s",
+            p.name.as_deref().unwrap_or("?"),
+            p.id,
+            p.received_frames,
+            p.concealed_frames,
+            p.audio_received_frames,
+            p.audio_concealed_frames,
+            p.kbps_wire
+        );
+    }
+    println!("{}", report.json_line());
+    if report.ended == "nobody" {
+        eprintln!("call: no one is in that room (is the code right?)");
+        return Err(super::Exit(3).into());
+    }
+    Ok(())
 }

@@ -13,6 +13,7 @@ mod encode;
 mod enroll;
 mod eval;
 mod info;
+mod relay;
 mod score;
 mod synth;
 mod voice;
@@ -65,6 +66,9 @@ enum Command {
     /// facecall against H.264 and AV1 (ffmpeg) at the same total bytes: PSNR-Y, SSIM-Y and
     /// the thesis's SNR over the face and the whole frame.
     BenchCodec(bench_codec::BenchCodecArgs),
+    /// A Media over QUIC relay (moq-relay, in this process) for room calls: prints
+    /// {"relay": "ADDR:PORT"} first. `--cluster-root` joins another relay's cluster.
+    Relay(relay::RelayArgs),
     /// Print the GPU adapter in use, its backend and limits, and the kernel routing.
     Info(info::InfoArgs),
     /// Score `analyze` output against reference landmarks, or compare two runs.
@@ -96,6 +100,7 @@ impl Cli {
             Command::Preview(a) => a.run(facecall::ui::Start::Preview),
             Command::Compare(a) => a.run(),
             Command::BenchCodec(a) => a.run(),
+            Command::Relay(a) => a.run(),
             Command::Info(a) => a.run(),
             Command::Score(a) => a.run(),
             Command::Eval(a) => a.run(),

@@ -74,7 +74,7 @@ impl Side {
 }
 
 /// Drops what it is shown (a side that only sends).
-struct Nowhere;
+pub(super) struct Nowhere;
 
 impl Screen for Nowhere {
     fn show(&mut self, _: &RgbaImage, _: Shown) -> Result<()> {
@@ -82,7 +82,7 @@ impl Screen for Nowhere {
     }
 }
 
-fn io(side: &Side) -> Result<(CallIo, CallOptions)> {
+pub(super) fn io(side: &Side) -> Result<(CallIo, CallOptions)> {
     let media = if side.input.to_ascii_lowercase().ends_with(".fcv") {
         let stream = crate::codec::fcv::read_file(Path::new(&side.input))?;
         let fps = Setup::from_bytes(&open_setup(&stream.setup)?)?.fps();

@@ -89,6 +89,14 @@ impl JitterBuffer {
         self.next
     }
 
+    /// Plays from `seq` on, when nothing came before: a late joiner's first frame is a
+    /// frame well into the sender's stream, not a loss of all the frames before it.
+    pub fn start_at(&mut self, seq: u64) {
+        if self.frames.is_empty() && self.stats.played + self.stats.lost == 0 {
+            self.next = seq;
+        }
+    }
+
     pub fn delay_us(&self) -> u64 {
         self.delay as u64
     }

@@ -15,6 +15,7 @@ pub mod pairing;
 pub mod rate;
 pub mod receiver;
 pub mod report;
+pub mod room;
 pub mod sender;
 pub mod socket;
 pub mod voice_link;

@@ -22,8 +22,8 @@ pub const MAX_FAILURES: u32 = 32;
 
 #[derive(Debug, Error, PartialEq, Eq)]
 pub enum CodeError {
-    #[error("a pairing code has 20 letters and digits (in groups of four), this one has {0}")]
-    Length(usize),
+    #[error("the code has {want} letters and digits (in groups), this one has {got}")]
+    Length { want: usize, got: usize },
     #[error("'{0}' cannot be part of a pairing code")]
     Character(char),
     #[error("the pairing code does not check out: a character is mistyped")]
@@ -51,7 +51,7 @@ pub fn fingerprint(cert_der: &[u8]) -> [u8; 8] {
     f
 }
 
-fn check_nibble(bytes: &[u8; 12]) -> u8 {
+fn check_nibble(bytes: &[u8]) -> u8 {
     digest::digest(&digest::SHA256, bytes).as_ref()[0] >> 4
 }
 
@@ -71,33 +71,7 @@ impl PairingCode {
     }
 
     pub fn parse(s: &str) -> Result<Self, CodeError> {
-        let mut vals = Vec::with_capacity(20);
-        for c in s.trim().chars() {
-            if c == '-' || c == ' ' {
-                continue;
-            }
-            let u = match c.to_ascii_uppercase() {
-                'O' => '0',
-                'I' | 'L' => '1',
-                u => u,
-            };
-            let v = ALPHABET
-                .iter()
-                .position(|&a| a as char == u)
-                .ok_or(CodeError::Character(c))?;
-            vals.push(v as u128);
-        }
-        if vals.len() != 20 {
-            return Err(CodeError::Length(vals.len()));
-        }
-        let n = vals.iter().fold(0u128, |acc, &v| (acc << 5) | v);
-        let mut b = [0u8; 12];
-        for (i, byte) in b.iter_mut().enumerate() {
-            *byte = (n >> (4 + 8 * (11 - i))) as u8;
-        }
-        if (n & 15) as u8 != check_nibble(&b) {
-            return Err(CodeError::Check);
-        }
+        let b = from_code(s, 12)?;
         let mut code = Self {
             fingerprint: [0; 8],
             secret: [0; 4],
@@ -125,18 +99,67 @@ impl PairingCode {
 
 impl fmt::Display for PairingCode {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        let b = self.bytes();
-        let n = b.iter().fold(0u128, |acc, &v| (acc << 8) | v as u128);
-        let n = (n << 4) | check_nibble(&b) as u128;
-        for i in 0..20 {
-            if i > 0 && i % 4 == 0 {
-                f.write_str("-")?;
-            }
-            let v = (n >> (5 * (19 - i))) & 31;
-            write!(f, "{}", ALPHABET[v as usize] as char)?;
-        }
-        Ok(())
+        f.write_str(&to_code(&self.bytes(), 4))
     }
+}
+
+/// Base-32 characters that hold `n` bytes and the 4-bit check.
+fn code_chars(n: usize) -> usize {
+    (8 * n + 4).div_ceil(5)
+}
+
+/// `bytes` (15 at most) and a 4-bit check of them as Crockford base-32, in groups of `group`.
+pub(crate) fn to_code(bytes: &[u8], group: usize) -> String {
+    debug_assert!(bytes.len() <= 15);
+    let chars = code_chars(bytes.len());
+    let pad = 5 * chars - (8 * bytes.len() + 4);
+    let n = bytes.iter().fold(0u128, |acc, &v| (acc << 8) | v as u128);
+    let n = ((n << 4) | check_nibble(bytes) as u128) << pad;
+    let mut out = String::with_capacity(chars + chars / group);
+    for i in 0..chars {
+        if i > 0 && i % group == 0 {
+            out.push('-');
+        }
+        out.push(ALPHABET[((n >> (5 * (chars - 1 - i))) & 31) as usize] as char);
+    }
+    out
+}
+
+/// The `n` bytes a code from [`to_code`] holds; dashes and spaces are ignored, and the
+/// letters a reader confuses with digits read as those digits.
+pub(crate) fn from_code(s: &str, n: usize) -> Result<Vec<u8>, CodeError> {
+    let chars = code_chars(n);
+    let pad = 5 * chars - (8 * n + 4);
+    let mut vals = Vec::with_capacity(chars);
+    for c in s.trim().chars() {
+        if c == '-' || c == ' ' {
+            continue;
+        }
+        let u = match c.to_ascii_uppercase() {
+            'O' => '0',
+            'I' | 'L' => '1',
+            u => u,
+        };
+        let v = ALPHABET
+            .iter()
+            .position(|&a| a as char == u)
+            .ok_or(CodeError::Character(c))?;
+        vals.push(v as u128);
+    }
+    if vals.len() != chars {
+        return Err(CodeError::Length {
+            want: chars,
+            got: vals.len(),
+        });
+    }
+    let n_all = vals.iter().fold(0u128, |acc, &v| (acc << 5) | v) >> pad;
+    let b: Vec<u8> = (0..n)
+        .map(|i| (n_all >> (4 + 8 * (n - 1 - i))) as u8)
+        .collect();
+    if (n_all & 15) as u8 != check_nibble(&b) {
+        return Err(CodeError::Check);
+    }
+    Ok(b)
 }
 
 /// Round trips one side waits for the other's pairing message once QUIC is up. QUIC resends
@@ -246,7 +269,10 @@ mod tests {
             }
         }
         assert!(caught >= 15, "{caught} of 20 typos caught");
-        assert_eq!(PairingCode::parse("7KQ2-M9XD"), Err(CodeError::Length(8)));
+        assert_eq!(
+            PairingCode::parse("7KQ2-M9XD"),
+            Err(CodeError::Length { want: 20, got: 8 })
+        );
         assert_eq!(
             PairingCode::parse("7KQ2-M9XD-4TFA-0C3J-R8WU"),
             Err(CodeError::Character('U'))
