@@ -77,10 +77,11 @@ fn three_people_through_a_relay_see_and_hear_each_other_and_the_relay_sees_only_
         let (_tap, mut tapped) = eavesdrop(relay.addr, &code.room(), Instant::now())
             .await
             .unwrap();
-        let names = ["Zebediah", "Yolanda", "Xavier"];
-        let runs = names.map(|n| {
+        // Xavier leaves halfway: the two others rekey, and he cannot follow.
+        let names = [("Zebediah", 56), ("Yolanda", 56), ("Xavier", 24)];
+        let runs = names.map(|(n, frames)| {
             let (code, dir) = (code.clone(), dir.join(n));
-            tokio::spawn(async move { person(relay.addr, &code, n, dir, 40).await })
+            tokio::spawn(async move { person(relay.addr, &code, n, dir, frames).await })
         });
         let mut reports = Vec::new();
         for r in runs {
@@ -107,9 +108,14 @@ fn three_people_through_a_relay_see_and_hear_each_other_and_the_relay_sees_only_
         assert_eq!(r.unverified, 0);
         for p in &r.peers {
             let sender = reports.iter().find(|s| s.id == p.id).unwrap();
+            if name == "Xavier" {
+                // He left: the others' frames after their rekey do not open for him.
+                assert!(p.damaged >= 1, "Xavier opened everything after he left");
+                continue;
+            }
             let shown = p.received_frames as f64;
             assert!(
-                shown >= 0.98 * sender.sent_frames as f64 && sender.sent_frames >= 20,
+                shown >= 0.98 * sender.sent_frames as f64 && sender.sent_frames >= 12,
                 "{} saw {} of {}'s {} frames",
                 r.id,
                 p.received_frames,
@@ -135,27 +141,41 @@ fn three_people_through_a_relay_see_and_hear_each_other_and_the_relay_sees_only_
             );
         }
     }
-    // Every object the relay forwarded: sealed, each opening only with the code's keys, and
-    // no 12 bytes of any plaintext (the names, the setups, the frames, the voice) in the clear.
+    // Every object the relay forwarded: sealed, and no 12 bytes of any plaintext (the names,
+    // the setups, the frames, the voice) in the clear. The room code opens everything until
+    // Xavier left; after, the two who stayed seal their media with keys only they have.
     assert!(
         overheard.len() > 100,
         "overheard {} objects",
         overheard.len()
     );
+    let xavier = &reports[2].id;
     let mut openers: std::collections::HashMap<u32, Opener> = Default::default();
     let mut tracks = std::collections::HashSet::new();
-    let mut marker_seen = false;
+    let (mut marker_seen, mut closed_after) = (false, 0);
     for (peer, track, raw) in &overheard {
-        let o = openers
-            .entry(*peer)
-            .or_insert_with(|| Opener::new(&code.media_secret(), *peer));
-        let plain = o.open(*track, raw).unwrap();
-        tracks.insert(*track);
-        marker_seen |= plain.windows(8).any(|w| w == b"Zebediah");
         assert!(
             !raw.windows(8).any(|w| w == b"Zebediah"),
             "a name in the clear"
         );
+        let wrong = RoomCode::generate().unwrap();
+        assert!(Opener::new(&wrong.media_secret(), *peer)
+            .open(*track, raw)
+            .is_err());
+        let o = openers
+            .entry(*peer)
+            .or_insert_with(|| Opener::new(&code.media_secret(), *peer));
+        let plain = match o.open(*track, raw) {
+            Ok(p) => p,
+            Err(e) => {
+                assert_ne!(*track, Track::Control, "{e}");
+                assert_ne!(&format!("{peer:08x}"), xavier, "{e}");
+                closed_after += 1;
+                continue;
+            }
+        };
+        tracks.insert(*track);
+        marker_seen |= plain.windows(8).any(|w| w == b"Zebediah");
         if plain.len() >= 12 {
             let mut windows: std::collections::HashSet<&[u8]> = plain.windows(12).collect();
             windows.retain(|w| w.iter().any(|&b| b != w[0]));
@@ -165,13 +185,14 @@ fn three_people_through_a_relay_see_and_hear_each_other_and_the_relay_sees_only_
                 track.name()
             );
         }
-        let wrong = RoomCode::generate().unwrap();
-        assert!(Opener::new(&wrong.media_secret(), *peer)
-            .open(*track, raw)
-            .is_err());
     }
     assert!(marker_seen, "the hello was never overheard");
     assert_eq!(tracks.len(), 4, "{tracks:?}");
+    assert!(reports[0].key_epoch >= 1 && reports[1].key_epoch >= 1);
+    assert!(
+        closed_after >= 20,
+        "{closed_after} objects closed to the room code after the rekey"
+    );
 }
 
 #[test]

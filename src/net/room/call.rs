@@ -17,7 +17,7 @@ use tokio::sync::mpsc;
 
 use super::link::{participant_name, RoomLink};
 use super::seal::Track;
-use super::state::{RoomEvent, RoomState};
+use super::state::{KeyUpdate, RoomEvent, RoomState};
 use crate::audio::io::{Silent, SpeechRecorder, VoiceSink};
 use crate::net::headless::Side;
 use crate::net::receiver::{
@@ -54,6 +54,8 @@ pub struct RoomReport {
     pub seconds: f64,
     pub sent_frames: u64,
     pub audio_sent_frames: u64,
+    /// Our media key epoch at the end (one more for each rekeying after someone left).
+    pub key_epoch: u16,
     pub training_frames: u64,
     pub setup_bytes_sent: u64,
     /// Sealed media bytes we published, kbit/s over our media time; and the whole
@@ -134,6 +136,7 @@ pub async fn run(
     };
     let mut voice_source = io.voice_source;
     let mut st = RoomState::new(
+        link.me,
         name,
         pace_us,
         voice_source.is_some().then_some(side.audio_kbps),
@@ -273,6 +276,15 @@ pub async fn run(
             }
         }
         go.store(st.setup_sent(), Ordering::Relaxed);
+        while let Some(k) = st.poll_keys() {
+            match k {
+                KeyUpdate::Ours { epoch, key } => {
+                    tracing::info!("room: our media keys move to epoch {epoch}");
+                    link.rekey(epoch, &key)?;
+                }
+                KeyUpdate::Theirs { peer, epoch, key } => link.add_peer_key(peer, epoch, &key),
+            }
+        }
         while let Some((track, payload)) = st.poll_publish() {
             if let Err(e) = link.publish(track, &payload) {
                 tracing::warn!("room: publishing {}: {e:#}", track.name());
@@ -310,6 +322,7 @@ pub async fn run(
         seconds: started.elapsed().as_secs_f64(),
         sent_frames: st.sent_frames(),
         audio_sent_frames: st.voice_out().map_or(0, |v| v.sent()),
+        key_epoch: st.epoch(),
         training_frames: send_counters.training.load(Ordering::Relaxed),
         setup_bytes_sent: link.sent_bytes[Track::Setup as usize],
         rtt_ms: rtt.map_or(0.0, |r| r.as_secs_f64() * 1e3),

@@ -6,6 +6,7 @@
 
 use std::collections::HashMap;
 use std::net::SocketAddr;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Context, Result};
@@ -19,6 +20,10 @@ use super::state::RoomEvent;
 /// An opened event with its arrival time (µs on the call's clock).
 pub type Arrival = (RoomEvent, u64);
 
+/// Each other participant's opener, shared by its four tracks' readers and by the call,
+/// which gives it the participant's new keys.
+type Openers = Arc<Mutex<HashMap<u32, Arc<Mutex<Opener>>>>>;
+
 pub struct RoomLink {
     pub me: u32,
     /// The clock the events' arrival times count from (joining the room).
@@ -29,7 +34,11 @@ pub struct RoomLink {
     _origin: moq_net::origin::Producer,
     _broadcast: moq_net::broadcast::Producer,
     tracks: Vec<moq_net::track::Producer>,
-    sealer: Sealer,
+    /// The control track stays on the room code's keys (a joiner must read it first); the
+    /// media tracks move to each new epoch's.
+    control: Sealer,
+    media: Sealer,
+    openers: Openers,
     pub events: mpsc::Receiver<Arrival>,
     watcher: tokio::task::JoinHandle<()>,
     /// Sealed bytes and objects published per track.
@@ -108,11 +117,12 @@ impl RoomLink {
         .with_context(|| format!("relay {relay}"))?;
 
         let (tx, events) = mpsc::channel(1024);
+        let openers: Openers = Default::default();
         let watcher = tokio::spawn(watch(
             consumer,
             announced,
             me,
-            Some(secret.to_vec()),
+            Some((secret.to_vec(), openers.clone())),
             tx,
             epoch,
         ));
@@ -125,7 +135,9 @@ impl RoomLink {
             _origin: origin,
             _broadcast: broadcast,
             tracks,
-            sealer: Sealer::new(&secret, me, 0)?,
+            control: Sealer::new(&secret, me, 0)?,
+            media: Sealer::new(&secret, me, 0)?,
+            openers,
             events,
             watcher,
             sent_bytes: [0; 4],
@@ -135,7 +147,11 @@ impl RoomLink {
 
     /// Seals `payload` and publishes it as a group of its own on `track`.
     pub fn publish(&mut self, track: Track, payload: &[u8]) -> Result<()> {
-        let sealed = self.sealer.seal(track, payload)?;
+        let sealer = match track {
+            Track::Control => &mut self.control,
+            _ => &mut self.media,
+        };
+        let sealed = sealer.seal(track, payload)?;
         self.sent_bytes[track as usize] += sealed.len() as u64;
         self.sent_objects[track as usize] += 1;
         let t = &mut self.tracks[track as usize];
@@ -144,6 +160,23 @@ impl RoomLink {
             .map_err(moq("publishing"))?;
         g.finish().map_err(moq("publishing"))?;
         Ok(())
+    }
+
+    /// Seals our media with `key` from now on (a new epoch, after someone left).
+    pub fn rekey(&mut self, epoch: u16, key: &[u8; 32]) -> Result<()> {
+        self.media = Sealer::new(key, self.me, epoch)?;
+        Ok(())
+    }
+
+    /// Opens `peer`'s objects of `epoch` with `key` from now on.
+    pub fn add_peer_key(&self, peer: u32, epoch: u16, key: &[u8; 32]) {
+        if let Ok(map) = self.openers.lock() {
+            if let Some(o) = map.get(&peer) {
+                if let Ok(mut o) = o.lock() {
+                    o.add_epoch(epoch, key);
+                }
+            }
+        }
     }
 
     /// The connection's own figures: (RTT, bytes sent, bytes received) where known.
@@ -178,7 +211,7 @@ async fn watch(
     consumer: moq_net::origin::Consumer,
     mut announced: moq_net::announce::Consumer,
     me: u32,
-    secret: Option<Vec<u8>>,
+    keys: Option<(Vec<u8>, Openers)>,
     tx: mpsc::Sender<Arrival>,
     epoch: Instant,
 ) {
@@ -205,11 +238,18 @@ async fn watch(
             let Ok(bc) = consumer.request_broadcast(&path).await else {
                 continue;
             };
+            let opener = keys.as_ref().map(|(secret, openers)| {
+                let o = Arc::new(Mutex::new(Opener::new(secret, id)));
+                if let Ok(mut m) = openers.lock() {
+                    m.insert(id, o.clone());
+                }
+                o
+            });
             let mut tasks = Vec::new();
             for track in Track::ALL {
                 let bc = bc.clone();
                 let tx = tx.clone();
-                let opener = secret.as_ref().map(|s| Opener::new(s, id));
+                let opener = opener.clone();
                 tasks.push(tokio::spawn(async move {
                     if let Err(e) = follow(bc, track, id, opener, tx, epoch).await {
                         tracing::debug!("{id:08x} {}: {e:#}", track.name());
@@ -233,7 +273,7 @@ async fn follow(
     bc: moq_net::broadcast::Consumer,
     track: Track,
     peer: u32,
-    opener: Option<Opener>,
+    opener: Option<Arc<Mutex<Opener>>>,
     tx: mpsc::Sender<Arrival>,
     epoch: Instant,
 ) -> Result<()> {
@@ -243,19 +283,18 @@ async fn follow(
         .subscribe(None)
         .await
         .map_err(moq("subscribing"))?;
-    let opener = std::sync::Arc::new(std::sync::Mutex::new(opener));
     while let Some(mut g) = sub.recv_group().await.map_err(moq("receiving"))? {
         let tx = tx.clone();
         let opener = opener.clone();
         tokio::spawn(async move {
             let group = g.sequence;
             while let Ok(Some(frame)) = g.read_frame().await {
-                let opened = match opener.lock() {
-                    Ok(mut o) => match o.as_mut() {
-                        Some(o) => o.open(track, &frame.payload),
-                        None => Ok(frame.payload.to_vec()),
+                let opened = match &opener {
+                    Some(o) => match o.lock() {
+                        Ok(mut o) => o.open(track, &frame.payload),
+                        Err(_) => Err(anyhow!("poisoned")),
                     },
-                    Err(_) => Err(anyhow!("poisoned")),
+                    None => Ok(frame.payload.to_vec()),
                 };
                 let ev = match opened {
                     Ok(payload) => RoomEvent::PeerObject {

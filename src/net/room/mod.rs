@@ -11,6 +11,7 @@
 
 pub mod call;
 pub mod code;
+pub mod keys;
 pub mod link;
 pub mod relay;
 pub mod seal;

@@ -92,10 +92,11 @@ impl Sealer {
     }
 }
 
-/// Opens one sender's objects.
+/// Opens one sender's objects: epoch 0 with the keys from the room's secret, later epochs
+/// with the keys the sender gave us (`add_epoch`).
 pub struct Opener {
     sender: u32,
-    secret: Vec<u8>,
+    secrets: HashMap<u16, Vec<u8>>,
     keys: HashMap<u64, DecryptionKey>,
     replay: HashMap<u64, ReplayAttackProtection>,
 }
@@ -104,28 +105,38 @@ impl Opener {
     pub fn new(secret: &[u8], sender: u32) -> Self {
         Self {
             sender,
-            secret: secret.to_vec(),
+            secrets: HashMap::from([(0, secret.to_vec())]),
             keys: HashMap::new(),
             replay: HashMap::new(),
         }
     }
 
+    /// The sender's key material for `epoch`; the epochs before the one before it are
+    /// forgotten (what was sealed with them is long played).
+    pub fn add_epoch(&mut self, epoch: u16, secret: &[u8]) {
+        self.secrets.insert(epoch, secret.to_vec());
+        self.secrets.retain(|&e, _| e == 0 || e + 1 >= epoch);
+        self.keys.retain(|&k, _| {
+            let e = parts(k).1;
+            e == 0 || e + 1 >= epoch
+        });
+    }
+
     /// The plaintext of an object that came on `track` of this sender's broadcast; an error
-    /// when it was not sealed by this sender for this track with the room's keys, or when it
+    /// when it was not sealed by this sender for this track with a key we hold, or when it
     /// was seen before.
     pub fn open(&mut self, track: Track, object: &[u8]) -> Result<Vec<u8>> {
         let frame = EncryptedFrame::try_new(object).map_err(|e| anyhow!("not sealed: {e}"))?;
         let kid = frame.header().key_id();
-        let (sender, _epoch, t) = parts(kid);
+        let (sender, epoch, t) = parts(kid);
         if sender != self.sender || t != track as u64 || kid >> 52 != 0 {
             bail!("sealed for another sender or track");
         }
         if !self.keys.contains_key(&kid) {
-            // Epochs are few: a new one is derived once, when its first object comes.
-            if self.keys.len() >= 64 {
-                bail!("too many key epochs from one sender");
-            }
-            let k = DecryptionKey::derive_from(track.suite(), kid, &self.secret)
+            let Some(secret) = self.secrets.get(&epoch) else {
+                bail!("no key for epoch {epoch}");
+            };
+            let k = DecryptionKey::derive_from(track.suite(), kid, secret)
                 .map_err(|e| anyhow!("deriving a media key: {e}"))?;
             self.keys.insert(kid, k);
         }
@@ -157,7 +168,7 @@ mod tests {
     #[test]
     fn a_sealed_object_opens_only_for_its_sender_track_and_key_and_only_once() {
         let secret = [7u8; 32];
-        let mut s = Sealer::new(&secret, 0xDEAD_BEEF, 3).unwrap();
+        let mut s = Sealer::new(&secret, 0xDEAD_BEEF, 0).unwrap();
         let mut o = Opener::new(&secret, 0xDEAD_BEEF);
         let a = s.seal(Track::Video, b"frame one").unwrap();
         let b = s.seal(Track::Video, b"frame two").unwrap();
@@ -195,6 +206,12 @@ mod tests {
         assert_eq!(o.open(Track::Video, &c).unwrap(), b"frame three");
         let setup = s.seal(Track::Setup, &[1u8; 5000]).unwrap();
         assert_eq!(o.open(Track::Setup, &setup).unwrap(), vec![1u8; 5000]);
+        // A new epoch opens only once its key is given.
+        let mut s4 = Sealer::new(&[5u8; 32], 0xDEAD_BEEF, 4).unwrap();
+        let e = s4.seal(Track::Video, b"after the rekey").unwrap();
+        assert!(o.open(Track::Video, &e).is_err());
+        o.add_epoch(4, &[5u8; 32]);
+        assert_eq!(o.open(Track::Video, &e).unwrap(), b"after the rekey");
         // Junk never panics.
         for n in 0..40 {
             let _ = o.open(Track::Audio, &vec![n as u8; n]);

@@ -16,6 +16,7 @@ use std::collections::{BTreeMap, VecDeque};
 use anyhow::Result;
 use serde::{Deserialize, Serialize};
 
+use super::keys::{hex, random32, unhex, KeyAgent};
 use super::seal::Track;
 use crate::codec::packet::{frame_bits, frame_from_bits, open_setup};
 use crate::codec::setup::Setup;
@@ -24,13 +25,45 @@ use crate::net::receiver::Inbound;
 use crate::net::voice_link::{Pulled, VoiceIn, VoiceOut};
 use crate::net::voice_wire;
 
-/// What goes on the control track.
+/// What goes on the control track, each message the whole of it (a late joiner gets only
+/// the newest): who this is, its key agreement's public key, its media key epoch with that
+/// epoch's key wrapped for each other participant (none on epoch 0, the room code's), and
+/// at the end its goodbye with the counts sent.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "type", rename_all = "snake_case")]
-pub enum Message {
-    Hello { name: String, pace_us: u32 },
-    Bye { video: u64, voice: u64 },
+pub struct Message {
+    pub name: String,
+    pub pace_us: u32,
+    pub key: String,
+    pub epoch: u16,
+    #[serde(default)]
+    pub wraps: Vec<Wrap>,
+    #[serde(default)]
+    pub bye: Option<(u64, u64)>,
 }
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Wrap {
+    pub to: u32,
+    pub key: String,
+}
+
+/// A media key to start using (ours) or to open a participant's objects with (theirs).
+#[derive(Clone, Debug, PartialEq)]
+pub enum KeyUpdate {
+    Ours {
+        epoch: u16,
+        key: [u8; 32],
+    },
+    Theirs {
+        peer: u32,
+        epoch: u16,
+        key: [u8; 32],
+    },
+}
+
+/// How long after sending its new key's wraps a sender waits before sealing with it: the
+/// others must have it before the first object it seals.
+pub const REKEY_DELAY_US: u64 = 500_000;
 
 pub enum RoomEvent {
     LocalSetup(Vec<u8>),
@@ -83,6 +116,9 @@ pub struct PeerCounts {
 pub struct Peer {
     pub id: u32,
     pub name: Option<String>,
+    /// Its key agreement's public key, and the newest media epoch it gave us.
+    public: Option<[u8; 32]>,
+    pub epoch: u16,
     pace_us: Option<u32>,
     jitter: Option<JitterBuffer>,
     voice: VoiceIn,
@@ -98,6 +134,8 @@ impl Peer {
         Ok(Self {
             id,
             name: None,
+            public: None,
+            epoch: 0,
             pace_us: None,
             jitter: None,
             voice: VoiceIn::new()?,
@@ -126,6 +164,15 @@ impl Peer {
 }
 
 pub struct RoomState {
+    me: u32,
+    agent: KeyAgent,
+    /// Our media epoch and its key (None on epoch 0, the room code's), and the one we move
+    /// to when its time comes.
+    epoch: u16,
+    epoch_key: Option<[u8; 32]>,
+    next_epoch: Option<(u64, u16, [u8; 32])>,
+    keys_out: VecDeque<KeyUpdate>,
+    bye: Option<(u64, u64)>,
     name: String,
     pace_us: u32,
     voice_out: Option<VoiceOut>,
@@ -137,6 +184,9 @@ pub struct RoomState {
     local_done_at: Option<u64>,
     /// Malformed or hostile objects are counted, the first few logged.
     warned: u32,
+    warned_later: Vec<String>,
+    /// A participant's first key came while we are past epoch 0: our message goes again.
+    reannounce: bool,
 }
 
 /// After our own end, how long the others have to say goodbye before we leave anyway.
@@ -145,7 +195,7 @@ pub const LINGER_US: u64 = 20_000_000;
 pub const MAX_PEERS: usize = 8;
 
 impl RoomState {
-    pub fn new(name: String, pace_us: u32, voice_kbps: Option<f32>) -> Result<Self> {
+    pub fn new(me: u32, name: String, pace_us: u32, voice_kbps: Option<f32>) -> Result<Self> {
         let mut voice_out = voice_kbps.map(VoiceOut::new).transpose()?;
         if let Some(v) = voice_out.as_mut() {
             // Each voice datagram is a group of its own on a QUIC stream the relay resends
@@ -153,6 +203,13 @@ impl RoomState {
             v.set_loss(0.0)?;
         }
         Ok(Self {
+            me,
+            agent: KeyAgent::new(me)?,
+            epoch: 0,
+            epoch_key: None,
+            next_epoch: None,
+            keys_out: VecDeque::new(),
+            bye: None,
             name,
             pace_us,
             voice_out,
@@ -163,6 +220,8 @@ impl RoomState {
             sent_frames: 0,
             local_done_at: None,
             warned: 0,
+            warned_later: Vec::new(),
+            reannounce: false,
         })
     }
 
@@ -217,14 +276,9 @@ impl RoomState {
     pub fn handle(&mut self, ev: RoomEvent, now: u64) -> Result<()> {
         match ev {
             RoomEvent::LocalSetup(bytes) => {
-                let hello = Message::Hello {
-                    name: self.name.clone(),
-                    pace_us: self.pace_us,
-                };
-                self.publish
-                    .push_back((Track::Control, serde_json::to_vec(&hello)?));
-                self.publish.push_back((Track::Setup, bytes));
                 self.setup_sent = true;
+                self.announce()?;
+                self.publish.push_back((Track::Setup, bytes));
             }
             RoomEvent::LocalFrame { index, packet } => {
                 if self.local_done_at.is_some() {
@@ -240,13 +294,12 @@ impl RoomState {
             RoomEvent::LocalEnd => {
                 if self.local_done_at.is_none() {
                     self.local_done_at = Some(now);
-                    let bye = Message::Bye {
-                        video: self.sent_frames,
-                        voice: self.voice_out.as_ref().map_or(0, |v| v.sent()),
-                    };
+                    self.bye = Some((
+                        self.sent_frames,
+                        self.voice_out.as_ref().map_or(0, |v| v.sent()),
+                    ));
                     self.flush_voice();
-                    self.publish
-                        .push_back((Track::Control, serde_json::to_vec(&bye)?));
+                    self.announce()?;
                 }
             }
             RoomEvent::Voice(pcm) => {
@@ -275,7 +328,13 @@ impl RoomState {
             RoomEvent::PeerDamaged { peer, track } => {
                 if let Some(p) = self.peers.get_mut(&peer) {
                     p.counts.damaged += 1;
+                    if self.local_done_at.is_some() && track != Track::Control {
+                        // We said goodbye and they rekeyed without us: nothing more of
+                        // theirs is ours to see.
+                        p.left = true;
+                    }
                 }
+                self.finish_peers(now)?;
                 self.warn(format_args!(
                     "an object on {peer:08x}'s {} track does not open",
                     track.name()
@@ -285,7 +344,7 @@ impl RoomState {
                 if let Some(p) = self.peers.get_mut(&id) {
                     p.left = true;
                 }
-                self.finish_peers(now);
+                self.finish_peers(now)?;
             }
         }
         Ok(())
@@ -357,15 +416,44 @@ impl RoomState {
                 }
             },
             Track::Control => match serde_json::from_slice::<Message>(&payload) {
-                Ok(Message::Hello { name, pace_us }) => {
-                    p.name = Some(name.chars().take(64).collect());
+                Ok(m) => {
+                    p.name = Some(m.name.chars().take(64).collect());
                     if p.jitter.is_none() {
-                        p.pace_us = Some(pace_us.clamp(1_000, 10_000_000));
+                        p.pace_us = Some(m.pace_us.clamp(1_000, 10_000_000));
                     }
-                    None
-                }
-                Ok(Message::Bye { video, voice }) => {
-                    p.bye = Some((video, voice));
+                    let first_key = p.public.is_none();
+                    match unhex(&m.key).and_then(|k| <[u8; 32]>::try_from(k).ok()) {
+                        // A participant's key pair is its for the call: a second one is not
+                        // taken (it would be someone else's word for it).
+                        Some(k) if p.public.is_none_or(|x| x == k) => p.public = Some(k),
+                        _ => {}
+                    }
+                    if let (Some(public), true) = (p.public, m.epoch > p.epoch) {
+                        let mine = m.wraps.iter().find(|w| w.to == self.me);
+                        match mine.and_then(|w| unhex(&w.key)) {
+                            Some(w) => match self.agent.unwrap(id, &public, m.epoch, &w) {
+                                Ok(key) => {
+                                    p.epoch = m.epoch;
+                                    self.keys_out.push_back(KeyUpdate::Theirs {
+                                        peer: id,
+                                        epoch: m.epoch,
+                                        key,
+                                    });
+                                }
+                                Err(e) => self.warned_later.push(format!("{id:08x}'s key: {e}")),
+                            },
+                            None => self
+                                .warned_later
+                                .push(format!("{id:08x} moved to epoch {} without us", m.epoch)),
+                        }
+                    }
+                    if m.bye.is_some() {
+                        p.bye = m.bye;
+                    }
+                    // Someone new, once we are past the code's keys: our key for them too.
+                    if first_key && p.public.is_some() && self.epoch > 0 {
+                        self.reannounce = true;
+                    }
                     None
                 }
                 Err(e) => Some(format!("control: {e}")),
@@ -375,17 +463,79 @@ impl RoomState {
             p.counts.damaged += 1;
             self.warn(format_args!("{id:08x}: {why}"));
         }
-        self.finish_peers(now);
+        for w in std::mem::take(&mut self.warned_later) {
+            self.warn(format_args!("{w}"));
+        }
+        if std::mem::take(&mut self.reannounce) {
+            let _ = self.announce();
+        }
+        let _ = self.finish_peers(now);
+    }
+
+    /// Our control message as things stand.
+    fn announce(&mut self) -> Result<()> {
+        if !self.setup_sent && self.bye.is_none() {
+            return Ok(());
+        }
+        let mut wraps = Vec::new();
+        if let Some(key) = self.next_epoch.map(|n| n.2).or(self.epoch_key) {
+            let epoch = self.next_epoch.map_or(self.epoch, |n| n.1);
+            for p in self.peers.values().filter(|p| !p.done()) {
+                if let Some(public) = p.public {
+                    let w = self.agent.wrap(p.id, &public, epoch, &key)?;
+                    wraps.push(Wrap {
+                        to: p.id,
+                        key: hex(&w),
+                    });
+                }
+            }
+        }
+        let m = Message {
+            name: self.name.clone(),
+            pace_us: self.pace_us,
+            key: hex(&self.agent.public),
+            epoch: self.next_epoch.map_or(self.epoch, |n| n.1),
+            wraps,
+            bye: self.bye,
+        };
+        self.publish
+            .push_back((Track::Control, serde_json::to_vec(&m)?));
+        Ok(())
+    }
+
+    /// Someone who could open our media left: a new key for those still here.
+    fn rekey(&mut self, now: u64) -> Result<()> {
+        if self.bye.is_some() {
+            return Ok(());
+        }
+        let epoch = self
+            .next_epoch
+            .map_or(self.epoch, |n| n.1)
+            .wrapping_add(1)
+            .max(1);
+        self.next_epoch = Some((now + REKEY_DELAY_US, epoch, random32()?));
+        self.announce()
+    }
+
+    /// The next media key we seal with, when its time has come.
+    pub fn poll_keys(&mut self) -> Option<KeyUpdate> {
+        self.keys_out.pop_front()
+    }
+
+    pub fn epoch(&self) -> u16 {
+        self.epoch
     }
 
     /// Peers that said goodbye or left: what is buffered is shown, the tail that never came
-    /// concealed, and their screen ends.
-    fn finish_peers(&mut self, now: u64) {
+    /// concealed, and their screen ends; if they could open our media, we rekey.
+    fn finish_peers(&mut self, now: u64) -> Result<()> {
+        let mut rekey = false;
         for p in self.peers.values_mut() {
             if p.finished || !p.done() {
                 continue;
             }
             p.finished = true;
+            rekey |= p.public.is_some();
             if let Some(jb) = p.jitter.as_mut() {
                 let end = p.bye.map_or(jb.next_seq(), |(v, _)| v.max(jb.next_seq()));
                 for pl in jb.finish(end) {
@@ -394,6 +544,10 @@ impl RoomState {
             }
             self.to_screen.push_back((p.id, Inbound::End));
         }
+        if rekey {
+            self.rekey(now)?;
+        }
+        Ok(())
     }
 
     fn flush_voice(&mut self) {
@@ -405,6 +559,14 @@ impl RoomState {
     }
 
     pub fn handle_timeout(&mut self, now: u64) {
+        if let Some((at, epoch, key)) = self.next_epoch {
+            if now >= at {
+                self.next_epoch = None;
+                self.epoch = epoch;
+                self.epoch_key = Some(key);
+                self.keys_out.push_back(KeyUpdate::Ours { epoch, key });
+            }
+        }
         if self.voice_out.as_ref().is_some_and(|v| v.due(now)) {
             self.flush_voice();
         }
@@ -511,7 +673,7 @@ mod tests {
 
     fn alice_sends(frames: usize) -> Vec<(Track, u64, Vec<u8>)> {
         let e = coded();
-        let mut a = RoomState::new("Alice".into(), 40_000, None).unwrap();
+        let mut a = RoomState::new(1, "Alice".into(), 40_000, None).unwrap();
         a.handle(RoomEvent::LocalSetup(e.setup.clone()), 0).unwrap();
         for i in 0..frames {
             let packet = e.frames[i % e.frames.len()].clone();
@@ -546,7 +708,7 @@ mod tests {
         let objects = alice_sends(20);
         assert_eq!(objects[0].0, Track::Control);
         assert_eq!(objects[1].0, Track::Setup);
-        let mut b = RoomState::new("Bob".into(), 40_000, None).unwrap();
+        let mut b = RoomState::new(2, "Bob".into(), 40_000, None).unwrap();
         b.handle(RoomEvent::PeerJoined(7), 0).unwrap();
         let mut now = 0;
         let mut seen = Vec::new();
@@ -587,7 +749,7 @@ mod tests {
     #[test]
     fn a_late_joiner_starts_at_the_newest_frame_and_the_missing_tail_is_concealed() {
         let objects = alice_sends(40);
-        let mut b = RoomState::new("Bob".into(), 40_000, None).unwrap();
+        let mut b = RoomState::new(2, "Bob".into(), 40_000, None).unwrap();
         b.handle(RoomEvent::PeerJoined(7), 0).unwrap();
         // Hello and setup (the relay's latest groups), then frames 25.. with 30 and the
         // last two lost; the goodbye says 40 were sent.
@@ -622,7 +784,7 @@ mod tests {
     #[test]
     fn hostile_objects_are_counted_and_nothing_stops() {
         let objects = alice_sends(10);
-        let mut b = RoomState::new("Bob".into(), 40_000, None).unwrap();
+        let mut b = RoomState::new(2, "Bob".into(), 40_000, None).unwrap();
         b.handle(RoomEvent::PeerJoined(7), 0).unwrap();
         let mut now = 0;
         for (track, group, payload) in &objects {
@@ -676,5 +838,87 @@ mod tests {
         }
         let p = plays(&screen(&mut b));
         assert!(p.iter().filter(|x| x.1).count() >= 8, "{p:?}");
+    }
+
+    /// Everything `from` published, into `to` (control and setup only: enough for keys).
+    fn deliver(from_id: u32, from: &mut RoomState, tos: &mut [&mut RoomState], now: u64) {
+        for (track, group, payload) in published(from) {
+            for to in tos.iter_mut() {
+                to.handle(RoomEvent::PeerJoined(from_id), now).unwrap();
+                let ev = RoomEvent::PeerObject {
+                    peer: from_id,
+                    track,
+                    group,
+                    sealed: payload.len(),
+                    payload: payload.clone(),
+                };
+                to.handle(ev, now).unwrap();
+            }
+        }
+    }
+
+    #[test]
+    fn when_someone_leaves_the_others_get_a_new_key_and_the_one_who_left_does_not() {
+        let setup = coded().setup.clone();
+        let mut a = RoomState::new(1, "A".into(), 40_000, None).unwrap();
+        let mut b = RoomState::new(2, "B".into(), 40_000, None).unwrap();
+        let mut c = RoomState::new(3, "C".into(), 40_000, None).unwrap();
+        for s in [&mut a, &mut b, &mut c] {
+            s.handle(RoomEvent::LocalSetup(setup.clone()), 0).unwrap();
+        }
+        deliver(1, &mut a, &mut [&mut b, &mut c], 0);
+        deliver(2, &mut b, &mut [&mut a, &mut c], 0);
+        deliver(3, &mut c, &mut [&mut a, &mut b], 0);
+        // All on the code's keys so far.
+        assert!(a.poll_keys().is_none() && b.poll_keys().is_none());
+        // C leaves: A and B each draw a new key, wrapped for the other alone.
+        a.handle(RoomEvent::PeerLeft(3), 1_000).unwrap();
+        b.handle(RoomEvent::PeerLeft(3), 1_000).unwrap();
+        deliver(1, &mut a, &mut [&mut b, &mut c], 1_000);
+        deliver(2, &mut b, &mut [&mut a, &mut c], 1_000);
+        let ka = std::iter::from_fn(|| a.poll_keys()).collect::<Vec<_>>();
+        let kb = std::iter::from_fn(|| b.poll_keys()).collect::<Vec<_>>();
+        assert!(
+            matches!(
+                kb.as_slice(),
+                [KeyUpdate::Theirs {
+                    peer: 1,
+                    epoch: 1,
+                    ..
+                }]
+            ),
+            "{kb:?}"
+        );
+        assert!(
+            matches!(
+                ka.as_slice(),
+                [KeyUpdate::Theirs {
+                    peer: 2,
+                    epoch: 1,
+                    ..
+                }]
+            ),
+            "{ka:?}"
+        );
+        assert!(c.poll_keys().is_none(), "the one who left got a key");
+        // A seals with its new key once B has had time to get it, and it is the one B got.
+        a.handle_timeout(1_000 + REKEY_DELAY_US);
+        let ours = a.poll_keys().unwrap();
+        let (KeyUpdate::Ours { epoch, key }, KeyUpdate::Theirs { key: got, .. }) = (&ours, &kb[0])
+        else {
+            panic!("{ours:?}");
+        };
+        assert_eq!((*epoch, key), (1, got));
+        assert_eq!(a.epoch(), 1);
+        // Someone new, after: A's next message carries its key for them.
+        let mut d = RoomState::new(4, "D".into(), 40_000, None).unwrap();
+        d.handle(RoomEvent::LocalSetup(setup), 2_000).unwrap();
+        deliver(4, &mut d, &mut [&mut a], 2_000);
+        deliver(1, &mut a, &mut [&mut d], 2_000);
+        let kd = std::iter::from_fn(|| d.poll_keys()).collect::<Vec<_>>();
+        assert!(
+            matches!(kd.as_slice(), [KeyUpdate::Theirs { peer: 1, epoch: 1, key: k }] if k == key),
+            "{kd:?}"
+        );
     }
 }
