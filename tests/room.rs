@@ -59,7 +59,7 @@ async fn person(
 ) -> RoomReport {
     let link = RoomLink::join(relay, code, Instant::now()).await.unwrap();
     let stop = Arc::new(AtomicBool::new(false));
-    call::run(link, &side(frames), name.into(), Some(dir), None, stop)
+    call::run_headless(link, &side(frames), name.into(), Some(dir), None, stop)
         .await
         .unwrap()
 }
@@ -135,7 +135,7 @@ fn three_people_through_a_relay_see_and_hear_each_other_and_the_relay_sees_only_
             let n = Y4mReader::open(&y4m).unwrap().info().frames.unwrap();
             assert_eq!(
                 n as u64,
-                p.received_frames + p.concealed_frames,
+                p.received_frames + p.concealed_frames + p.skipped_frames,
                 "{}",
                 y4m.display()
             );
@@ -256,7 +256,7 @@ fn a_forger_in_the_room_shows_nothing_and_a_wrong_code_finds_nobody() {
                 let link = RoomLink::join(relay.addr, &code, Instant::now())
                     .await
                     .unwrap();
-                call::run(link, &side(24), "Alice".into(), Some(dir), None, stop)
+                call::run_headless(link, &side(24), "Alice".into(), Some(dir), None, stop)
                     .await
                     .unwrap()
             })
@@ -270,7 +270,7 @@ fn a_forger_in_the_room_shows_nothing_and_a_wrong_code_finds_nobody() {
                     .await
                     .unwrap();
                 let stop = Arc::new(AtomicBool::new(false));
-                call::run(
+                call::run_headless(
                     link,
                     &side(400),
                     "Bob".into(),

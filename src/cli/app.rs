@@ -33,6 +33,15 @@ pub struct AppArgs {
     /// Call CODE@HOST:PORT straight away.
     #[arg(long)]
     call: Option<String>,
+    /// Make a room on this relay (HOST:PORT) straight away, or with --join, join one.
+    #[arg(long, conflicts_with_all = ["listen", "call"])]
+    relay: Option<String>,
+    /// The room code to join on --relay.
+    #[arg(long, requires = "relay")]
+    join: Option<String>,
+    /// Your name, as the others in a room see it.
+    #[arg(long)]
+    name: Option<String>,
     /// Target bitrate, kbit/s.
     #[arg(long)]
     kbps: Option<f32>,
@@ -124,6 +133,8 @@ impl AppArgs {
             model_path: a.model,
             listen: a.listen,
             dial: a.call,
+            room: a.relay.map(|r| (r, a.join)),
+            name: a.name,
             train_frames: a.train_frames,
             kbps: a.kbps,
             screenshot: a.screenshot.map(|p| (p, a.screenshot_after)),

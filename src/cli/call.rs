@@ -127,6 +127,8 @@ impl CallArgs {
                 },
                 listen: a.listen,
                 dial: a.target,
+                room: a.relay.clone().map(|r| (r, a.join.clone())),
+                name: a.name.clone(),
                 train_frames: Some(train_frames),
                 kbps: Some(a.kbps),
                 gpu_compute: a.backend.cpu.then_some(false),
@@ -311,7 +313,7 @@ fn room_call(
             eprintln!("call: joined the room on {addr}");
         }
         let wait = (!create).then_some(call::JOIN_WAIT);
-        let mut r = call::run(link, side, name, record_dir, wait, stop).await?;
+        let mut r = call::run_headless(link, side, name, record_dir, wait, stop).await?;
         r.room = code.room();
         anyhow::Ok(r)
     })?;

@@ -6,6 +6,7 @@
 pub mod call;
 pub mod enroll;
 pub mod preview;
+pub mod room;
 pub mod voice_preview;
 
 use std::path::PathBuf;

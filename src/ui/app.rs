@@ -15,6 +15,7 @@ use crate::analysis::overlay::Seen;
 use crate::live::call::{AppCall, CallConfig, Role};
 use crate::live::enroll::{self, Enrollment};
 use crate::live::preview::{Preview, PreviewConfig};
+use crate::live::room::AppRoom;
 use crate::live::{Compute, Event, Sample, SideConfig, Source};
 use crate::model::FaceModel;
 use crate::net::watch::Phase;
@@ -39,6 +40,9 @@ pub struct AppOptions {
     /// Start a call straight away: listen on this, or call this `CODE@HOST:PORT`.
     pub listen: Option<String>,
     pub dial: Option<String>,
+    /// Start in a room on this relay: made (None) or joined by its code; with this name.
+    pub room: Option<(String, Option<String>)>,
+    pub name: Option<String>,
     pub train_frames: Option<usize>,
     pub kbps: Option<f32>,
     /// Save a screenshot here after this many seconds (then quit when `exit_after`).
@@ -67,6 +71,8 @@ impl Default for AppOptions {
             model_path: None,
             listen: None,
             dial: None,
+            room: None,
+            name: None,
             train_frames: None,
             kbps: None,
             screenshot: None,
@@ -85,7 +91,14 @@ enum Session {
     Idle,
     Preview(Preview),
     Call(Box<CallUi>),
+    Room(Box<RoomUi>),
     Enroll(Enrollment),
+}
+
+/// A room on a relay: the others' tiles, by participant id.
+struct RoomUi {
+    room: AppRoom,
+    pics: std::collections::BTreeMap<u32, Picture>,
 }
 
 struct CallUi {
@@ -268,7 +281,13 @@ impl FacecallApp {
         if app.settings.source == Source::Sample {
             app.set_status("no camera found: showing the sample clip", Level::Warning);
         }
-        if let Some(l) = app.opts.listen.clone() {
+        if let Some((relay, code)) = app.opts.room.clone() {
+            app.settings.relay = relay;
+            if let Some(n) = app.opts.name.clone() {
+                app.settings.name = n;
+            }
+            app.room(code.as_deref());
+        } else if let Some(l) = app.opts.listen.clone() {
             app.listen(&l);
         } else if let Some(d) = app.opts.dial.clone() {
             app.peer_input = d.clone();
@@ -314,6 +333,7 @@ impl FacecallApp {
             Session::Preview(_) if self.looped => "preview",
             Session::Preview(_) => "self view",
             Session::Call(_) => "call",
+            Session::Room(_) => "room",
             Session::Enroll(_) => "enroll",
         }
     }
@@ -346,6 +366,12 @@ impl FacecallApp {
                 let _ = std::thread::Builder::new()
                     .name("call-wind-down".into())
                     .spawn(move || drop(c));
+            }
+            Session::Room(r) => {
+                r.room.leave();
+                let _ = std::thread::Builder::new()
+                    .name("room-wind-down".into())
+                    .spawn(move || drop(r));
             }
             Session::Enroll(e) => {
                 let _ = std::thread::Builder::new()
@@ -490,9 +516,56 @@ impl FacecallApp {
     }
 
     pub fn hang_up(&mut self) {
-        if let Session::Call(c) = &self.session {
-            c.call.hang_up();
-            self.set_status("hanging up", Level::Info);
+        match &self.session {
+            Session::Call(c) => {
+                c.call.hang_up();
+                self.set_status("hanging up", Level::Info);
+            }
+            Session::Room(r) => {
+                r.room.leave();
+                self.set_status("leaving the room", Level::Info);
+            }
+            _ => {}
+        }
+    }
+
+    /// Makes a room on the relay (`join` None) or joins the room of that code.
+    pub fn room(&mut self, join: Option<&str>) {
+        use std::net::ToSocketAddrs;
+        let relay = self.settings.relay.trim().to_string();
+        let addr = match relay.to_socket_addrs().map(|mut a| a.next()) {
+            Ok(Some(a)) => a,
+            Ok(None) | Err(_) => {
+                self.alert = Some(format!(
+                    "relay '{relay}': give HOST:PORT of a facecall relay"
+                ));
+                return;
+            }
+        };
+        let code = match join.map(crate::net::room::RoomCode::parse).transpose() {
+            Ok(c) => c,
+            Err(e) => {
+                self.alert = Some(format!("room code: {e}"));
+                return;
+            }
+        };
+        if let Some(c) = join {
+            self.settings.room_code = c.trim().to_string();
+        }
+        self.stop_session();
+        self.reset_views(false);
+        let name = match self.settings.name.trim() {
+            "" => std::env::var("USER").unwrap_or_else(|_| "someone".into()),
+            n => n.to_string(),
+        };
+        match AppRoom::start(addr, code, name, self.call_config()) {
+            Ok(room) => {
+                self.session = Session::Room(Box::new(RoomUi {
+                    room,
+                    pics: Default::default(),
+                }))
+            }
+            Err(e) => self.alert = Some(format!("the room did not start: {e:#}")),
         }
     }
 
@@ -532,6 +605,7 @@ impl FacecallApp {
         match &self.session {
             Session::Preview(p) => p.set_kbps(kbps),
             Session::Call(c) => c.call.set_kbps(kbps),
+            Session::Room(r) => r.room.set_kbps(kbps),
             _ => {}
         }
     }
@@ -583,6 +657,30 @@ impl FacecallApp {
                 c.call.remote.take(),
                 c.call.remote_scene.take(),
             ),
+            Session::Room(r) => {
+                // Each other participant's newest picture into its tile.
+                let slots: Vec<_> = r
+                    .room
+                    .tiles
+                    .lock()
+                    .map(|t| t.iter().map(|(&id, l)| (id, l.clone())).collect())
+                    .unwrap_or_default();
+                for (id, slot) in slots {
+                    if let Some(img) = slot.take() {
+                        r.pics.entry(id).or_default().set(
+                            ctx,
+                            &format!("participant {id:08x}"),
+                            &img,
+                        );
+                    }
+                }
+                (
+                    r.room.events.try_iter().collect(),
+                    r.room.take_seen(),
+                    None,
+                    None,
+                )
+            }
             Session::Enroll(e) => (e.events.try_iter().collect(), e.seen.take(), None, None),
         };
         if let Some(s) = seen {
@@ -669,7 +767,7 @@ impl FacecallApp {
         }
         // Ok(Some(how)): ended; Ok(None): enrolled (the status says so); Err(why): failed.
         if let Some(end) = ended {
-            let was_call = matches!(self.session, Session::Call(_));
+            let was_call = matches!(self.session, Session::Call(_) | Session::Room(_));
             let ok = end.is_ok();
             self.stop_session();
             match end {
@@ -887,6 +985,94 @@ impl FacecallApp {
         });
     }
 
+    /// A room's code, leave button and members; or, outside calls, the way into one.
+    fn room_panel(&mut self, ui: &mut egui::Ui) {
+        ui.separator();
+        ui.label(RichText::new("Room on a relay (2 to 4 people, across NATs)").strong());
+        if let Session::Room(r) = &self.session {
+            let code = r.room.code.clone();
+            ui.label(format!("Room on {} — give the others:", r.room.relay));
+            ui.add(
+                egui::Label::new(RichText::new(&code).monospace())
+                    .selectable(true)
+                    .wrap(),
+            );
+            let mut leave = false;
+            ui.horizontal(|ui| {
+                if ui.button("Copy").clicked() {
+                    ui.ctx().copy_text(code.clone());
+                }
+                leave = ui.button("Leave").clicked();
+            });
+            let roster = r.room.roster.lock().map(|x| x.clone()).unwrap_or_default();
+            if roster.members.is_empty() {
+                ui.label(RichText::new("no one else here yet").small());
+            }
+            egui::Grid::new("room-members")
+                .striped(true)
+                .show(ui, |ui| {
+                    ui.label(RichText::new("who").small());
+                    ui.label(RichText::new("kbit/s").small());
+                    ui.label(RichText::new("frames").small());
+                    ui.label(RichText::new("lost").small());
+                    ui.end_row();
+                    for m in &roster.members {
+                        ui.label(m.name.clone().unwrap_or_else(|| m.id.clone()));
+                        ui.label(format!("{:.1}", m.kbps_wire));
+                        ui.label(format!("{}", m.received_frames));
+                        let shown = (m.received_frames + m.concealed_frames).max(1);
+                        ui.label(format!(
+                            "{:.0} %",
+                            100.0 * m.concealed_frames as f64 / shown as f64
+                        ));
+                        ui.end_row();
+                    }
+                });
+            ui.label(
+                RichText::new(format!(
+                    "RTT to the relay {:.0} ms · sent {} frames · key epoch {}",
+                    roster.rtt_ms, roster.sent_frames, roster.key_epoch
+                ))
+                .small(),
+            );
+            if leave {
+                self.hang_up();
+            }
+            return;
+        }
+        if matches!(self.session, Session::Call(_)) {
+            return;
+        }
+        ui.horizontal(|ui| {
+            let l = ui.label("Relay");
+            ui.add(
+                egui::TextEdit::singleline(&mut self.settings.relay)
+                    .hint_text("HOST:PORT")
+                    .desired_width(140.0),
+            )
+            .labelled_by(l.id);
+        });
+        ui.horizontal(|ui| {
+            let l = ui.label("Your name");
+            ui.add(egui::TextEdit::singleline(&mut self.settings.name).desired_width(120.0))
+                .labelled_by(l.id);
+        });
+        if ui.button("Make a room").clicked() {
+            self.room(None);
+        }
+        let l = ui.label("or join a room's code:");
+        ui.add(
+            egui::TextEdit::singleline(&mut self.settings.room_code)
+                .hint_text("XXXXX-XXXXX-XXXXX-XXXXX-XXXXX")
+                .desired_width(f32::INFINITY),
+        )
+        .labelled_by(l.id);
+        if ui.button("Join").clicked() {
+            let c = self.settings.room_code.clone();
+            self.room(Some(&c));
+        }
+    }
+
     fn call_panel(&mut self, ui: &mut egui::Ui) {
         ui.heading("Calls");
         let in_call = matches!(self.session, Session::Call(_));
@@ -945,7 +1131,7 @@ impl FacecallApp {
                     Level::Warning,
                 ));
             }
-        } else {
+        } else if !matches!(self.session, Session::Room(_)) {
             ui.horizontal(|ui| {
                 let l = ui.label("Port");
                 ui.add(egui::TextEdit::singleline(&mut self.settings.listen).desired_width(60.0))
@@ -967,6 +1153,7 @@ impl FacecallApp {
                 self.dial(&t);
             }
         }
+        self.room_panel(ui);
         ui.separator();
         let mut kbps = self.settings.kbps;
         if ui
@@ -1084,6 +1271,7 @@ impl FacecallApp {
         };
         let placeholder = match &self.session {
             Session::Call(_) => "their face comes once both models are through",
+            Session::Room(_) => "the others' faces come once their models are through",
             Session::Enroll(_) => "look at the camera and hold still",
             Session::Preview(_) if self.looped => "learning your face…",
             Session::Preview(_) => {
@@ -1107,6 +1295,10 @@ impl FacecallApp {
                     }
                 });
             });
+            if let Session::Room(r) = &mut self.session {
+                ui.allocate_ui(egui::vec2(half, h), |ui| room_grid(ui, r, half, h));
+                return;
+            }
             ui.allocate_ui(egui::vec2(half, h), |ui| {
                 ui.vertical(|ui| {
                     ui.add(egui::Label::new(RichText::new(remote_title).strong()).truncate());
@@ -1248,4 +1440,40 @@ impl eframe::App for FacecallApp {
     fn clear_color(&self, _visuals: &egui::Visuals) -> [f32; 4] {
         Color32::from_gray(27).to_normalized_gamma_f32()
     }
+}
+
+/// The others in a room, in a grid of as many columns as a square of them needs, each tile
+/// with its name.
+fn room_grid(ui: &mut egui::Ui, r: &mut RoomUi, w: f32, h: f32) {
+    let roster = r.room.roster.lock().map(|x| x.clone()).unwrap_or_default();
+    let ids: Vec<u32> = r.pics.keys().copied().collect();
+    ui.vertical(|ui| {
+        if ids.is_empty() {
+            ui.add(egui::Label::new(RichText::new("The room").strong()).truncate());
+            ui.label("the others' faces come once they are in and their models are through");
+            return;
+        }
+        let cols = (ids.len() as f32).sqrt().ceil().max(1.0) as usize;
+        let rows = ids.len().div_ceil(cols);
+        let tile = egui::vec2(w / cols as f32 - 6.0, h / rows as f32 - 26.0);
+        egui::Grid::new("room-grid").show(ui, |ui| {
+            for (i, id) in ids.iter().enumerate() {
+                let name = roster
+                    .members
+                    .iter()
+                    .find(|m| m.id == crate::net::room::link::participant_name(*id))
+                    .and_then(|m| m.name.clone())
+                    .unwrap_or_else(|| format!("{id:08x}"));
+                ui.vertical(|ui| {
+                    ui.add(egui::Label::new(RichText::new(name).strong()).truncate());
+                    if let Some(p) = r.pics.get_mut(id) {
+                        p.show(ui, "joining…", tile);
+                    }
+                });
+                if (i + 1) % cols == 0 {
+                    ui.end_row();
+                }
+            }
+        });
+    });
 }

@@ -18,6 +18,11 @@ pub struct Settings {
     /// The preview's simulated network.
     pub network: Network,
     pub sound: Sound,
+    /// The relay for room calls (`HOST:PORT` of a `facecall relay`), the last room code
+    /// joined, and the name the others see.
+    pub relay: String,
+    pub room_code: String,
+    pub name: String,
 }
 
 /// The sound devices (None: the system's default) and what a call does with them.
@@ -71,6 +76,9 @@ impl Default for Settings {
             train_frames: 40,
             network: Network::default(),
             sound: Sound::default(),
+            relay: String::new(),
+            room_code: String::new(),
+            name: String::new(),
         }
     }
 }

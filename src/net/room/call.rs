@@ -7,7 +7,7 @@
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Result};
@@ -18,13 +18,16 @@ use tokio::sync::mpsc;
 use super::link::{participant_name, RoomLink};
 use super::seal::Track;
 use super::state::{KeyUpdate, RoomEvent, RoomState};
-use crate::audio::io::{Silent, SpeechRecorder, VoiceSink};
+use crate::audio::io::{Silent, SpeechRecorder, VoiceSink, VoiceSource};
+use crate::codec::encoder::EncoderConfig;
+use crate::net::call::CallOptions;
 use crate::net::headless::Side;
 use crate::net::receiver::{
     receiver_pipeline, FromScreen, Inbound, Recorder, Screen, ScreenCounters,
 };
 use crate::net::report::us;
 use crate::net::sender::{coded_pipeline, sender_pipeline, Media, Outgoing, SenderCounters, ToNet};
+use crate::net::watch::Watch;
 
 #[derive(Clone, Debug, Default, Serialize)]
 pub struct PeerReport {
@@ -32,6 +35,9 @@ pub struct PeerReport {
     pub name: Option<String>,
     pub received_frames: u64,
     pub concealed_frames: u64,
+    /// Frames it did not code (its capture could not keep up): the recording holds its last
+    /// picture for them, in step with its camera.
+    pub skipped_frames: u64,
     pub audio_received_frames: u64,
     pub audio_concealed_frames: u64,
     /// Sealed bytes this participant published that reached us, kbit/s over its media time.
@@ -81,6 +87,51 @@ impl RoomReport {
     }
 }
 
+/// One participant's ends: its camera (or clip), microphone, and what each other
+/// participant is shown on and heard through.
+pub struct RoomIo {
+    pub media: Media,
+    pub voice_source: Option<Box<dyn VoiceSource>>,
+    /// The kernels each other participant's frames are decoded with, and the renderer
+    /// (None: drawn on the CPU into pictures).
+    pub kernels: KernelSource,
+    pub renderer: Option<Arc<crate::render::MeshRenderer>>,
+    /// Each other participant's screen and, for a recording, a loudspeaker of its own (None:
+    /// its voice goes to `speaker`, mixed with the others').
+    pub outputs: Box<dyn FnMut(u32) -> Result<Outputs> + Send>,
+    pub speaker: Option<Box<dyn VoiceSink>>,
+    /// Who is in the room as it stands, for a live view.
+    pub roster: Option<Arc<Mutex<Roster>>>,
+}
+
+/// Makes a decoder's kernels (one set for each other participant's thread).
+pub type KernelSource = Box<dyn Fn() -> Result<Box<dyn crate::gpu::Kernels>> + Send>;
+
+/// A participant's screen and its own loudspeaker, if it has one.
+pub type Outputs = (Box<dyn Screen>, Option<Box<dyn VoiceSink>>);
+
+pub struct RoomOptions {
+    pub name: String,
+    pub coder: EncoderConfig,
+    pub voice_kbps: f32,
+    pub train_frames: usize,
+    pub max_frames: Option<u64>,
+    /// A joiner gives up when no one's setup has opened in this time.
+    pub join_wait: Option<Duration>,
+    pub stop: Arc<AtomicBool>,
+    /// The app's self view and bitrate slider.
+    pub watch: Option<Arc<Watch>>,
+}
+
+/// The room at a glance: each other participant as it stands, and the link's round trip.
+#[derive(Clone, Debug, Default)]
+pub struct Roster {
+    pub members: Vec<PeerReport>,
+    pub rtt_ms: f64,
+    pub sent_frames: u64,
+    pub key_epoch: u16,
+}
+
 /// How long a joiner waits for anyone's setup before it gives up on the room.
 pub const JOIN_WAIT: Duration = Duration::from_secs(20);
 
@@ -88,7 +139,8 @@ struct PeerIo {
     tx: cb::Sender<Inbound>,
     thread: std::thread::JoinHandle<Result<Vec<crate::net::report::RecvTimes>>>,
     counters: Arc<ScreenCounters>,
-    sink: Box<dyn VoiceSink>,
+    /// Its own loudspeaker (a recording); None: it is heard through the mixed one.
+    sink: Option<Box<dyn VoiceSink>>,
     ended: bool,
     audio_done: bool,
 }
@@ -99,21 +151,24 @@ fn finish_audio(st: &mut RoomState, id: u32, p: &mut PeerIo) -> Result<()> {
         return Ok(());
     }
     p.audio_done = true;
-    for x in st.finish_audio(id)? {
-        if p.sink.play(x.seq, &x.samples).is_err() {
-            break;
+    let tail = st.finish_audio(id)?;
+    if let Some(sink) = p.sink.as_mut() {
+        for x in tail {
+            if sink.play(x.seq, &x.samples).is_err() {
+                break;
+            }
         }
-    }
-    if let Err(e) = p.sink.finish() {
-        tracing::warn!("room: {id:08x}'s sound: {e:#}");
+        if let Err(e) = sink.finish() {
+            tracing::warn!("room: {id:08x}'s sound: {e:#}");
+        }
     }
     Ok(())
 }
 
-/// Runs this participant until its source ends (or `stop`) and the others are done; one
-/// who joins (`join_wait`) gives up when no one's setup has opened in that time.
-pub async fn run(
-    mut link: RoomLink,
+/// A headless participant: `side`'s clip and speech sent, each other participant recorded
+/// to `record_dir/<id>.y4m` and `.wav`.
+pub async fn run_headless(
+    link: RoomLink,
     side: &Side,
     name: String,
     record_dir: Option<PathBuf>,
@@ -123,27 +178,90 @@ pub async fn run(
     let mut side = side.clone();
     side.record = None;
     side.record_audio = None;
-    let (io, mut opts) = crate::net::headless::io(&side)?;
-    opts.stop = stop.clone();
-    opts.epoch = link.epoch;
+    let (io, _) = crate::net::headless::io(&side)?;
+    if let Some(d) = &record_dir {
+        std::fs::create_dir_all(d)?;
+    }
+    let outputs = move |id: u32| -> Result<Outputs> {
+        let name = participant_name(id);
+        Ok(match &record_dir {
+            Some(d) => (
+                Box::new(Recorder::new(d.join(format!("{name}.y4m")))),
+                Some(Box::new(SpeechRecorder::create(
+                    &d.join(format!("{name}.wav")),
+                )?)),
+            ),
+            None => (
+                Box::new(crate::net::headless::Nowhere),
+                Some(Box::new(Silent::default())),
+            ),
+        })
+    };
+    let io = RoomIo {
+        media: io.media,
+        voice_source: io.voice_source,
+        kernels: {
+            let c = side.compute;
+            Box::new(move || Ok(c.kernels()?))
+        },
+        renderer: side.compute.renderer(),
+        outputs: Box::new(outputs),
+        speaker: None,
+        roster: None,
+    };
+    let opts = RoomOptions {
+        name,
+        coder: side.coder.clone(),
+        voice_kbps: side.audio_kbps,
+        train_frames: side.train_frames,
+        max_frames: side.frames,
+        join_wait,
+        stop,
+        watch: None,
+    };
+    run(link, io, opts).await
+}
+
+/// Runs this participant until its source ends (or `stop`) and the others are done; one
+/// who joins (`join_wait`) gives up when no one's setup has opened in that time.
+pub async fn run(mut link: RoomLink, io: RoomIo, ro: RoomOptions) -> Result<RoomReport> {
+    let RoomIo {
+        media,
+        voice_source,
+        kernels,
+        renderer,
+        mut outputs,
+        mut speaker,
+        roster,
+    } = io;
+    let stop = ro.stop.clone();
+    let join_wait = ro.join_wait;
+    let opts = CallOptions {
+        encoder: ro.coder.clone(),
+        voice_kbps: ro.voice_kbps,
+        train_frames: ro.train_frames,
+        max_frames: ro.max_frames,
+        epoch: link.epoch,
+        stop: stop.clone(),
+        bundle: 1,
+        watch: ro.watch.clone(),
+    };
     let epoch = opts.epoch;
-    let pace_us = match &io.media {
+    let pace_us = match &media {
         Media::Live { source, .. } => {
             let i = source.info();
             (1e6 * i.fps_den.max(1) as f64 / i.fps_num.max(1) as f64).round() as u32
         }
         Media::Coded { period, .. } => period.as_micros().clamp(1000, u32::MAX as u128) as u32,
     };
-    let mut voice_source = io.voice_source;
+    let side_kbps = ro.coder.kbps;
+    let mut voice_source = voice_source;
     let mut st = RoomState::new(
         link.me,
-        name,
+        ro.name,
         pace_us,
-        voice_source.is_some().then_some(side.audio_kbps),
+        voice_source.is_some().then_some(ro.voice_kbps),
     )?;
-    if let Some(d) = &record_dir {
-        std::fs::create_dir_all(d)?;
-    }
 
     let (out_tx, mut out_rx) = mpsc::channel::<Outgoing>(8);
     let send_counters = Arc::new(SenderCounters::default());
@@ -152,13 +270,12 @@ pub async fn run(
     let sender = {
         let net = ToNet {
             tx: out_tx.clone(),
-            rate: Arc::new(AtomicU32::new(side.coder.kbps.to_bits())),
+            rate: Arc::new(AtomicU32::new(side_kbps.to_bits())),
             step: Arc::new(AtomicU32::new(1)),
             go: go.clone(),
             counters: send_counters.clone(),
         };
         let opts = opts.clone();
-        let media = io.media;
         std::thread::Builder::new()
             .name("room-send".into())
             .spawn(move || {
@@ -183,7 +300,8 @@ pub async fn run(
     };
     drop(out_tx);
 
-    let renderer = side.compute.renderer();
+    let mut mixed = 0u64;
+    let mut last_roster = Instant::now();
     let (scr_tx, mut scr_rx) = mpsc::unbounded_channel::<FromScreen>();
     let mut peers: BTreeMap<u32, PeerIo> = BTreeMap::new();
     let mut joined_at: BTreeMap<u32, u64> = BTreeMap::new();
@@ -260,15 +378,61 @@ pub async fn run(
                         finish_audio(&mut st, id, p)?;
                         continue;
                     }
-                    while p.sink.wants(now) {
-                        let lat = p.sink.latency_us();
+                    let Some(sink) = p.sink.as_mut() else {
+                        continue;
+                    };
+                    while sink.wants(now) {
+                        let lat = sink.latency_us();
                         let r = match st.pull_audio(id, now, lat)? {
-                            Some(x) => p.sink.play(x.seq, &x.samples),
-                            None => p.sink.play(None, &[0.0; crate::audio::FRAME_SAMPLES]),
+                            Some(x) => sink.play(x.seq, &x.samples),
+                            None => sink.play(None, &[0.0; crate::audio::FRAME_SAMPLES]),
                         };
                         if let Err(e) = r {
                             tracing::warn!("room: {id:08x}'s sound: {e:#}");
-                            p.sink = Box::new(Silent::default());
+                            *sink = Box::new(Silent::default());
+                        }
+                    }
+                }
+                // The others who have no loudspeaker of their own, summed into ours.
+                if let Some(spk) = speaker.as_mut() {
+                    while spk.wants(now) {
+                        let lat = spk.latency_us();
+                        let mut mix = vec![0.0f32; crate::audio::FRAME_SAMPLES];
+                        for (&id, p) in peers.iter() {
+                            if p.sink.is_some() || p.audio_done {
+                                continue;
+                            }
+                            if let Some(x) = st.pull_audio(id, now, lat)? {
+                                for (m, v) in mix.iter_mut().zip(&x.samples) {
+                                    *m += v;
+                                }
+                            }
+                        }
+                        for m in mix.iter_mut() {
+                            *m = m.clamp(-1.0, 1.0);
+                        }
+                        if let Err(e) = spk.play(Some(mixed), &mix) {
+                            tracing::warn!("room: the loudspeaker: {e:#}; the room goes on silent");
+                            *spk = Box::new(Silent::default());
+                            break;
+                        }
+                        mixed += 1;
+                    }
+                }
+                if let Some(r) = &roster {
+                    if last_roster.elapsed() >= Duration::from_millis(500) {
+                        last_roster = Instant::now();
+                        let members = peers
+                            .iter()
+                            .filter_map(|(&id, p)| {
+                                Some(peer_report(id, &p.counters, st.peer(id)?, &joined_at))
+                            })
+                            .collect();
+                        if let Ok(mut r) = r.lock() {
+                            r.members = members;
+                            r.rtt_ms = link.stats().0.map_or(0.0, |t| t.as_secs_f64() * 1e3);
+                            r.sent_frames = st.sent_frames();
+                            r.key_epoch = st.epoch();
                         }
                     }
                 }
@@ -298,9 +462,18 @@ pub async fn run(
             .map(|p| p.id)
             .collect();
         for id in heard {
+            let (screen, sink) = outputs(id)?;
             peers.insert(
                 id,
-                peer_io(id, &record_dir, &side, renderer.clone(), &scr_tx, epoch)?,
+                peer_io(
+                    id,
+                    screen,
+                    sink,
+                    kernels()?,
+                    renderer.clone(),
+                    &scr_tx,
+                    epoch,
+                )?,
             );
         }
         while let Some((id, m)) = st.poll_screen() {
@@ -362,35 +535,9 @@ pub async fn run(
             tracing::warn!("room: {id:08x}'s screen failed");
         }
         let Some(peer) = st.peer(id) else { continue };
-        let c = &peer.counts;
-        let v = peer.voice().stats();
-        let heard_secs = match (c.setup_at_us, c.last_heard_us) {
-            (Some(f), Some(l)) => l.saturating_sub(f) as f64 / 1e6,
-            _ => 0.0,
-        };
-        report.peers.push(PeerReport {
-            id: participant_name(id),
-            name: peer.name.clone(),
-            received_frames: p.counters.received.load(Ordering::Relaxed),
-            concealed_frames: p.counters.concealed.load(Ordering::Relaxed),
-            audio_received_frames: v.jitter.played + v.jitter.recovered,
-            audio_concealed_frames: v.jitter.concealed,
-            kbps_wire: if heard_secs > 0.0 {
-                c.media_bytes as f64 * 8.0 / heard_secs / 1e3
-            } else {
-                0.0
-            },
-            setup_ms: c
-                .setup_at_us
-                .zip(joined_at.get(&id))
-                .map(|(s, &j)| s.saturating_sub(j) as f64 / 1e3),
-            first_frame_ms: c
-                .first_frame_us
-                .map(|f| (f + peer.jitter().map_or(0, |j| j.delay_us())) as f64 / 1e3),
-            setup_bytes: c.setup_bytes,
-            damaged: c.damaged,
-            first_index: p.counters.first_index.load(Ordering::Relaxed),
-        });
+        report
+            .peers
+            .push(peer_report(id, &p.counters, peer, &joined_at));
     }
     report.unverified = st
         .peers()
@@ -401,26 +548,57 @@ pub async fn run(
     Ok(report)
 }
 
+/// What we know of one other participant.
+fn peer_report(
+    id: u32,
+    counters: &ScreenCounters,
+    peer: &super::state::Peer,
+    joined_at: &BTreeMap<u32, u64>,
+) -> PeerReport {
+    let c = &peer.counts;
+    let v = peer.voice().stats();
+    let heard_secs = match (c.setup_at_us, c.last_heard_us) {
+        (Some(f), Some(l)) => l.saturating_sub(f) as f64 / 1e6,
+        _ => 0.0,
+    };
+    PeerReport {
+        id: participant_name(id),
+        name: peer.name.clone(),
+        received_frames: counters.received.load(Ordering::Relaxed),
+        concealed_frames: counters.concealed.load(Ordering::Relaxed),
+        skipped_frames: counters.skipped.load(Ordering::Relaxed),
+        audio_received_frames: v.jitter.played + v.jitter.recovered,
+        audio_concealed_frames: v.jitter.concealed,
+        kbps_wire: if heard_secs > 0.0 {
+            c.media_bytes as f64 * 8.0 / heard_secs / 1e3
+        } else {
+            0.0
+        },
+        setup_ms: c
+            .setup_at_us
+            .zip(joined_at.get(&id))
+            .map(|(s, &j)| s.saturating_sub(j) as f64 / 1e3),
+        first_frame_ms: c
+            .first_frame_us
+            .map(|f| (f + peer.jitter().map_or(0, |j| j.delay_us())) as f64 / 1e3),
+        setup_bytes: c.setup_bytes,
+        damaged: c.damaged,
+        first_index: counters.first_index.load(Ordering::Relaxed),
+    }
+}
+
 fn peer_io(
     id: u32,
-    record_dir: &Option<PathBuf>,
-    side: &Side,
+    screen: Box<dyn Screen>,
+    sink: Option<Box<dyn VoiceSink>>,
+    kernels: Box<dyn crate::gpu::Kernels>,
     renderer: Option<Arc<crate::render::MeshRenderer>>,
     scr_tx: &mpsc::UnboundedSender<FromScreen>,
     epoch: Instant,
 ) -> Result<PeerIo> {
     let name = participant_name(id);
-    let screen: Box<dyn Screen> = match record_dir {
-        Some(d) => Box::new(Recorder::new(d.join(format!("{name}.y4m")))),
-        None => Box::new(crate::net::headless::Nowhere),
-    };
-    let sink: Box<dyn VoiceSink> = match record_dir {
-        Some(d) => Box::new(SpeechRecorder::create(&d.join(format!("{name}.wav")))?),
-        None => Box::new(Silent::default()),
-    };
     let (tx, rx) = cb::bounded::<Inbound>(64);
     let counters = Arc::new(ScreenCounters::default());
-    let kernels = side.compute.kernels()?;
     let thread = {
         let counters = counters.clone();
         let scr_tx = scr_tx.clone();
