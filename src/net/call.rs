@@ -24,7 +24,7 @@ pub use super::receiver::{Recorder, Screen, Shown};
 use super::report::{us, QuicFrames};
 pub use super::report::{CallReport, Ending, RecvTimes, SendTimes};
 pub use super::sender::Media;
-use super::sender::{coded_pipeline, sender_pipeline, Outgoing, SenderCounters, ToNet};
+use super::sender::{spawn_sender, Outgoing, SenderCounters, ToNet};
 use super::watch::{Phase, Watch};
 use crate::audio::io::{Silent, VoiceSink, VoiceSource};
 use crate::codec::encoder::EncoderConfig;
@@ -148,28 +148,7 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
             go: go.clone(),
             counters: send_counters.clone(),
         };
-        let opts = opts.clone();
-        std::thread::Builder::new()
-            .name("call-send".into())
-            .spawn(move || {
-                let r = match media {
-                    Media::Live {
-                        source,
-                        codec_info,
-                        kernels,
-                        model,
-                    } => sender_pipeline(source, codec_info, kernels, *model, &opts, &net),
-                    Media::Coded {
-                        stream,
-                        period,
-                        looped,
-                        ..
-                    } => coded_pipeline(stream, period, looped, &opts, &net),
-                };
-                let _ = net
-                    .tx
-                    .blocking_send(Outgoing::End(r.map_err(|e| format!("{e:#}"))));
-            })?
+        spawn_sender("call-send", media, opts.clone(), net)?
     };
     drop(out_tx);
     let (in_tx, in_rx) = cb::bounded::<Inbound>(64);

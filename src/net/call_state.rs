@@ -798,17 +798,11 @@ impl Incoming {
     }
 
     fn play(&mut self, p: Playout, now: u64) -> Inbound {
-        let (seq, index, packet) = match p {
-            Playout::Frame { seq, index, packet } => (seq, Some(index), Some(packet)),
-            Playout::Lost { seq } => (seq, None, None),
+        let seq = match &p {
+            Playout::Frame { seq, .. } | Playout::Lost { seq } => *seq,
         };
-        Inbound::Play {
-            seq,
-            index,
-            packet,
-            arrived: self.arrivals.remove(&seq).unwrap_or(now),
-            played: now,
-        }
+        let arrived = self.arrivals.remove(&seq).unwrap_or(now);
+        Inbound::played(p, arrived, now)
     }
 
     /// The end of the peer's stream (`end` frames sent, where it said so): what is buffered

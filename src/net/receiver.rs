@@ -107,6 +107,25 @@ pub enum Inbound {
     End,
 }
 
+impl Inbound {
+    /// A frame (or a loss) the jitter buffer released at `played`, which arrived at `arrived`.
+    pub fn played(p: super::jitter::Playout, arrived: u64, played: u64) -> Self {
+        let (seq, index, packet) = match p {
+            super::jitter::Playout::Frame { seq, index, packet } => {
+                (seq, Some(index), Some(packet))
+            }
+            super::jitter::Playout::Lost { seq } => (seq, None, None),
+        };
+        Inbound::Play {
+            seq,
+            index,
+            packet,
+            arrived,
+            played,
+        }
+    }
+}
+
 pub enum FromScreen {
     Ready,
     Refresh,

@@ -262,3 +262,34 @@ pub(super) fn coded_pipeline(
     }
     Ok(())
 }
+
+/// The sending pipeline on a thread of its own: a live source analysed and coded, or a coded
+/// stream replayed; its end (and why it failed) goes to the network side last.
+pub(super) fn spawn_sender(
+    name: &str,
+    media: Media,
+    opts: std::sync::Arc<super::call::CallOptions>,
+    net: ToNet,
+) -> std::io::Result<std::thread::JoinHandle<()>> {
+    std::thread::Builder::new()
+        .name(name.into())
+        .spawn(move || {
+            let r = match media {
+                Media::Live {
+                    source,
+                    codec_info,
+                    kernels,
+                    model,
+                } => sender_pipeline(source, codec_info, kernels, *model, &opts, &net),
+                Media::Coded {
+                    stream,
+                    period,
+                    looped,
+                    ..
+                } => coded_pipeline(stream, period, looped, &opts, &net),
+            };
+            let _ = net
+                .tx
+                .blocking_send(Outgoing::End(r.map_err(|e| format!("{e:#}"))));
+        })
+}

@@ -26,7 +26,7 @@ use crate::net::receiver::{
     receiver_pipeline, FromScreen, Inbound, Recorder, Screen, ScreenCounters,
 };
 use crate::net::report::us;
-use crate::net::sender::{coded_pipeline, sender_pipeline, Media, Outgoing, SenderCounters, ToNet};
+use crate::net::sender::{spawn_sender, Media, Outgoing, SenderCounters, ToNet};
 use crate::net::watch::Watch;
 
 #[derive(Clone, Debug, Default, Serialize)]
@@ -275,28 +275,7 @@ pub async fn run(mut link: RoomLink, io: RoomIo, ro: RoomOptions) -> Result<Room
             go: go.clone(),
             counters: send_counters.clone(),
         };
-        let opts = opts.clone();
-        std::thread::Builder::new()
-            .name("room-send".into())
-            .spawn(move || {
-                let r = match media {
-                    Media::Live {
-                        source,
-                        codec_info,
-                        kernels,
-                        model,
-                    } => sender_pipeline(source, codec_info, kernels, *model, &opts, &net),
-                    Media::Coded {
-                        stream,
-                        period,
-                        looped,
-                        ..
-                    } => coded_pipeline(stream, period, looped, &opts, &net),
-                };
-                let _ = net
-                    .tx
-                    .blocking_send(Outgoing::End(r.map_err(|e| format!("{e:#}"))));
-            })?
+        spawn_sender("room-send", media, opts.clone(), net)?
     };
     drop(out_tx);
 

@@ -601,17 +601,7 @@ impl RoomState {
 }
 
 fn play(p: Playout, now: u64) -> Inbound {
-    let (seq, index, packet) = match p {
-        Playout::Frame { seq, index, packet } => (seq, Some(index), Some(packet)),
-        Playout::Lost { seq } => (seq, None, None),
-    };
-    Inbound::Play {
-        seq,
-        index,
-        packet,
-        arrived: now,
-        played: now,
-    }
+    Inbound::played(p, now, now)
 }
 
 fn put_varint(o: &mut Vec<u8>, mut v: u64) {
