@@ -56,12 +56,23 @@ async fn person(
     name: &str,
     dir: PathBuf,
     frames: u64,
+    linger: bool,
 ) -> RoomReport {
-    let link = RoomLink::join(relay, code, Instant::now()).await.unwrap();
-    let stop = Arc::new(AtomicBool::new(false));
-    call::run_headless(link, &side(frames), name.into(), Some(dir), None, stop)
+    let link = RoomLink::join(relay, code, Instant::now(), &Default::default(), 0)
         .await
-        .unwrap()
+        .unwrap();
+    let stop = Arc::new(AtomicBool::new(false));
+    call::run_headless(
+        link,
+        &side(frames),
+        name.into(),
+        Some(dir),
+        None,
+        stop,
+        linger,
+    )
+    .await
+    .unwrap()
 }
 
 #[test]
@@ -77,11 +88,16 @@ fn three_people_through_a_relay_see_and_hear_each_other_and_the_relay_sees_only_
         let (_tap, mut tapped) = eavesdrop(relay.addr, &code.room(), Instant::now())
             .await
             .unwrap();
-        // Xavier leaves halfway: the two others rekey, and he cannot follow.
-        let names = [("Zebediah", 56), ("Yolanda", 56), ("Xavier", 24)];
-        let runs = names.map(|(n, frames)| {
+        // Xavier leaves halfway (his source ends and he does not stay): the two others
+        // rekey. The others stay to the end of everyone's.
+        let names = [
+            ("Zebediah", 56, true),
+            ("Yolanda", 56, true),
+            ("Xavier", 24, false),
+        ];
+        let runs = names.map(|(n, frames, linger)| {
             let (code, dir) = (code.clone(), dir.join(n));
-            tokio::spawn(async move { person(relay.addr, &code, n, dir, frames).await })
+            tokio::spawn(async move { person(relay.addr, &code, n, dir, frames, linger).await })
         });
         let mut reports = Vec::new();
         for r in runs {
@@ -109,8 +125,12 @@ fn three_people_through_a_relay_see_and_hear_each_other_and_the_relay_sees_only_
         for p in &r.peers {
             let sender = reports.iter().find(|s| s.id == p.id).unwrap();
             if name == "Xavier" {
-                // He left: the others' frames after their rekey do not open for him.
-                assert!(p.damaged >= 1, "Xavier opened everything after he left");
+                // He left: he saw no more of the others.
+                assert!(
+                    p.received_frames < sender.sent_frames,
+                    "Xavier saw all of {}'s frames",
+                    p.id
+                );
                 continue;
             }
             let shown = p.received_frames as f64;
@@ -253,12 +273,21 @@ fn a_forger_in_the_room_shows_nothing_and_a_wrong_code_finds_nobody() {
             let (code, dir) = (code.clone(), dir.join("alice"));
             let stop = stop.clone();
             tokio::spawn(async move {
-                let link = RoomLink::join(relay.addr, &code, Instant::now())
-                    .await
-                    .unwrap();
-                call::run_headless(link, &side(24), "Alice".into(), Some(dir), None, stop)
-                    .await
-                    .unwrap()
+                let link =
+                    RoomLink::join(relay.addr, &code, Instant::now(), &Default::default(), 0)
+                        .await
+                        .unwrap();
+                call::run_headless(
+                    link,
+                    &side(24),
+                    "Alice".into(),
+                    Some(dir),
+                    None,
+                    stop,
+                    false,
+                )
+                .await
+                .unwrap()
             })
         };
         // Bob has a code, but not this room's: his room is empty.
@@ -266,9 +295,10 @@ fn a_forger_in_the_room_shows_nothing_and_a_wrong_code_finds_nobody() {
             let dir = dir.join("bob");
             tokio::spawn(async move {
                 let wrong = RoomCode::generate().unwrap();
-                let link = RoomLink::join(relay.addr, &wrong, Instant::now())
-                    .await
-                    .unwrap();
+                let link =
+                    RoomLink::join(relay.addr, &wrong, Instant::now(), &Default::default(), 0)
+                        .await
+                        .unwrap();
                 let stop = Arc::new(AtomicBool::new(false));
                 call::run_headless(
                     link,
@@ -277,6 +307,7 @@ fn a_forger_in_the_room_shows_nothing_and_a_wrong_code_finds_nobody() {
                     Some(dir),
                     Some(Duration::from_secs(4)),
                     stop,
+                    true,
                 )
                 .await
                 .unwrap()

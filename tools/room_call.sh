@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
-# A room on a relay on loopback: `tools/room_call.sh OUT CLIP:WAV:NAME ...` starts a relay
+# A room on a relay on loopback: `tools/room_call.sh OUT CLIP:WAV:NAME[:IMPAIR] ...` starts a relay
 # (or two clustered, with CLUSTER=1: participants alternate between them), makes the room
 # with the first participant and joins the others to it, each sending its clip and speech
 # and recording the others under OUT/<participant>/. Extra `facecall call` flags come from
 # $ARGS (default: --loop --frames 150 --speed 0.5 --cpu --kbps 8). Each participant's final
-# JSON line is OUT/<name>.json.
+# JSON line is OUT/<name>.json. IMPAIR is that participant's --impair on its path to the
+# relay (e.g. `way=down,rate=20kbit`: a slow subscriber).
 set -euo pipefail
 F=${FACECALL:-target/release/facecall}
 OUT=$1; shift
@@ -27,16 +28,18 @@ CODE=
 i=0
 CALLS=()
 for p in "$@"; do
-  IFS=: read -r clip wav name <<< "$p"
+  IFS=: read -r clip wav name impair <<< "$p"
+  imp=()
+  [ -n "${impair:-}" ] && imp=(--impair "$impair")
   relay=${RELAYS[$((i % ${#RELAYS[@]}))]}
   if [ -z "$CODE" ]; then
-    "$F" call --relay "$relay" --create --headless --input "$clip" --audio-input "$wav" --name "$name" \
+    "$F" call --relay "$relay" --create --headless --input "$clip" --audio-input "$wav" --name "$name" "${imp[@]}" \
       --record-dir "$OUT/$name" $ARGS > "$OUT/$name.out" 2> "$OUT/$name.err" &
     CALLS+=($!)
     wait_line "$OUT/$name.out" room
     CODE=$(head -1 "$OUT/$name.out" | python3 -c 'import json,sys; print(json.load(sys.stdin)["room"])')
   else
-    "$F" call --relay "$relay" --join "$CODE" --headless --input "$clip" --audio-input "$wav" --name "$name" \
+    "$F" call --relay "$relay" --join "$CODE" --headless --input "$clip" --audio-input "$wav" --name "$name" "${imp[@]}" \
       --record-dir "$OUT/$name" $ARGS > "$OUT/$name.out" 2> "$OUT/$name.err" &
     CALLS+=($!)
   fi
@@ -47,7 +50,7 @@ done
 rc=0
 for c in "${CALLS[@]}"; do wait "$c" || rc=$?; done
 for p in "$@"; do
-  IFS=: read -r clip wav name <<< "$p"
+  IFS=: read -r clip wav name _ <<< "$p"
   tail -1 "$OUT/$name.out" > "$OUT/$name.json"
 done
 exit $rc

@@ -10,7 +10,7 @@ fc = os.environ.get("FACECALL", "target/release/facecall")
 lm = os.environ.get("LANDMARKS", "../shared/data/landmarks")
 people = {}
 for p in parts:
-    clip, wav, name = p.split(":")
+    clip, wav, name = p.split(":")[:3]
     people[name] = dict(clip=clip, report=json.load(open(f"{out}/{name}.json")))
 by_id = {v["report"]["id"]: (k, v["clip"]) for k, v in people.items()}
 rows = []

@@ -169,6 +169,9 @@ impl CallArgs {
         side.audio_kbps = a.audio_kbps;
         if let Some(spec) = &a.impair {
             side.link.impair = facecall::net::impair::Impairment::parse(spec)?;
+            if a.relay.is_none() && side.link.impair.way != facecall::net::impair::Way::Both {
+                anyhow::bail!("call: --impair way= is for a room's path to the relay (--relay); a direct call impairs what each side sends");
+            }
         }
         let spec = a.model.clone().unwrap_or(if input.ends_with(".fcv") {
             ModelSpec::Generic
@@ -305,7 +308,14 @@ fn room_call(
                 s2.store(true, std::sync::atomic::Ordering::Relaxed);
             }
         });
-        let link = RoomLink::join(addr, &code, std::time::Instant::now()).await?;
+        let link = RoomLink::join(
+            addr,
+            &code,
+            std::time::Instant::now(),
+            &side.link.impair,
+            side.link.seed,
+        )
+        .await?;
         if create {
             println!("{}", serde_json::json!({"room": code.to_string()}));
             eprintln!("call: room made on {addr}. Give the others: facecall call --relay {relay} --join {code}");
@@ -313,7 +323,7 @@ fn room_call(
             eprintln!("call: joined the room on {addr}");
         }
         let wait = (!create).then_some(call::JOIN_WAIT);
-        let mut r = call::run_headless(link, side, name, record_dir, wait, stop).await?;
+        let mut r = call::run_headless(link, side, name, record_dir, wait, stop, true).await?;
         r.room = code.room();
         anyhow::Ok(r)
     })?;

@@ -141,7 +141,7 @@ async fn run(
     ev: &Events,
 ) -> Result<()> {
     ev.send(Event::Note(format!("connecting to the relay {relay}")));
-    let link = RoomLink::join(relay, &code, Instant::now()).await?;
+    let link = RoomLink::join(relay, &code, Instant::now(), &Default::default(), 0).await?;
     ev.send(Event::Note(if joining {
         "in the room: learning your face".into()
     } else {
@@ -214,6 +214,7 @@ async fn run(
         join_wait: joining.then_some(call::JOIN_WAIT),
         stop,
         watch: Some(watch),
+        linger: false,
     };
     let r = call::run(link, io, opts).await?;
     let who = r.peers.len();

@@ -11,6 +11,9 @@
 //! - rate=BITS[@START]: a bottleneck of BITS a second (`rate=6kbit`, `rate=6000`), from START
 //!   after the socket opens (`rate=3kbit@20s`: the setup crosses first), with a drop-tail
 //!   queue of `queue=` (default 300ms): what it cannot carry waits, then is lost.
+//! - way=up|down|both (rooms only): which way of the path to the relay is impaired (default
+//!   both, each way with its own draws and bottleneck); `way=down,rate=20kbit` is a slow
+//!   subscriber. A direct call impairs what each side sends.
 
 use std::time::Duration;
 
@@ -28,6 +31,27 @@ pub struct Impairment {
     pub rate_bps: u64,
     pub rate_from: Duration,
     pub queue: Option<Duration>,
+    pub way: Way,
+}
+
+/// Which way of a room's path to the relay an impairment acts on.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Way {
+    #[default]
+    Both,
+    /// Towards the relay: what this participant publishes.
+    Up,
+    /// From the relay: what this participant receives.
+    Down,
+}
+
+impl Way {
+    pub fn up(self) -> bool {
+        self != Way::Down
+    }
+    pub fn down(self) -> bool {
+        self != Way::Up
+    }
 }
 
 fn duration(s: &str) -> Result<Duration> {
@@ -90,6 +114,14 @@ impl Impairment {
                     m.rate_bps = (r * scale) as u64;
                 }
                 "queue" => m.queue = Some(duration(v)?),
+                "way" => {
+                    m.way = match v {
+                        "up" => Way::Up,
+                        "down" => Way::Down,
+                        "both" => Way::Both,
+                        _ => bail!("way={v}: up, down or both"),
+                    }
+                }
                 "blackout" => {
                     let (a, b) = v.split_once('+').with_context(|| {
                         format!("blackout={v}: expected START+LENGTH, e.g. 10s+3s")
@@ -97,7 +129,7 @@ impl Impairment {
                     m.blackouts.push((duration(a)?, duration(b)?));
                 }
                 _ => bail!(
-                    "--impair: unknown key '{k}' (loss, reorder, delay, jitter, dup, blackout, rate, queue)"
+                    "--impair: unknown key '{k}' (loss, reorder, delay, jitter, dup, blackout, rate, queue, way)"
                 ),
             }
         }

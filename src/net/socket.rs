@@ -20,11 +20,12 @@ use super::impair::{Bottleneck, Impairment, Rng};
 
 const DELAY_LINE: usize = 4096;
 
-struct Delayed {
-    due: Instant,
-    order: u64,
-    to: SocketAddr,
-    bytes: Vec<u8>,
+/// A datagram waiting in a delay line (also the room path's, `room::path`).
+pub(crate) struct Delayed {
+    pub due: Instant,
+    pub order: u64,
+    pub to: SocketAddr,
+    pub bytes: Vec<u8>,
 }
 
 impl PartialEq for Delayed {

@@ -22,6 +22,7 @@ use crate::audio::io::{Silent, SpeechRecorder, VoiceSink, VoiceSource};
 use crate::codec::encoder::EncoderConfig;
 use crate::net::call::CallOptions;
 use crate::net::headless::Side;
+use crate::net::rate::{PathSample, RateControl};
 use crate::net::receiver::{
     receiver_pipeline, FromScreen, Inbound, Recorder, Screen, ScreenCounters,
 };
@@ -74,6 +75,10 @@ pub struct RoomReport {
     pub kbps_wire: f64,
     pub kbps_wire_received: f64,
     pub rtt_ms: f64,
+    /// The lowest rate (video and voice) our rate control asked for (it lowers ours only
+    /// when our own path to the relay holds a queue, or when every
+    /// watcher's view of our frames shows one).
+    pub lowest_target_kbps: f64,
     pub peers: Vec<PeerReport>,
     /// Participants whose broadcast was seen but none of whose objects opened (a wrong
     /// code, a forger).
@@ -86,6 +91,10 @@ impl RoomReport {
         serde_json::to_string(self).unwrap_or_else(|e| format!("{{\"error\": \"{e}\"}}"))
     }
 }
+
+/// Our round trip to the relay this far (ms) over its least is our own path's standing
+/// queue, whatever the watchers report.
+const OWN_QUEUE_MS: u32 = 150;
 
 /// One participant's ends: its camera (or clip), microphone, and what each other
 /// participant is shown on and heard through.
@@ -121,6 +130,9 @@ pub struct RoomOptions {
     pub stop: Arc<AtomicBool>,
     /// The app's self view and bitrate slider.
     pub watch: Option<Arc<Watch>>,
+    /// When our source ends: stay to watch (and record) the others to their end, or leave.
+    /// Hanging up (`stop`) leaves at once.
+    pub linger: bool,
 }
 
 /// The room at a glance: each other participant as it stands, and the link's round trip.
@@ -174,6 +186,7 @@ pub async fn run_headless(
     record_dir: Option<PathBuf>,
     join_wait: Option<Duration>,
     stop: Arc<AtomicBool>,
+    linger: bool,
 ) -> Result<RoomReport> {
     let mut side = side.clone();
     side.record = None;
@@ -218,6 +231,7 @@ pub async fn run_headless(
         join_wait,
         stop,
         watch: None,
+        linger,
     };
     run(link, io, opts).await
 }
@@ -267,11 +281,18 @@ pub async fn run(mut link: RoomLink, io: RoomIo, ro: RoomOptions) -> Result<Room
     let send_counters = Arc::new(SenderCounters::default());
     let go = Arc::new(AtomicBool::new(false));
     let opts = Arc::new(opts);
+    let rate = Arc::new(AtomicU32::new(side_kbps.to_bits()));
+    let step = Arc::new(AtomicU32::new(1));
+    let voice_kbps = voice_source.is_some().then_some(ro.voice_kbps);
+    let mut rc = RateControl::new(side_kbps + voice_kbps.unwrap_or(0.0));
+    let mut lowest_target = rc.target();
+    let mut min_rtt_us = u64::MAX;
+    let mut last_rate = Instant::now();
     let sender = {
         let net = ToNet {
             tx: out_tx.clone(),
-            rate: Arc::new(AtomicU32::new(side_kbps.to_bits())),
-            step: Arc::new(AtomicU32::new(1)),
+            rate: rate.clone(),
+            step: step.clone(),
             go: go.clone(),
             counters: send_counters.clone(),
         };
@@ -305,13 +326,21 @@ pub async fn run(mut link: RoomLink, io: RoomIo, ro: RoomOptions) -> Result<Room
         if !link.connected() {
             break "relay connection lost";
         }
-        if join_wait.is_some_and(|w| started.elapsed() > w) && !st.peers().any(|p| p.has_setup()) {
-            // A wrong code names another, empty room: nobody's setup ever opens.
+        if join_wait.is_some_and(|w| started.elapsed() > w)
+            && !st.peers().any(|p| p.counts.payload_bytes > 0)
+        {
+            // A wrong code names another, empty room: nothing of anyone's ever opens. (On a
+            // slow path the setups may take long, but the voices and names open first.)
             break "nobody";
         }
         if stop.load(Ordering::Relaxed) && !st.local_done() {
-            st.handle(RoomEvent::LocalEnd, now)?;
+            st.handle(RoomEvent::HangUp, now)?;
         }
+        let source_end = if ro.linger {
+            RoomEvent::LocalEnd
+        } else {
+            RoomEvent::HangUp
+        };
         tokio::select! {
             m = out_rx.recv(), if !st.local_done() => match m {
                 Some(Outgoing::Setup(bytes)) => st.handle(RoomEvent::LocalSetup(bytes), now)?,
@@ -328,9 +357,9 @@ pub async fn run(mut link: RoomLink, io: RoomIo, ro: RoomOptions) -> Result<Room
                         tracing::warn!("room: our side stopped: {e}");
                         local_error = Some(e);
                     }
-                    st.handle(RoomEvent::LocalEnd, now)?
+                    st.handle(source_end, now)?
                 }
-                None => st.handle(RoomEvent::LocalEnd, now)?,
+                None => st.handle(source_end, now)?,
             },
             e = link.events.recv() => match e {
                 Some((ev, at)) => {
@@ -415,6 +444,43 @@ pub async fn run(mut link: RoomLink, io: RoomIo, ro: RoomOptions) -> Result<Room
                         }
                     }
                 }
+                if last_rate.elapsed() >= Duration::from_millis(250) {
+                    last_rate = Instant::now();
+                    if let Some(w) = &ro.watch {
+                        rc.set_user(w.kbps() + voice_kbps.unwrap_or(0.0));
+                    }
+                    let rtt_us = link.stats().0.map_or(0, |t| t.as_micros() as u64);
+                    if rtt_us > 0 {
+                        min_rtt_us = min_rtt_us.min(rtt_us);
+                    }
+                    let excess = (rtt_us.saturating_sub(min_rtt_us) / 1000) as u32;
+                    // The watchers' view of our frames, or, when our own path to the relay
+                    // (on every watcher's way) holds a standing queue, that: it is seen
+                    // before any watcher has our setup to measure with.
+                    let queue_ms = if excess > OWN_QUEUE_MS {
+                        excess
+                    } else {
+                        st.room_queue_ms(now)
+                    };
+                    let t = rc.update(
+                        now,
+                        &PathSample {
+                            rtt_us,
+                            // MoQ does not show QUIC's window; the queues decide.
+                            cwnd_bytes: 1 << 30,
+                            send_drops: 0,
+                            queue_ms,
+                            rtt_excess_ms: excess,
+                        },
+                    );
+                    lowest_target = lowest_target.min(t);
+                    let share = crate::net::call_state::share(t, voice_kbps);
+                    rate.store(share.video_kbps.to_bits(), Ordering::Relaxed);
+                    step.store(share.frame_step, Ordering::Relaxed);
+                    if let Some(k) = share.voice_kbps {
+                        st.set_voice_kbps(k)?;
+                    }
+                }
                 st.handle_timeout(now);
             }
         }
@@ -478,6 +544,7 @@ pub async fn run(mut link: RoomLink, io: RoomIo, ro: RoomOptions) -> Result<Room
         training_frames: send_counters.training.load(Ordering::Relaxed),
         setup_bytes_sent: link.sent_bytes[Track::Setup as usize],
         rtt_ms: rtt.map_or(0.0, |r| r.as_secs_f64() * 1e3),
+        lowest_target_kbps: lowest_target as f64,
         ended: ended.to_string(),
         ..Default::default()
     };

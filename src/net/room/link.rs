@@ -16,6 +16,7 @@ use tokio::sync::mpsc;
 use super::code::RoomCode;
 use super::seal::{Opener, Sealer, Track};
 use super::state::RoomEvent;
+use crate::net::impair::Impairment;
 
 /// An opened event with its arrival time (µs on the call's clock).
 pub type Arrival = (RoomEvent, u64);
@@ -50,6 +51,25 @@ fn moq<E: std::fmt::Display>(what: &'static str) -> impl FnOnce(E) -> anyhow::Er
     move |e| anyhow!("{what}: {e}")
 }
 
+/// How the relay serves each track to a subscriber that cannot take everything: the newest
+/// group of a track first, and, across tracks, the higher priority first — who is who and
+/// the voices before a face can be drawn, the setup before the frames that need it. A frame
+/// or voice datagram that has fallen two seconds (one) behind its track's newest is dropped at
+/// the relay: it would come too late to play. (Tighter, and a slow path's queue alone ages
+/// most of what is on its way out before it lands.)
+fn track_info(t: Track) -> moq_net::track::Info {
+    let (priority, max_age) = match t {
+        Track::Control => (255, moq_net::track::DEFAULT_MAX_AGE),
+        Track::Audio => (200, Duration::from_secs(1)),
+        Track::Setup => (160, moq_net::track::DEFAULT_MAX_AGE),
+        Track::Video => (127, Duration::from_secs(2)),
+    };
+    let mut info = moq_net::track::Info::default();
+    info.priority = priority;
+    info.max_age = max_age;
+    info
+}
+
 /// The room's path on the relay.
 pub fn room_path(code: &RoomCode) -> String {
     format!("facecall/{}", code.room())
@@ -66,8 +86,15 @@ fn participant_id(name: &str) -> Option<u32> {
 }
 
 impl RoomLink {
-    /// Connects to the relay, publishes our broadcast and starts watching the room's.
-    pub async fn join(relay: SocketAddr, code: &RoomCode, epoch: Instant) -> Result<Self> {
+    /// Connects to the relay (over an impaired path when `path` says so), publishes our
+    /// broadcast and starts watching the room's.
+    pub async fn join(
+        relay: SocketAddr,
+        code: &RoomCode,
+        epoch: Instant,
+        path: &Impairment,
+        seed: u64,
+    ) -> Result<Self> {
         super::relay::install_crypto();
         let mut me = [0u8; 4];
         ring::rand::SecureRandom::fill(&ring::rand::SystemRandom::new(), &mut me)
@@ -84,7 +111,14 @@ impl RoomLink {
             "[::]:0".parse()?
         });
         let client = cfg.init(Default::default()).map_err(moq("relay client"))?;
-        let url: url::Url = format!("https://{relay}/{}", room_path(code)).parse()?;
+        let via = if path.is_clean() {
+            relay
+        } else {
+            super::path::start(relay, path, seed)
+                .await
+                .context("the impaired path to the relay")?
+        };
+        let url: url::Url = format!("https://{via}/{}", room_path(code)).parse()?;
 
         let origin = moq_tokio::origin::spawn();
         let broadcast = origin
@@ -92,7 +126,7 @@ impl RoomLink {
             .map_err(moq("publishing"))?;
         let tracks = Track::ALL
             .iter()
-            .map(|t| broadcast.create_track(t.name(), None))
+            .map(|&t| broadcast.create_track(t.name(), track_info(t)))
             .collect::<Result<Vec<_>, _>>()
             .map_err(moq("publishing"))?;
         broadcast

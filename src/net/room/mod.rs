@@ -13,6 +13,7 @@ pub mod call;
 pub mod code;
 pub mod keys;
 pub mod link;
+pub mod path;
 pub mod relay;
 pub mod seal;
 pub mod state;

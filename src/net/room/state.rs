@@ -39,6 +39,10 @@ pub struct Message {
     pub wraps: Vec<Wrap>,
     #[serde(default)]
     pub bye: Option<(u64, u64)>,
+    /// The participants whose frames queue on their way to us (id, ms): their senders lower
+    /// their rate only when everyone who watches them reports a queue.
+    #[serde(default)]
+    pub queues: Vec<(u32, u16)>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -71,7 +75,10 @@ pub enum RoomEvent {
         index: u64,
         packet: Vec<u8>,
     },
+    /// Our source ended: a goodbye, and we stay to watch the others to their end.
     LocalEnd,
+    /// We hang up: a goodbye, and we leave.
+    HangUp,
     /// One captured 20-ms voice frame.
     Voice(Vec<f32>),
     PeerJoined(u32),
@@ -123,10 +130,16 @@ pub struct Peer {
     jitter: Option<JitterBuffer>,
     voice: VoiceIn,
     bye: Option<(u64, u64)>,
+    /// When its goodbye came: its last frames may still be on their way behind it.
+    bye_at: Option<u64>,
     left: bool,
+    /// Its leaving has been answered with a new key of ours.
+    rekeyed: bool,
     /// Played out to the end: nothing more comes to its screen.
     pub finished: bool,
     pub counts: PeerCounts,
+    /// The queue it last reported on our frames' way to it (ms), and when.
+    queue_for_us: (u16, u64),
 }
 
 impl Peer {
@@ -140,9 +153,12 @@ impl Peer {
             jitter: None,
             voice: VoiceIn::new()?,
             bye: None,
+            bye_at: None,
             left: false,
+            rekeyed: false,
             finished: false,
             counts: PeerCounts::default(),
+            queue_for_us: (0, 0),
         })
     }
 
@@ -182,15 +198,30 @@ pub struct RoomState {
     setup_sent: bool,
     sent_frames: u64,
     local_done_at: Option<u64>,
+    hung_up: bool,
     /// Malformed or hostile objects are counted, the first few logged.
     warned: u32,
     warned_later: Vec<String>,
     /// A participant's first key came while we are past epoch 0: our message goes again.
     reannounce: bool,
+    /// The queues we last reported, and when we looked.
+    queues: Vec<(u32, u16)>,
+    queues_at: (u64, u64),
 }
+
+/// A receiver's queue on a sender's frames above this is reported (ms), below it is not;
+/// while one shows it is reported again every second, and a report older than three is
+/// taken as gone.
+pub const QUEUE_REPORT_MS: u64 = 60;
+const QUEUE_RECHECK_US: u64 = 250_000;
+const QUEUE_REFRESH_US: u64 = 1_000_000;
+const QUEUE_STALE_US: u64 = 3_000_000;
 
 /// After our own end, how long the others have to say goodbye before we leave anyway.
 pub const LINGER_US: u64 = 20_000_000;
+/// After a goodbye, how long its last frames have to come (they may travel behind it: the
+/// relay serves the control track first).
+pub const BYE_GRACE_US: u64 = 2_000_000;
 /// At most this many others in a room (the product's bound: four people).
 pub const MAX_PEERS: usize = 8;
 
@@ -219,9 +250,12 @@ impl RoomState {
             setup_sent: false,
             sent_frames: 0,
             local_done_at: None,
+            hung_up: false,
             warned: 0,
             warned_later: Vec::new(),
             reannounce: false,
+            queues: Vec::new(),
+            queues_at: (0, 0),
         })
     }
 
@@ -245,6 +279,14 @@ impl RoomState {
         self.voice_out.as_ref()
     }
 
+    /// Our voice's coding rate, as the rate control shares the room's out.
+    pub fn set_voice_kbps(&mut self, kbps: f32) -> Result<()> {
+        match self.voice_out.as_mut() {
+            Some(v) => v.set_kbps(kbps),
+            None => Ok(()),
+        }
+    }
+
     pub fn poll_publish(&mut self) -> Option<(Track, Vec<u8>)> {
         self.publish.pop_front()
     }
@@ -259,7 +301,7 @@ impl RoomState {
         let Some(t) = self.local_done_at else {
             return false;
         };
-        self.peers.values().all(|p| p.finished) || now >= t + LINGER_US
+        self.hung_up || self.peers.values().all(|p| p.finished) || now >= t + LINGER_US
     }
 
     pub fn local_done(&self) -> bool {
@@ -291,6 +333,10 @@ impl RoomState {
                 self.publish.push_back((Track::Video, o));
                 self.sent_frames += 1;
             }
+            RoomEvent::HangUp => {
+                self.hung_up = true;
+                self.handle(RoomEvent::LocalEnd, now)?;
+            }
             RoomEvent::LocalEnd => {
                 if self.local_done_at.is_none() {
                     self.local_done_at = Some(now);
@@ -303,7 +349,9 @@ impl RoomState {
                 }
             }
             RoomEvent::Voice(pcm) => {
-                if self.local_done_at.is_none() {
+                // Into an empty room it would reach no one (the relay keeps no voice for
+                // whoever comes later): not coded, not counted.
+                if self.local_done_at.is_none() && !self.peers.is_empty() {
                     if let Some(v) = self.voice_out.as_mut() {
                         v.push(&pcm, now)?;
                     }
@@ -449,7 +497,10 @@ impl RoomState {
                     }
                     if m.bye.is_some() {
                         p.bye = m.bye;
+                        p.bye_at.get_or_insert(now);
                     }
+                    let q = m.queues.iter().find(|q| q.0 == self.me).map_or(0, |q| q.1);
+                    p.queue_for_us = (q, now);
                     // Someone new, once we are past the code's keys: our key for them too.
                     if first_key && p.public.is_some() && self.epoch > 0 {
                         self.reannounce = true;
@@ -480,7 +531,8 @@ impl RoomState {
         let mut wraps = Vec::new();
         if let Some(key) = self.next_epoch.map(|n| n.2).or(self.epoch_key) {
             let epoch = self.next_epoch.map_or(self.epoch, |n| n.1);
-            for p in self.peers.values().filter(|p| !p.done()) {
+            // Whoever is still here: one who said goodbye may still be watching.
+            for p in self.peers.values().filter(|p| !p.left) {
                 if let Some(public) = p.public {
                     let w = self.agent.wrap(p.id, &public, epoch, &key)?;
                     wraps.push(Wrap {
@@ -497,6 +549,7 @@ impl RoomState {
             epoch: self.next_epoch.map_or(self.epoch, |n| n.1),
             wraps,
             bye: self.bye,
+            queues: self.queues.clone(),
         };
         self.publish
             .push_back((Track::Control, serde_json::to_vec(&m)?));
@@ -526,16 +579,32 @@ impl RoomState {
         self.epoch
     }
 
-    /// Peers that said goodbye or left: what is buffered is shown, the tail that never came
-    /// concealed, and their screen ends; if they could open our media, we rekey.
+    /// Peers that left, or said goodbye and have had their last frames played (or the time
+    /// for them to come): what is buffered is shown, the tail that never came concealed,
+    /// and their screen ends. One who could open our media and left (not one who only
+    /// stopped sending and still watches): we rekey.
     fn finish_peers(&mut self, now: u64) -> Result<()> {
         let mut rekey = false;
         for p in self.peers.values_mut() {
-            if p.finished || !p.done() {
+            if p.left && !p.rekeyed {
+                p.rekeyed = true;
+                rekey |= p.public.is_some();
+            }
+            if p.finished {
+                continue;
+            }
+            let played_out = match (&p.jitter, p.bye) {
+                (Some(jb), Some((frames, _))) => jb.next_seq() >= frames,
+                (None, Some(_)) => true,
+                _ => false,
+            };
+            let bye_over = p
+                .bye_at
+                .is_some_and(|t| played_out || now >= t + BYE_GRACE_US);
+            if !(p.left || bye_over) {
                 continue;
             }
             p.finished = true;
-            rekey |= p.public.is_some();
             if let Some(jb) = p.jitter.as_mut() {
                 let end = p.bye.map_or(jb.next_seq(), |(v, _)| v.max(jb.next_seq()));
                 for pl in jb.finish(end) {
@@ -558,7 +627,60 @@ impl RoomState {
         }
     }
 
+    /// The queue on our frames' way to the room, for our rate: the smallest any watcher
+    /// reports, so one slow subscriber (whose share the relay drops) does not lower what
+    /// the others get, and a slow path of our own (everyone sees it) does. No watchers, or
+    /// one with a stale report: none.
+    pub fn room_queue_ms(&self, now: u64) -> u32 {
+        self.peers
+            .values()
+            .filter(|p| p.public.is_some() && !p.done())
+            .map(|p| {
+                let (q, at) = p.queue_for_us;
+                if now <= at + QUEUE_STALE_US {
+                    q as u32
+                } else {
+                    0
+                }
+            })
+            .min()
+            .unwrap_or(0)
+    }
+
+    /// Our view of each sender's queue: reported when who is queued changes, again each
+    /// second while someone is.
+    fn check_queues(&mut self, now: u64) {
+        let (looked, sent) = self.queues_at;
+        if now < looked + QUEUE_RECHECK_US {
+            return;
+        }
+        let queues: Vec<(u32, u16)> = self
+            .peers
+            .values()
+            .filter(|p| !p.finished)
+            .filter_map(|p| {
+                let q = p.jitter.as_ref()?.queue_us(now) / 1000;
+                (q > QUEUE_REPORT_MS).then_some((p.id, q.min(65_535) as u16))
+            })
+            .collect();
+        let changed = queues
+            .iter()
+            .map(|q| q.0)
+            .ne(self.queues.iter().map(|q| q.0));
+        let refresh = !queues.is_empty() && now >= sent + QUEUE_REFRESH_US;
+        self.queues_at.0 = now;
+        if changed || refresh {
+            self.queues = queues;
+            self.queues_at.1 = now;
+            let _ = self.announce();
+        }
+    }
+
     pub fn handle_timeout(&mut self, now: u64) {
+        if self.bye.is_none() {
+            self.check_queues(now);
+        }
+        let _ = self.finish_peers(now);
         if let Some((at, epoch, key)) = self.next_epoch {
             if now >= at {
                 self.next_epoch = None;
@@ -680,6 +802,17 @@ mod tests {
         published(&mut a)
     }
 
+    /// Time passes (a frame period a step) until `peer`'s screen ends: when it did.
+    fn play_out(b: &mut RoomState, peer: u32, mut now: u64, seen: &mut Vec<(u32, Inbound)>) -> u64 {
+        while !b.peer(peer).unwrap().finished {
+            assert!(now < 60_000_000, "never played out");
+            now += 40_000;
+            b.handle_timeout(now);
+            seen.extend(screen(b));
+        }
+        now
+    }
+
     fn screen(b: &mut RoomState) -> Vec<(u32, Inbound)> {
         std::iter::from_fn(|| b.poll_screen()).collect()
     }
@@ -719,6 +852,15 @@ mod tests {
             b.handle_timeout(now);
             seen.extend(screen(&mut b));
         }
+        // The goodbye came right behind the last frame, which is still to be played.
+        assert!(!b.peer(7).unwrap().finished);
+        now = play_out(&mut b, 7, now, &mut seen);
+        assert!(
+            now < 1_000_000 + 20 * 40_000,
+            "waited {now} µs for frames played out"
+        );
+        // She stopped sending, she did not leave: no new key.
+        assert!(b.poll_keys().is_none());
         assert!(matches!(seen[0].1, Inbound::Setup(_)));
         assert_eq!(b.peer(7).unwrap().name.as_deref(), Some("Alice"));
         let p = plays(&seen);
@@ -764,6 +906,10 @@ mod tests {
             b.handle_timeout(now);
             seen.extend(screen(&mut b));
         }
+        let bye = now;
+        now = play_out(&mut b, 7, now, &mut seen);
+        // The last two never come: concealed once their time is up.
+        assert!(now >= bye + BYE_GRACE_US, "{now}");
         let p = plays(&seen);
         assert_eq!(p.first(), Some(&(25, true)), "{p:?}");
         assert_eq!(p.len(), 15, "{p:?}");
@@ -910,5 +1056,92 @@ mod tests {
             matches!(kd.as_slice(), [KeyUpdate::Theirs { peer: 1, epoch: 1, key: k }] if k == key),
             "{kd:?}"
         );
+    }
+
+    #[test]
+    fn a_filling_queue_is_reported_to_its_sender() {
+        // Alice's frames reach Bob 15 ms later each than the one before: a queue fills.
+        let e = coded();
+        let objects = alice_sends(60);
+        let mut b = RoomState::new(2, "Bob".into(), 40_000, None).unwrap();
+        b.handle(RoomEvent::LocalSetup(e.setup.clone()), 0).unwrap();
+        let _ = published(&mut b);
+        b.handle(RoomEvent::PeerJoined(1), 0).unwrap();
+        let mut now = 0;
+        let mut reports = Vec::new();
+        for (i, (track, group, payload)) in objects.into_iter().enumerate() {
+            now += 40_000 + if i > 20 { 15_000 } else { 0 };
+            b.handle(
+                RoomEvent::PeerObject {
+                    peer: 1,
+                    track,
+                    group,
+                    sealed: payload.len(),
+                    payload,
+                },
+                now,
+            )
+            .unwrap();
+            b.handle_timeout(now);
+            for (t, _, p) in published(&mut b) {
+                if t == Track::Control {
+                    let m: Message = serde_json::from_slice(&p).unwrap();
+                    reports.push((now, m.queues));
+                }
+            }
+        }
+        let first = reports.iter().find(|(_, q)| {
+            q.iter()
+                .any(|&(id, ms)| id == 1 && ms as u64 > QUEUE_REPORT_MS)
+        });
+        assert!(first.is_some(), "{reports:?}");
+        // Not before the queue has had time to build (20 frames on time, then 15 ms a frame).
+        assert!(first.unwrap().0 > 21 * 40_000 + 4 * 55_000, "{reports:?}");
+        // While it shows, again each second, not every check.
+        assert!(reports.len() < 8, "{reports:?}");
+    }
+
+    #[test]
+    fn the_rate_follows_a_queue_only_when_every_watcher_sees_it() {
+        let msg = |id: u32, queues: Vec<(u32, u16)>| {
+            serde_json::to_vec(&Message {
+                name: format!("p{id}"),
+                pace_us: 40_000,
+                key: hex(&[id as u8; 32]),
+                epoch: 0,
+                wraps: vec![],
+                bye: None,
+                queues,
+            })
+            .unwrap()
+        };
+        let mut a = RoomState::new(1, "Alice".into(), 40_000, None).unwrap();
+        let control = |a: &mut RoomState, id: u32, queues, group, now| {
+            let payload = msg(id, queues);
+            a.handle(
+                RoomEvent::PeerObject {
+                    peer: id,
+                    track: Track::Control,
+                    group,
+                    sealed: payload.len(),
+                    payload,
+                },
+                now,
+            )
+            .unwrap()
+        };
+        assert_eq!(a.room_queue_ms(0), 0, "no one watches");
+        for id in [2, 3] {
+            a.handle(RoomEvent::PeerJoined(id), 0).unwrap();
+        }
+        // Bob's path is slow, Carol's is not: the relay drops Bob's share, Alice keeps hers.
+        control(&mut a, 2, vec![(1, 200)], 0, 1_000);
+        control(&mut a, 3, vec![], 0, 1_000);
+        assert_eq!(a.room_queue_ms(1_000), 0);
+        // Both see Alice's frames queue: her own path is slow.
+        control(&mut a, 3, vec![(1, 120), (2, 300)], 1, 2_000);
+        assert_eq!(a.room_queue_ms(2_000), 120);
+        // A report not refreshed for three seconds is gone.
+        assert_eq!(a.room_queue_ms(2_000 + QUEUE_STALE_US + 1), 0);
     }
 }
