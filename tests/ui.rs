@@ -1,5 +1,5 @@
 //! The desktop app driven through egui_kittest on lavapipe: panels render, buttons drive the
-//! sessions, two app instances call each other by code, and the failure modes (a source that
+//! sessions, two app instances call each other by code and meet in a room on a relay, and the failure modes (a source that
 //! dies, a peer that vanishes, a corrupt model) show a message without stopping the window.
 //! Snapshots of the still screens are in tests/snapshots (`UPDATE_SNAPSHOTS=1` rewrites them).
 
@@ -495,4 +495,95 @@ fn enrollment_from_the_menu_writes_the_model_and_uses_it() {
     assert!(step_until(&mut h, Duration::from_secs(10), |a| a
         .session_name()
         == "self view"));
+}
+
+#[test]
+fn two_apps_meet_in_a_room_on_a_relay_and_one_leaves() {
+    let _turn = live();
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .expect("runtime");
+    let relay = rt
+        .block_on(facecall::net::room::relay::Relay::start(
+            "127.0.0.1:0".parse().expect("addr"),
+            None,
+        ))
+        .expect("relay");
+    let (da, db) = (tmp("room-a"), tmp("room-b"));
+    let mut a = harness(options(&da));
+    let mut b = harness(options(&db));
+    for (h, name) in [(&mut a, "Ann"), (&mut b, "Ben")] {
+        h.state_mut().settings.relay = relay.addr.to_string();
+        h.state_mut().settings.name = name.into();
+        h.run_steps(2);
+    }
+    a.get_by_label("Make a room").click();
+    assert!(
+        step_until(&mut a, Duration::from_secs(20), |s| s.room_code().is_some()),
+        "no room made"
+    );
+    let code = a.state().room_code().expect("code");
+    a.run_steps(2);
+    assert!(
+        a.query_by_label_contains(&code[..11]).is_some(),
+        "the code is on screen"
+    );
+    b.state_mut().settings.room_code = code.clone();
+    b.run_steps(2);
+    b.get_by_label("Join").click();
+    b.run_steps(1);
+    assert_eq!(b.state().session_name(), "room");
+    // Each sees the other by name, with frames coming.
+    let sees = |h: &FacecallApp, name: &str| {
+        h.room_members()
+            .iter()
+            .any(|m| m.name.as_deref() == Some(name) && m.received_frames > 2)
+    };
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_secs(240)
+        && !(sees(a.state(), "Ben") && sees(b.state(), "Ann"))
+    {
+        a.step();
+        b.step();
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert!(
+        sees(a.state(), "Ben") && sees(b.state(), "Ann"),
+        "members: a {:?}, b {:?}",
+        a.state().room_members(),
+        b.state().room_members()
+    );
+    a.run_steps(2);
+    b.run_steps(2);
+    // Named on the tile and in the members' list.
+    assert!(a.query_all_by_label_contains("Ben").count() >= 2);
+    assert!(b.query_all_by_label_contains("Ann").count() >= 2);
+    if let Ok(img) = b.render() {
+        let _ = img.save(db.join("in_room.png"));
+    }
+    // Ann leaves: her session ends at once, Ben's stays.
+    a.get_by_label("Leave").click();
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_secs(30) && a.state().session_name() == "room" {
+        a.step();
+        b.step();
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert_ne!(
+        a.state().session_name(),
+        "room",
+        "leaving did not end Ann's room"
+    );
+    b.run_steps(5);
+    assert_eq!(b.state().session_name(), "room");
+    b.get_by_label("Leave").click();
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_secs(30) && b.state().session_name() == "room" {
+        b.step();
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert_ne!(b.state().session_name(), "room");
+    relay.stop();
 }

@@ -346,6 +346,27 @@ impl FacecallApp {
         }
     }
 
+    /// The room's code while in a room.
+    pub fn room_code(&self) -> Option<String> {
+        match &self.session {
+            Session::Room(r) => Some(r.room.code.clone()),
+            _ => None,
+        }
+    }
+
+    /// The others in the room as its panel lists them.
+    pub fn room_members(&self) -> Vec<crate::net::room::call::PeerReport> {
+        match &self.session {
+            Session::Room(r) => r
+                .room
+                .roster
+                .lock()
+                .map(|x| x.members.clone())
+                .unwrap_or_default(),
+            _ => Vec::new(),
+        }
+    }
+
     /// Frames shown in the self view and the remote (or loopback) view so far.
     pub fn frames_shown(&self) -> (u64, u64) {
         (self.self_pic.frames, self.remote_frames)
