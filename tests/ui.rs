@@ -1,6 +1,7 @@
 //! The desktop app driven through egui_kittest on lavapipe: panels render, buttons drive the
-//! sessions, two app instances call each other by code and meet in a room on a relay, and the failure modes (a source that
-//! dies, a peer that vanishes, a corrupt model) show a message without stopping the window.
+//! sessions, two app instances call each other by code and meet in a room on a relay, and the
+//! failure modes (a source that dies, a peer that vanishes, a corrupt model) show a message
+//! without stopping the window.
 //! Snapshots of the still screens are in tests/snapshots (`UPDATE_SNAPSHOTS=1` rewrites them).
 
 use std::path::PathBuf;
