@@ -199,13 +199,7 @@ impl CallArgs {
             .enable_all()
             .build()?;
         let report = rt.block_on(async {
-        let s2 = stop.clone();
-        tokio::spawn(async move {
-            if tokio::signal::ctrl_c().await.is_ok() {
-                eprintln!("call: hanging up");
-                s2.store(true, std::sync::atomic::Ordering::Relaxed);
-            }
-        });
+        on_ctrl_c(&stop, "hanging up");
         match (&a.listen, &a.target) {
             (Some(l), _) => {
                 let addr = facecall::net::link::parse_listen(l)?;
@@ -301,13 +295,7 @@ fn room_call(
         .enable_all()
         .build()?;
     let report = rt.block_on(async {
-        let s2 = stop.clone();
-        tokio::spawn(async move {
-            if tokio::signal::ctrl_c().await.is_ok() {
-                eprintln!("call: leaving the room");
-                s2.store(true, std::sync::atomic::Ordering::Relaxed);
-            }
-        });
+        on_ctrl_c(&stop, "leaving the room");
         let link = RoomLink::join(
             addr,
             &code,
@@ -345,4 +333,15 @@ fn room_call(
         return Err(super::Exit(3).into());
     }
     Ok(())
+}
+
+/// Ctrl-c sets `stop` (the call hangs up as the person would); call inside the runtime.
+fn on_ctrl_c(stop: &std::sync::Arc<std::sync::atomic::AtomicBool>, what: &'static str) {
+    let stop = stop.clone();
+    tokio::spawn(async move {
+        if tokio::signal::ctrl_c().await.is_ok() {
+            eprintln!("call: {what}");
+            stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        }
+    });
 }

@@ -13,7 +13,7 @@ use image::RgbaImage;
 
 use super::{Event, Events, Latest, SideConfig, Source};
 use crate::analysis::overlay::Seen;
-use crate::audio::live::SoundControls;
+use crate::audio::live::{SoundControls, SpeakerSink};
 use crate::codec::encoder::EncoderConfig;
 use crate::net::call::{self, CallIo, CallOptions, Media, Screen, Shown};
 use crate::net::link::{self, LinkConfig, Listener};
@@ -139,47 +139,12 @@ impl Drop for AppCall {
     }
 }
 
-async fn stopped(stop: &AtomicBool) {
-    while !stop.load(Ordering::Relaxed) {
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-}
-
-async fn run(
-    role: Role,
-    cfg: CallConfig,
-    screen: ToUi,
-    watch: Arc<Watch>,
-    stop: Arc<AtomicBool>,
+/// What a live call or room sends and plays through: the camera (or the sample clip when
+/// it cannot be opened), the microphone (or a clip's speech track) and the loudspeaker.
+pub(super) fn live_ends(
+    cfg: &CallConfig,
     ev: &Events,
-) -> Result<()> {
-    let session = match role {
-        Role::Listen(addr) => {
-            let l = Listener::bind(addr, &cfg.link)?;
-            ev.send(Event::Listening {
-                addr: l.addr,
-                code: l.code.to_string(),
-            });
-            tokio::select! {
-                s = l.accept() => s?,
-                _ = stopped(&stop) => {
-                    ev.send(Event::Ended("stopped listening".into()));
-                    return Ok(());
-                }
-            }
-        }
-        Role::Dial { code, addr } => {
-            ev.send(Event::Note(format!("calling {addr}")));
-            tokio::select! {
-                s = link::connect(&code, addr, &cfg.link) => s?,
-                _ = stopped(&stop) => {
-                    ev.send(Event::Ended("call cancelled".into()));
-                    return Ok(());
-                }
-            }
-        }
-    };
-    ev.send(Event::Note("connected: learning your face".into()));
+) -> Result<(Media, Box<dyn crate::audio::io::VoiceSource>, SpeakerSink)> {
     let (source, codec_info) = match cfg.side.source.open() {
         Ok(s) => s,
         Err(e) if cfg.side.source != Source::Sample => {
@@ -223,13 +188,59 @@ async fn run(
             Box::new(mic)
         }
     };
+    let media = Media::Live {
+        source,
+        codec_info,
+        kernels: cfg.side.compute.kernels()?,
+        model: Box::new(cfg.side.model.clone()),
+    };
+    Ok((media, voice_source, speaker))
+}
+
+async fn stopped(stop: &AtomicBool) {
+    while !stop.load(Ordering::Relaxed) {
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+async fn run(
+    role: Role,
+    cfg: CallConfig,
+    screen: ToUi,
+    watch: Arc<Watch>,
+    stop: Arc<AtomicBool>,
+    ev: &Events,
+) -> Result<()> {
+    let session = match role {
+        Role::Listen(addr) => {
+            let l = Listener::bind(addr, &cfg.link)?;
+            ev.send(Event::Listening {
+                addr: l.addr,
+                code: l.code.to_string(),
+            });
+            tokio::select! {
+                s = l.accept() => s?,
+                _ = stopped(&stop) => {
+                    ev.send(Event::Ended("stopped listening".into()));
+                    return Ok(());
+                }
+            }
+        }
+        Role::Dial { code, addr } => {
+            ev.send(Event::Note(format!("calling {addr}")));
+            tokio::select! {
+                s = link::connect(&code, addr, &cfg.link) => s?,
+                _ = stopped(&stop) => {
+                    ev.send(Event::Ended("call cancelled".into()));
+                    return Ok(());
+                }
+            }
+        }
+    };
+    ev.send(Event::Note("connected: learning your face".into()));
+    let (media, voice_source, speaker) = live_ends(&cfg, ev)?;
     let io = CallIo {
-        media: Media::Live {
-            source,
-            codec_info,
-            kernels: cfg.side.compute.kernels()?,
-            model: Box::new(cfg.side.model.clone()),
-        },
+        media,
         decode_kernels: cfg.side.compute.kernels()?,
         renderer: cfg.side.compute.renderer(),
         screen: Box::new(screen),

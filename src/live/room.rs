@@ -14,10 +14,10 @@ use crossbeam_channel as cb;
 use image::RgbaImage;
 
 use super::call::CallConfig;
-use super::{Event, Events, Latest, Source};
+use super::{Event, Events, Latest};
 use crate::analysis::overlay::Seen;
 use crate::codec::encoder::EncoderConfig;
-use crate::net::call::{Media, Screen, Shown};
+use crate::net::call::{Screen, Shown};
 use crate::net::room::call::{self, Outputs, RoomIo, RoomOptions, Roster};
 use crate::net::room::link::RoomLink;
 use crate::net::room::RoomCode;
@@ -147,39 +147,7 @@ async fn run(
     } else {
         "room made: give the others its code".into()
     }));
-    let (source, codec_info) = match cfg.side.source.open() {
-        Ok(s) => s,
-        Err(e) if cfg.side.source != Source::Sample => {
-            ev.send(Event::Warning(format!(
-                "{}: {e:#}; sending the sample clip instead",
-                cfg.side.source.describe()
-            )));
-            Source::Sample.open()?
-        }
-        Err(e) => return Err(e),
-    };
-    let (mic, speaker, missing) = crate::audio::live::open(
-        cfg.microphone.clone(),
-        cfg.speaker.clone(),
-        cfg.sound.clone(),
-    );
-    let track = cfg
-        .side
-        .source
-        .speech_track()
-        .and_then(|t| crate::audio::io::SpeechFile::open(&t, true).ok());
-    cfg.sound
-        .from_file
-        .store(track.is_some(), Ordering::Relaxed);
-    let voice_source: Box<dyn crate::audio::io::VoiceSource> = match track {
-        Some(t) => Box::new(t),
-        None => {
-            if !missing.is_empty() {
-                ev.send(Event::Warning(missing.join("; ")));
-            }
-            Box::new(mic)
-        }
-    };
+    let (media, voice_source, speaker) = super::call::live_ends(&cfg, ev)?;
     let outputs = move |id: u32| -> Result<Outputs> {
         let slot = Latest::default();
         if let Ok(mut t) = tiles.lock() {
@@ -188,12 +156,7 @@ async fn run(
         Ok((Box::new(Tile(slot)), None))
     };
     let io = RoomIo {
-        media: Media::Live {
-            source,
-            codec_info,
-            kernels: cfg.side.compute.kernels()?,
-            model: Box::new(cfg.side.model.clone()),
-        },
+        media,
         voice_source: Some(voice_source),
         kernels: {
             let c = cfg.side.compute.clone();
