@@ -31,6 +31,9 @@ struct Args {
     train_frames: usize,
     #[arg(long)]
     impair: Option<String>,
+    /// The trained setup only, no quick one first.
+    #[arg(long)]
+    no_progressive: bool,
     #[arg(long, default_value_t = facecall::net::headless::DEFAULT_BUNDLE)]
     bundle: usize,
     /// Speech each side sends (A's, B's), recorded as received beside the clips.
@@ -46,6 +49,13 @@ struct Args {
 }
 
 fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
     let a = Args::parse();
     std::fs::create_dir_all(&a.out)?;
     let impair = a
@@ -67,6 +77,7 @@ fn main() -> anyhow::Result<()> {
         s.speed = a.speed;
         s.looped = a.looped;
         s.train_frames = a.train_frames;
+        s.progressive = !a.no_progressive;
         s.link.impair = impair.clone();
         s.link.seed = seed;
         s.bundle = a.bundle;

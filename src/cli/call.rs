@@ -83,6 +83,10 @@ pub struct CallArgs {
     /// the price of up to a frame period of waiting; 1 sends each frame at once.
     #[arg(long, default_value_t = facecall::net::headless::DEFAULT_BUNDLE)]
     bundle: usize,
+    /// Send the trained setup only (the call's first picture waits for it) instead of a quick
+    /// one first and the trained one beside the frames.
+    #[arg(long)]
+    no_progressive: bool,
     #[command(flatten)]
     backend: Backend,
 }
@@ -153,6 +157,7 @@ impl CallArgs {
         side.compute = a.backend.choice();
         side.link.seed = a.seed;
         side.bundle = a.bundle.clamp(1, 8);
+        side.progressive = !a.no_progressive;
         side.audio_input = a.audio_input.or_else(|| {
             let t = facecall::audio::wav::speech_track_for(std::path::Path::new(&input))?;
             eprintln!("call: sending {} as the voice", t.display());

@@ -203,6 +203,10 @@ pub struct CoderArgs {
     /// and the novelty layer sends what it loses where it shows.
     #[arg(long, default_value_t = 85, value_parser = clap::value_parser!(u8).range(1..=100))]
     pub reference_quality: u8,
+    /// The reference frame travels at 1/N of the frame's size (1–4; the decoder scales it
+    /// up): a call's quick first setup uses 3 so its first picture comes within a second.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=4))]
+    pub reference_scale: u32,
     /// The reference frame every frame is synthesised from (files; a call takes the most
     /// typical of its training frames).
     #[arg(long, value_enum, default_value_t = Reference::Typical)]
@@ -240,6 +244,7 @@ impl CoderArgs {
         cfg.residual = !self.no_residual;
         cfg.novelty = !self.no_novelty;
         cfg.jpeg_quality = self.reference_quality;
+        cfg.reference_scale = self.reference_scale;
         Ok(cfg)
     }
 

@@ -3,7 +3,6 @@
 //! A frame that is lost or damaged is concealed by holding the last good output.
 
 use std::borrow::Cow;
-use std::io::Cursor;
 use std::sync::Arc;
 
 use anyhow::{anyhow, bail, Result};
@@ -13,7 +12,7 @@ use image::RgbaImage;
 use super::packet::{open_setup, FaceParams, FrameLayout, FrameParams, TextureCode};
 use super::pca::dequantize;
 use super::residual;
-use super::setup::{Setup, MAX_SIDE};
+use super::setup::Setup;
 use super::toi;
 use crate::gpu::kernels::{Kernels, Patch};
 use crate::render::{FaceScene, MeshRenderer};
@@ -53,23 +52,7 @@ pub struct Decoder {
 
 /// Decodes the reference JPEG, refusing sizes other than the setup's before allocating.
 pub fn decode_reference(jpeg: &[u8], width: u32, height: u32) -> Result<RgbaImage> {
-    let mut r = image::ImageReader::with_format(Cursor::new(jpeg), image::ImageFormat::Jpeg);
-    let mut limits = image::Limits::default();
-    limits.max_image_width = Some(MAX_SIDE);
-    limits.max_image_height = Some(MAX_SIDE);
-    r.limits(limits);
-    let img = r
-        .decode()
-        .map_err(|e| anyhow!("setup: reference frame does not decode: {e}"))?
-        .to_rgba8();
-    if img.dimensions() != (width, height) {
-        bail!(
-            "setup: reference frame is {}x{}, the stream {width}x{height}",
-            img.width(),
-            img.height()
-        );
-    }
-    Ok(img)
+    super::reference_jpeg::decode(jpeg, width, height)
 }
 
 impl Decoder {

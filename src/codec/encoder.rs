@@ -38,6 +38,9 @@ pub enum TextureMode {
     Seam,
 }
 
+/// The quick setup's reference JPEG quality (at a quarter of the frame's size).
+const QUICK_JPEG_QUALITY: u8 = 30;
+
 #[derive(Clone, Debug)]
 pub struct EncoderConfig {
     /// Target rate of the frame packets, kbit/s.
@@ -74,6 +77,13 @@ pub struct EncoderConfig {
     /// one row of blocks is predicted from the synthesis (a call over a lossy link); off: a
     /// stream that arrives whole (a file).
     pub refresh: bool,
+    /// The reference frame travels at 1/scale of the frame's size (1, or one of
+    /// `reference_jpeg::SCALES`): a progressive setup's quick first one.
+    pub reference_scale: u32,
+    /// A progressive setup's generation (`Setup::generation`); None: a stream with one setup.
+    pub generation: Option<u8>,
+    /// The reference mesh's step in the setup, px.
+    pub mesh_step: f32,
 }
 
 impl EncoderConfig {
@@ -93,6 +103,30 @@ impl EncoderConfig {
             motion_basis: MotionBasis::ActionUnits,
             novelty: true,
             refresh: false,
+            reference_scale: 1,
+            generation: None,
+            mesh_step: super::setup::VERTEX_STEP,
+        }
+    }
+
+    /// A call's quick first setup, generation 0: made from the first face alone (no bases,
+    /// so residuals and novelty blocks carry what changes), its reference at a quarter of the
+    /// frame's size and its mesh at 1/4 px: about 2 KB, a second of a 16 kbit/s link. The trained setup follows as generation 1 (`progressive`).
+    pub fn quick(&self) -> Self {
+        Self {
+            reference_scale: 4,
+            jpeg_quality: QUICK_JPEG_QUALITY,
+            mesh_step: 0.25,
+            generation: Some(0),
+            ..self.clone()
+        }
+    }
+
+    /// The trained setup of a progressive call (generation 1).
+    pub fn progressive(&self) -> Self {
+        Self {
+            generation: Some(1),
+            ..self.clone()
         }
     }
 
@@ -155,18 +189,6 @@ pub struct Report {
     pub novelty_kept: f64,
 }
 
-fn jpeg(rgba: &[u8], w: u32, h: u32, quality: u8) -> Result<Vec<u8>> {
-    let rgb: Vec<u8> = rgba
-        .chunks_exact(4)
-        .flat_map(|p| [p[0], p[1], p[2]])
-        .collect();
-    let mut out = Vec::new();
-    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, quality)
-        .encode(&rgb, w, h, image::ExtendedColorType::Rgb8)
-        .context("reference frame: JPEG encoding")?;
-    Ok(out)
-}
-
 fn even_pick<T: Clone>(v: &[T], n: usize) -> Vec<T> {
     if v.len() <= n {
         return v.to_vec();
@@ -210,7 +232,13 @@ pub fn prepare(an: &Analysis, cfg: &EncoderConfig) -> Result<FrameCoder> {
 
     // The reference textures of interest, in the original (detection, eq. 5.5) and as decoded
     // (what a frame without an update shows).
-    let reference_jpeg = jpeg(&an.reference_rgba, w, h, cfg.jpeg_quality)?;
+    let reference_jpeg = super::reference_jpeg::encode(
+        &an.reference_rgba,
+        w,
+        h,
+        cfg.jpeg_quality,
+        cfg.reference_scale,
+    )?;
     let decoded_ref = super::decoder::decode_reference(&reference_jpeg, w, h)?;
     let x_ref_orig = an.textures[an.reference_index]
         .clone()
@@ -318,6 +346,9 @@ pub fn prepare(an: &Analysis, cfg: &EncoderConfig) -> Result<FrameCoder> {
         blend,
         residual: cfg.residual && cfg.textures != TextureMode::Off,
         novelty: cfg.novelty,
+        generation: cfg.generation,
+        mesh_step: cfg.mesh_step,
+        mesh_map: None,
     };
     let body = setup.to_bytes();
     let setup_packet = seal_setup(&body);

@@ -226,6 +226,8 @@ pub struct FrameLayout {
     pub area_dims: Vec<u32>,
     /// The frame's blocks, when the setup has the novelty layer.
     pub novelty: Option<Grid>,
+    /// A progressive setup's generation: its parity is each frame's first bit.
+    pub generation: Option<u8>,
 }
 
 impl FrameLayout {
@@ -235,12 +237,21 @@ impl FrameLayout {
     }
 }
 
+/// The parity bit a frame of a progressive setup starts with (`Setup::generation`), read from
+/// a whole frame packet; None for a packet too short to hold it.
+pub fn generation_parity(packet: &[u8]) -> Option<bool> {
+    (packet.len() > FRAME_OVERHEAD).then(|| packet[2] & 0x80 != 0)
+}
+
 /// Bytes of a frame packet around its bits: kind, sequence, checksum.
 pub const FRAME_OVERHEAD: usize = 4;
 
 impl FrameParams {
     pub fn write(&self, layout: &FrameLayout) -> Result<Vec<u8>> {
         let mut w = BitWriter::new();
+        if let Some(g) = layout.generation {
+            w.put_bool(g & 1 == 1);
+        }
         w.put_bool(self.face.is_some());
         if let Some(f) = &self.face {
             if f.motion.len() != layout.motion_k.len()
@@ -322,6 +333,11 @@ impl FrameParams {
         }
         let seq = data[1];
         let mut r = BitReader::new(&data[2..]);
+        if let Some(g) = layout.generation {
+            if r.get_bool()? != (g & 1 == 1) {
+                bail!("a frame of the other setup (generation {g} expected)");
+            }
+        }
         let face = if r.get_bool()? {
             let mut pose = [0i32; super::motion::POSE];
             for (v, &k) in pose.iter_mut().zip(&layout.pose_k) {
@@ -382,6 +398,7 @@ mod tests {
             area_coeffs: vec![25, 0, 12],
             residual: false,
             area_dims: vec![600, 150, 96],
+            generation: None,
             novelty: None,
         }
     }

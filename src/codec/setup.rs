@@ -71,11 +71,22 @@ pub struct Setup {
     /// Frames may carry blocks of the frame over the synthesis (`codec::novelty`); streams
     /// written before the layer have none.
     pub novelty: bool,
+    /// A call's progressive setup: which of its setups this is (0: the quick one sent at
+    /// once, then the trained one), and then each frame starts with its setup's parity bit, so
+    /// a receiver holding two tells which decodes it. None: a stream with one setup (a file).
+    pub generation: Option<u8>,
+    /// The reference mesh's quantizer step, px (`VERTEX_STEP`; coarser in a quick setup),
+    /// and the map it was predicted through (a read setup's; None: fitted when written).
+    pub mesh_step: f32,
+    pub mesh_map: Option<super::mesh_code::Map>,
 }
 
 /// Eigen-texture rows travel on ±15 steps of their own scale (5 bits): their rounding moves
 /// a reconstruction by well under a grey level, and the setup is a third smaller than at 8.
 pub const TEXTURE_LEVELS: i32 = 15;
+
+/// The vertex count's high bit: the reference mesh follows predicted (`codec::mesh_code`).
+const MESH_PREDICTED: u32 = 1 << 31;
 
 /// Reference vertices travel at 1/16 px.
 pub const VERTEX_STEP: f32 = 1.0 / 16.0;
@@ -133,6 +144,7 @@ impl Setup {
                 .iter()
                 .map(|a| a.placement.dim() as u32)
                 .collect(),
+            generation: self.generation,
         }
     }
 
@@ -174,17 +186,14 @@ impl Setup {
         b.u32(self.frames);
         b.u32(self.reference_jpeg.len() as u32);
         b.extend_from_slice(&self.reference_jpeg);
-        b.u32(self.motion.reference.len() as u32);
-        // Planar, so deflate sees runs of similar numbers.
-        for p in &self.motion.reference {
-            b.u16((p.x / VERTEX_STEP).round() as i16 as u16);
-        }
-        for p in &self.motion.reference {
-            b.u16((p.y / VERTEX_STEP).round() as i16 as u16);
-        }
-        for z in &self.depth {
-            b.u16((z / VERTEX_STEP).round().clamp(-32768.0, 32767.0) as i16 as u16);
-        }
+        b.u32(self.motion.reference.len() as u32 | MESH_PREDICTED);
+        super::mesh_code::write(
+            &mut b,
+            &self.motion.reference,
+            &self.depth,
+            self.mesh_step,
+            self.mesh_map.as_ref(),
+        );
         for s in self.motion.pose_step {
             b.f32(s);
         }
@@ -221,6 +230,9 @@ impl Setup {
         b.f32(self.blend.spread);
         b.u8(self.residual as u8);
         b.u8(self.novelty as u8);
+        if let Some(g) = self.generation {
+            b.u8(g);
+        }
         b
     }
 
@@ -237,24 +249,32 @@ impl Setup {
         check_rate_and_count(fps_num, fps_den, frames)?;
         let jl = r.u32()? as usize;
         let reference_jpeg = r.take(jl)?.to_vec();
-        let nv = r.u32()? as usize;
+        let nv_field = r.u32()?;
+        let nv = (nv_field & !MESH_PREDICTED) as usize;
         let generic = crate::model::FaceMesh::generic().len();
         if nv != generic {
             bail!("setup: a mesh of {nv} vertices, the generic model has {generic}");
         }
-        r.need(nv * 6)?;
-        let mut xs = Vec::with_capacity(nv);
-        for _ in 0..nv {
-            xs.push(r.i16()? as f32 * VERTEX_STEP);
-        }
-        let mut reference = Vec::with_capacity(nv);
-        for &x in &xs {
-            reference.push(Vec2::new(x, r.i16()? as f32 * VERTEX_STEP));
-        }
-        let mut depth = Vec::with_capacity(nv);
-        for _ in 0..nv {
-            depth.push(r.i16()? as f32 * VERTEX_STEP);
-        }
+        let (reference, depth, mesh_step, mesh_map) = if nv_field & MESH_PREDICTED != 0 {
+            let (p, d, s, m) = super::mesh_code::read(&mut r)?;
+            (p, d, s, Some(m))
+        } else {
+            // Streams from before the predicted mesh: planar 16-bit tables.
+            r.need(nv * 6)?;
+            let mut xs = Vec::with_capacity(nv);
+            for _ in 0..nv {
+                xs.push(r.i16()? as f32 * VERTEX_STEP);
+            }
+            let mut reference = Vec::with_capacity(nv);
+            for &x in &xs {
+                reference.push(Vec2::new(x, r.i16()? as f32 * VERTEX_STEP));
+            }
+            let mut depth = Vec::with_capacity(nv);
+            for _ in 0..nv {
+                depth.push(r.i16()? as f32 * VERTEX_STEP);
+            }
+            (reference, depth, VERTEX_STEP, None)
+        };
         let pose_step = [r.f32()?, r.f32()?, r.f32()?, r.f32()?];
         let step = r.f32()?;
         if pose_step.iter().chain([&step]).any(|&s| s <= 0.0) {
@@ -369,6 +389,8 @@ impl Setup {
         // Streams from before residuals ended here, and from before the novelty layer after.
         let residual = trailing_flag(&mut r, "residual")?;
         let novelty = trailing_flag(&mut r, "novelty")?;
+        // And streams from before the progressive setup after that.
+        let generation = (r.remaining() > 0).then(|| r.u8()).transpose()?;
         if r.remaining() != 0 {
             bail!("setup: {} bytes past its end", r.remaining());
         }
@@ -385,6 +407,9 @@ impl Setup {
             blend,
             residual,
             novelty,
+            generation,
+            mesh_step,
+            mesh_map,
         })
     }
 }

@@ -256,6 +256,7 @@ async fn run(
         stop,
         bundle: crate::net::headless::DEFAULT_BUNDLE,
         watch: Some(watch),
+        progressive: true,
     };
     let r = call::run(session, io, opts).await?;
     ev.send(Event::Ended(format!(

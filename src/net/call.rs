@@ -48,6 +48,9 @@ pub struct CallOptions {
     pub bundle: usize,
     /// The app's live view of the call and its bitrate slider (None: headless).
     pub watch: Option<Arc<Watch>>,
+    /// A live sender's progressive setup: a quick one at once, the trained one when made
+    /// (`pipeline::sender::Sender::progressive`); off: the trained one only.
+    pub progressive: bool,
 }
 
 /// The pipelines' ends: the camera (or a replayed clip) and the GPU work of each direction,
@@ -96,6 +99,9 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
     let step = Arc::new(AtomicU32::new(1));
     // Set when the peer can decode our frames: nothing is coded for nobody before.
     let go = Arc::new(AtomicBool::new(false));
+    // The highest setup generation the peer decoded, + 1 (0: none yet); the rate its pieces go at.
+    let peer_generation = Arc::new(AtomicU32::new(0));
+    let setup_pace = Arc::new(AtomicU32::new(0f32.to_bits()));
     let CallIo {
         media,
         decode_kernels,
@@ -128,6 +134,8 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
     } else {
         1
     };
+    let connected_us = us(epoch);
+    tracing::debug!("connected at {} ms", connected_us / 1000);
     let mut st = CallState::new(CallConfig {
         video_kbps: user_kbps,
         voice_kbps: voice_source.is_some().then_some(opts.voice_kbps),
@@ -146,6 +154,7 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
             rate: rate.clone(),
             step: step.clone(),
             go: go.clone(),
+            peer_generation: peer_generation.clone(),
             counters: send_counters.clone(),
         };
         spawn_sender("call-send", media, opts.clone(), net)?
@@ -360,8 +369,13 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
         // the due frames shown.
         st.decode_us = screen_counters.decode_us.load(Ordering::Relaxed);
         go.store(st.go(), Ordering::Relaxed);
+        peer_generation.store(
+            st.peer_generation().map_or(0, |g| g as u32 + 1),
+            Ordering::Relaxed,
+        );
         let share = st.share();
-        rate.store(share.video_kbps.to_bits(), Ordering::Relaxed);
+        rate.store(st.coder_kbps().to_bits(), Ordering::Relaxed);
+        setup_pace.store(st.setup_kbps().to_bits(), Ordering::Relaxed);
         step.store(share.frame_step, Ordering::Relaxed);
         if st.stopping() {
             opts.stop.store(true, Ordering::Relaxed);
@@ -380,7 +394,13 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
                 Transmit::Control(m) => {
                     let _ = write_control(&mut ctl_send, &m).await;
                 }
-                Transmit::Setup(b) => spawn_setup(conn.clone(), b),
+                // A progressive sender's setups are paced (`CallState::setup_kbps`); one
+                // setup alone goes at once (the frames wait for it).
+                Transmit::Setup(b) => spawn_setup(
+                    conn.clone(),
+                    b,
+                    st.setup_paced().then(|| setup_pace.clone()),
+                ),
             }
         }
         while let Some(m) = st.poll_screen() {
@@ -462,6 +482,10 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
     report.peak_queue_ms = c.peak_queue_ms;
     report.lowest_target_kbps = c.lowest_target_kbps;
     report.setup_bytes_sent = c.setup_bytes_sent;
+    report.first_picture_ms = match screen_counters.first_shown_us.load(Ordering::Relaxed) {
+        0 => None,
+        t => Some(t.saturating_sub(connected_us) as f64 / 1e3),
+    };
     report.setup_bytes_received = c.setup_bytes_received;
     report.voice(&st);
     conn.close(CLOSE_BYE.into(), BYE_REASON);
@@ -590,11 +614,23 @@ impl LiveSampler {
     }
 }
 
-fn spawn_setup(conn: quinn::Connection, bytes: Vec<u8>) {
+fn spawn_setup(conn: quinn::Connection, bytes: Vec<u8>, pace: Option<Arc<AtomicU32>>) {
     tokio::spawn(async move {
         let r = async {
             let mut s = conn.open_uni().await?;
-            s.write_all(&bytes).await?;
+            match pace {
+                None => s.write_all(&bytes).await?,
+                Some(kbps) => {
+                    // Small pieces at the rate the state gives the setup now (read again each
+                    // piece), so the frames and the voice keep their share of a narrow path.
+                    for piece in bytes.chunks(SETUP_PIECE) {
+                        s.write_all(piece).await?;
+                        let k = f32::from_bits(kbps.load(Ordering::Relaxed)).max(0.5) as f64;
+                        let wait = piece.len() as f64 * 8.0 / (k * 1e3);
+                        tokio::time::sleep(Duration::from_secs_f64(wait.min(2.0))).await;
+                    }
+                }
+            }
             s.finish()?;
             anyhow::Ok(())
         }
@@ -604,6 +640,9 @@ fn spawn_setup(conn: quinn::Connection, bytes: Vec<u8>) {
         }
     });
 }
+
+/// Bytes of a paced setup written at a time.
+const SETUP_PIECE: usize = 200;
 
 #[cfg(test)]
 mod tests {

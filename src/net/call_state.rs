@@ -22,7 +22,7 @@ use anyhow::Result;
 use super::control::Control;
 use super::jitter::{JitterBuffer, JitterConfig, Playout};
 use super::media::{self, Body, Reassembler};
-use super::rate::{PathSample, RateControl, FLOOR_KBPS};
+use super::rate::{PathSample, RateControl, FLOOR_KBPS, OWN_QUEUE_MS};
 use super::receiver::{FromScreen, Inbound};
 use super::report::{Ending, SendTimes};
 use super::voice_link::{LipSync, LossWindow, Pulled, VoiceIn, VoiceOut, FRAME_US};
@@ -124,6 +124,15 @@ pub fn share(total: f32, voice_user: Option<f32>) -> Share {
     }
 }
 
+/// The share of the video's rate a progressive setup's trained half is sent at while it is on
+/// its way (the frames code at the rest), and its least, kbit/s.
+const UPGRADE_SHARE: f32 = 0.5;
+const MIN_SETUP_KBPS: f32 = 2.0;
+/// The trained setup's probe stops growing here, kbit/s.
+const MAX_SETUP_KBPS: f32 = 4000.0;
+/// The quick setup's pace over the video's rate.
+const QUICK_BURST: f32 = 2.0;
+
 /// Counts for the report that only the protocol sees.
 #[derive(Clone, Debug, Default)]
 pub struct StateCounts {
@@ -142,6 +151,11 @@ pub struct CallState {
     go: bool,
     my_ready: bool,
     my_setup: Option<Vec<u8>>,
+    /// The latest setup's generation (None: a setup with none, or not parsed), and the
+    /// highest the peer decoded; the pacing message goes once.
+    my_generation: Option<u8>,
+    peer_generation: Option<u8>,
+    pace_sent: bool,
     local_done: bool,
     local_error: Option<String>,
     bye_sent_at: Option<u64>,
@@ -160,6 +174,10 @@ pub struct CallState {
     peer_clock: Option<(u64, i64)>,
     clock_sent: bool,
     rc: RateControl,
+    /// What the trained setup may take beyond its share of the video's rate, kbit/s: bulk
+    /// data, so it probes for room the path has spare (×1.5 four times a second while no
+    /// queue shows, halved when one does).
+    setup_probe_kbps: f32,
     share: Share,
     path: PathStats,
     last_rate_us: u64,
@@ -189,10 +207,14 @@ impl CallState {
         Ok(Self {
             share: share(total, cfg.voice_kbps),
             rc: RateControl::new(total),
+            setup_probe_kbps: 0.0,
             cfg,
             go: false,
             my_ready: false,
             my_setup: None,
+            my_generation: None,
+            peer_generation: None,
+            pace_sent: false,
             local_done: false,
             local_error: None,
             bye_sent_at: None,
@@ -232,6 +254,49 @@ impl CallState {
     /// Both setups are through: the media phase.
     pub fn media_started(&self) -> bool {
         self.go && self.my_ready
+    }
+
+    /// The highest generation of this side's setup the peer decoded.
+    pub fn peer_generation(&self) -> Option<u8> {
+        self.peer_generation
+    }
+
+    /// A later setup is on its way to a peer that decodes with an earlier one (the
+    /// progressive setup's trained half): it takes `setup_kbps` of the video's rate.
+    pub fn upgrading(&self) -> bool {
+        self.my_generation.is_some_and(|g| g > 0)
+            && self
+                .peer_generation
+                .is_none_or(|p| p < self.my_generation.unwrap_or(0))
+    }
+
+    /// What a setup is paced at now, kbit/s: a quick one at `QUICK_BURST` times the video's
+    /// rate (no frame flows before it, as an intra frame is a burst; all at once it would
+    /// overflow a narrow path's queue and wait on QUIC's loss recovery), a trained one at its
+    /// share of the video's.
+    pub fn setup_kbps(&self) -> f32 {
+        if self.upgrading() {
+            (self.share.video_kbps * UPGRADE_SHARE).max(MIN_SETUP_KBPS) + self.setup_probe_kbps
+        } else if self.my_generation == Some(0) && self.peer_generation.is_none() {
+            (self.share.video_kbps * QUICK_BURST).max(MIN_SETUP_KBPS)
+        } else {
+            0.0
+        }
+    }
+
+    /// Whether the setup just sent is paced (`setup_kbps`): a progressive sender's.
+    pub fn setup_paced(&self) -> bool {
+        self.my_generation.is_some()
+    }
+
+    /// The coder's rate: the video's, less what a paced setup takes.
+    pub fn coder_kbps(&self) -> f32 {
+        let setup = if self.upgrading() {
+            self.setup_kbps()
+        } else {
+            0.0
+        };
+        (self.share.video_kbps - setup).max(FLOOR_KBPS)
     }
 
     pub fn setup_sent(&self) -> bool {
@@ -324,11 +389,24 @@ impl CallState {
     pub fn handle(&mut self, ev: Event, now: u64) -> Result<()> {
         match ev {
             Event::LocalSetup(bytes) => {
-                self.counts.setup_bytes_sent = bytes.len() as u64;
+                self.counts.setup_bytes_sent += bytes.len() as u64;
+                self.my_generation = open_setup(&bytes)
+                    .and_then(|b| Setup::from_bytes(&b))
+                    .ok()
+                    .and_then(|s| s.generation);
+                tracing::debug!(
+                    "setup of generation {:?} out at {} ms: {} bytes",
+                    self.my_generation,
+                    now / 1000,
+                    bytes.len()
+                );
                 self.my_setup = Some(bytes.clone());
-                self.transmits.push_back(Transmit::Control(Control::Pace {
-                    period_us: self.cfg.pace_us,
-                }));
+                if !self.pace_sent {
+                    self.pace_sent = true;
+                    self.transmits.push_back(Transmit::Control(Control::Pace {
+                        period_us: self.cfg.pace_us,
+                    }));
+                }
                 self.transmits.push_back(Transmit::Setup(bytes));
             }
             Event::LocalFrame {
@@ -374,23 +452,27 @@ impl CallState {
                 }
             }
             Event::Datagram(d) => self.datagram(&d, now),
-            Event::PeerSetup(bytes) => match self.incoming.setup(&bytes) {
-                Ok(()) => self.counts.setup_bytes_received = bytes.len() as u64,
-                Err(e) => {
-                    tracing::warn!("the other side's setup is unreadable: {e}; asking again");
-                    self.transmits
-                        .push_back(Transmit::Control(Control::Refresh));
+            Event::PeerSetup(bytes) => {
+                tracing::debug!("a setup of {} bytes in at {} ms", bytes.len(), now / 1000);
+                match self.incoming.setup(&bytes) {
+                    Ok(()) => self.counts.setup_bytes_received += bytes.len() as u64,
+                    Err(e) => {
+                        tracing::warn!("the other side's setup is unreadable: {e}; asking again");
+                        self.transmits
+                            .push_back(Transmit::Control(Control::Refresh));
+                    }
                 }
-            },
+            }
             Event::Control(c) => self.control(c, now)?,
             Event::ControlEnded(e) => {
                 if self.peer_bye.is_none() && self.closed.is_none() {
                     self.closed = Some(e);
                 }
             }
-            Event::Screen(FromScreen::Ready) => {
+            Event::Screen(FromScreen::Ready(generation)) => {
                 self.my_ready = true;
-                self.transmits.push_back(Transmit::Control(Control::Ready));
+                self.transmits
+                    .push_back(Transmit::Control(Control::Ready { generation }));
             }
             Event::Screen(FromScreen::Refresh) => {
                 self.transmits
@@ -415,7 +497,17 @@ impl CallState {
 
     fn control(&mut self, c: Control, now: u64) -> Result<()> {
         match c {
-            Control::Ready => self.go = true,
+            Control::Ready { generation } => {
+                tracing::debug!(
+                    "the peer decoded our setup {generation} at {} ms",
+                    now / 1000
+                );
+                self.go = true;
+                self.peer_generation = Some(
+                    self.peer_generation
+                        .map_or(generation, |p| p.max(generation)),
+                );
+            }
             Control::Pace { period_us } => {
                 self.incoming.peer_period_us = Some(period_us.clamp(1_000, 10_000_000))
             }
@@ -616,17 +708,31 @@ impl CallState {
 
     fn rate_step(&mut self, now: u64) -> Result<()> {
         let p = self.path;
+        let excess = (p.rtt_us.saturating_sub(p.min_rtt_us) / 1000) as u32;
         let t = self.rc.update(
             now,
             &PathSample {
                 rtt_us: p.rtt_us,
                 cwnd_bytes: p.cwnd_bytes,
                 send_drops: p.send_drops,
-                queue_ms: self.peer_queue_ms,
-                rtt_excess_ms: (p.rtt_us.saturating_sub(p.min_rtt_us) / 1000) as u32,
+                queue_ms: if excess > OWN_QUEUE_MS {
+                    self.peer_queue_ms.max(excess)
+                } else {
+                    self.peer_queue_ms
+                },
+                rtt_excess_ms: excess,
             },
         );
         self.counts.lowest_target_kbps = self.counts.lowest_target_kbps.min(t as f64);
+        if self.upgrading() {
+            self.setup_probe_kbps = if excess > 80 || self.peer_queue_ms > 80 {
+                self.setup_probe_kbps * 0.5
+            } else if excess < 30 && self.peer_queue_ms < 30 {
+                (self.setup_probe_kbps * 1.5).clamp(MIN_SETUP_KBPS, MAX_SETUP_KBPS)
+            } else {
+                self.setup_probe_kbps
+            };
+        }
         self.share = share(t, self.cfg.voice_kbps);
         if let (Some(v), Some(k)) = (self.voice_out.as_mut(), self.share.voice_kbps) {
             v.set_kbps(k)?;
@@ -1005,7 +1111,8 @@ mod tests {
         s.handle(frame(0), 10).unwrap();
         s.handle(frame(1), 20).unwrap();
         assert!(drain(&mut s).is_empty());
-        s.handle(Event::Control(Control::Ready), 30).unwrap();
+        s.handle(Event::Control(Control::Ready { generation: 0 }), 30)
+            .unwrap();
         s.handle(frame(2), 40).unwrap();
         s.handle(frame(3), 50).unwrap();
         let t = drain(&mut s);
@@ -1018,7 +1125,8 @@ mod tests {
     #[test]
     fn voice_rides_in_front_of_the_video_and_goes_alone_when_none_comes() {
         let mut s = state(true);
-        s.handle(Event::Control(Control::Ready), 0).unwrap();
+        s.handle(Event::Control(Control::Ready { generation: 0 }), 0)
+            .unwrap();
         // Voice from the start, before any video: alone once the oldest frame has waited.
         for k in 0..3u64 {
             s.handle(Event::Voice(speech()), (k + 1) * FRAME_US)

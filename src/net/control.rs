@@ -13,8 +13,9 @@ pub enum Control {
     Hello { version: u8, proof: [u8; 32] },
     /// Listener → caller: the proof checked out.
     Welcome,
-    /// "Your setup is decoded: start sending frames."
-    Ready,
+    /// "Your setup of this generation is decoded: start sending frames (or code them with
+    /// it)." Generation 0 is also a setup with none (a file's, a room's).
+    Ready { generation: u8 },
     /// "My decoder lost your setup: send it again."
     Refresh,
     /// The receiver's view of the other direction, every five seconds.
@@ -49,7 +50,8 @@ impl Control {
                 (1, b)
             }
             Control::Welcome => (2, vec![]),
-            Control::Ready => (3, vec![]),
+            Control::Ready { generation: 0 } => (3, vec![]),
+            Control::Ready { generation } => (3, vec![*generation]),
             Control::Refresh => (4, vec![]),
             Control::Report {
                 played,
@@ -126,10 +128,11 @@ impl Control {
                 exact(0)?;
                 Control::Welcome
             }
-            3 => {
-                exact(0)?;
-                Control::Ready
-            }
+            3 => match body {
+                [] => Control::Ready { generation: 0 },
+                [g] => Control::Ready { generation: *g },
+                _ => bail!("control message 3: {} bytes", body.len()),
+            },
             4 => {
                 exact(0)?;
                 Control::Refresh
@@ -188,7 +191,8 @@ mod tests {
                 proof: [9; 32],
             },
             Control::Welcome,
-            Control::Ready,
+            Control::Ready { generation: 0 },
+            Control::Ready { generation: 1 },
             Control::Refresh,
             Control::Report {
                 played: 1,

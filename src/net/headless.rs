@@ -50,6 +50,8 @@ pub struct Side {
     pub audio_input: Option<PathBuf>,
     pub record_audio: Option<PathBuf>,
     pub audio_kbps: f32,
+    /// A quick setup first, the trained one beside the frames (`CallOptions::progressive`).
+    pub progressive: bool,
 }
 
 impl Side {
@@ -69,6 +71,7 @@ impl Side {
             audio_input: None,
             record_audio: None,
             audio_kbps: crate::audio::voice::DEFAULT_KBPS,
+            progressive: true,
         }
     }
 }
@@ -131,6 +134,7 @@ pub(super) fn io(side: &Side) -> Result<(CallIo, CallOptions)> {
         stop: Arc::new(AtomicBool::new(false)),
         bundle: side.bundle,
         watch: None,
+        progressive: side.progressive,
     };
     Ok((io, opts))
 }

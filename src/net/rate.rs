@@ -14,6 +14,11 @@
 //! Random loss alone does not lower the rate: at these rates the frames are tiny and sending
 //! fewer bits would not make the network lose fewer of them.
 
+/// Our own round trip this far (ms) over its least is a standing queue on our path, whatever
+/// the other side reports: it shows before any frame has reached it to be measured (a call's
+/// first seconds, voice alone, a room's watchers without our setup).
+pub const OWN_QUEUE_MS: u32 = 150;
+
 #[derive(Clone, Debug)]
 pub struct RateControl {
     user_kbps: f32,

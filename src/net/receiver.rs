@@ -15,6 +15,7 @@ use tokio::sync::mpsc;
 use super::report::{us, RecvTimes};
 use crate::capture::Y4mWriter;
 use crate::codec::decoder::Decoder;
+use crate::codec::packet::generation_parity;
 use crate::codec::setup::Setup;
 use crate::gpu::kernels::Kernels;
 use crate::render::MeshRenderer;
@@ -127,19 +128,32 @@ impl Inbound {
 }
 
 pub enum FromScreen {
-    Ready,
+    /// The other side's setup of this generation decoded.
+    Ready(u8),
     Refresh,
 }
 
 #[derive(Default)]
 pub(super) struct ScreenCounters {
     pub(super) first_index: AtomicU64,
+    /// When the first picture was shown (µs on the call's clock; 0: none yet).
+    pub(super) first_shown_us: AtomicU64,
     pub(super) received: AtomicU64,
     pub(super) concealed: AtomicU64,
     pub(super) damaged: AtomicU64,
     pub(super) skipped: AtomicU64,
     /// The last frame's decode and render time, µs.
     pub(super) decode_us: AtomicU64,
+}
+
+/// Whether `new` is a later generation of the progressive setup `current` decodes with (the
+/// frames switch to it when they say so), not a setup to start again from.
+fn is_upgrade(current: Option<&Decoder>, new: &Decoder) -> bool {
+    let (Some(c), Some(g)) = (current, new.setup.generation) else {
+        return false;
+    };
+    c.setup.generation.is_some_and(|h| g > h)
+        && (c.setup.width, c.setup.height) == (new.setup.width, new.setup.height)
 }
 
 /// Decode → screen, on the calling thread until `End`.
@@ -153,6 +167,8 @@ pub(super) fn receiver_pipeline(
     counters: Arc<ScreenCounters>,
 ) -> Result<Vec<RecvTimes>> {
     let mut dec: Option<Decoder> = None;
+    // A progressive setup's next decoder, until a frame of its generation comes.
+    let mut pending: Option<Decoder> = None;
     let mut last_index: Option<u64> = None;
     // The first shown frame's capture index and when it was shown: what later indices are
     // believed against.
@@ -164,10 +180,16 @@ pub(super) fn receiver_pipeline(
     while let Ok(m) = rx.recv() {
         match m {
             Inbound::Setup(setup) => match Decoder::from_setup(*setup, renderer.clone()) {
+                // A progressive setup's trained half: it decodes the frames that say so.
+                Ok(d) if is_upgrade(dec.as_ref(), &d) => {
+                    let _ = to_net.send(FromScreen::Ready(d.setup.generation.unwrap_or(0)));
+                    pending = Some(d);
+                }
                 Ok(d) => {
                     screen.start(&d.setup)?;
+                    let _ = to_net.send(FromScreen::Ready(d.setup.generation.unwrap_or(0)));
                     dec = Some(d);
-                    let _ = to_net.send(FromScreen::Ready);
+                    pending = None;
                 }
                 Err(e) => {
                     tracing::warn!("the other side's setup does not decode: {e}; asking again");
@@ -181,6 +203,14 @@ pub(super) fn receiver_pipeline(
                 arrived,
                 played,
             } => {
+                if let (Some(p), Some(bit)) = (
+                    pending.as_ref(),
+                    packet.as_deref().and_then(generation_parity),
+                ) {
+                    if p.setup.generation.is_some_and(|g| (g & 1 == 1) == bit) {
+                        dec = pending.take();
+                    }
+                }
                 let Some(d) = dec.as_mut() else {
                     continue;
                 };
@@ -228,6 +258,9 @@ pub(super) fn receiver_pipeline(
                 }
                 if first_shown.is_none() {
                     first_shown = Some((index, us(epoch)));
+                    counters
+                        .first_shown_us
+                        .store(us(epoch).max(1), Ordering::Relaxed);
                 }
                 last_index = Some(index);
                 let decoding = us(epoch);

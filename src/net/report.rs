@@ -63,8 +63,11 @@ pub struct CallReport {
     pub peer_skipped: u64,
     pub late_frames: u64,
     pub damaged_frames: u64,
+    /// Both setups of a progressive sender (the quick one and the trained one).
     pub setup_bytes_sent: u64,
     pub setup_bytes_received: u64,
+    /// From the connection's start (paired) to the first picture of the peer on the screen, ms.
+    pub first_picture_ms: Option<f64>,
     pub wire_bytes_total: u64,
     /// UDP datagrams quinn sent over the media phase, and frames of the whole call by kind:
     /// where QUIC's overhead goes.

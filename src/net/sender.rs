@@ -77,6 +77,8 @@ pub(super) struct ToNet {
     /// Code every n-th captured frame (the rate control's lower frame rate).
     pub(super) step: Arc<AtomicU32>,
     pub(super) go: Arc<AtomicBool>,
+    /// The highest of this side's setup generations the peer decoded, + 1 (0: none yet).
+    pub(super) peer_generation: Arc<AtomicU32>,
     pub(super) counters: Arc<SenderCounters>,
 }
 
@@ -127,6 +129,9 @@ pub(super) fn sender_pipeline(
         opts.train_frames,
         opts.encoder.clone(),
     )?;
+    if opts.progressive {
+        sender = sender.progressive();
+    }
     let mut first: Option<(Instant, u64)> = None;
     let mut announced = false;
     let result = loop {
@@ -153,7 +158,15 @@ pub(super) fn sender_pipeline(
             continue;
         }
         sender.set_kbps(f32::from_bits(net.rate.load(Ordering::Relaxed)));
+        if let Some(g) = net.peer_generation.load(Ordering::Relaxed).checked_sub(1) {
+            sender.set_peer_generation(g.min(255) as u8);
+        }
         let out = sender.frame(k.as_ref(), &frame.rgba, net.go())?;
+        if let Some(setup) = out.upgrade {
+            if net.tx.blocking_send(Outgoing::Setup(setup)).is_err() {
+                break Ok(());
+            }
+        }
         let t = out.times;
         let analysed = picked + ((t.analysis + t.adaptation) * 1e3) as u64;
         counters

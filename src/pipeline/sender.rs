@@ -186,6 +186,25 @@ impl Tracker {
     }
 
     /// What was kept, as an analysis to prepare a coder from; stops keeping.
+    /// The analysis so far, the reference where it is now (the first face), leaving the
+    /// kept frames to train on: what a quick setup is made from.
+    pub fn peek_analysis(&self) -> Option<Analysis> {
+        let (reference_index, reference_rgba, reference_depth, placements, table) =
+            self.reference.clone()?;
+        Some(Analysis {
+            frames: self.meshes.len(),
+            info: self.info.clone(),
+            reference_index,
+            reference_rgba,
+            reference_depth,
+            meshes: self.meshes.clone(),
+            placements,
+            table,
+            textures: self.textures.clone(),
+            seconds: self.start.elapsed().as_secs_f64(),
+        })
+    }
+
     pub fn take_analysis(&mut self) -> Result<Analysis> {
         self.keep = false;
         if let Some(window) = self.window.take() {
@@ -284,6 +303,17 @@ pub struct SentFrame {
     pub mesh: Option<Vec<Vec2>>,
     pub step: Step,
     pub times: SenderTimes,
+    /// A progressive sender's trained setup, ready on this frame: it goes out beside the
+    /// frames, which stay on the quick setup until the other side has decoded it.
+    pub upgrade: Option<Vec<u8>>,
+}
+
+/// The trained coder of a progressive sender: being made on a thread of its own (the
+/// frames go on meanwhile), then waiting for the other side to decode its setup.
+enum Trained {
+    None,
+    Making(std::sync::mpsc::Receiver<Result<FrameCoder>>),
+    Ready(Box<FrameCoder>),
 }
 
 /// One side's outgoing face: tracks every frame, trains the coder on the first
@@ -296,6 +326,11 @@ pub struct Sender {
     train_frames: usize,
     coded: usize,
     view_only: bool,
+    /// A call's progressive setup: a quick one from the first face, the trained one later.
+    progressive: bool,
+    trained: Trained,
+    /// The highest setup generation the other side has decoded.
+    peer_generation: Option<u8>,
 }
 
 impl Sender {
@@ -318,7 +353,28 @@ impl Sender {
             train_frames: train_frames.max(1),
             coded: 0,
             view_only: false,
+            progressive: false,
+            trained: Trained::None,
+            peer_generation: None,
         })
+    }
+
+    /// Frames flow from the first face on, on a quick setup (`EncoderConfig::quick`); the
+    /// coder trained on the first `train_frames` faces takes over once the other side has
+    /// its setup (`set_peer_generation`).
+    pub fn progressive(mut self) -> Self {
+        self.progressive = true;
+        self
+    }
+
+    /// The other side decoded this side's setup of this generation (`Setup::generation`).
+    pub fn set_peer_generation(&mut self, g: u8) {
+        self.peer_generation = Some(self.peer_generation.map_or(g, |p| p.max(g)));
+    }
+
+    /// The generation this side's frames are coded with now.
+    pub fn generation(&self) -> Option<u8> {
+        self.coder.as_ref().and_then(|c| c.setup.generation)
     }
 
     /// Tracks and shows, keeps nothing for bases, codes nothing (the self view).
@@ -370,11 +426,33 @@ impl Sender {
     pub fn frame(&mut self, k: &dyn Kernels, rgba: &[u8], may_send: bool) -> Result<SentFrame> {
         let mesh = self.tracker.track(k, rgba)?;
         let mut times = self.tracker.last_ms();
+        let upgrade = if self.progressive && !self.view_only {
+            self.progress()?
+        } else {
+            None
+        };
         let step = match self.coder.as_mut() {
             _ if self.view_only => Step::Viewed,
-            None if self.tracker.kept_faces() < self.train_frames => Step::Training {
-                faces: self.tracker.kept_faces(),
-            },
+            None if self.progressive && self.tracker.kept_faces() > 0 => {
+                let quick = self
+                    .tracker
+                    .peek_analysis()
+                    .map(|an| prepare(&an, &self.config.quick()))
+                    .transpose()?;
+                match quick {
+                    Some(c) => {
+                        let setup = c.setup_packet.clone();
+                        self.coder = Some(c);
+                        Step::Setup(setup)
+                    }
+                    None => Step::Training { faces: 0 },
+                }
+            }
+            None if self.progressive || self.tracker.kept_faces() < self.train_frames => {
+                Step::Training {
+                    faces: self.tracker.kept_faces(),
+                }
+            }
             None => {
                 let an = self.tracker.take_analysis()?;
                 let c = prepare(&an, &self.config)?;
@@ -393,6 +471,63 @@ impl Sender {
                 Step::Packet(packet)
             }
         };
-        Ok(SentFrame { mesh, step, times })
+        Ok(SentFrame {
+            mesh,
+            step,
+            times,
+            upgrade,
+        })
+    }
+
+    /// The progressive setup's second half: the trained coder started once enough faces are
+    /// kept, its setup handed out when made, and swapped in once the other side has it.
+    fn progress(&mut self) -> Result<Option<Vec<u8>>> {
+        match std::mem::replace(&mut self.trained, Trained::None) {
+            Trained::None => {
+                if self.coder.is_some() && self.tracker.kept_faces() >= self.train_frames {
+                    let an = self.tracker.take_analysis()?;
+                    let cfg = self.config.progressive();
+                    let (tx, rx) = std::sync::mpsc::channel();
+                    std::thread::Builder::new()
+                        .name("train".into())
+                        .spawn(move || {
+                            let _ = tx.send(prepare(&an, &cfg));
+                        })?;
+                    self.trained = Trained::Making(rx);
+                } else if self.coder.is_some() {
+                    // Nothing to train on past the window: it never restarts.
+                    self.trained = Trained::None;
+                }
+                Ok(None)
+            }
+            Trained::Making(rx) => match rx.try_recv() {
+                Ok(c) => {
+                    let mut c = c?;
+                    c.set_kbps(self.config.kbps);
+                    let setup = c.setup_packet.clone();
+                    self.trained = Trained::Ready(Box::new(c));
+                    Ok(Some(setup))
+                }
+                Err(std::sync::mpsc::TryRecvError::Empty) => {
+                    self.trained = Trained::Making(rx);
+                    Ok(None)
+                }
+                Err(std::sync::mpsc::TryRecvError::Disconnected) => {
+                    bail!("training the coder stopped")
+                }
+            },
+            Trained::Ready(c) => {
+                let g = c.setup.generation;
+                if g.is_some() && self.peer_generation >= g {
+                    self.coder = Some(*c);
+                    self.coded = 0;
+                    // Done: `trained` stays None and the window is not kept any longer.
+                    self.train_frames = usize::MAX;
+                } else {
+                    self.trained = Trained::Ready(c);
+                }
+                Ok(None)
+            }
+        }
     }
 }

@@ -22,7 +22,7 @@ use crate::audio::io::{Silent, SpeechRecorder, VoiceSink, VoiceSource};
 use crate::codec::encoder::EncoderConfig;
 use crate::net::call::CallOptions;
 use crate::net::headless::Side;
-use crate::net::rate::{PathSample, RateControl};
+use crate::net::rate::{PathSample, RateControl, OWN_QUEUE_MS};
 use crate::net::receiver::{
     receiver_pipeline, FromScreen, Inbound, Recorder, Screen, ScreenCounters,
 };
@@ -91,10 +91,6 @@ impl RoomReport {
         serde_json::to_string(self).unwrap_or_else(|e| format!("{{\"error\": \"{e}\"}}"))
     }
 }
-
-/// Our round trip to the relay this far (ms) over its least is our own path's standing
-/// queue, whatever the watchers report.
-const OWN_QUEUE_MS: u32 = 150;
 
 /// One participant's ends: its camera (or clip), microphone, and what each other
 /// participant is shown on and heard through.
@@ -259,6 +255,7 @@ pub async fn run(mut link: RoomLink, io: RoomIo, ro: RoomOptions) -> Result<Room
         stop: stop.clone(),
         bundle: 1,
         watch: ro.watch.clone(),
+        progressive: false,
     };
     let epoch = opts.epoch;
     let pace_us = match &media {
@@ -294,6 +291,8 @@ pub async fn run(mut link: RoomLink, io: RoomIo, ro: RoomOptions) -> Result<Room
             rate: rate.clone(),
             step: step.clone(),
             go: go.clone(),
+            // A room's setup is one (a late joiner takes it from the relay as it is).
+            peer_generation: Arc::new(AtomicU32::new(0)),
             counters: send_counters.clone(),
         };
         spawn_sender("room-send", media, opts.clone(), net)?
