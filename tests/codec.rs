@@ -607,3 +607,53 @@ fn a_hand_over_the_face_is_drawn_by_the_novelty_layer_and_not_by_the_model() {
         "{e_with:.1} with, {e_without:.1} without"
     );
 }
+
+#[test]
+fn a_quick_setup_is_small_decodes_and_refuses_mutations_without_a_panic() {
+    // A progressive call's first setup: from the first face, reference at a quarter size
+    // without its JPEG tables, the mesh predicted at 1/4 px, generation 0.
+    let mut cfg = EncoderConfig::new(8.0).quick();
+    cfg.train_frames = Some(1);
+    let (file, enc) = encoded(&cfg);
+    assert!(enc.setup.len() < 2_400, "{} bytes", enc.setup.len());
+    let s = fcv::parse(&file).unwrap();
+    let body = open_setup(&s.setup).unwrap();
+    let setup = Setup::from_bytes(&body).unwrap();
+    assert_eq!(setup.generation, Some(0));
+    assert_eq!(
+        setup.to_bytes(),
+        body,
+        "a read quick setup writes back to its bytes"
+    );
+    let (frames, stats) = decode(&s);
+    assert_eq!(stats.damaged, 0);
+    let ssim = face_ssim(&frames);
+    println!(
+        "quick setup: {} bytes, face SSIM {ssim:.4}",
+        enc.setup.len()
+    );
+    assert!(ssim > 0.8, "{ssim}");
+    // Flipped bytes anywhere in the body: an error or a setup, never a panic.
+    let mut seed = 0x2545_f491_u32;
+    let mut next = || {
+        seed ^= seed << 13;
+        seed ^= seed >> 17;
+        seed ^= seed << 5;
+        seed
+    };
+    let mut refused = 0;
+    for _ in 0..1000 {
+        let mut b = body.clone();
+        for _ in 0..1 + next() % 3 {
+            let i = next() as usize % b.len();
+            b[i] ^= 1 << (next() % 8);
+        }
+        if Setup::from_bytes(&b)
+            .and_then(|s| facecall::codec::decoder::Decoder::from_setup(s, None))
+            .is_err()
+        {
+            refused += 1;
+        }
+    }
+    println!("mutated quick setups refused: {refused} of 1000");
+}

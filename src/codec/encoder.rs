@@ -40,6 +40,8 @@ pub enum TextureMode {
 
 /// The quick setup's reference JPEG quality (at a quarter of the frame's size).
 const QUICK_JPEG_QUALITY: u8 = 30;
+/// A progressive call's trained setup's reference JPEG quality, at most.
+const TRAINED_JPEG_QUALITY: u8 = 60;
 
 #[derive(Clone, Debug)]
 pub struct EncoderConfig {
@@ -122,10 +124,14 @@ impl EncoderConfig {
         }
     }
 
-    /// The trained setup of a progressive call (generation 1).
+    /// The trained setup of a progressive call (generation 1): its reference at JPEG quality
+    /// `TRAINED_JPEG_QUALITY` at most, as it crosses the call's link beside the frames (the
+    /// codec issue's note: quality 50 instead of 85 saves 6.9 KB of franck's setup for 0.005
+    /// face SSIM at 4 kbit/s; the novelty layer sends what shows).
     pub fn progressive(&self) -> Self {
         Self {
             generation: Some(1),
+            jpeg_quality: self.jpeg_quality.min(TRAINED_JPEG_QUALITY),
             ..self.clone()
         }
     }

@@ -291,8 +291,9 @@ impl CallState {
 
     /// The coder's rate: the video's, less what a paced setup takes.
     pub fn coder_kbps(&self) -> f32 {
+        // The probe is room beyond the video's: only the setup's share comes off.
         let setup = if self.upgrading() {
-            self.setup_kbps()
+            self.setup_kbps() - self.setup_probe_kbps
         } else {
             0.0
         };
@@ -736,6 +737,7 @@ impl CallState {
         self.share = share(t, self.cfg.voice_kbps);
         if let (Some(v), Some(k)) = (self.voice_out.as_mut(), self.share.voice_kbps) {
             v.set_kbps(k)?;
+            v.set_congested(excess > OWN_QUEUE_MS || self.peer_queue_ms > OWN_QUEUE_MS);
         }
         Ok(())
     }
@@ -1051,6 +1053,54 @@ mod tests {
 
     fn drain(s: &mut CallState) -> Vec<Transmit> {
         std::iter::from_fn(|| s.poll_transmit()).collect()
+    }
+
+    #[test]
+    fn a_progressive_setup_paces_its_halves_and_frames_switch_when_the_peer_has_the_second() {
+        use crate::net::testing::setup_of_generation;
+        let mut s = state(false);
+        s.handle(Event::LocalSetup(setup_of_generation(0)), 0)
+            .unwrap();
+        let out = drain(&mut s);
+        assert!(matches!(out[0], Transmit::Control(Control::Pace { .. })));
+        assert!(matches!(out[1], Transmit::Setup(_)));
+        assert!(s.setup_paced() && !s.upgrading());
+        // The quick setup goes at twice the video's rate; no frame before it is decoded.
+        assert_eq!(s.setup_kbps(), 16.0);
+        assert!(!s.go());
+        s.handle(Event::Control(Control::Ready { generation: 0 }), 500_000)
+            .unwrap();
+        assert!(s.go());
+        assert_eq!((s.setup_kbps(), s.coder_kbps()), (0.0, 8.0));
+        // The trained one: no second Pace; it takes half the video's rate from the coder.
+        s.handle(Event::LocalSetup(setup_of_generation(1)), 600_000)
+            .unwrap();
+        assert!(matches!(drain(&mut s)[..], [Transmit::Setup(_)]));
+        assert!(s.upgrading());
+        assert_eq!((s.setup_kbps(), s.coder_kbps()), (4.0, 4.0));
+        // No queue on the path: its probe grows; the coder keeps its half.
+        for t in 1..=8 {
+            s.handle_timeout(600_000 + t * 250_000).unwrap();
+        }
+        assert!(s.setup_kbps() > 10.0, "{}", s.setup_kbps());
+        assert_eq!(s.coder_kbps(), 4.0);
+        // A queue halves it.
+        let before = s.setup_kbps() - 4.0;
+        s.set_path(PathStats {
+            rtt_us: 400_000,
+            min_rtt_us: 20_000,
+            cwnd_bytes: 100_000,
+            max_datagram: 1_200,
+            send_drops: 0,
+        });
+        s.handle_timeout(3_000_000).unwrap();
+        assert!(s.setup_kbps() - 4.0 <= 0.5 * before + 1e-3);
+        // The peer has it: the coder gets the whole video rate back.
+        s.handle(Event::Control(Control::Ready { generation: 1 }), 3_100_000)
+            .unwrap();
+        assert!(!s.upgrading());
+        assert_eq!(s.setup_kbps(), 0.0);
+        assert_eq!(s.peer_generation(), Some(1));
     }
 
     fn frame(i: u64) -> Event {

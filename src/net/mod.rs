@@ -18,6 +18,8 @@ pub mod report;
 pub mod room;
 pub mod sender;
 pub mod socket;
+#[cfg(test)]
+pub(crate) mod testing;
 pub mod voice_link;
 pub mod voice_wire;
 pub mod watch;

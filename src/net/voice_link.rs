@@ -45,6 +45,8 @@ pub struct VoiceOut {
     /// The last datagrams' new frames (newest seq, frames oldest first), for the copies.
     groups: VecDeque<(u64, Vec<Vec<u8>>)>,
     copies: usize,
+    /// The path holds a queue: its loss is ours, and copies would only add to it.
+    congested: bool,
     pub stats: VoiceOutStats,
 }
 
@@ -59,6 +61,7 @@ impl VoiceOut {
             // Until the peer's first report the loss is unknown: protect the call's first
             // words (a second of doubled voice on a clean path).
             copies: 1,
+            congested: false,
             stats: VoiceOutStats::default(),
         })
     }
@@ -88,6 +91,12 @@ impl VoiceOut {
         self.copies = k;
         self.enc
             .set_loss((loss.powi(k as i32 + 1) * 100.0).round().clamp(0.0, 100.0) as u8)
+    }
+
+    /// Whether the path holds a standing queue (the rate control's signal): then no copies
+    /// go, whatever the loss, since a full queue's loss grows with what is sent.
+    pub fn set_congested(&mut self, congested: bool) {
+        self.congested = congested;
     }
 
     /// One captured frame ([`FRAME_SAMPLES`] samples) at `now`.
@@ -137,7 +146,8 @@ impl VoiceOut {
         let mut frames: Vec<&[u8]> = fresh.iter().rev().map(Vec::as_slice).collect();
         let mut copies = 0;
         let mut expect = newest + 1 - fresh.len() as u64;
-        for (last, g) in self.groups.iter().rev().take(self.copies) {
+        let copies_now = if self.congested { 0 } else { self.copies };
+        for (last, g) in self.groups.iter().rev().take(copies_now) {
             let more = g.iter().map(|f| 1 + f.len()).sum::<usize>();
             if *last + 1 != expect
                 || frames.len() + g.len() > voice_wire::MAX_FRAMES

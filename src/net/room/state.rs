@@ -748,29 +748,8 @@ fn get_varint(b: &[u8]) -> Option<(u64, usize)> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use std::sync::OnceLock;
 
-    /// A real coded clip: six frames of the sample, on the CPU with the generic model.
-    fn coded() -> &'static crate::codec::encoder::Encoded {
-        static E: OnceLock<crate::codec::encoder::Encoded> = OnceLock::new();
-        E.get_or_init(|| {
-            let k = crate::gpu::cpu::CpuKernels;
-            let p = concat!(env!("CARGO_MANIFEST_DIR"), "/assets/sample_cap12.y4m");
-            let mut src = crate::capture::open_source(p).unwrap();
-            let an = crate::pipeline::clip::analyse(
-                &k,
-                src.as_mut(),
-                crate::model::FaceModel::generic(),
-                Some(6),
-                0,
-                false,
-            )
-            .unwrap();
-            let mut src = crate::capture::open_source(p).unwrap();
-            let cfg = crate::codec::encoder::EncoderConfig::new(8.0);
-            crate::pipeline::clip::encode(&k, &an, src.as_mut(), &cfg, false).unwrap()
-        })
-    }
+    use crate::net::testing::coded;
 
     /// Alice's published objects as (track, group, payload), groups counted per track.
     fn published(a: &mut RoomState) -> Vec<(Track, u64, Vec<u8>)> {
