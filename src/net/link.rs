@@ -21,8 +21,10 @@ use super::pairing::{
 };
 use super::socket;
 
-/// 2: voice (its datagrams, `Bye` with the voice count, `Clock`, `Heard`).
-pub const ALPN: &[u8] = b"facecall/2";
+/// 2: voice (its datagrams, `Bye` with the voice count, `Clock`, `Heard`). 3: the
+/// progressive setup (`Ready` with the setup's generation, frames with its parity bit, the
+/// predicted mesh and the table-less quick reference in setups).
+pub const ALPN: &[u8] = b"facecall/3";
 /// Application close codes.
 pub const CLOSE_BYE: u32 = 0;
 pub const CLOSE_WRONG_CODE: u32 = 1;
