@@ -152,10 +152,9 @@ pub struct CallState {
     my_ready: bool,
     my_setup: Option<Vec<u8>>,
     /// The latest setup's generation (None: a setup with none, or not parsed), and the
-    /// highest the peer decoded; the pacing message goes once.
+    /// highest the peer decoded.
     my_generation: Option<u8>,
     peer_generation: Option<u8>,
-    pace_sent: bool,
     local_done: bool,
     local_error: Option<String>,
     bye_sent_at: Option<u64>,
@@ -214,7 +213,6 @@ impl CallState {
             my_setup: None,
             my_generation: None,
             peer_generation: None,
-            pace_sent: false,
             local_done: false,
             local_error: None,
             bye_sent_at: None,
@@ -276,7 +274,7 @@ impl CallState {
     /// share of the video's.
     pub fn setup_kbps(&self) -> f32 {
         if self.upgrading() {
-            (self.share.video_kbps * UPGRADE_SHARE).max(MIN_SETUP_KBPS) + self.setup_probe_kbps
+            self.upgrade_share_kbps() + self.setup_probe_kbps
         } else if self.my_generation == Some(0) && self.peer_generation.is_none() {
             (self.share.video_kbps * QUICK_BURST).max(MIN_SETUP_KBPS)
         } else {
@@ -293,11 +291,16 @@ impl CallState {
     pub fn coder_kbps(&self) -> f32 {
         // The probe is room beyond the video's: only the setup's share comes off.
         let setup = if self.upgrading() {
-            self.setup_kbps() - self.setup_probe_kbps
+            self.upgrade_share_kbps()
         } else {
             0.0
         };
         (self.share.video_kbps - setup).max(FLOOR_KBPS)
+    }
+
+    /// The trained setup's share of the video's rate.
+    fn upgrade_share_kbps(&self) -> f32 {
+        (self.share.video_kbps * UPGRADE_SHARE).max(MIN_SETUP_KBPS)
     }
 
     pub fn setup_sent(&self) -> bool {
@@ -401,9 +404,8 @@ impl CallState {
                     now / 1000,
                     bytes.len()
                 );
-                self.my_setup = Some(bytes.clone());
-                if !self.pace_sent {
-                    self.pace_sent = true;
+                // The pacing goes with the first setup only.
+                if self.my_setup.replace(bytes.clone()).is_none() {
                     self.transmits.push_back(Transmit::Control(Control::Pace {
                         period_us: self.cfg.pace_us,
                     }));

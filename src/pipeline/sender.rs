@@ -314,6 +314,8 @@ enum Trained {
     None,
     Making(std::sync::mpsc::Receiver<Result<FrameCoder>>),
     Ready(Box<FrameCoder>),
+    /// Swapped in: nothing more to train.
+    Done,
 }
 
 /// One side's outgoing face: tracks every frame, trains the coder on the first
@@ -370,11 +372,6 @@ impl Sender {
     /// The other side decoded this side's setup of this generation (`Setup::generation`).
     pub fn set_peer_generation(&mut self, g: u8) {
         self.peer_generation = Some(self.peer_generation.map_or(g, |p| p.max(g)));
-    }
-
-    /// The generation this side's frames are coded with now.
-    pub fn generation(&self) -> Option<u8> {
-        self.coder.as_ref().and_then(|c| c.setup.generation)
     }
 
     /// Tracks and shows, keeps nothing for bases, codes nothing (the self view).
@@ -494,9 +491,6 @@ impl Sender {
                             let _ = tx.send(prepare(&an, &cfg));
                         })?;
                     self.trained = Trained::Making(rx);
-                } else if self.coder.is_some() {
-                    // Nothing to train on past the window: it never restarts.
-                    self.trained = Trained::None;
                 }
                 Ok(None)
             }
@@ -521,11 +515,14 @@ impl Sender {
                 if g.is_some() && self.peer_generation >= g {
                     self.coder = Some(*c);
                     self.coded = 0;
-                    // Done: `trained` stays None and the window is not kept any longer.
-                    self.train_frames = usize::MAX;
+                    self.trained = Trained::Done;
                 } else {
                     self.trained = Trained::Ready(c);
                 }
+                Ok(None)
+            }
+            Trained::Done => {
+                self.trained = Trained::Done;
                 Ok(None)
             }
         }
