@@ -118,7 +118,7 @@ impl EncoderConfig {
         Self {
             reference_scale: 4,
             jpeg_quality: QUICK_JPEG_QUALITY,
-            mesh_step: 0.25,
+            mesh_step: 1.0,
             generation: Some(0),
             ..self.clone()
         }

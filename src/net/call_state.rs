@@ -22,7 +22,7 @@ use anyhow::Result;
 use super::control::Control;
 use super::jitter::{JitterBuffer, JitterConfig, Playout};
 use super::media::{self, Body, Reassembler};
-use super::rate::{PathSample, RateControl, FLOOR_KBPS, OWN_QUEUE_MS};
+use super::rate::{PathSample, RateControl, CLEAR_MS, FLOOR_KBPS, OWN_QUEUE_MS, QUEUE_MS};
 use super::receiver::{FromScreen, Inbound};
 use super::report::{Ending, SendTimes};
 use super::voice_link::{LipSync, LossWindow, Pulled, VoiceIn, VoiceOut, FRAME_US};
@@ -132,6 +132,8 @@ const MIN_SETUP_KBPS: f32 = 2.0;
 const MAX_SETUP_KBPS: f32 = 4000.0;
 /// The quick setup's pace over the video's rate.
 const QUICK_BURST: f32 = 2.0;
+/// The rate is reconsidered this often, µs.
+const RATE_STEP_US: u64 = 250_000;
 
 /// Counts for the report that only the protocol sees.
 #[derive(Clone, Debug, Default)]
@@ -151,6 +153,8 @@ pub struct CallState {
     go: bool,
     my_ready: bool,
     my_setup: Option<Vec<u8>>,
+    /// A later setup made before the peer decoded the first.
+    held_setup: Option<Vec<u8>>,
     /// The latest setup's generation (None: a setup with none, or not parsed), and the
     /// highest the peer decoded.
     my_generation: Option<u8>,
@@ -211,6 +215,7 @@ impl CallState {
             go: false,
             my_ready: false,
             my_setup: None,
+            held_setup: None,
             my_generation: None,
             peer_generation: None,
             local_done: false,
@@ -268,15 +273,18 @@ impl CallState {
                 .is_none_or(|p| p < self.my_generation.unwrap_or(0))
     }
 
-    /// What a setup is paced at now, kbit/s: a quick one at `QUICK_BURST` times the video's
-    /// rate (no frame flows before it, as an intra frame is a burst; all at once it would
-    /// overflow a narrow path's queue and wait on QUIC's loss recovery), a trained one at its
-    /// share of the video's.
+    /// What a setup is paced at now, kbit/s: a quick one at `QUICK_BURST` times the user's
+    /// video rate, or the user's total if more, less what the voice takes on the wire meanwhile
+    /// (no frame flows before it, as an intra frame is a burst; all at once it would overflow
+    /// a narrow path's queue and wait on QUIC's loss recovery), a trained one at its share of
+    /// the video's. The quick one is not paced by the rate control: before anything of ours
+    /// has crossed, the round trip shows the handshake's queue, not ours.
     pub fn setup_kbps(&self) -> f32 {
         if self.upgrading() {
             self.upgrade_share_kbps() + self.setup_probe_kbps
         } else if self.my_generation == Some(0) && self.peer_generation.is_none() {
-            (self.share.video_kbps * QUICK_BURST).max(MIN_SETUP_KBPS)
+            let video = self.rc.user() - self.cfg.voice_kbps.unwrap_or(0.0);
+            (video * QUICK_BURST).max(MIN_SETUP_KBPS)
         } else {
             0.0
         }
@@ -393,24 +401,13 @@ impl CallState {
     pub fn handle(&mut self, ev: Event, now: u64) -> Result<()> {
         match ev {
             Event::LocalSetup(bytes) => {
-                self.counts.setup_bytes_sent += bytes.len() as u64;
-                self.my_generation = open_setup(&bytes)
-                    .and_then(|b| Setup::from_bytes(&b))
-                    .ok()
-                    .and_then(|s| s.generation);
-                tracing::debug!(
-                    "setup of generation {:?} out at {} ms: {} bytes",
-                    self.my_generation,
-                    now / 1000,
-                    bytes.len()
-                );
-                // The pacing goes with the first setup only.
-                if self.my_setup.replace(bytes.clone()).is_none() {
-                    self.transmits.push_back(Transmit::Control(Control::Pace {
-                        period_us: self.cfg.pace_us,
-                    }));
+                // A later setup waits for the peer to decode the one on its way: two setup
+                // streams at once would each take the setup's pace.
+                if self.my_setup.is_some() && self.peer_generation.is_none() {
+                    self.held_setup = Some(bytes);
+                } else {
+                    self.send_setup(bytes, now);
                 }
-                self.transmits.push_back(Transmit::Setup(bytes));
             }
             Event::LocalFrame {
                 index,
@@ -492,6 +489,27 @@ impl CallState {
         Ok(())
     }
 
+    fn send_setup(&mut self, bytes: Vec<u8>, now: u64) {
+        self.counts.setup_bytes_sent += bytes.len() as u64;
+        self.my_generation = open_setup(&bytes)
+            .and_then(|b| Setup::from_bytes(&b))
+            .ok()
+            .and_then(|s| s.generation);
+        tracing::debug!(
+            "setup of generation {:?} out at {} ms: {} bytes",
+            self.my_generation,
+            now / 1000,
+            bytes.len()
+        );
+        // The pacing goes with the first setup only.
+        if self.my_setup.replace(bytes.clone()).is_none() {
+            self.transmits.push_back(Transmit::Control(Control::Pace {
+                period_us: self.cfg.pace_us,
+            }));
+        }
+        self.transmits.push_back(Transmit::Setup(bytes));
+    }
+
     /// Where voice frame 0 was captured, seen from `now` with `sent` frames captured since
     /// (the latest frame just finished).
     fn voice_start_us(&self, now: u64, sent: u64) -> u64 {
@@ -510,6 +528,9 @@ impl CallState {
                     self.peer_generation
                         .map_or(generation, |p| p.max(generation)),
                 );
+                if let Some(b) = self.held_setup.take() {
+                    self.send_setup(b, now);
+                }
             }
             Control::Pace { period_us } => {
                 self.incoming.peer_period_us = Some(period_us.clamp(1_000, 10_000_000))
@@ -668,7 +689,7 @@ impl CallState {
                 self.peer_done = true;
             }
         }
-        if now >= self.last_rate_us + 250_000 {
+        if now >= self.last_rate_us + RATE_STEP_US {
             self.last_rate_us = now;
             self.rate_step(now)?;
         }
@@ -691,6 +712,11 @@ impl CallState {
             return;
         };
         let played = match due {
+            // The first picture goes up as it comes: a still face has no lips to keep in step
+            // with, and the sound may be held back by a queue the call's start filled.
+            Some(end) if jb.stats.played == 0 => {
+                jb.poll_before_index(end.max(jb.first_index().map_or(0, |i| i + 1)))
+            }
             Some(end) => jb.poll_before_index(end),
             None => jb.poll(now),
         };
@@ -718,28 +744,37 @@ impl CallState {
                 rtt_us: p.rtt_us,
                 cwnd_bytes: p.cwnd_bytes,
                 send_drops: p.send_drops,
-                queue_ms: if excess > OWN_QUEUE_MS {
+                // Before both setups are through the round trip is the handshake's.
+                queue_ms: if excess > OWN_QUEUE_MS && self.media_started() {
                     self.peer_queue_ms.max(excess)
                 } else {
                     self.peer_queue_ms
                 },
-                rtt_excess_ms: excess,
+                // A standing queue the peer sees is ours whatever our round trip says: its
+                // least may have been measured through the call's first queue.
+                rtt_excess_ms: if self.peer_queue_ms > OWN_QUEUE_MS {
+                    excess.max(self.peer_queue_ms)
+                } else {
+                    excess
+                },
             },
         );
         self.counts.lowest_target_kbps = self.counts.lowest_target_kbps.min(t as f64);
         if self.upgrading() {
-            self.setup_probe_kbps = if excess > 80 || self.peer_queue_ms > 80 {
+            self.setup_probe_kbps = if excess > QUEUE_MS || self.peer_queue_ms > QUEUE_MS {
                 self.setup_probe_kbps * 0.5
-            } else if excess < 30 && self.peer_queue_ms < 30 {
+            } else if excess < CLEAR_MS && self.peer_queue_ms < CLEAR_MS {
                 (self.setup_probe_kbps * 1.5).clamp(MIN_SETUP_KBPS, MAX_SETUP_KBPS)
             } else {
                 self.setup_probe_kbps
             };
         }
         self.share = share(t, self.cfg.voice_kbps);
+        // No copies while our first setup crosses either: it has the path first.
+        let crossing = self.my_setup.is_some() && self.peer_generation.is_none();
         if let (Some(v), Some(k)) = (self.voice_out.as_mut(), self.share.voice_kbps) {
             v.set_kbps(k)?;
-            v.set_congested(excess > OWN_QUEUE_MS || self.peer_queue_ms > OWN_QUEUE_MS);
+            v.set_congested(crossing || excess > QUEUE_MS || self.peer_queue_ms > QUEUE_MS);
         }
         Ok(())
     }
@@ -1070,13 +1105,32 @@ mod tests {
         // The quick setup goes at twice the video's rate; no frame before it is decoded.
         assert_eq!(s.setup_kbps(), 16.0);
         assert!(!s.go());
+        // The handshake's queue in the round trip does not slow it.
+        let clean = PathStats {
+            rtt_us: 20_000,
+            min_rtt_us: 20_000,
+            cwnd_bytes: 100_000,
+            max_datagram: 1_200,
+            send_drops: 0,
+        };
+        s.set_path(PathStats {
+            rtt_us: 800_000,
+            ..clean
+        });
+        for t in 1..=4 {
+            s.handle_timeout(t * 100_000).unwrap();
+        }
+        assert_eq!(s.setup_kbps(), 16.0);
+        s.set_path(clean);
+        // The trained one, made before the peer has the quick one, waits for it: two setup
+        // streams would each take the pace.
+        s.handle(Event::LocalSetup(setup_of_generation(1)), 450_000)
+            .unwrap();
+        assert!(drain(&mut s).is_empty());
         s.handle(Event::Control(Control::Ready { generation: 0 }), 500_000)
             .unwrap();
         assert!(s.go());
-        assert_eq!((s.setup_kbps(), s.coder_kbps()), (0.0, 8.0));
-        // The trained one: no second Pace; it takes half the video's rate from the coder.
-        s.handle(Event::LocalSetup(setup_of_generation(1)), 600_000)
-            .unwrap();
+        // Then it goes, with no second Pace, and takes half the video's rate from the coder.
         assert!(matches!(drain(&mut s)[..], [Transmit::Setup(_)]));
         assert!(s.upgrading());
         assert_eq!((s.setup_kbps(), s.coder_kbps()), (4.0, 4.0));
@@ -1090,10 +1144,7 @@ mod tests {
         let before = s.setup_kbps() - 4.0;
         s.set_path(PathStats {
             rtt_us: 400_000,
-            min_rtt_us: 20_000,
-            cwnd_bytes: 100_000,
-            max_datagram: 1_200,
-            send_drops: 0,
+            ..clean
         });
         s.handle_timeout(3_000_000).unwrap();
         assert!(s.setup_kbps() - 4.0 <= 0.5 * before + 1e-3);

@@ -97,6 +97,11 @@ impl JitterBuffer {
         }
     }
 
+    /// The capture index of the first buffered frame.
+    pub fn first_index(&self) -> Option<u64> {
+        self.frames.first_key_value().map(|(_, &(i, _))| i)
+    }
+
     pub fn delay_us(&self) -> u64 {
         self.delay as u64
     }

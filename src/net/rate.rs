@@ -18,6 +18,10 @@
 /// the other side reports: it shows before any frame has reached it to be measured (a call's
 /// first seconds, voice alone, a room's watchers without our setup).
 pub const OWN_QUEUE_MS: u32 = 150;
+/// A queue this long (ms), seen by both measures, is a bottleneck filling; below
+/// [`CLEAR_MS`] the path has room.
+pub const QUEUE_MS: u32 = 80;
+pub const CLEAR_MS: u32 = 30;
 
 #[derive(Clone, Debug)]
 pub struct RateControl {
@@ -60,6 +64,10 @@ impl RateControl {
         self.target = self.target.min(kbps);
     }
 
+    pub fn user(&self) -> f32 {
+        self.user_kbps
+    }
+
     pub fn target(&self) -> f32 {
         self.target
     }
@@ -79,12 +87,12 @@ impl RateControl {
             self.drops_seen = s.send_drops;
             self.target *= 0.7;
             self.last_cut_us = now_us;
-        } else if s.queue_ms > 80 && s.rtt_excess_ms > 80 {
+        } else if s.queue_ms > QUEUE_MS && s.rtt_excess_ms > QUEUE_MS {
             if now_us >= self.last_cut_us + 500_000 {
                 self.target *= 0.85;
                 self.last_cut_us = now_us;
             }
-        } else if s.queue_ms < 30 {
+        } else if s.queue_ms < CLEAR_MS {
             self.target += 0.5 * dt;
         }
         self.target = self
