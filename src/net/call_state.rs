@@ -128,7 +128,9 @@ pub fn share(total: f32, voice_user: Option<f32>) -> Share {
 /// its way (the frames code at the rest), and its least, kbit/s.
 const UPGRADE_SHARE: f32 = 0.5;
 const MIN_SETUP_KBPS: f32 = 2.0;
-/// The trained setup's probe stops growing here, kbit/s.
+/// The trained setup's probe grows by this each rate step while the path shows no queue,
+/// and stops here, kbit/s.
+const PROBE_STEP_KBPS: f32 = 1.0;
 const MAX_SETUP_KBPS: f32 = 4000.0;
 /// The quick setup's pace over the video's rate.
 const QUICK_BURST: f32 = 2.0;
@@ -152,6 +154,8 @@ pub struct CallState {
     cfg: CallConfig,
     go: bool,
     my_ready: bool,
+    /// The generation of the peer's setup we last decoded.
+    peer_decoded: Option<u8>,
     my_setup: Option<Vec<u8>>,
     /// A later setup made before the peer decoded the first.
     held_setup: Option<Vec<u8>>,
@@ -178,8 +182,8 @@ pub struct CallState {
     clock_sent: bool,
     rc: RateControl,
     /// What the trained setup may take beyond its share of the video's rate, kbit/s: bulk
-    /// data, so it probes for room the path has spare (×1.5 four times a second while no
-    /// queue shows, halved when one does).
+    /// data, so it probes for room the path has spare (4 kbit/s more a second while no queue
+    /// shows, halved when one does).
     setup_probe_kbps: f32,
     share: Share,
     path: PathStats,
@@ -214,6 +218,7 @@ impl CallState {
             cfg,
             go: false,
             my_ready: false,
+            peer_decoded: None,
             my_setup: None,
             held_setup: None,
             my_generation: None,
@@ -471,6 +476,7 @@ impl CallState {
             }
             Event::Screen(FromScreen::Ready(generation)) => {
                 self.my_ready = true;
+                self.peer_decoded = Some(generation);
                 self.transmits
                     .push_back(Transmit::Control(Control::Ready { generation }));
             }
@@ -761,10 +767,14 @@ impl CallState {
         );
         self.counts.lowest_target_kbps = self.counts.lowest_target_kbps.min(t as f64);
         if self.upgrading() {
-            self.setup_probe_kbps = if excess > QUEUE_MS || self.peer_queue_ms > QUEUE_MS {
+            // Added to while no queue shows, halved when one does. Our smoothed round trip
+            // is the fresh signal (the peer reports a calm path only every few seconds), but
+            // on a narrow path it also holds the pieces' own serialization (a 240-byte packet
+            // is 120 ms at 16 kbit/s): only a queue's level stops the probe.
+            self.setup_probe_kbps = if excess > OWN_QUEUE_MS || self.peer_queue_ms > QUEUE_MS {
                 self.setup_probe_kbps * 0.5
-            } else if excess < CLEAR_MS && self.peer_queue_ms < CLEAR_MS {
-                (self.setup_probe_kbps * 1.5).clamp(MIN_SETUP_KBPS, MAX_SETUP_KBPS)
+            } else if excess < QUEUE_MS && self.peer_queue_ms < CLEAR_MS {
+                (self.setup_probe_kbps + PROBE_STEP_KBPS).min(MAX_SETUP_KBPS)
             } else {
                 self.setup_probe_kbps
             };
@@ -787,7 +797,15 @@ impl CallState {
             .jitter
             .as_ref()
             .map_or(0, |j| j.queue_us(now) / 1000);
-        let every = if queue_ms > 60 { 250_000 } else { 5_000_000 };
+        // Once a second while the peer's trained setup is still to come: its probe for room
+        // goes by this report.
+        let every = if queue_ms > 60 {
+            250_000
+        } else if self.peer_decoded == Some(0) {
+            1_000_000
+        } else {
+            5_000_000
+        };
         if now >= self.last_report_us + every {
             self.last_report_us = now;
             if let Some(jb) = &self.incoming.jitter {
