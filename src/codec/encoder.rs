@@ -586,7 +586,8 @@ impl FrameCoder {
             &self.cfg,
             &self.x_ref_orig,
             room,
-            self.floor,
+            // The areas are on the face: their errors count as the face's blocks' do.
+            self.floor / novelty::FACE_EMPHASIS,
             self.texture_gain,
             &mut self.report,
         );
@@ -651,7 +652,22 @@ impl FrameCoder {
             .cfg
             .refresh
             .then(|| (self.coded % grid.rows().max(1) as u64) as u32);
-        let options = grid.options(rgba, synthesis.as_raw(), moved.as_raw(), rx.held(), refresh);
+        let face = p.face.as_ref().map(|f| {
+            let m = rx.mesh(f);
+            let (lo, hi) = m.iter().fold(
+                (glam::Vec2::splat(f32::MAX), glam::Vec2::splat(f32::MIN)),
+                |(lo, hi), v| (lo.min(v.truncate()), hi.max(v.truncate())),
+            );
+            [lo.x, lo.y, hi.x, hi.y]
+        });
+        let options = grid.options(
+            rgba,
+            synthesis.as_raw(),
+            moved.as_raw(),
+            rx.held(),
+            refresh,
+            face,
+        );
         // The margin the blocks would reach with all of this frame's room: the areas must do
         // as well next frame (one frame late, a Lagrangian shared by both layers).
         let room = (self.credit - 8.0 * (FRAME_OVERHEAD + 2) as f64).max(0.0);

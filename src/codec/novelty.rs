@@ -28,6 +28,10 @@ pub const BLOCK: u32 = 16;
 /// The pixels a sample of a block's vector stands for: errors in the frame's units, as the
 /// areas' (`Placement::pixels` over `dim`).
 const WEIGHT: f64 = 2.0 / 3.0;
+/// How much more an error on the face counts than one elsewhere: a call is about the face
+/// (a hand over it, an expression the bases lack), as regions of interest in conferencing
+/// coders are; the areas' textures, all on the face, count this much too.
+pub const FACE_EMPHASIS: f64 = 3.0;
 /// Bits a block's place is reckoned at while choosing (its gap to the one before, Exp-Golomb).
 const PLACE_BITS: f64 = 3.0;
 /// The quantizer steps a block is tried at (every other one of `residual::STEPS`: the
@@ -110,6 +114,18 @@ impl Grid {
     /// Left, top of block `b`.
     pub fn origin(&self, b: u32) -> [u32; 2] {
         [(b % self.cols) * BLOCK, (b / self.cols) * BLOCK]
+    }
+
+    /// The share of block `b` inside `rect` (x0, y0, x1, y1).
+    fn inside(&self, b: u32, rect: Option<[f32; 4]>) -> f64 {
+        let Some([x0, y0, x1, y1]) = rect else {
+            return 0.0;
+        };
+        let [bx, by] = self.origin(b).map(|v| v as f32);
+        let s = BLOCK as f32;
+        let w = (x1.min(bx + s) - x0.max(bx)).max(0.0);
+        let h = (y1.min(by + s) - y0.max(by)).max(0.0);
+        (w * h / (s * s)) as f64
     }
 
     pub fn size(&self, b: u32) -> Size {
@@ -264,7 +280,9 @@ impl Grid {
     /// nothing (which keeps a held block and leaves the others to the synthesis). A held block
     /// may be refined against the shown picture or released, another kept from it; any block
     /// may be sent against the synthesis or the shown picture. `refresh`: the row whose blocks
-    /// go back to the synthesis and may not predict from the shown picture.
+    /// go back to the synthesis and may not predict from the shown picture. `face`: the
+    /// face's box in the frame (x0, y0, x1, y1), whose blocks' errors count
+    /// [`FACE_EMPHASIS`] times.
     pub fn options(
         &self,
         frame: &[u8],
@@ -272,10 +290,11 @@ impl Grid {
         shown: &[u8],
         held: &[bool],
         refresh: Option<u32>,
+        face: Option<[f32; 4]>,
     ) -> Vec<Vec<(f64, f64, Option<Block>)>> {
-        let weight = WEIGHT;
         (0..self.len() as u32)
             .map(|b| {
+                let weight = WEIGHT * (1.0 + (FACE_EMPHASIS - 1.0) * self.inside(b, face));
                 let may_keep = refresh != Some(self.row(b));
                 let held = may_keep && held.get(b as usize).copied().unwrap_or(false);
                 let x = self.vector(frame, b);
@@ -508,6 +527,51 @@ mod tests {
     }
 
     #[test]
+    fn with_room_for_one_block_the_one_on_the_face_goes() {
+        // The same change in block 0 (outside the face) and block 2 (inside its box).
+        let (w, h) = (64, 16);
+        let grid = Grid::new(w, h);
+        let synth = image(w, h, |_, _| [100, 100, 100]);
+        let frame = image(w, h, |x, _| {
+            if x < 16 || (32..48).contains(&x) {
+                [160, 120, 100]
+            } else {
+                [100, 100, 100]
+            }
+        });
+        let none = vec![false; grid.len()];
+        let face = Some([30.0, 0.0, 50.0, 16.0]);
+        let cost = |opts: &Vec<Vec<(f64, f64, Option<Block>)>>| {
+            opts[0]
+                .iter()
+                .map(|o| o.0)
+                .fold(f64::MAX, |a, c| if c > 0.0 { a.min(c) } else { a })
+        };
+        let opts = grid.options(
+            frame.as_raw(),
+            synth.as_raw(),
+            synth.as_raw(),
+            &none,
+            None,
+            face,
+        );
+        let one = cost(&opts) + 1.0;
+        let idx: Vec<u32> = choose(opts, one).iter().map(|b| b.index).collect();
+        assert_eq!(idx, vec![2]);
+        // With no face box both are worth the same: the first found goes.
+        let opts = grid.options(
+            frame.as_raw(),
+            synth.as_raw(),
+            synth.as_raw(),
+            &none,
+            None,
+            None,
+        );
+        let idx: Vec<u32> = choose(opts, one).iter().map(|b| b.index).collect();
+        assert_eq!(idx.len(), 1);
+    }
+
+    #[test]
     fn a_hand_the_synthesis_lacks_is_drawn_held_for_no_bits_and_refreshed_row_by_row() {
         // A 70×50 frame (edge blocks of 6 and 2): a grey room, and a skin-coloured hand the
         // synthesis does not have, over blocks 1, 2, 6, 7.
@@ -527,7 +591,14 @@ mod tests {
         });
         let before = mean_abs(&frame, &synth, 20, 6, 44, 30);
         let none = vec![false; grid.len()];
-        let opts = grid.options(frame.as_raw(), synth.as_raw(), synth.as_raw(), &none, None);
+        let opts = grid.options(
+            frame.as_raw(),
+            synth.as_raw(),
+            synth.as_raw(),
+            &none,
+            None,
+            None,
+        );
         assert!(margin(&opts, 4000.0) > 0.0);
         let n = Novelty {
             refresh: None,
@@ -549,7 +620,14 @@ mod tests {
         // Outside the blocks the synthesis is untouched.
         assert_eq!(mean_abs(&shown, &synth, 0, 32, w, h), 0.0);
         // Next frame the hand is still there: held, with no bits at all.
-        let opts = grid.options(frame.as_raw(), synth.as_raw(), shown.as_raw(), &held, None);
+        let opts = grid.options(
+            frame.as_raw(),
+            synth.as_raw(),
+            shown.as_raw(),
+            &held,
+            None,
+            None,
+        );
         let next = Novelty {
             refresh: None,
             blocks: choose(opts, 0.0),
@@ -562,7 +640,14 @@ mod tests {
         let again = grid.composite(&synth, &shown, &next.blocks, &held);
         assert_eq!(mean_abs(&again, &shown, 0, 0, w, h), 0.0);
         // The hand goes: the held blocks are worse than the synthesis and are released.
-        let opts = grid.options(synth.as_raw(), synth.as_raw(), again.as_raw(), &held, None);
+        let opts = grid.options(
+            synth.as_raw(),
+            synth.as_raw(),
+            again.as_raw(),
+            &held,
+            None,
+            None,
+        );
         let gone = Novelty {
             refresh: None,
             blocks: choose(opts, 100.0),
@@ -580,6 +665,7 @@ mod tests {
             shown.as_raw(),
             &held,
             Some(0),
+            None,
         );
         let fresh = Novelty {
             refresh: Some(0),
