@@ -540,35 +540,28 @@ mod tests {
             }
         });
         let none = vec![false; grid.len()];
-        let face = Some([30.0, 0.0, 50.0, 16.0]);
-        let cost = |opts: &Vec<Vec<(f64, f64, Option<Block>)>>| {
-            opts[0]
-                .iter()
-                .map(|o| o.0)
-                .fold(f64::MAX, |a, c| if c > 0.0 { a.min(c) } else { a })
+        let options = |face| {
+            grid.options(
+                frame.as_raw(),
+                synth.as_raw(),
+                synth.as_raw(),
+                &none,
+                None,
+                face,
+            )
         };
-        let opts = grid.options(
-            frame.as_raw(),
-            synth.as_raw(),
-            synth.as_raw(),
-            &none,
-            None,
-            face,
-        );
-        let one = cost(&opts) + 1.0;
-        let idx: Vec<u32> = choose(opts, one).iter().map(|b| b.index).collect();
-        assert_eq!(idx, vec![2]);
-        // With no face box both are worth the same: the first found goes.
-        let opts = grid.options(
-            frame.as_raw(),
-            synth.as_raw(),
-            synth.as_raw(),
-            &none,
-            None,
-            None,
-        );
-        let idx: Vec<u32> = choose(opts, one).iter().map(|b| b.index).collect();
-        assert_eq!(idx.len(), 1);
+        // Room for the cheapest option of one block.
+        let one = options(None)[0]
+            .iter()
+            .map(|o| o.0)
+            .filter(|&c| c > 0.0)
+            .fold(f64::MAX, f64::min)
+            + 1.0;
+        let chosen =
+            |face| -> Vec<u32> { choose(options(face), one).iter().map(|b| b.index).collect() };
+        assert_eq!(chosen(Some([30.0, 0.0, 50.0, 16.0])), vec![2]);
+        // With no face box both are worth the same: one of them goes.
+        assert_eq!(chosen(None).len(), 1);
     }
 
     #[test]
