@@ -153,9 +153,8 @@ pub struct StateCounts {
 pub struct CallState {
     cfg: CallConfig,
     go: bool,
-    my_ready: bool,
-    /// The generation of the peer's setup we last decoded.
-    peer_decoded: Option<u8>,
+    /// The peer's setup is decoded (Some), and its generation (None inside: one with none).
+    peer_decoded: Option<Option<u8>>,
     my_setup: Option<Vec<u8>>,
     /// A later setup made before the peer decoded the first.
     held_setup: Option<Vec<u8>>,
@@ -217,7 +216,6 @@ impl CallState {
             setup_probe_kbps: 0.0,
             cfg,
             go: false,
-            my_ready: false,
             peer_decoded: None,
             my_setup: None,
             held_setup: None,
@@ -261,7 +259,7 @@ impl CallState {
 
     /// Both setups are through: the media phase.
     pub fn media_started(&self) -> bool {
-        self.go && self.my_ready
+        self.go && self.peer_decoded.is_some()
     }
 
     /// The highest generation of this side's setup the peer decoded.
@@ -279,10 +277,9 @@ impl CallState {
     }
 
     /// What a setup is paced at now, kbit/s: a quick one at `QUICK_BURST` times the user's
-    /// video rate, or the user's total if more, less what the voice takes on the wire meanwhile
-    /// (no frame flows before it, as an intra frame is a burst; all at once it would overflow
-    /// a narrow path's queue and wait on QUIC's loss recovery), a trained one at its share of
-    /// the video's. The quick one is not paced by the rate control: before anything of ours
+    /// video rate (no frame flows before it, as an intra frame is a burst; all at once it would
+    /// overflow a narrow path's queue and wait on QUIC's loss recovery), a trained one at its
+    /// share of the video's plus its probe. The quick one is not paced by the rate control: before anything of ours
     /// has crossed, the round trip shows the handshake's queue, not ours.
     pub fn setup_kbps(&self) -> f32 {
         if self.upgrading() {
@@ -293,6 +290,11 @@ impl CallState {
         } else {
             0.0
         }
+    }
+
+    /// Our first setup is sent and the peer has not said it decoded it.
+    fn first_setup_crossing(&self) -> bool {
+        self.my_setup.is_some() && self.peer_generation.is_none()
     }
 
     /// Whether the setup just sent is paced (`setup_kbps`): a progressive sender's.
@@ -408,7 +410,7 @@ impl CallState {
             Event::LocalSetup(bytes) => {
                 // A later setup waits for the peer to decode the one on its way: two setup
                 // streams at once would each take the setup's pace.
-                if self.my_setup.is_some() && self.peer_generation.is_none() {
+                if self.first_setup_crossing() {
                     self.held_setup = Some(bytes);
                 } else {
                     self.send_setup(bytes, now);
@@ -475,10 +477,10 @@ impl CallState {
                 }
             }
             Event::Screen(FromScreen::Ready(generation)) => {
-                self.my_ready = true;
                 self.peer_decoded = Some(generation);
-                self.transmits
-                    .push_back(Transmit::Control(Control::Ready { generation }));
+                self.transmits.push_back(Transmit::Control(Control::Ready {
+                    generation: generation.unwrap_or(0),
+                }));
             }
             Event::Screen(FromScreen::Refresh) => {
                 self.transmits
@@ -781,7 +783,7 @@ impl CallState {
         }
         self.share = share(t, self.cfg.voice_kbps);
         // No copies while our first setup crosses either: it has the path first.
-        let crossing = self.my_setup.is_some() && self.peer_generation.is_none();
+        let crossing = self.first_setup_crossing();
         if let (Some(v), Some(k)) = (self.voice_out.as_mut(), self.share.voice_kbps) {
             v.set_kbps(k)?;
             v.set_congested(crossing || excess > QUEUE_MS || self.peer_queue_ms > QUEUE_MS);
@@ -801,7 +803,7 @@ impl CallState {
         // goes by this report.
         let every = if queue_ms > 60 {
             250_000
-        } else if self.peer_decoded == Some(0) {
+        } else if self.peer_decoded == Some(Some(0)) {
             1_000_000
         } else {
             5_000_000

@@ -128,8 +128,8 @@ impl Inbound {
 }
 
 pub enum FromScreen {
-    /// The other side's setup of this generation decoded.
-    Ready(u8),
+    /// The other side's setup decoded, and its generation (None: a setup that has none).
+    Ready(Option<u8>),
     Refresh,
 }
 
@@ -182,12 +182,12 @@ pub(super) fn receiver_pipeline(
             Inbound::Setup(setup) => match Decoder::from_setup(*setup, renderer.clone()) {
                 // A progressive setup's trained half: it decodes the frames that say so.
                 Ok(d) if is_upgrade(dec.as_ref(), &d) => {
-                    let _ = to_net.send(FromScreen::Ready(d.setup.generation.unwrap_or(0)));
+                    let _ = to_net.send(FromScreen::Ready(d.setup.generation));
                     pending = Some(d);
                 }
                 Ok(d) => {
                     screen.start(&d.setup)?;
-                    let _ = to_net.send(FromScreen::Ready(d.setup.generation.unwrap_or(0)));
+                    let _ = to_net.send(FromScreen::Ready(d.setup.generation));
                     dec = Some(d);
                     pending = None;
                 }
