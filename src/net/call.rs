@@ -413,6 +413,9 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
     // Wind down: both pipelines stop; the control stream is finished and, before closing,
     // the peer has read it to the end (our Bye with it), or a second has passed.
     opts.stop.store(true, Ordering::Relaxed);
+    // Nothing reads the sender's channel from here: a send it is blocked in (a setup, its
+    // end) fails instead of waiting for ever, and its thread can be joined.
+    drop(out_rx);
     let link_closed = conn.close_reason().is_some();
     if !link_closed && ctl_send.finish().is_ok() {
         let _ = tokio::time::timeout(Duration::from_secs(1), ctl_send.stopped()).await;
@@ -624,8 +627,9 @@ fn spawn_setup(conn: quinn::Connection, bytes: Vec<u8>, pace: Option<Arc<AtomicU
                     // Small pieces at the rate the state gives the setup now (read again each
                     // piece), so the frames and the voice keep their share of a narrow path.
                     for piece in bytes.chunks(SETUP_PIECE) {
-                        s.write_all(piece).await?;
                         let k = f32::from_bits(kbps.load(Ordering::Relaxed)).max(0.5) as f64;
+                        conn.set_send_window(send_window(k));
+                        s.write_all(piece).await?;
                         let wait = piece.len() as f64 * 8.0 / (k * 1e3);
                         tokio::time::sleep(Duration::from_secs_f64(wait.min(2.0))).await;
                     }
@@ -644,6 +648,18 @@ fn spawn_setup(conn: quinn::Connection, bytes: Vec<u8>, pace: Option<Arc<AtomicU
 /// Bytes of a paced setup written at a time.
 const SETUP_PIECE: usize = 200;
 
+/// The stream bytes in flight unacknowledged while a setup goes at `kbps`: what the pace
+/// carries in a quarter of a second, two pieces at least. Lost stream data goes again
+/// coalesced, and QUIC's least congestion window is two full packets: on a 16 kbit/s path a
+/// 1200-byte packet holds the link 600 ms, so the second of a pair meets a full queue, goes
+/// again, and nothing else (voice, frames) crosses for as long as the setup lasts (seen over
+/// `--impair rate=16kbit` with voice: 30 s of 1200-byte pairs, every second one dropped).
+/// The control stream shares the window: its few bytes wait a round trip behind a setup's
+/// pieces at most, and not at all once the setup is acknowledged.
+fn send_window(kbps: f64) -> u64 {
+    ((kbps * 1e3 / 8.0 * 0.25) as u64).max(2 * SETUP_PIECE as u64)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -653,6 +669,20 @@ mod tests {
             error_code: code.into(),
             reason: Bytes::from_static(reason),
         })
+    }
+
+    #[test]
+    fn a_setup_on_a_narrow_path_never_holds_the_link_past_its_queue() {
+        // A window's stream data, sent again in one packet after a loss, at 16 kbit/s: it
+        // must leave the link before a voice frame queued behind it is dropped (300 ms).
+        let ms = |bytes: u64, kbps: f64| bytes as f64 * 8.0 / kbps;
+        assert!(ms(send_window(16.0) + 60, 16.0) < 300.0);
+        assert!(
+            send_window(1.0) >= SETUP_PIECE as u64,
+            "a piece always fits"
+        );
+        // A fast path is not held back: 4 Mbit/s puts 125 KB in flight.
+        assert!(send_window(4000.0) >= 100_000);
     }
 
     #[test]

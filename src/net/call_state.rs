@@ -120,7 +120,7 @@ pub fn share(total: f32, voice_user: Option<f32>) -> Share {
     Share {
         video_kbps: FLOOR_KBPS,
         voice_kbps: Some(voice_now),
-        frame_step: if total - FLOOR_KBPS < MIN_KBPS { 4 } else { 2 },
+        frame_step: if total - FLOOR_KBPS <= MIN_KBPS { 4 } else { 2 },
     }
 }
 
@@ -128,6 +128,8 @@ pub fn share(total: f32, voice_user: Option<f32>) -> Share {
 /// its way (the frames code at the rest), and its least, kbit/s.
 const UPGRADE_SHARE: f32 = 0.5;
 const MIN_SETUP_KBPS: f32 = 2.0;
+/// The trained setup's pace where the path has no room for it, kbit/s.
+const TRICKLE_KBPS: f32 = 0.5;
 /// The trained setup's probe grows by this each rate step while the path shows no queue,
 /// and stops here, kbit/s.
 const PROBE_STEP_KBPS: f32 = 1.0;
@@ -212,7 +214,7 @@ impl CallState {
         let outbox = Outbox::new(cfg.bundle.clamp(1, media::MAX_BUNDLE), cfg.bundle_wait_us);
         Ok(Self {
             share: share(total, cfg.voice_kbps),
-            rc: RateControl::new(total),
+            rc: RateControl::for_media(cfg.video_kbps, cfg.voice_kbps),
             setup_probe_kbps: 0.0,
             cfg,
             go: false,
@@ -315,7 +317,12 @@ impl CallState {
 
     /// The trained setup's share of the video's rate.
     fn upgrade_share_kbps(&self) -> f32 {
-        (self.share.video_kbps * UPGRADE_SHARE).max(MIN_SETUP_KBPS)
+        // Its least comes out of the room the rate control finds past the voice and the
+        // video's floor, down to a trickle: taken from them on a path they fill, it held a
+        // queue the rate control could not drain (its target fell to the floor, the load did
+        // not), and the voice, cut to its least, paid (over rate=16kbit, Opus at 6-7 kbit/s).
+        let room = self.rc.target() - self.share.voice_kbps.unwrap_or(0.0) - FLOOR_KBPS;
+        (self.share.video_kbps * UPGRADE_SHARE).max(MIN_SETUP_KBPS.min(room.max(TRICKLE_KBPS)))
     }
 
     pub fn setup_sent(&self) -> bool {
@@ -1174,6 +1181,50 @@ mod tests {
         assert!(!s.upgrading());
         assert_eq!(s.setup_kbps(), 0.0);
         assert_eq!(s.peer_generation(), Some(1));
+    }
+
+    #[test]
+    fn on_a_path_the_voice_fills_the_trained_setup_trickles() {
+        use crate::net::testing::setup_of_generation;
+        let mut s = state(true);
+        s.handle(Event::LocalSetup(setup_of_generation(0)), 0)
+            .unwrap();
+        s.handle(Event::Control(Control::Ready { generation: 0 }), 100_000)
+            .unwrap();
+        s.handle(Event::LocalSetup(setup_of_generation(1)), 200_000)
+            .unwrap();
+        drain(&mut s);
+        assert!(s.upgrading());
+        assert_eq!(
+            s.setup_kbps(),
+            MIN_SETUP_KBPS.max(4.0),
+            "room: half the video's"
+        );
+        // A standing queue: the target falls to what the voice's least and the video's floor
+        // take, and the setup no longer adds its least to them.
+        s.set_path(PathStats {
+            rtt_us: 600_000,
+            min_rtt_us: 20_000,
+            cwnd_bytes: 100_000,
+            max_datagram: 1_200,
+            send_drops: 0,
+        });
+        for t in 1..=80 {
+            let now = 200_000 + t * 250_000;
+            let report = Control::Report {
+                played: t,
+                lost: 0,
+                late: 0,
+                delay_ms: 0,
+                queue_ms: 400,
+            };
+            s.handle(Event::Control(report), now).unwrap();
+            s.handle_timeout(now).unwrap();
+        }
+        assert_eq!(s.share().voice_kbps, Some(MIN_KBPS));
+        assert_eq!(s.target_kbps(), MIN_KBPS + FLOOR_KBPS);
+        assert!(s.setup_kbps() < MIN_SETUP_KBPS, "{}", s.setup_kbps());
+        assert!(s.setup_kbps() >= TRICKLE_KBPS);
     }
 
     fn frame(i: u64) -> Event {

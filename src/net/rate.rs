@@ -26,6 +26,10 @@ pub const CLEAR_MS: u32 = 30;
 #[derive(Clone, Debug)]
 pub struct RateControl {
     user_kbps: f32,
+    /// The least the media can be brought to (the video's floor, the voice's least): a
+    /// target below it would only wind up, the load staying where it is, and then take
+    /// seconds to climb back before the voice got a bit more.
+    least: f32,
     target: f32,
     drops_seen: u64,
     last_us: Option<u64>,
@@ -52,11 +56,22 @@ impl RateControl {
     pub fn new(user_kbps: f32) -> Self {
         Self {
             user_kbps,
+            least: FLOOR_KBPS,
             target: user_kbps,
             drops_seen: 0,
             last_us: None,
             last_cut_us: 0,
         }
+    }
+
+    /// The video's rate and the voice's (None: no voice) together; with voice the target
+    /// goes no lower than the video's floor and the voice's least together.
+    pub fn for_media(video_kbps: f32, voice_kbps: Option<f32>) -> Self {
+        let mut r = Self::new(video_kbps + voice_kbps.unwrap_or(0.0));
+        if let Some(v) = voice_kbps {
+            r.least = FLOOR_KBPS + crate::audio::voice::MIN_KBPS.min(v);
+        }
+        r
     }
 
     pub fn set_user(&mut self, kbps: f32) {
@@ -99,7 +114,7 @@ impl RateControl {
             .target
             .min(self.user_kbps)
             .min(Self::path_kbps(s))
-            .max(FLOOR_KBPS.min(self.user_kbps));
+            .max(self.least.min(self.user_kbps));
         self.target
     }
 }
@@ -143,6 +158,36 @@ mod tests {
         assert_eq!(r.target(), 8.0);
         r.set_user(4.0);
         assert_eq!(r.update(41_000_000, &drops), 4.0);
+    }
+
+    #[test]
+    fn with_voice_the_target_stops_at_what_the_media_can_be_cut_to() {
+        let mut r = RateControl::for_media(8.0, Some(12.0));
+        let queued = PathSample {
+            rtt_us: 50_000,
+            cwnd_bytes: 12_000,
+            send_drops: 0,
+            queue_ms: 300,
+            rtt_excess_ms: 300,
+        };
+        for k in 0..40 {
+            r.update(k * 500_000, &queued);
+        }
+        assert_eq!(r.target(), FLOOR_KBPS + 6.0);
+        // So a drained queue gives the voice more at once, not after seconds of climbing.
+        let clear = PathSample {
+            queue_ms: 0,
+            rtt_excess_ms: 0,
+            ..queued
+        };
+        r.update(21_000_000, &clear);
+        assert!(r.target() > FLOOR_KBPS + 6.0);
+        // Without voice the video alone goes to its floor.
+        let mut v = RateControl::new(8.0);
+        for k in 0..40 {
+            v.update(k * 500_000, &queued);
+        }
+        assert_eq!(v.target(), FLOOR_KBPS);
     }
 
     #[test]

@@ -149,7 +149,20 @@ impl AsyncUdpSocket for ImpairedSocket {
                 // The bottleneck sits at the sender's end of the path: queue, then the delays.
                 .filter_map(|d| match bottleneck.as_mut() {
                     None => Some(d),
-                    Some(b) => b.admit(at, t.contents.len()).map(|done| done - at + d),
+                    Some(b) => {
+                        let fate = b.admit(at, t.contents.len());
+                        tracing::trace!(
+                            target: "facecall::net::impair",
+                            "{} B at {:.0} ms: {}",
+                            t.contents.len(),
+                            at.as_secs_f64() * 1e3,
+                            fate.map_or("dropped".to_string(), |done| format!(
+                                "out in {:.0} ms",
+                                (done - at).as_secs_f64() * 1e3
+                            ))
+                        );
+                        fate.map(|done| done - at + d)
+                    }
                 })
                 .map(|d| {
                     *order += 1;

@@ -281,7 +281,7 @@ pub async fn run(mut link: RoomLink, io: RoomIo, ro: RoomOptions) -> Result<Room
     let rate = Arc::new(AtomicU32::new(side_kbps.to_bits()));
     let step = Arc::new(AtomicU32::new(1));
     let voice_kbps = voice_source.is_some().then_some(ro.voice_kbps);
-    let mut rc = RateControl::new(side_kbps + voice_kbps.unwrap_or(0.0));
+    let mut rc = RateControl::for_media(side_kbps, voice_kbps);
     let mut lowest_target = rc.target();
     let mut min_rtt_us = u64::MAX;
     let mut last_rate = Instant::now();
@@ -589,6 +589,8 @@ pub async fn run(mut link: RoomLink, io: RoomIo, ro: RoomOptions) -> Result<Room
         .filter(|p| !p.has_setup() && p.counts.payload_bytes == 0)
         .count() as u64;
     link.leave().await;
+    // Nothing reads the sender's channel any more: a send it is blocked in fails.
+    drop(out_rx);
     let _ = tokio::task::spawn_blocking(move || sender.join()).await;
     Ok(report)
 }
