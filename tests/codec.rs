@@ -181,6 +181,28 @@ fn the_residuals_base_is_the_reference_warped_through_its_own_mesh() {
 }
 
 #[test]
+fn a_files_motion_after_its_first_frame_goes_as_its_change() {
+    let (file, _) = stream_8k();
+    let s = fcv::parse(file).unwrap();
+    let dec = facecall::codec::decoder::Decoder::new(&s.setup, None).unwrap();
+    let from_last: Vec<bool> = s
+        .frames
+        .iter()
+        .map(|f| {
+            let p = FrameParams::read(f, dec.layout()).unwrap();
+            p.face.is_some_and(|f| f.from_last)
+        })
+        .collect();
+    assert!(!from_last[0], "the first frame's motion stands alone");
+    // The sample clip is shorter than a second: every frame after the first is a change.
+    assert!(from_last.len() > 2);
+    assert!(from_last[1..from_last.len().min(25)].iter().all(|x| *x));
+    if from_last.len() > 25 {
+        assert!(!from_last[25]);
+    }
+}
+
+#[test]
 fn lost_and_damaged_packets_are_concealed_without_losing_frames() {
     let (file, _) = stream_8k();
     let s = fcv::parse(file).unwrap();

@@ -274,6 +274,8 @@ pub fn frames(layout: &packet::FrameLayout) -> Vec<Vec<u8>> {
                     pose,
                     motion,
                     textures,
+                    // Every other frame's motion as the change from the one before's.
+                    from_last: seq % 2 == 1,
                 }),
                 novelty: novelty_blocks(layout, which),
             }

@@ -9,7 +9,7 @@ use anyhow::{anyhow, bail, Result};
 use glam::{Vec2, Vec3};
 use image::RgbaImage;
 
-use super::packet::{open_setup, FaceParams, FrameLayout, FrameParams, TextureCode};
+use super::packet::{open_setup, FaceParams, FrameLayout, FrameParams, Motion, TextureCode};
 use super::pca::dequantize;
 use super::residual;
 use super::setup::Setup;
@@ -48,6 +48,9 @@ pub struct Decoder {
     last_positions: Vec<Vec3>,
     /// Per novelty block: whether it holds its own picture (`novelty::Grid::hold`).
     held: Vec<bool>,
+    /// The newest decoded frame's sequence number and motion, which the next one's may be
+    /// coded against.
+    last_motion: Option<(u8, Motion)>,
 }
 
 /// Decodes the reference JPEG, refusing sizes other than the setup's before allocating.
@@ -121,6 +124,7 @@ impl Decoder {
             last_scene: None,
             last_positions: Vec::new(),
             held: Vec::new(),
+            last_motion: None,
         })
     }
 
@@ -161,8 +165,20 @@ impl Decoder {
 
     /// Decodes one frame packet; on error the caller conceals with `hold`.
     pub fn frame(&mut self, k: &dyn Kernels, packet: &[u8]) -> Result<(u8, RgbaImage)> {
-        let p = FrameParams::read(packet, &self.layout)?;
+        let mut p = FrameParams::read(packet, &self.layout)?;
+        if let Some(f) = &mut p.face {
+            // After a lost frame the change goes on the newest motion there is, as if the
+            // head moved through the gap as it moves now: it is off by what that misses
+            // until a frame with its motion whole (the encoder sends one a second), where
+            // refusing the frames would freeze the picture as long.
+            let last = self.last_motion.as_ref();
+            let frames = last.map_or(1, |(s, _)| p.seq.wrapping_sub(*s) as u32);
+            f.resolve(last.map(|(_, m)| m), frames)?;
+        }
         let scene = self.scene(k, &p)?;
+        if let Some(f) = &p.face {
+            self.last_motion = Some((p.seq, f.motion_of()));
+        }
         let synthesis = self.render(&scene)?;
         let (img, held) = match &self.layout.novelty {
             Some(grid) => {

@@ -15,7 +15,7 @@ use glam::Vec2;
 use super::allocate;
 use super::motion::{MotionBasis, MotionCoder};
 use super::novelty;
-use super::packet::{seal_setup, FaceParams, FrameParams, TextureCode, FRAME_OVERHEAD};
+use super::packet::{seal_setup, FaceParams, FrameParams, Motion, TextureCode, FRAME_OVERHEAD};
 use super::pca::{dequantize, quantize, Basis, COEFF_BITS};
 use super::residual;
 use super::setup::{quantize_vertex, AreaCoder, Setup};
@@ -38,6 +38,9 @@ pub enum TextureMode {
     Seam,
 }
 
+/// Every this many frames a stream's motion goes whole, not as its change from the frame
+/// before's: a decoder that lost one is right again within a second.
+const WHOLE_MOTION_EVERY: usize = 25;
 /// The quick setup's reference JPEG quality (at a quarter of the frame's size).
 const QUICK_JPEG_QUALITY: u8 = 30;
 /// A progressive call's trained setup's reference JPEG quality, at most.
@@ -404,6 +407,7 @@ pub fn prepare(an: &Analysis, cfg: &EncoderConfig) -> Result<FrameCoder> {
     Ok(FrameCoder {
         receiver,
         floor: 0.0,
+        last_motion: None,
         coded: 0,
         texture_gain: 1.0,
         held_ema: 0.0,
@@ -452,6 +456,10 @@ pub struct FrameCoder {
     /// The error a bit the last frame's novelty blocks bought at the margin: the areas'
     /// textures must buy as much.
     floor: f64,
+    /// The frame index and motion of the last frame coded with a face: the next one's motion
+    /// goes as its change from it (a stream that arrives whole; over a lossy link each
+    /// frame's motion stands alone).
+    last_motion: Option<(usize, Motion)>,
     /// Frames coded (the refresh's row).
     coded: u64,
     /// What the areas' textures removed of the picture's error over what their options
@@ -517,12 +525,21 @@ impl FrameCoder {
         self.credit = (self.credit + self.budget).min(self.burst);
         let seq = (i % 256) as u8;
         let layout = &self.layout;
+        // The motion this frame's may be coded against.
+        let last = match self.last_motion.take() {
+            Some((j, m))
+                if !self.cfg.refresh && j + 1 == i && !i.is_multiple_of(WHOLE_MOTION_EVERY) =>
+            {
+                Some(m)
+            }
+            _ => None,
+        };
         let Some(mesh) = mesh else {
             let p = FrameParams {
                 seq,
                 ..Default::default()
             };
-            let (bytes, _) = self.add_novelty(k, rgba, p, 0.0)?;
+            let (bytes, _) = self.add_novelty(k, rgba, p, 0.0, None)?;
             self.credit -= 8.0 * (bytes.len() + 1) as f64;
             return Ok(bytes);
         };
@@ -561,18 +578,7 @@ impl FrameCoder {
         let tex = toi::extract(k, &self.placements, &self.table, rgba, w, h, &v);
         let t2 = Instant::now();
         let fixed_bits = 8 * (FRAME_OVERHEAD + 1) + 1;
-        let se = super::bits::BitWriter::se_len;
-        let motion_bits: u32 = pose
-            .iter()
-            .zip(&layout.pose_k)
-            .map(|(&v, &kk)| se(v, kk as u32))
-            .chain(
-                coeffs
-                    .iter()
-                    .zip(&layout.motion_k)
-                    .map(|(&v, &kk)| se(v, kk as u32)),
-            )
-            .sum();
+        let motion_bits = layout.motion_bits(&pose, &coeffs, last.as_ref());
         let flags = (0..layout.area_coeffs.len())
             .filter(|&a| layout.sendable(a))
             .count();
@@ -597,10 +603,12 @@ impl FrameCoder {
                 pose,
                 motion: coeffs,
                 textures,
+                from_last: false,
             }),
             novelty: Default::default(),
         };
-        let (bytes, plain_len) = self.add_novelty(k, rgba, p, predicted)?;
+        self.last_motion = p.face.as_ref().map(|f| (i, f.motion_of()));
+        let (bytes, plain_len) = self.add_novelty(k, rgba, p, predicted, last.as_ref())?;
         let textured = 8.0 * (plain_len + 1) as f64;
         // One byte of container length a packet (they are under 128 bytes at these rates).
         let spent = 8.0 * (bytes.len() + 1) as f64;
@@ -623,8 +631,22 @@ impl FrameCoder {
         rgba: &[u8],
         mut p: FrameParams,
         predicted: f64,
+        last: Option<&Motion>,
     ) -> Result<(Vec<u8>, usize)> {
-        let bytes = p.write(&self.layout)?;
+        // The packet codes the motion as the change from `last`'s; the receiver's copy takes
+        // it whole.
+        let layout = &self.layout;
+        let write = |p: &FrameParams| -> Result<Vec<u8>> {
+            match (last, &p.face) {
+                (Some(l), Some(f)) => FrameParams {
+                    face: Some(f.relative_to(l)?),
+                    ..p.clone()
+                }
+                .write(layout),
+                _ => p.write(layout),
+            }
+        };
+        let bytes = write(&p)?;
         let plain_len = bytes.len();
         self.coded += 1;
         let (Some(rx), Some(grid)) = (&mut self.receiver, &self.layout.novelty) else {
@@ -684,7 +706,7 @@ impl FrameCoder {
         let bytes = if p.novelty.is_empty() {
             bytes
         } else {
-            let with = p.write(&self.layout)?;
+            let with = write(&p)?;
             self.report.novelty_bits += 8.0 * (with.len() - bytes.len()) as f64;
             self.report.novelty_blocks += p.novelty.blocks.len() as f64;
             with

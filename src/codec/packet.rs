@@ -18,7 +18,7 @@ use super::bits::{BitReader, BitWriter};
 use super::novelty::{Grid, Novelty};
 use super::residual::{self, Residual};
 
-pub const VERSION: u8 = 1;
+pub const VERSION: u8 = 2;
 pub const KIND_SETUP: u8 = 1;
 pub const KIND_FRAME: u8 = 2;
 /// Largest setup body a decoder inflates (a 4K reference frame and every basis fit many times).
@@ -203,6 +203,60 @@ pub struct FaceParams {
     pub motion: Vec<i32>,
     /// Per area: what updates its texture, or None (the reference texture).
     pub textures: Vec<Option<TextureCode>>,
+    /// `pose` and `motion` are their change from the frame before's (`relative_to`,
+    /// `resolve`), coded at Exp-Golomb order 0: a head moves little in 40 ms, and on franck's
+    /// 30 s the change costs 20.6 bits a frame where the values cost 54.3.
+    pub from_last: bool,
+}
+
+/// A frame's coded motion: the pose and the deformation coefficients.
+pub type Motion = ([i32; super::motion::POSE], Vec<i32>);
+
+impl FaceParams {
+    pub fn motion_of(&self) -> Motion {
+        (self.pose, self.motion.clone())
+    }
+
+    /// The same frame with its motion coded as the change from `last`'s.
+    pub fn relative_to(&self, last: &Motion) -> Result<FaceParams> {
+        if last.1.len() != self.motion.len() || self.from_last {
+            bail!("motion of another layout");
+        }
+        let mut f = self.clone();
+        for (v, l) in f.pose.iter_mut().zip(&last.0) {
+            *v -= l;
+        }
+        for (v, l) in f.motion.iter_mut().zip(&last.1) {
+            *v -= l;
+        }
+        f.from_last = true;
+        Ok(f)
+    }
+
+    /// Motion coded as a change made whole again from the frame before's. `last`: the newest
+    /// decoded motion, `frames` before this one (None when no frame with a face came before,
+    /// which such a frame cannot be decoded without). Over frames lost between, the head is
+    /// taken to have moved as it does now (up to three frames' worth).
+    pub fn resolve(&mut self, last: Option<&Motion>, frames: u32) -> Result<()> {
+        if !self.from_last {
+            return Ok(());
+        }
+        let Some((pose, motion)) = last else {
+            bail!("a frame's motion coded against a frame that did not arrive");
+        };
+        if motion.len() != self.motion.len() {
+            bail!("motion of another layout");
+        }
+        let times = frames.clamp(1, 3) as i32;
+        for (v, l) in self.pose.iter_mut().zip(pose) {
+            *v = v.saturating_mul(times).saturating_add(*l);
+        }
+        for (v, l) in self.motion.iter_mut().zip(motion) {
+            *v = v.saturating_mul(times).saturating_add(*l);
+        }
+        self.from_last = false;
+        Ok(())
+    }
 }
 
 /// How one area's texture is sent.
@@ -235,6 +289,33 @@ impl FrameLayout {
     pub fn sendable(&self, a: usize) -> bool {
         self.residual || self.area_coeffs.get(a).is_some_and(|&n| n > 0)
     }
+
+    /// The Exp-Golomb orders of a frame's pose then deformation coefficients: the setup's for
+    /// values, 0 for their change from the frame before's.
+    pub fn motion_orders(&self, from_last: bool) -> impl Iterator<Item = u32> + '_ {
+        self.pose_k
+            .iter()
+            .chain(&self.motion_k)
+            .map(move |&k| if from_last { 0 } else { k as u32 })
+    }
+
+    /// The bits a frame's motion and its flag take: `pose` and `motion` whole, or as their
+    /// change from `last`'s.
+    pub fn motion_bits(&self, pose: &[i32], motion: &[i32], last: Option<&Motion>) -> u32 {
+        let values = pose.iter().chain(motion);
+        let coded: Vec<i32> = match last {
+            Some((lp, lm)) => values
+                .zip(lp.iter().chain(lm))
+                .map(|(v, l)| v - l)
+                .collect(),
+            None => values.copied().collect(),
+        };
+        1 + coded
+            .iter()
+            .zip(self.motion_orders(last.is_some()))
+            .map(|(&v, k)| BitWriter::se_len(v, k))
+            .sum::<u32>()
+    }
 }
 
 /// The parity bit a frame of a progressive setup starts with (`Setup::generation`), read from
@@ -259,11 +340,14 @@ impl FrameParams {
             {
                 bail!("frame fields do not match the setup's layout");
             }
-            for (v, &k) in f.pose.iter().zip(&layout.pose_k) {
-                w.put_se(*v, k as u32);
-            }
-            for (v, &k) in f.motion.iter().zip(&layout.motion_k) {
-                w.put_se(*v, k as u32);
+            w.put_bool(f.from_last);
+            for (v, k) in f
+                .pose
+                .iter()
+                .chain(&f.motion)
+                .zip(layout.motion_orders(f.from_last))
+            {
+                w.put_se(*v, k);
             }
             if layout.residual && layout.area_dims.len() != layout.area_coeffs.len() {
                 bail!("layout without the areas' sizes");
@@ -339,14 +423,15 @@ impl FrameParams {
             }
         }
         let face = if r.get_bool()? {
+            let from_last = r.get_bool()?;
+            let mut orders = layout.motion_orders(from_last);
             let mut pose = [0i32; super::motion::POSE];
-            for (v, &k) in pose.iter_mut().zip(&layout.pose_k) {
-                *v = r.get_se(k as u32)?;
+            for (v, k) in pose.iter_mut().zip(orders.by_ref()) {
+                *v = r.get_se(k)?;
             }
-            let mut motion = Vec::with_capacity(layout.motion_k.len());
-            for &k in &layout.motion_k {
-                motion.push(r.get_se(k as u32)?);
-            }
+            let motion = orders
+                .map(|k| r.get_se(k))
+                .collect::<Result<Vec<i32>, _>>()?;
             if layout.residual && layout.area_dims.len() != layout.area_coeffs.len() {
                 bail!("layout without the areas' sizes");
             }
@@ -375,6 +460,7 @@ impl FrameParams {
                 pose,
                 motion,
                 textures,
+                from_last,
             })
         } else {
             None
@@ -423,6 +509,7 @@ mod tests {
                         coeffs: vec![(0, -4), (95, 3)],
                     })),
                 ],
+                from_last: false,
             }),
             novelty: Novelty::default(),
         };
@@ -454,6 +541,7 @@ mod tests {
                 pose: [-40, 3, 0, -1, 7, 0],
                 motion: vec![17, -2, 0],
                 textures: vec![Some(TextureCode::Eigen(vec![16, 31, 0])), None, None],
+                from_last: false,
             }),
             novelty: Novelty::default(),
         };
@@ -485,6 +573,48 @@ mod tests {
     }
 
     #[test]
+    fn motion_as_its_change_round_trips_and_bridges_a_lost_frame() {
+        let face = |pose: [i32; 6], motion: Vec<i32>| FaceParams {
+            pose,
+            motion,
+            textures: vec![None, None, None],
+            from_last: false,
+        };
+        // A head moving 2 steps a frame in x, its first coefficient 1 a frame.
+        let at = |i: i32| face([10 + 2 * i, -3, 0, 1, 0, 0], vec![i, 0, -5]);
+        let wire = at(1).relative_to(&at(0).motion_of()).unwrap();
+        assert_eq!((wire.pose[0], wire.motion[0], wire.pose[1]), (2, 1, 0));
+        let f = FrameParams {
+            seq: 9,
+            face: Some(wire.clone()),
+            novelty: Novelty::default(),
+        };
+        let bytes = f.write(&layout()).unwrap();
+        let whole = FrameParams {
+            face: Some(at(1)),
+            ..f.clone()
+        };
+        // The change is cheaper than the values at the setup's orders.
+        assert!(bytes.len() < whole.write(&layout()).unwrap().len());
+        let mut read = FrameParams::read(&bytes, &layout()).unwrap();
+        assert_eq!(read, f);
+        let g = read.face.as_mut().unwrap();
+        g.resolve(Some(&at(0).motion_of()), 1).unwrap();
+        assert_eq!(*g, at(1));
+        // Frame 2 lost: frame 3's change, taken over both frames, lands where the head is.
+        let mut three = at(3).relative_to(&at(2).motion_of()).unwrap();
+        three.resolve(Some(&at(1).motion_of()), 2).unwrap();
+        assert_eq!(three, at(3));
+        // No motion to add the change to: refused (the caller conceals).
+        let mut orphan = wire;
+        assert!(orphan.resolve(None, 1).is_err());
+        // A whole frame needs nothing before it.
+        let mut w = at(4);
+        w.resolve(None, 1).unwrap();
+        assert_eq!(w, at(4));
+    }
+
+    #[test]
     fn setup_bodies_round_trip_and_reject_damage() {
         let body: Vec<u8> = (0..5000u32).map(|i| (i * 31 % 251) as u8).collect();
         let p = seal_setup(&body);
@@ -494,7 +624,7 @@ mod tests {
         assert!(open_setup(&bad).is_err());
         assert!(open_setup(&p[..p.len() - 3]).is_err());
         let mut v2 = p.clone();
-        v2[0] = (2 << 4) | KIND_SETUP;
+        v2[0] = ((VERSION + 1) << 4) | KIND_SETUP;
         assert!(open_setup(&v2).unwrap_err().to_string().contains("version"));
     }
 }
