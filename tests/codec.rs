@@ -89,7 +89,11 @@ fn a_stream_decodes_to_every_frame_at_the_input_size() {
     assert_eq!(stats.concealed, 0);
     assert!(frames.iter().all(|f| f.len() == 400 * 300));
     // The rate control spends what it is given, not more (one frame of burst).
-    let bits: usize = enc.frames.iter().map(|f| 8 * fcv::record_len(f)).sum();
+    let bits: usize = enc
+        .frames
+        .iter()
+        .map(|f| 8 * fcv::frame_record_len(f.len()))
+        .sum();
     let kbps = bits as f64 / (FRAMES as f64 / 25.0) / 1000.0;
     assert!(kbps <= 8.0 * 1.15, "{kbps:.2} kbit/s for 8");
     let ssim = face_ssim(&frames);
@@ -126,7 +130,11 @@ fn residuals_spend_the_rate_and_help_where_the_thesis_sends_nothing() {
     cfg.residual = false;
     let (file_off, off) = encoded(&cfg);
     let kbps = |e: &encoder::Encoded| {
-        let bits: usize = e.frames.iter().map(|f| 8 * fcv::record_len(f)).sum();
+        let bits: usize = e
+            .frames
+            .iter()
+            .map(|f| 8 * fcv::frame_record_len(f.len()))
+            .sum();
         bits as f64 / (FRAMES as f64 / 25.0) / 1000.0
     };
     let (k_on, k_off) = (kbps(on), kbps(&off));

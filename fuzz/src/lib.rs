@@ -269,7 +269,8 @@ pub fn frames(layout: &packet::FrameLayout) -> Vec<Vec<u8>> {
             .collect();
         out.push(
             FrameParams {
-                seq: seq as u8 + 1,
+                // Frame i is sequence number i, as in a file.
+                seq: seq as u8,
                 face: Some(FaceParams {
                     pose,
                     motion,

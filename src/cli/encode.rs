@@ -63,7 +63,7 @@ impl EncodeArgs {
         std::fs::write(output, &file).with_context(|| format!("{}", output.display()))?;
         let fps = an.info.fps_num.max(1) as f64 / an.info.fps_den.max(1) as f64;
         let seconds = an.frames as f64 / fps;
-        let bytes_setup = fcv::record_len(&enc.setup) + 4;
+        let bytes_setup = fcv::setup_record_len(&enc.setup);
         let bytes_frames = file.len() - bytes_setup;
         let r = &enc.report;
         eprintln!(

@@ -492,6 +492,21 @@ pub struct FrameCoder {
     vertices: usize,
 }
 
+/// The bytes before a frame's bits in a call's datagram (`net::media::HEADER`).
+pub const CALL_HEADER: usize = 5;
+
+/// The bits a frame packet `len` bytes long costs where it goes: in a call its bits behind
+/// the datagram's header (QUIC's own, shared by what a datagram bundles, is the rate
+/// control's to leave room for), in a file its record.
+fn cost_bits(call: bool, len: usize) -> f64 {
+    let bytes = if call {
+        len.saturating_sub(FRAME_OVERHEAD) + CALL_HEADER
+    } else {
+        super::fcv::frame_record_len(len)
+    };
+    8.0 * bytes as f64
+}
+
 impl FrameCoder {
     /// Milliseconds the last frame coded spent in the motion, the textures and the rate.
     pub fn last_ms(&self) -> SenderTimes {
@@ -540,7 +555,7 @@ impl FrameCoder {
                 ..Default::default()
             };
             let (bytes, _) = self.add_novelty(k, rgba, p, 0.0, None)?;
-            self.credit -= 8.0 * (bytes.len() + 1) as f64;
+            self.credit -= cost_bits(self.cfg.refresh, bytes.len());
             return Ok(bytes);
         };
         let t0 = Instant::now();
@@ -577,12 +592,13 @@ impl FrameCoder {
         let t1 = Instant::now();
         let tex = toi::extract(k, &self.placements, &self.table, rgba, w, h, &v);
         let t2 = Instant::now();
-        let fixed_bits = 8 * (FRAME_OVERHEAD + 1) + 1;
+        // The container and the face flag.
+        let fixed_bits = cost_bits(self.cfg.refresh, FRAME_OVERHEAD) + 1.0;
         let motion_bits = layout.motion_bits(&pose, &coeffs, last.as_ref());
         let flags = (0..layout.area_coeffs.len())
             .filter(|&a| layout.sendable(a))
             .count();
-        let mandatory = (fixed_bits + motion_bits as usize + flags) as f64;
+        let mandatory = fixed_bits + (motion_bits as usize + flags) as f64;
         let room = (self.credit - mandatory).max(0.0);
         let (textures, predicted) = choose_textures(
             &self.setup,
@@ -609,9 +625,8 @@ impl FrameCoder {
         };
         self.last_motion = p.face.as_ref().map(|f| (i, f.motion_of()));
         let (bytes, plain_len) = self.add_novelty(k, rgba, p, predicted, last.as_ref())?;
-        let textured = 8.0 * (plain_len + 1) as f64;
-        // One byte of container length a packet (they are under 128 bytes at these rates).
-        let spent = 8.0 * (bytes.len() + 1) as f64;
+        let textured = cost_bits(self.cfg.refresh, plain_len);
+        let spent = cost_bits(self.cfg.refresh, bytes.len());
         self.credit -= spent;
         self.report.face_frames += 1;
         self.report.motion_bits += motion_bits as f64;
@@ -692,12 +707,12 @@ impl FrameCoder {
         );
         // The margin the blocks would reach with all of this frame's room: the areas must do
         // as well next frame (one frame late, a Lagrangian shared by both layers).
-        let room = (self.credit - 8.0 * (FRAME_OVERHEAD + 2) as f64).max(0.0);
+        let room = (self.credit - cost_bits(self.cfg.refresh, FRAME_OVERHEAD + 1)).max(0.0);
         // A block sent is held for frames after at no cost; an area's texture is sent again
         // every frame: the blocks' margin counts for as many frames as blocks are held.
         let persistence = (self.held_ema / self.sent_ema.max(0.1)).clamp(1.0, 25.0);
         self.floor = persistence * novelty::margin(&options, room);
-        let left = self.credit - 8.0 * (bytes.len() + 1) as f64;
+        let left = self.credit - cost_bits(self.cfg.refresh, bytes.len());
         p.novelty = novelty::Novelty {
             refresh,
             blocks: novelty::choose(options, left),

@@ -1,13 +1,25 @@
-//! `.fcv` files: the magic `FCV1`, then the packets, each behind its length as a LEB128
-//! varint (the setup first). Lengths are bounded before anything is read into memory.
+//! `.fcv` files: the magic `FCV2`, the setup packet behind its length (a LEB128 varint),
+//! then one record a frame: its length, the frame packet's bits and one check byte. Lengths
+//! are bounded before anything is read into memory.
+//!
+//! A frame record leaves out what the file says by itself: the packet's version and kind
+//! (the magic), its sequence number (the record's place) and its 16-bit checksum, for which a
+//! check byte stands (the low 8 bits of the CRC-32 of the sequence number and the bits).
+//! At 4 kbit/s and 25 frames a second a frame has 160 bits: the packet's 32 bits around its
+//! fields were a fifth of them, the record's 16 are a tenth. A record that fails its check
+//! reads as an empty packet, which the decoder counts damaged and conceals.
 
 use std::io::{Read, Write};
 
 use anyhow::{bail, Context, Result};
 
-use super::packet::{MAX_FRAME_PACKET, MAX_SETUP_BODY};
+use super::packet::{
+    frame_bits, frame_from_bits, FRAME_OVERHEAD, MAX_FRAME_PACKET, MAX_SETUP_BODY,
+};
 
-pub const MAGIC: &[u8; 4] = b"FCV1";
+pub const MAGIC: &[u8; 4] = b"FCV2";
+/// The magic of the streams before frame records (whole frame packets, bitstream version 1).
+const MAGIC_V1: &[u8; 4] = b"FCV1";
 
 pub fn varint(mut v: usize, out: &mut Vec<u8>) {
     loop {
@@ -21,18 +33,45 @@ pub fn varint(mut v: usize, out: &mut Vec<u8>) {
     }
 }
 
-/// The bytes a packet takes in the file (length prefix included).
-pub fn record_len(packet: &[u8]) -> usize {
-    let mut v = Vec::new();
-    varint(packet.len(), &mut v);
-    v.len() + packet.len()
+fn varint_len(v: usize) -> usize {
+    let mut out = Vec::new();
+    varint(v, &mut out);
+    out.len()
 }
 
+/// The bytes the setup packet takes in the file, its length and the magic included.
+pub fn setup_record_len(setup: &[u8]) -> usize {
+    MAGIC.len() + varint_len(setup.len()) + setup.len()
+}
+
+/// The bytes a frame packet `packet_len` long takes in the file as its record.
+pub fn frame_record_len(packet_len: usize) -> usize {
+    let n = packet_len.saturating_sub(FRAME_OVERHEAD) + 1;
+    varint_len(n) + n
+}
+
+fn check_byte(seq: u8, bits: &[u8]) -> u8 {
+    let mut h = crc32fast::Hasher::new();
+    h.update(&[seq]);
+    h.update(bits);
+    h.finalize() as u8
+}
+
+/// Writes a stream: `frames` are frame packets, frame i's sequence number i mod 256 (a file
+/// holds every frame, in order).
 pub fn write(out: &mut dyn Write, setup: &[u8], frames: &[Vec<u8>]) -> Result<()> {
     let mut buf = MAGIC.to_vec();
-    for p in std::iter::once(setup).chain(frames.iter().map(|f| f.as_slice())) {
-        varint(p.len(), &mut buf);
-        buf.extend_from_slice(p);
+    varint(setup.len(), &mut buf);
+    buf.extend_from_slice(setup);
+    for (i, p) in frames.iter().enumerate() {
+        let bits = frame_bits(p).with_context(|| format!("frame {i}"))?;
+        let seq = p[1];
+        if seq != i as u8 {
+            bail!("frame {i} has sequence number {seq}: a file holds every frame in order");
+        }
+        varint(bits.len() + 1, &mut buf);
+        buf.extend_from_slice(bits);
+        buf.push(check_byte(seq, bits));
     }
     out.write_all(&buf)?;
     Ok(())
@@ -70,8 +109,11 @@ fn read_varint(bytes: &[u8], pos: &mut usize) -> Option<usize> {
 }
 
 pub fn parse(bytes: &[u8]) -> Result<Stream> {
+    if bytes.len() >= 4 && &bytes[..4] == MAGIC_V1 {
+        bail!("a stream of an older facecall (FCV1): encode its clip again");
+    }
     if bytes.len() < 4 || &bytes[..4] != MAGIC {
-        bail!("not a facecall stream (no FCV1 magic)");
+        bail!("not a facecall stream (no FCV2 magic)");
     }
     let mut pos = 4;
     let len = read_varint(bytes, &mut pos).context("stream ends before its setup")?;
@@ -85,8 +127,17 @@ pub fn parse(bytes: &[u8]) -> Result<Stream> {
     while pos < bytes.len() {
         let at = pos;
         match read_varint(bytes, &mut pos) {
-            Some(n) if n <= MAX_FRAME_PACKET && pos + n <= bytes.len() => {
-                frames.push(bytes[pos..pos + n].to_vec());
+            Some(n)
+                if (1..=MAX_FRAME_PACKET + 1 - FRAME_OVERHEAD).contains(&n)
+                    && pos + n <= bytes.len() =>
+            {
+                let seq = frames.len() as u8;
+                let (bits, check) = bytes[pos..pos + n].split_at(n - 1);
+                frames.push(if check[0] == check_byte(seq, bits) {
+                    frame_from_bits(seq, bits)
+                } else {
+                    Vec::new()
+                });
                 pos += n;
             }
             _ => {
@@ -121,18 +172,54 @@ mod tests {
     #[test]
     fn streams_round_trip_and_a_cut_tail_is_flagged() {
         let setup = vec![7u8; 300];
-        let frames = vec![vec![1u8, 2, 3], vec![], vec![9u8; 200]];
+        let frames: Vec<Vec<u8>> = [vec![1u8, 2, 3], vec![0], vec![9u8; 200]]
+            .iter()
+            .enumerate()
+            .map(|(i, b)| frame_from_bits(i as u8, b))
+            .collect();
         let mut out = Vec::new();
         write(&mut out, &setup, &frames).unwrap();
+        // Magic, setup's length and bytes; then length, bits and check byte a frame.
+        let records = [3, 1, 200].map(|b| frame_record_len(b + FRAME_OVERHEAD));
+        assert_eq!(records, [5, 3, 203]);
+        assert_eq!(
+            out.len(),
+            setup_record_len(&setup) + records.iter().sum::<usize>()
+        );
         let s = parse(&out).unwrap();
-        assert_eq!((s.setup, s.frames, s.trailing), (setup, frames.clone(), 0));
+        assert_eq!(
+            (s.setup, s.frames, s.trailing),
+            (setup.clone(), frames.clone(), 0)
+        );
         let cut = parse(&out[..out.len() - 5]).unwrap();
         assert_eq!(cut.frames, frames[..2].to_vec());
         assert_eq!(
-            cut.trailing, 197,
+            cut.trailing, 198,
             "the cut record: its length and what is left of it"
         );
         assert!(parse(b"FCV2").is_err());
         assert!(parse(&out[..10]).is_err());
+        let mut old = out.clone();
+        old[..4].copy_from_slice(b"FCV1");
+        let why = parse(&old).err().map(|e| format!("{e:#}"));
+        assert!(why.is_some_and(|w| w.contains("older")));
+    }
+
+    #[test]
+    fn a_damaged_or_misplaced_record_reads_as_an_empty_packet() {
+        let frames: Vec<Vec<u8>> = (0..3u8).map(|i| frame_from_bits(i, &[i; 9])).collect();
+        let mut out = Vec::new();
+        write(&mut out, &[1, 2], &frames).unwrap();
+        let second = setup_record_len(&[1, 2]) + frame_record_len(frames[0].len()) + 4;
+        out[second] ^= 0x10;
+        let s = parse(&out).unwrap();
+        assert_eq!(
+            s.frames,
+            vec![frames[0].clone(), Vec::new(), frames[2].clone()]
+        );
+        // A frame that is not the next one cannot be written; nor a packet of another kind.
+        let mut v = Vec::new();
+        assert!(write(&mut v, &[1], &frames[1..]).is_err());
+        assert!(write(&mut v, &[1], &[vec![7u8; 9]]).is_err());
     }
 }

@@ -4,8 +4,10 @@
 //! anything is allocated.
 //!
 //! Frame packet: kind byte, sequence number (8 bits, wraps), the fields bit-packed (see
-//! `FrameParams::write`), the low 16 bits of the CRC-32 of everything before it. A frame packet
-//! needs nothing but the setup: no field refers to another frame.
+//! `FrameParams::write`), the low 16 bits of the CRC-32 of everything before it. Its motion
+//! is whole, or (in a file, `FaceParams::from_last`) the change from the frame before's; its
+//! held novelty blocks refer to the picture shown before it; nothing else refers to another
+//! frame. A file stores the fields and a check byte only (`fcv`).
 //!
 //! Setup: kind byte, uncompressed length (u32), the zlib-deflated body, CRC-32 of everything
 //! before it.
@@ -119,8 +121,9 @@ pub fn kind_of(packet: &[u8]) -> Result<u8> {
 }
 
 /// A frame packet's bits without its kind byte, sequence number and checksum, for a transport
-/// that authenticates every datagram and numbers them itself (QUIC): four bytes a frame, which
-/// at 25 frames a second is 0.8 kbit/s. Checks the packet first.
+/// that authenticates every datagram and numbers them itself (QUIC), or a file that numbers
+/// them by their place (`fcv`): four bytes a frame, which at 25 frames a second is 0.8
+/// kbit/s. Checks the packet first.
 pub fn frame_bits(packet: &[u8]) -> Result<&[u8]> {
     if kind_of(packet)? != KIND_FRAME || packet.len() < FRAME_OVERHEAD {
         bail!("not a frame packet");

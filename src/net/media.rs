@@ -21,7 +21,8 @@ pub const TAG_PART: u8 = 0xF2;
 /// Consecutive frames in one datagram: after the header a count, then per frame its capture
 /// index step from the previous one (not for the first), its length (LEB128) and its bytes.
 pub const TAG_BUNDLE: u8 = 0xF3;
-pub const HEADER: usize = 5;
+/// The header's bytes (the frame coder charges each frame for them).
+pub const HEADER: usize = crate::codec::encoder::CALL_HEADER;
 /// Frames a bundle holds at most.
 pub const MAX_BUNDLE: usize = 8;
 /// A frame packet is split into 15 datagrams at most (4 bits of count).

@@ -124,8 +124,8 @@ pub fn run(
             let enc = clip::encode(k, &an, src.as_mut(), &cfg, false)?;
             let mut file = Vec::new();
             fcv::write(&mut file, &enc.setup, &enc.frames)?;
-            let setup_bytes = fcv::record_len(&enc.setup) + 4;
-            let frame_bytes: usize = enc.frames.iter().map(|f| fcv::record_len(f)).sum();
+            let setup_bytes = fcv::setup_record_len(&enc.setup);
+            let frame_bytes = file.len() - setup_bytes;
             let stream = fcv::parse(&file)?;
             boundary = crate::codec::decoder::Decoder::new(&enc.setup, None)?.warp_boundary();
             let (q, _) = decode_scored(k, renderer.clone(), &stream, &clip, &masks, &boundary)?;
