@@ -34,12 +34,20 @@ const WEIGHT: f64 = 2.0 / 3.0;
 pub const FACE_EMPHASIS: f64 = 3.0;
 /// Bits a block's place is reckoned at while choosing (its gap to the one before, Exp-Golomb).
 const PLACE_BITS: f64 = 3.0;
-/// The quantizer steps a block is tried at (every other one of `residual::STEPS`: the
-/// options are reckoned every frame, and a step between two chosen ones buys little).
+/// The quantizer steps a block is tried at (every other one of `residual::STEPS`, times
+/// `STEP_SCALE`: the options are reckoned every frame, and a step between two chosen ones buys
+/// little).
 const STEPS: [u8; 4] = [1, 3, 5, 7];
 /// Mean squared difference per vector sample below which a block is not looked at (about one
 /// grey level and a half).
 const QUIET: f64 = 2.0;
+/// A block's levels are at this many times the areas' steps (`residual::STEPS`: 5 to 56 grey
+/// levels of an orthonormal coefficient, the tried ones 7, 14, 28 and 56). A block is new
+/// content, a hand or the shirt, where the areas' finest steps buy detail a few bits a frame
+/// cannot pay for: at 4 kbit/s the coarse steps let more blocks go (franck's 30 s, face SSIM
+/// 0.8985 -> 0.9042, franck_360x288 0.8832 -> 0.8911, cap12 0.9588 -> 0.9621; the hand clip
+/// 0.8464 -> 0.8443); at 16 kbit/s it is all the same (within 0.0007).
+const STEP_SCALE: f32 = 2.0;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Base {
@@ -255,8 +263,9 @@ impl Grid {
                 Some(r) => {
                     let size = self.size(b);
                     let mut x = self.vector(base, b);
-                    let d =
-                        residual::inverse(size, &residual::dequantize(r, self.scan(size), x.len()));
+                    let mut c = residual::dequantize(r, self.scan(size), x.len());
+                    c.iter_mut().for_each(|v| *v *= STEP_SCALE);
+                    let d = residual::inverse(size, &c);
                     for (v, d) in x.iter_mut().zip(d) {
                         *v += d;
                     }
@@ -347,14 +356,16 @@ impl Grid {
                 for (base, p) in bases {
                     let Some(p) = p else { continue };
                     let d: Vec<f32> = x.iter().zip(p.iter()).map(|(x, p)| x - p).collect();
-                    let c = residual::forward(size, &d);
+                    let mut c = residual::forward(size, &d);
+                    c.iter_mut().for_each(|v| *v /= STEP_SCALE);
                     let total: f64 = c.iter().map(|v| (*v as f64).powi(2)).sum();
                     for &step in &STEPS {
                         let q = residual::quantize(&c, scan, step);
                         if q.coeffs.is_empty() {
                             continue;
                         }
-                        let left = residual::error(&q, &c, scan, total);
+                        let left =
+                            residual::error(&q, &c, scan, total) * (STEP_SCALE as f64).powi(2);
                         opts.push((
                             PLACE_BITS + 2.0 + residual::bits(&q) as f64,
                             weight * (e_synth - left),
@@ -562,6 +573,51 @@ mod tests {
         assert_eq!(chosen(Some([30.0, 0.0, 50.0, 16.0])), vec![2]);
         // With no face box both are worth the same: one of them goes.
         assert_eq!(chosen(None).len(), 1);
+    }
+
+    #[test]
+    fn a_blocks_error_as_reckoned_is_the_error_the_receiver_draws() {
+        // A textured change (skin with stripes over a grey room): each option's error removed,
+        // as the encoder reckons it, against what compositing its block leaves.
+        let (w, h) = (16, 16);
+        let grid = Grid::new(w, h);
+        let synth = image(w, h, |_, _| [90, 100, 110]);
+        let frame = image(w, h, |x, y| {
+            let t = ((x * 7 + y * 3) % 11) as u8 * 6;
+            [150 + t, 110 + t / 2, 90]
+        });
+        let err = |img: &RgbaImage| -> f64 {
+            let (x, p) = (grid.vector(frame.as_raw(), 0), grid.vector(img.as_raw(), 0));
+            x.iter()
+                .zip(&p)
+                .map(|(a, b)| ((a - b) as f64).powi(2))
+                .sum()
+        };
+        let e_synth = err(&synth);
+        let options = grid.options(
+            frame.as_raw(),
+            synth.as_raw(),
+            synth.as_raw(),
+            &[false],
+            None,
+            None,
+        );
+        let mut steps = Vec::new();
+        for (bits, gain, block) in &options[0] {
+            let Some(block) = block.clone().filter(|b| b.residual.is_some()) else {
+                continue;
+            };
+            steps.extend(block.residual.as_ref().map(|r| r.step));
+            let drawn = err(&grid.composite(&synth, &synth, &[block], &[false]));
+            let reckoned = e_synth - gain / WEIGHT;
+            // Pixels are rounded to bytes and chroma to its half size on the way.
+            assert!(
+                (drawn - reckoned).abs() < 0.05 * e_synth + 2.0 * 384.0,
+                "{bits} bits: reckoned {reckoned:.0}, drawn {drawn:.0} of {e_synth:.0}"
+            );
+        }
+        // Every step is tried on a change this large, the coarsest too.
+        assert_eq!(steps, STEPS.to_vec());
     }
 
     #[test]
