@@ -33,10 +33,12 @@ pub fn varint(mut v: usize, out: &mut Vec<u8>) {
     }
 }
 
+/// The bytes `varint` writes for `v` (7 bits a byte), without writing them: the encoder
+/// asks this of every frame it weighs.
 fn varint_len(v: usize) -> usize {
-    let mut out = Vec::new();
-    varint(v, &mut out);
-    out.len()
+    ((usize::BITS - v.leading_zeros()) as usize)
+        .div_ceil(7)
+        .max(1)
 }
 
 /// The bytes the setup packet takes in the file, its length and the magic included.
@@ -221,5 +223,14 @@ mod tests {
         let mut v = Vec::new();
         assert!(write(&mut v, &[1], &frames[1..]).is_err());
         assert!(write(&mut v, &[1], &[vec![7u8; 9]]).is_err());
+    }
+
+    #[test]
+    fn a_varints_length_is_what_it_writes() {
+        for v in [0, 1, 127, 128, 300, 16_383, 16_384, 1 << 21, usize::MAX] {
+            let mut out = Vec::new();
+            varint(v, &mut out);
+            assert_eq!(varint_len(v), out.len(), "{v}");
+        }
     }
 }

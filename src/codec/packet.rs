@@ -226,10 +226,12 @@ impl FaceParams {
             bail!("motion of another layout");
         }
         let mut f = self.clone();
-        for (v, l) in f.pose.iter_mut().zip(&last.0) {
-            *v -= l;
-        }
-        for (v, l) in f.motion.iter_mut().zip(&last.1) {
+        for (v, l) in f
+            .pose
+            .iter_mut()
+            .chain(&mut f.motion)
+            .zip(last.0.iter().chain(&last.1))
+        {
             *v -= l;
         }
         f.from_last = true;
@@ -251,10 +253,8 @@ impl FaceParams {
             bail!("motion of another layout");
         }
         let times = frames.clamp(1, 3) as i32;
-        for (v, l) in self.pose.iter_mut().zip(pose) {
-            *v = v.saturating_mul(times).saturating_add(*l);
-        }
-        for (v, l) in self.motion.iter_mut().zip(motion) {
+        let values = self.pose.iter_mut().chain(&mut self.motion);
+        for (v, l) in values.zip(pose.iter().chain(motion)) {
             *v = v.saturating_mul(times).saturating_add(*l);
         }
         self.from_last = false;
