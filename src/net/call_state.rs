@@ -20,7 +20,7 @@ use std::collections::{HashMap, VecDeque};
 use anyhow::Result;
 
 use super::control::Control;
-use super::jitter::{JitterBuffer, JitterConfig, Playout};
+use super::jitter::{JitterBuffer, JitterConfig, Playout, TransitFloor};
 use super::media::{self, Body, Reassembler};
 use super::rate::{PathSample, RateControl, CLEAR_MS, FLOOR_KBPS, OWN_QUEUE_MS, QUEUE_MS};
 use super::receiver::{FromScreen, Inbound};
@@ -125,14 +125,21 @@ pub fn share(total: f32, voice_user: Option<f32>) -> Share {
 }
 
 /// The share of the video's rate a progressive setup's trained half is sent at while it is on
-/// its way (the frames code at the rest), and its least, kbit/s.
+/// its way (the frames code at the rest until the probe has found that much room beside
+/// them), and its least, kbit/s.
 const UPGRADE_SHARE: f32 = 0.5;
 const MIN_SETUP_KBPS: f32 = 2.0;
 /// The trained setup's pace where the path has no room for it, kbit/s.
 const TRICKLE_KBPS: f32 = 0.5;
 /// The trained setup's probe grows by this each rate step while the path shows no queue,
-/// and stops here, kbit/s.
+/// and stops at `MAX_SETUP_KBPS`, kbit/s. Where our round trip does not move at all (under
+/// `CLEAR_MS` over its least: the pieces cross faster than they go) it also grows by
+/// `PROBE_GROWTH` of itself: on a wide path 4 kbit/s more a second took 13 s to carry a
+/// 21-KB setup, and the call ran on the quick one meanwhile. On a narrow path a piece's own
+/// serialization keeps the round trip up (a 240-byte packet is 120 ms at 16 kbit/s), so the
+/// probe only adds there: ×1.5 a step overshot a 16 kbit/s path to the floor.
 const PROBE_STEP_KBPS: f32 = 1.0;
+const PROBE_GROWTH: f32 = 0.25;
 const MAX_SETUP_KBPS: f32 = 4000.0;
 /// The quick setup's pace over the video's rate.
 const QUICK_BURST: f32 = 2.0;
@@ -193,7 +200,12 @@ pub struct CallState {
     last_heard_us: u64,
     /// The voice loss the peer reports.
     heard: LossWindow,
+    /// The queue the peer's frames showed in its last report, ms.
     peer_queue_ms: u32,
+    /// Our frames' delay from capture to the link (`index × pace_us` to being handed over):
+    /// the peer's frames see it as a queue, and a coder that falls behind on a busy machine
+    /// is not a path to slow down for.
+    pipeline: TransitFloor,
     /// The latest decode time of a frame, µs (the picture is released that much early).
     pub decode_us: u64,
     pub counts: StateCounts,
@@ -244,6 +256,7 @@ impl CallState {
             last_heard_us: 0,
             heard: LossWindow::default(),
             peer_queue_ms: 0,
+            pipeline: TransitFloor::default(),
             decode_us: 0,
             counts: StateCounts {
                 lowest_target_kbps: total as f64,
@@ -281,11 +294,13 @@ impl CallState {
     /// What a setup is paced at now, kbit/s: a quick one at `QUICK_BURST` times the user's
     /// video rate (no frame flows before it, as an intra frame is a burst; all at once it would
     /// overflow a narrow path's queue and wait on QUIC's loss recovery), a trained one at its
-    /// share of the video's plus its probe. The quick one is not paced by the rate control: before anything of ours
-    /// has crossed, the round trip shows the handshake's queue, not ours.
+    /// share of the video's or its probe, whichever is more (`coder_kbps`: the frames give
+    /// the share only until the probe covers it). The quick one is not paced by the rate
+    /// control: before anything of ours has crossed, the round trip shows the handshake's
+    /// queue, not ours.
     pub fn setup_kbps(&self) -> f32 {
         if self.upgrading() {
-            self.upgrade_share_kbps() + self.setup_probe_kbps
+            self.upgrade_share_kbps().max(self.setup_probe_kbps)
         } else if self.my_generation == Some(0) && self.peer_generation.is_none() {
             let video = self.rc.user() - self.cfg.voice_kbps.unwrap_or(0.0);
             (video * QUICK_BURST).max(MIN_SETUP_KBPS)
@@ -304,11 +319,15 @@ impl CallState {
         self.my_generation.is_some()
     }
 
-    /// The coder's rate: the video's, less what a paced setup takes.
+    /// The coder's rate: the video's, less what a paced setup takes of it.
     pub fn coder_kbps(&self) -> f32 {
-        // The probe is room beyond the video's: only the setup's share comes off.
+        // The probe is room the path has beyond the video's: the setup takes its share from
+        // the frames only until the probe has found as much (on a wide path within a second
+        // or two; a call that coded at half its rate all the while a 40-KB setup crossed
+        // scored 0.09 face SSIM under `encode` of its clip). Setup and frames together go
+        // at the video's rate plus the probe either way.
         let setup = if self.upgrading() {
-            self.upgrade_share_kbps()
+            (self.upgrade_share_kbps() - self.setup_probe_kbps).max(0.0)
         } else {
             0.0
         };
@@ -442,6 +461,8 @@ impl CallState {
                         }));
                     }
                 }
+                self.pipeline
+                    .push(now, now as i64 - (index * self.cfg.pace_us as u64) as i64);
                 let max = self.path.max_datagram;
                 if let Some(ds) = self.outbox.push(index, &packet, times, now, max) {
                     self.send_video(ds);
@@ -750,9 +771,17 @@ impl CallState {
         self.incoming.reasm.forget_before(next);
     }
 
+    /// The queue the peer saw on the path: what its frames' transit rose by, less what our
+    /// own pipeline's delay rose by (the peer measures the two together).
+    fn path_queue_ms(&self, now: u64) -> u32 {
+        let own = (self.pipeline.queue_us(now) / 1000) as u32;
+        self.peer_queue_ms.saturating_sub(own)
+    }
+
     fn rate_step(&mut self, now: u64) -> Result<()> {
         let p = self.path;
         let excess = (p.rtt_us.saturating_sub(p.min_rtt_us) / 1000) as u32;
+        let peer_queue_ms = self.path_queue_ms(now);
         let t = self.rc.update(
             now,
             &PathSample {
@@ -761,14 +790,14 @@ impl CallState {
                 send_drops: p.send_drops,
                 // Before both setups are through the round trip is the handshake's.
                 queue_ms: if excess > OWN_QUEUE_MS && self.media_started() {
-                    self.peer_queue_ms.max(excess)
+                    peer_queue_ms.max(excess)
                 } else {
-                    self.peer_queue_ms
+                    peer_queue_ms
                 },
                 // A standing queue the peer sees is ours whatever our round trip says: its
                 // least may have been measured through the call's first queue.
-                rtt_excess_ms: if self.peer_queue_ms > OWN_QUEUE_MS {
-                    excess.max(self.peer_queue_ms)
+                rtt_excess_ms: if peer_queue_ms > OWN_QUEUE_MS {
+                    excess.max(peer_queue_ms)
                 } else {
                     excess
                 },
@@ -780,20 +809,30 @@ impl CallState {
             // is the fresh signal (the peer reports a calm path only every few seconds), but
             // on a narrow path it also holds the pieces' own serialization (a 240-byte packet
             // is 120 ms at 16 kbit/s): only a queue's level stops the probe.
-            self.setup_probe_kbps = if excess > OWN_QUEUE_MS || self.peer_queue_ms > QUEUE_MS {
+            self.setup_probe_kbps = if excess > OWN_QUEUE_MS || peer_queue_ms > QUEUE_MS {
                 self.setup_probe_kbps * 0.5
-            } else if excess < QUEUE_MS && self.peer_queue_ms < CLEAR_MS {
-                (self.setup_probe_kbps + PROBE_STEP_KBPS).min(MAX_SETUP_KBPS)
+            } else if excess < QUEUE_MS && peer_queue_ms < CLEAR_MS {
+                let wide = excess < CLEAR_MS;
+                let step =
+                    PROBE_STEP_KBPS + wide as u8 as f32 * self.setup_probe_kbps * PROBE_GROWTH;
+                (self.setup_probe_kbps + step).min(MAX_SETUP_KBPS)
             } else {
                 self.setup_probe_kbps
             };
+            tracing::trace!(
+                "trained setup at {} ms: probe {:.1} kbit/s, own excess {excess} ms, \
+                 path's queue {peer_queue_ms} ms (the peer's {}), target {t:.1}",
+                now / 1000,
+                self.setup_probe_kbps,
+                self.peer_queue_ms
+            );
         }
         self.share = share(t, self.cfg.voice_kbps);
         // No copies while our first setup crosses either: it has the path first.
         let crossing = self.first_setup_crossing();
         if let (Some(v), Some(k)) = (self.voice_out.as_mut(), self.share.voice_kbps) {
             v.set_kbps(k)?;
-            v.set_congested(crossing || excess > QUEUE_MS || self.peer_queue_ms > QUEUE_MS);
+            v.set_congested(crossing || excess > QUEUE_MS || peer_queue_ms > QUEUE_MS);
         }
         Ok(())
     }
@@ -1161,20 +1200,30 @@ mod tests {
         assert!(matches!(drain(&mut s)[..], [Transmit::Setup(_)]));
         assert!(s.upgrading());
         assert_eq!((s.setup_kbps(), s.coder_kbps()), (4.0, 4.0));
-        // No queue on the path: its probe grows; the coder keeps its half.
-        for t in 1..=8 {
+        // No queue on the path: its probe grows, and once it has found the share the coder
+        // gets its whole rate back; setup and frames go at the video's rate plus the probe.
+        s.handle_timeout(850_000).unwrap();
+        let probe = s.setup_kbps() + s.coder_kbps() - 8.0;
+        assert!(probe > 0.0 && s.coder_kbps() < 8.0, "{}", s.coder_kbps());
+        assert_eq!(s.setup_kbps(), 4.0);
+        for t in 2..=8 {
             s.handle_timeout(600_000 + t * 250_000).unwrap();
         }
-        assert!(s.setup_kbps() > 10.0, "{}", s.setup_kbps());
-        assert_eq!(s.coder_kbps(), 4.0);
-        // A queue halves it.
-        let before = s.setup_kbps() - 4.0;
+        assert!(s.setup_kbps() > 7.0, "{}", s.setup_kbps());
+        assert_eq!(s.coder_kbps(), 8.0);
+        // A queue halves the probe, and the frames give their share again.
+        let before = s.setup_kbps();
         s.set_path(PathStats {
             rtt_us: 400_000,
             ..clean
         });
         s.handle_timeout(3_000_000).unwrap();
-        assert!(s.setup_kbps() - 4.0 <= 0.5 * before + 1e-3);
+        assert!(s.setup_kbps() <= (0.5 * before).max(4.0) + 1e-3);
+        for t in 1..=5 {
+            s.handle_timeout(3_000_000 + t * 250_000).unwrap();
+        }
+        assert_eq!(s.setup_kbps(), 4.0);
+        assert!(s.coder_kbps() < 5.0, "{}", s.coder_kbps());
         // The peer has it: the coder gets the whole video rate back.
         s.handle(Event::Control(Control::Ready { generation: 1 }), 3_100_000)
             .unwrap();
@@ -1225,6 +1274,92 @@ mod tests {
         assert_eq!(s.target_kbps(), MIN_KBPS + FLOOR_KBPS);
         assert!(s.setup_kbps() < MIN_SETUP_KBPS, "{}", s.setup_kbps());
         assert!(s.setup_kbps() >= TRICKLE_KBPS);
+    }
+
+    /// A trained setup on its way, frame `i` arriving at the peer `lag(i)` µs after
+    /// `i × pace`, the lag ours (`ours`: the coder hands the frame over late) or the path's,
+    /// and the peer reporting its frames' transit's rise as its jitter buffer measures it:
+    /// the setup's pace at the end, and the rate control's target.
+    fn probe_under(lag: impl Fn(u64) -> u64, ours: bool) -> (f32, f32) {
+        use crate::net::testing::setup_of_generation;
+        let mut s = state(false);
+        s.handle(Event::LocalSetup(setup_of_generation(0)), 0)
+            .unwrap();
+        s.handle(Event::Control(Control::Ready { generation: 0 }), 100_000)
+            .unwrap();
+        s.handle(Event::LocalSetup(setup_of_generation(1)), 200_000)
+            .unwrap();
+        drain(&mut s);
+        assert!(s.upgrading());
+        let pace = cfg(false).pace_us as u64;
+        let mut peer = TransitFloor::default();
+        let mut next_step = 250_000;
+        for i in 10..100 {
+            let arrival = i * pace + lag(i);
+            peer.push(arrival, (arrival - i * pace) as i64);
+            s.handle(frame(i), if ours { arrival } else { i * pace })
+                .unwrap();
+            drain(&mut s);
+            if arrival >= next_step {
+                next_step += 250_000;
+                let report = Control::Report {
+                    played: i,
+                    lost: 0,
+                    late: 0,
+                    delay_ms: 0,
+                    queue_ms: (peer.queue_us(arrival) / 1000) as u16,
+                };
+                s.handle(Event::Control(report), arrival).unwrap();
+                s.handle_timeout(arrival).unwrap();
+            }
+        }
+        (s.setup_kbps(), s.target_kbps())
+    }
+
+    #[test]
+    fn the_probe_multiplies_where_the_round_trip_stays_put_and_adds_where_it_moves() {
+        use crate::net::testing::setup_of_generation;
+        let probe_after_4s = |excess_us: u64| {
+            let mut s = state(false);
+            s.set_path(PathStats {
+                rtt_us: 20_000 + excess_us,
+                min_rtt_us: 20_000,
+                cwnd_bytes: 100_000,
+                max_datagram: 1_200,
+                send_drops: 0,
+            });
+            s.handle(Event::LocalSetup(setup_of_generation(0)), 0)
+                .unwrap();
+            s.handle(Event::Control(Control::Ready { generation: 0 }), 100_000)
+                .unwrap();
+            s.handle(Event::LocalSetup(setup_of_generation(1)), 200_000)
+                .unwrap();
+            for t in 1..=16 {
+                s.handle_timeout(200_000 + t * 250_000).unwrap();
+            }
+            s.setup_kbps()
+        };
+        // A wide path: nothing moves the round trip.
+        let wide = probe_after_4s(0);
+        assert!(wide > 40.0, "{wide}");
+        // A narrow one: each piece's own serialization shows (50 ms), 1 kbit/s a step.
+        let narrow = probe_after_4s(50_000);
+        assert!((14.0..=16.0).contains(&narrow), "{narrow}");
+    }
+
+    #[test]
+    fn a_coder_that_falls_behind_is_not_a_queue_on_the_path() {
+        // From frame 30 on, each frame comes 5 ms later than the one before: by the end
+        // 350 ms behind the camera.
+        let lag = |i: u64| i.saturating_sub(30) * 5_000;
+        let (setup, target) = probe_under(lag, true);
+        assert!(setup > 6.0, "the probe still grows: {setup}");
+        assert_eq!(target, 8.0);
+        // The same rise with our frames handed over on time is the path's: the probe
+        // halves to nothing and the rate control cuts.
+        let (setup, target) = probe_under(lag, false);
+        assert!(target < 8.0, "{target}");
+        assert_eq!(setup, target / 2.0, "only the setup's share of the video's");
     }
 
     fn frame(i: u64) -> Event {

@@ -58,10 +58,48 @@ pub struct JitterBuffer {
     /// (arrival, transit) of recent frames, transit = arrival − index × period (µs, signed).
     samples: VecDeque<(u64, i64)>,
     /// The same over the last ten seconds, for the queueing estimate.
-    history: VecDeque<(u64, i64)>,
+    history: TransitFloor,
     offset: Option<i64>,
     delay: f64,
     pub stats: JitterStats,
+}
+
+/// Frames' transits (µs, on any clock that offsets them alike) over the last ten seconds,
+/// for how far the least of them has risen.
+#[derive(Debug, Default, Clone)]
+pub struct TransitFloor {
+    history: VecDeque<(u64, i64)>,
+}
+
+impl TransitFloor {
+    pub fn push(&mut self, now: u64, transit: i64) {
+        self.history.push_back((now, transit));
+        while self.history.len() > 1024
+            || self
+                .history
+                .front()
+                .is_some_and(|&(t, _)| t + HISTORY_US < now)
+        {
+            self.history.pop_front();
+        }
+    }
+
+    /// How far the smallest transit of the last second sits above the smallest of the last
+    /// ten, µs: a queue building up. Jitter alone leaves it near zero (the fastest frame of a
+    /// second still gets through fast); a bottleneck raises every frame's transit.
+    pub fn queue_us(&self, now: u64) -> u64 {
+        let recent = self
+            .history
+            .iter()
+            .filter(|&&(t, _)| t + 1_000_000 >= now)
+            .map(|s| s.1);
+        let (n, min_recent) = recent.fold((0, i64::MAX), |(n, m), v| (n + 1, m.min(v)));
+        if n < 3 {
+            return 0;
+        }
+        let base = self.history.iter().map(|s| s.1).min().unwrap_or(min_recent);
+        (min_recent - base).max(0) as u64
+    }
 }
 
 /// A frame this far ahead of the play-out point is not plausible from an honest sender.
@@ -77,7 +115,7 @@ impl JitterBuffer {
             next: 0,
             frames: BTreeMap::new(),
             samples: VecDeque::new(),
-            history: VecDeque::new(),
+            history: TransitFloor::default(),
             offset: None,
             delay,
             stats: JitterStats::default(),
@@ -122,15 +160,7 @@ impl JitterBuffer {
         self.frames.insert(seq, (index, packet));
         let transit = now as i64 - (index * self.cfg.period_us) as i64;
         self.samples.push_back((now, transit));
-        self.history.push_back((now, transit));
-        while self.history.len() > 1024
-            || self
-                .history
-                .front()
-                .is_some_and(|&(t, _)| t + HISTORY_US < now)
-        {
-            self.history.pop_front();
-        }
+        self.history.push(now, transit);
         while self
             .samples
             .front()
@@ -154,21 +184,10 @@ impl JitterBuffer {
         self.stats.delay_ms = self.delay / 1000.0;
     }
 
-    /// How far the smallest transit of the last second sits above the smallest of the last
-    /// ten, µs: a queue building up on the path. Jitter alone leaves it near zero (the fastest
-    /// frame of a second still gets through fast); a bottleneck raises every frame's transit.
+    /// How far the frames' transit has risen lately (`TransitFloor::queue_us`): a queue on
+    /// the path, or in the sender's pipeline (which the sender takes off).
     pub fn queue_us(&self, now: u64) -> u64 {
-        let recent = self
-            .history
-            .iter()
-            .filter(|&&(t, _)| t + 1_000_000 >= now)
-            .map(|s| s.1);
-        let (n, min_recent) = recent.fold((0, i64::MAX), |(n, m), v| (n + 1, m.min(v)));
-        if n < 3 {
-            return 0;
-        }
-        let base = self.history.iter().map(|s| s.1).min().unwrap_or(min_recent);
-        (min_recent - base).max(0) as u64
+        self.history.queue_us(now)
     }
 
     fn due(&self, index: u64) -> u64 {

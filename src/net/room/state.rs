@@ -20,7 +20,7 @@ use super::keys::{hex, random32, unhex, KeyAgent};
 use super::seal::Track;
 use crate::codec::packet::{frame_bits, frame_from_bits, open_setup};
 use crate::codec::setup::Setup;
-use crate::net::jitter::{JitterBuffer, JitterConfig, Playout};
+use crate::net::jitter::{JitterBuffer, JitterConfig, Playout, TransitFloor};
 use crate::net::receiver::Inbound;
 use crate::net::voice_link::{Pulled, VoiceIn, VoiceOut};
 use crate::net::voice_wire;
@@ -191,6 +191,9 @@ pub struct RoomState {
     bye: Option<(u64, u64)>,
     name: String,
     pace_us: u32,
+    /// Our frames' delay from capture to publishing: the watchers see it as a queue, and a
+    /// coder behind on a busy machine is no path to slow down for (`CallState`'s too).
+    pipeline: TransitFloor,
     voice_out: Option<VoiceOut>,
     peers: BTreeMap<u32, Peer>,
     publish: VecDeque<(Track, Vec<u8>)>,
@@ -243,6 +246,7 @@ impl RoomState {
             bye: None,
             name,
             pace_us,
+            pipeline: TransitFloor::default(),
             voice_out,
             peers: BTreeMap::new(),
             publish: VecDeque::new(),
@@ -326,6 +330,8 @@ impl RoomState {
                 if self.local_done_at.is_some() {
                     return Ok(());
                 }
+                self.pipeline
+                    .push(now, now as i64 - (index * self.pace_us as u64) as i64);
                 let bits = frame_bits(&packet)?;
                 let mut o = Vec::with_capacity(bits.len() + 4);
                 put_varint(&mut o, index);
@@ -630,8 +636,9 @@ impl RoomState {
     /// The queue on our frames' way to the room, for our rate: the smallest any watcher
     /// reports, so one slow subscriber (whose share the relay drops) does not lower what
     /// the others get, and a slow path of our own (everyone sees it) does. No watchers, or
-    /// one with a stale report: none.
+    /// one with a stale report: none. Less what our own pipeline's delay rose by.
     pub fn room_queue_ms(&self, now: u64) -> u32 {
+        let own = (self.pipeline.queue_us(now) / 1000) as u32;
         self.peers
             .values()
             .filter(|p| p.public.is_some() && !p.done())
@@ -645,6 +652,7 @@ impl RoomState {
             })
             .min()
             .unwrap_or(0)
+            .saturating_sub(own)
     }
 
     /// Our view of each sender's queue: reported when who is queued changes, again each
@@ -1122,5 +1130,17 @@ mod tests {
         assert_eq!(a.room_queue_ms(2_000), 120);
         // A report not refreshed for three seconds is gone.
         assert_eq!(a.room_queue_ms(2_000 + QUEUE_STALE_US + 1), 0);
+        // Both see it again, but Alice's own coder fell behind by as much (a busy machine):
+        // her frames of the last second were handed over 120 ms after their time.
+        let mut now = 0;
+        for i in 0..50u64 {
+            now = i * 40_000 + if i >= 25 { 120_000 } else { 0 };
+            let packet = frame_from_bits(i as u8, &[7; 20]);
+            a.handle(RoomEvent::LocalFrame { index: i, packet }, now)
+                .unwrap();
+        }
+        control(&mut a, 3, vec![(1, 120), (2, 300)], 2, now);
+        control(&mut a, 2, vec![(1, 200)], 1, now);
+        assert_eq!(a.room_queue_ms(now), 0);
     }
 }
