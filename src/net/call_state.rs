@@ -125,8 +125,8 @@ pub fn share(total: f32, voice_user: Option<f32>) -> Share {
 }
 
 /// The share of the video's rate a progressive setup's trained half is sent at while it is on
-/// its way (the frames code at the rest until the probe has found that much room beside
-/// them), and its least, kbit/s.
+/// its way (the frames code at the rest until the probe has found room for their whole rate
+/// beside them), and its least, kbit/s.
 const UPGRADE_SHARE: f32 = 0.5;
 const MIN_SETUP_KBPS: f32 = 2.0;
 /// The trained setup's pace where the path has no room for it, kbit/s.
@@ -139,7 +139,7 @@ const TRICKLE_KBPS: f32 = 0.5;
 /// serialization keeps the round trip up (a 240-byte packet is 120 ms at 16 kbit/s), so the
 /// probe only adds there: ×1.5 a step overshot a 16 kbit/s path to the floor.
 const PROBE_STEP_KBPS: f32 = 1.0;
-const PROBE_GROWTH: f32 = 0.25;
+const PROBE_GROWTH: f32 = 0.5;
 const MAX_SETUP_KBPS: f32 = 4000.0;
 /// The quick setup's pace over the video's rate.
 const QUICK_BURST: f32 = 2.0;
@@ -294,13 +294,13 @@ impl CallState {
     /// What a setup is paced at now, kbit/s: a quick one at `QUICK_BURST` times the user's
     /// video rate (no frame flows before it, as an intra frame is a burst; all at once it would
     /// overflow a narrow path's queue and wait on QUIC's loss recovery), a trained one at its
-    /// share of the video's or its probe, whichever is more (`coder_kbps`: the frames give
-    /// the share only until the probe covers it). The quick one is not paced by the rate
+    /// share of the video's plus its probe, or the probe alone once that is the video's rate
+    /// (`setup_taken_kbps`). The quick one is not paced by the rate
     /// control: before anything of ours has crossed, the round trip shows the handshake's
     /// queue, not ours.
     pub fn setup_kbps(&self) -> f32 {
         if self.upgrading() {
-            self.upgrade_share_kbps().max(self.setup_probe_kbps)
+            self.setup_taken_kbps() + self.setup_probe_kbps
         } else if self.my_generation == Some(0) && self.peer_generation.is_none() {
             let video = self.rc.user() - self.cfg.voice_kbps.unwrap_or(0.0);
             (video * QUICK_BURST).max(MIN_SETUP_KBPS)
@@ -322,16 +322,23 @@ impl CallState {
     /// The coder's rate: the video's, less what a paced setup takes of it.
     pub fn coder_kbps(&self) -> f32 {
         // The probe is room the path has beyond the video's: the setup takes its share from
-        // the frames only until the probe has found as much (on a wide path within a second
-        // or two; a call that coded at half its rate all the while a 40-KB setup crossed
-        // scored 0.09 face SSIM under `encode` of its clip). Setup and frames together go
-        // at the video's rate plus the probe either way.
-        let setup = if self.upgrading() {
-            (self.upgrade_share_kbps() - self.setup_probe_kbps).max(0.0)
-        } else {
+        // the frames only until the probe has found the video's whole rate (on a wide path
+        // within two seconds; a call that coded at half its rate all the while a 21-KB
+        // setup crossed scored 0.07 face SSIM under one that did not). Below that the probe
+        // is no proof of room (over rate=16kbit it wanders 0-9 kbit/s): returned to the
+        // frames it kept the setup from crossing at all. Setup and frames together go at the
+        // video's rate plus the probe either way.
+        (self.share.video_kbps - self.setup_taken_kbps()).max(FLOOR_KBPS)
+    }
+
+    /// What the trained setup takes of the video's rate while it crosses: its share, until
+    /// the probe has found room for the video's rate again beside the frames.
+    fn setup_taken_kbps(&self) -> f32 {
+        if !self.upgrading() || self.setup_probe_kbps >= self.share.video_kbps {
             0.0
-        };
-        (self.share.video_kbps - setup).max(FLOOR_KBPS)
+        } else {
+            self.upgrade_share_kbps()
+        }
     }
 
     /// The trained setup's share of the video's rate.
@@ -1200,30 +1207,32 @@ mod tests {
         assert!(matches!(drain(&mut s)[..], [Transmit::Setup(_)]));
         assert!(s.upgrading());
         assert_eq!((s.setup_kbps(), s.coder_kbps()), (4.0, 4.0));
-        // No queue on the path: its probe grows, and once it has found the share the coder
-        // gets its whole rate back; setup and frames go at the video's rate plus the probe.
+        // No queue on the path: its probe grows beside the share, and once it has found room
+        // for the video's whole rate the coder gets that back; setup and frames go at the
+        // video's rate plus the probe all along.
         s.handle_timeout(850_000).unwrap();
-        let probe = s.setup_kbps() + s.coder_kbps() - 8.0;
-        assert!(probe > 0.0 && s.coder_kbps() < 8.0, "{}", s.coder_kbps());
-        assert_eq!(s.setup_kbps(), 4.0);
+        let probe = s.setup_kbps() - 4.0;
+        assert!(probe > 0.0 && probe < 8.0, "{probe}");
+        assert_eq!(s.coder_kbps(), 4.0);
         for t in 2..=8 {
             s.handle_timeout(600_000 + t * 250_000).unwrap();
         }
-        assert!(s.setup_kbps() > 7.0, "{}", s.setup_kbps());
+        assert!(s.setup_kbps() >= 8.0, "{}", s.setup_kbps());
         assert_eq!(s.coder_kbps(), 8.0);
-        // A queue halves the probe, and the frames give their share again.
+        // A queue halves the probe, and once it is under the video's rate the frames give
+        // their share again.
         let before = s.setup_kbps();
         s.set_path(PathStats {
             rtt_us: 400_000,
             ..clean
         });
         s.handle_timeout(3_000_000).unwrap();
-        assert!(s.setup_kbps() <= (0.5 * before).max(4.0) + 1e-3);
+        assert!(s.setup_kbps() <= 0.5 * before + 4.0 + 1e-3);
         for t in 1..=5 {
             s.handle_timeout(3_000_000 + t * 250_000).unwrap();
         }
-        assert_eq!(s.setup_kbps(), 4.0);
-        assert!(s.coder_kbps() < 5.0, "{}", s.coder_kbps());
+        assert!(s.setup_kbps() < 5.0, "{}", s.setup_kbps());
+        assert_eq!(s.coder_kbps(), 4.0);
         // The peer has it: the coder gets the whole video rate back.
         s.handle(Event::Control(Control::Ready { generation: 1 }), 3_100_000)
             .unwrap();
@@ -1279,8 +1288,8 @@ mod tests {
     /// A trained setup on its way, frame `i` arriving at the peer `lag(i)` µs after
     /// `i × pace`, the lag ours (`ours`: the coder hands the frame over late) or the path's,
     /// and the peer reporting its frames' transit's rise as its jitter buffer measures it:
-    /// the setup's pace at the end, and the rate control's target.
-    fn probe_under(lag: impl Fn(u64) -> u64, ours: bool) -> (f32, f32) {
+    /// the setup's pace at the end, the rate control's target and the coder's rate.
+    fn probe_under(lag: impl Fn(u64) -> u64, ours: bool) -> (f32, f32, f32) {
         use crate::net::testing::setup_of_generation;
         let mut s = state(false);
         s.handle(Event::LocalSetup(setup_of_generation(0)), 0)
@@ -1313,7 +1322,7 @@ mod tests {
                 s.handle_timeout(arrival).unwrap();
             }
         }
-        (s.setup_kbps(), s.target_kbps())
+        (s.setup_kbps(), s.target_kbps(), s.coder_kbps())
     }
 
     #[test]
@@ -1352,14 +1361,16 @@ mod tests {
         // From frame 30 on, each frame comes 5 ms later than the one before: by the end
         // 350 ms behind the camera.
         let lag = |i: u64| i.saturating_sub(30) * 5_000;
-        let (setup, target) = probe_under(lag, true);
-        assert!(setup > 6.0, "the probe still grows: {setup}");
-        assert_eq!(target, 8.0);
+        let (setup, target, coder) = probe_under(lag, true);
+        assert!(setup > 8.0, "the probe still grows: {setup}");
+        assert_eq!((target, coder), (8.0, 8.0));
         // The same rise with our frames handed over on time is the path's: the probe
-        // halves to nothing and the rate control cuts.
-        let (setup, target) = probe_under(lag, false);
+        // halves and the rate control cuts.
+        let (setup, target, coder) = probe_under(lag, false);
         assert!(target < 8.0, "{target}");
-        assert_eq!(setup, target / 2.0, "only the setup's share of the video's");
+        let probe = setup - target / 2.0;
+        assert!(probe < 4.0, "the probe halved: {probe}");
+        assert_eq!(coder, target / 2.0, "the frames give the setup its share");
     }
 
     fn frame(i: u64) -> Event {
