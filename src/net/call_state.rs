@@ -1241,10 +1241,10 @@ mod tests {
         assert_eq!(s.peer_generation(), Some(1));
     }
 
-    #[test]
-    fn on_a_path_the_voice_fills_the_trained_setup_trickles() {
+    /// A side whose quick setup the peer has and whose trained one is on its way.
+    fn upgrading(voice: bool) -> CallState {
         use crate::net::testing::setup_of_generation;
-        let mut s = state(true);
+        let mut s = state(voice);
         s.handle(Event::LocalSetup(setup_of_generation(0)), 0)
             .unwrap();
         s.handle(Event::Control(Control::Ready { generation: 0 }), 100_000)
@@ -1253,6 +1253,12 @@ mod tests {
             .unwrap();
         drain(&mut s);
         assert!(s.upgrading());
+        s
+    }
+
+    #[test]
+    fn on_a_path_the_voice_fills_the_trained_setup_trickles() {
+        let mut s = upgrading(true);
         assert_eq!(
             s.setup_kbps(),
             MIN_SETUP_KBPS.max(4.0),
@@ -1290,16 +1296,7 @@ mod tests {
     /// and the peer reporting its frames' transit's rise as its jitter buffer measures it:
     /// the setup's pace at the end, the rate control's target and the coder's rate.
     fn probe_under(lag: impl Fn(u64) -> u64, ours: bool) -> (f32, f32, f32) {
-        use crate::net::testing::setup_of_generation;
-        let mut s = state(false);
-        s.handle(Event::LocalSetup(setup_of_generation(0)), 0)
-            .unwrap();
-        s.handle(Event::Control(Control::Ready { generation: 0 }), 100_000)
-            .unwrap();
-        s.handle(Event::LocalSetup(setup_of_generation(1)), 200_000)
-            .unwrap();
-        drain(&mut s);
-        assert!(s.upgrading());
+        let mut s = upgrading(false);
         let pace = cfg(false).pace_us as u64;
         let mut peer = TransitFloor::default();
         let mut next_step = 250_000;
@@ -1327,9 +1324,8 @@ mod tests {
 
     #[test]
     fn the_probe_multiplies_where_the_round_trip_stays_put_and_adds_where_it_moves() {
-        use crate::net::testing::setup_of_generation;
         let probe_after_4s = |excess_us: u64| {
-            let mut s = state(false);
+            let mut s = upgrading(false);
             s.set_path(PathStats {
                 rtt_us: 20_000 + excess_us,
                 min_rtt_us: 20_000,
@@ -1337,12 +1333,6 @@ mod tests {
                 max_datagram: 1_200,
                 send_drops: 0,
             });
-            s.handle(Event::LocalSetup(setup_of_generation(0)), 0)
-                .unwrap();
-            s.handle(Event::Control(Control::Ready { generation: 0 }), 100_000)
-                .unwrap();
-            s.handle(Event::LocalSetup(setup_of_generation(1)), 200_000)
-                .unwrap();
             for t in 1..=16 {
                 s.handle_timeout(200_000 + t * 250_000).unwrap();
             }
