@@ -380,6 +380,11 @@ impl CallState {
         self.rc.target()
     }
 
+    /// The rate the voice codes at now (None: this side sends none).
+    pub fn voice_kbps(&self) -> Option<f32> {
+        self.voice_out.as_ref().map(VoiceOut::kbps)
+    }
+
     pub fn set_user_kbps(&mut self, video_kbps: f32) {
         self.rc
             .set_user(video_kbps + self.cfg.voice_kbps.unwrap_or(0.0));
@@ -835,10 +840,15 @@ impl CallState {
             );
         }
         self.share = share(t, self.cfg.voice_kbps);
-        // No copies while our first setup crosses either: it has the path first.
+        // No copies while our first setup crosses either: it has the path first. Where our
+        // round trip shows a queue then (a narrow path: the handshake's or the voice's own),
+        // the voice codes at its least too: at 12 kbit/s, with its headers, it filled a
+        // 16 kbit/s path alone, the quick setup's pieces overflowed the queue, and the first
+        // picture took 3-7 s (2.7-3.9 s now, and less voice concealed).
         let crossing = self.first_setup_crossing();
         if let (Some(v), Some(k)) = (self.voice_out.as_mut(), self.share.voice_kbps) {
-            v.set_kbps(k)?;
+            let narrow = crossing && excess > CLEAR_MS;
+            v.set_kbps(if narrow { k.min(MIN_KBPS) } else { k })?;
             v.set_congested(crossing || excess > QUEUE_MS || peer_queue_ms > QUEUE_MS);
         }
         Ok(())
@@ -1254,6 +1264,34 @@ mod tests {
         drain(&mut s);
         assert!(s.upgrading());
         s
+    }
+
+    #[test]
+    fn on_a_narrow_path_the_voice_codes_at_its_least_until_the_first_setup_is_through() {
+        use crate::net::testing::setup_of_generation;
+        let voice_while_crossing = |excess_us: u64| {
+            let mut s = state(true);
+            s.set_path(PathStats {
+                rtt_us: 20_000 + excess_us,
+                min_rtt_us: 20_000,
+                cwnd_bytes: 100_000,
+                max_datagram: 1_200,
+                send_drops: 0,
+            });
+            s.handle(Event::LocalSetup(setup_of_generation(0)), 0)
+                .unwrap();
+            drain(&mut s);
+            s.handle_timeout(300_000).unwrap();
+            let crossing = s.voice_kbps();
+            s.handle(Event::Control(Control::Ready { generation: 0 }), 400_000)
+                .unwrap();
+            s.handle_timeout(700_000).unwrap();
+            (crossing, s.voice_kbps())
+        };
+        // A round trip 100 ms over its least: the setup has the path first.
+        assert_eq!(voice_while_crossing(100_000), (Some(MIN_KBPS), Some(12.0)));
+        // A wide path: the voice keeps its rate all along.
+        assert_eq!(voice_while_crossing(0), (Some(12.0), Some(12.0)));
     }
 
     #[test]
