@@ -193,6 +193,9 @@ pub struct CallState {
     /// data, so it probes for room the path has spare (4 kbit/s more a second while no queue
     /// shows, halved when one does).
     setup_probe_kbps: f32,
+    /// When our quick setup went out, and its bytes: what the path carried it at says where
+    /// the trained one's probe may start.
+    quick_sent: Option<(u64, usize)>,
     share: Share,
     path: PathStats,
     last_rate_us: u64,
@@ -228,6 +231,7 @@ impl CallState {
             share: share(total, cfg.voice_kbps),
             rc: RateControl::for_media(cfg.video_kbps, cfg.voice_kbps),
             setup_probe_kbps: 0.0,
+            quick_sent: None,
             cfg,
             go: false,
             peer_decoded: None,
@@ -302,11 +306,16 @@ impl CallState {
         if self.upgrading() {
             self.setup_taken_kbps() + self.setup_probe_kbps
         } else if self.my_generation == Some(0) && self.peer_generation.is_none() {
-            let video = self.rc.user() - self.cfg.voice_kbps.unwrap_or(0.0);
-            (video * QUICK_BURST).max(MIN_SETUP_KBPS)
+            self.quick_kbps()
         } else {
             0.0
         }
+    }
+
+    /// The quick setup's pace.
+    fn quick_kbps(&self) -> f32 {
+        let video = self.rc.user() - self.cfg.voice_kbps.unwrap_or(0.0);
+        (video * QUICK_BURST).max(MIN_SETUP_KBPS)
     }
 
     /// Our first setup is sent and the peer has not said it decoded it.
@@ -549,6 +558,9 @@ impl CallState {
             now / 1000,
             bytes.len()
         );
+        if self.my_generation == Some(0) {
+            self.quick_sent = Some((now, bytes.len()));
+        }
         // The pacing goes with the first setup only.
         if self.my_setup.replace(bytes.clone()).is_none() {
             self.transmits.push_back(Transmit::Control(Control::Pace {
@@ -556,6 +568,16 @@ impl CallState {
             }));
         }
         self.transmits.push_back(Transmit::Setup(bytes));
+    }
+
+    /// Where the trained setup's probe starts: what the path carried the quick one at (its
+    /// bytes over the time to the peer's `Ready`, which its round trip and decoding only
+    /// lower), past the video's rate, as frames did not flow meanwhile. On loopback the quick
+    /// one crossed at its pace, 16 kbit/s; over rate=16kbit with voice at 3-4 kbit/s (no
+    /// head start there).
+    fn carried_beyond_video(&self, bytes: usize, took_us: u64) -> f32 {
+        let carried = bytes as f64 * 8.0 * 1e3 / took_us.max(1) as f64;
+        ((carried as f32).min(self.quick_kbps()) - self.share.video_kbps).max(0.0)
     }
 
     /// Where voice frame 0 was captured, seen from `now` with `sent` frames captured since
@@ -572,6 +594,11 @@ impl CallState {
                     now / 1000
                 );
                 self.go = true;
+                if let (0, None, Some((at, len))) =
+                    (generation, self.peer_generation, self.quick_sent)
+                {
+                    self.setup_probe_kbps = self.carried_beyond_video(len, now.saturating_sub(at));
+                }
                 self.peer_generation = Some(
                     self.peer_generation
                         .map_or(generation, |p| p.max(generation)),
@@ -1213,9 +1240,11 @@ mod tests {
         s.handle(Event::Control(Control::Ready { generation: 0 }), 500_000)
             .unwrap();
         assert!(s.go());
-        // Then it goes, with no second Pace, and takes half the video's rate from the coder.
+        // Then it goes, with no second Pace, and takes half the video's rate from the coder
+        // (the head start the quick one's crossing gives is tested below).
         assert!(matches!(drain(&mut s)[..], [Transmit::Setup(_)]));
         assert!(s.upgrading());
+        s.setup_probe_kbps = 0.0;
         assert_eq!((s.setup_kbps(), s.coder_kbps()), (4.0, 4.0));
         // No queue on the path: its probe grows beside the share, and once it has found room
         // for the video's whole rate the coder gets that back; setup and frames go at the
@@ -1263,7 +1292,36 @@ mod tests {
             .unwrap();
         drain(&mut s);
         assert!(s.upgrading());
+        // The probe from nothing: no head start from the quick setup's crossing.
+        s.setup_probe_kbps = 0.0;
         s
+    }
+
+    #[test]
+    fn the_trained_setups_probe_starts_from_what_carried_the_quick_one() {
+        use crate::net::testing::setup_of_generation;
+        let quick = setup_of_generation(0);
+        let probe_when_ready_after = |us: u64| {
+            let mut s = state(false);
+            s.handle(Event::LocalSetup(quick.clone()), 0).unwrap();
+            s.handle(Event::Control(Control::Ready { generation: 0 }), us)
+                .unwrap();
+            s.handle(Event::LocalSetup(setup_of_generation(1)), us + 1)
+                .unwrap();
+            (s.setup_kbps(), s.coder_kbps())
+        };
+        // Carried at its pace (16 kbit/s, twice the video's): the path had the video's rate
+        // to spare; the frames keep theirs and the setup goes at what is left.
+        let at_pace = quick.len() as u64 * 8 * 1000 / 16;
+        let (setup, coder) = probe_when_ready_after(at_pace);
+        assert!(
+            (setup - 8.0).abs() < 0.01 && coder == 8.0,
+            "{setup} {coder}"
+        );
+        // Faster than its pace proves no more than the pace.
+        assert_eq!(probe_when_ready_after(at_pace / 10), (8.0, 8.0));
+        // At a quarter of it (a narrow path): no head start, the share of the video's.
+        assert_eq!(probe_when_ready_after(at_pace * 4), (4.0, 4.0));
     }
 
     #[test]
