@@ -16,40 +16,21 @@ use anyhow::{bail, Context, Result};
 use super::packet::{
     frame_bits, frame_from_bits, FRAME_OVERHEAD, MAX_FRAME_PACKET, MAX_SETUP_BODY,
 };
+use super::varint;
 
 pub const MAGIC: &[u8; 4] = b"FCV2";
 /// The magic of the streams before frame records (whole frame packets, bitstream version 1).
 const MAGIC_V1: &[u8; 4] = b"FCV1";
 
-pub fn varint(mut v: usize, out: &mut Vec<u8>) {
-    loop {
-        let b = (v & 0x7f) as u8;
-        v >>= 7;
-        if v == 0 {
-            out.push(b);
-            return;
-        }
-        out.push(b | 0x80);
-    }
-}
-
-/// The bytes `varint` writes for `v` (7 bits a byte), without writing them: the encoder
-/// asks this of every frame it weighs.
-fn varint_len(v: usize) -> usize {
-    ((usize::BITS - v.leading_zeros()) as usize)
-        .div_ceil(7)
-        .max(1)
-}
-
 /// The bytes the setup packet takes in the file, its length and the magic included.
 pub fn setup_record_len(setup: &[u8]) -> usize {
-    MAGIC.len() + varint_len(setup.len()) + setup.len()
+    MAGIC.len() + varint::len(setup.len() as u64) + setup.len()
 }
 
 /// The bytes a frame packet `packet_len` long takes in the file as its record.
 pub fn frame_record_len(packet_len: usize) -> usize {
     let n = packet_len.saturating_sub(FRAME_OVERHEAD) + 1;
-    varint_len(n) + n
+    varint::len(n as u64) + n
 }
 
 fn check_byte(seq: u8, bits: &[u8]) -> u8 {
@@ -63,7 +44,7 @@ fn check_byte(seq: u8, bits: &[u8]) -> u8 {
 /// holds every frame, in order).
 pub fn write(out: &mut dyn Write, setup: &[u8], frames: &[Vec<u8>]) -> Result<()> {
     let mut buf = MAGIC.to_vec();
-    varint(setup.len(), &mut buf);
+    varint::put(setup.len() as u64, &mut buf);
     buf.extend_from_slice(setup);
     for (i, p) in frames.iter().enumerate() {
         let bits = frame_bits(p).with_context(|| format!("frame {i}"))?;
@@ -71,7 +52,7 @@ pub fn write(out: &mut dyn Write, setup: &[u8], frames: &[Vec<u8>]) -> Result<()
         if seq != i as u8 {
             bail!("frame {i} has sequence number {seq}: a file holds every frame in order");
         }
-        varint(bits.len() + 1, &mut buf);
+        varint::put((bits.len() + 1) as u64, &mut buf);
         buf.extend_from_slice(bits);
         buf.push(check_byte(seq, bits));
     }
@@ -97,17 +78,12 @@ impl Stream {
     }
 }
 
-fn read_varint(bytes: &[u8], pos: &mut usize) -> Option<usize> {
-    let mut v = 0usize;
-    for shift in (0..35).step_by(7) {
-        let b = *bytes.get(*pos)?;
-        *pos += 1;
-        v |= ((b & 0x7f) as usize) << shift;
-        if b & 0x80 == 0 {
-            return Some(v);
-        }
-    }
-    None
+/// A length: at most 2^35 - 1 (five bytes), which anything the bounds let through is.
+fn read_len(bytes: &[u8], pos: &mut usize) -> Option<usize> {
+    let mut at = *pos;
+    let v = varint::get(bytes, &mut at).filter(|&v| v < 1 << 35)?;
+    *pos = at;
+    usize::try_from(v).ok()
 }
 
 pub fn parse(bytes: &[u8]) -> Result<Stream> {
@@ -118,7 +94,7 @@ pub fn parse(bytes: &[u8]) -> Result<Stream> {
         bail!("not a facecall stream (no FCV2 magic)");
     }
     let mut pos = 4;
-    let len = read_varint(bytes, &mut pos).context("stream ends before its setup")?;
+    let len = read_len(bytes, &mut pos).context("stream ends before its setup")?;
     if len > MAX_SETUP_BODY || pos + len > bytes.len() {
         bail!("setup record of {len} bytes does not fit the stream");
     }
@@ -128,7 +104,7 @@ pub fn parse(bytes: &[u8]) -> Result<Stream> {
     let mut trailing = 0;
     while pos < bytes.len() {
         let at = pos;
-        match read_varint(bytes, &mut pos) {
+        match read_len(bytes, &mut pos) {
             Some(n)
                 if (1..=MAX_FRAME_PACKET + 1 - FRAME_OVERHEAD).contains(&n)
                     && pos + n <= bytes.len() =>
@@ -223,14 +199,5 @@ mod tests {
         let mut v = Vec::new();
         assert!(write(&mut v, &[1], &frames[1..]).is_err());
         assert!(write(&mut v, &[1], &[vec![7u8; 9]]).is_err());
-    }
-
-    #[test]
-    fn a_varints_length_is_what_it_writes() {
-        for v in [0, 1, 127, 128, 300, 16_383, 16_384, 1 << 21, usize::MAX] {
-            let mut out = Vec::new();
-            varint(v, &mut out);
-            assert_eq!(varint_len(v), out.len(), "{v}");
-        }
     }
 }

@@ -21,3 +21,4 @@ pub mod score;
 pub mod setup;
 pub mod stream;
 pub mod toi;
+pub mod varint;

@@ -20,6 +20,7 @@ use super::keys::{hex, random32, unhex, KeyAgent};
 use super::seal::Track;
 use crate::codec::packet::{frame_bits, frame_from_bits, open_setup};
 use crate::codec::setup::Setup;
+use crate::codec::varint;
 use crate::net::jitter::{JitterBuffer, JitterConfig, Playout, TransitFloor};
 use crate::net::receiver::Inbound;
 use crate::net::voice_link::{Pulled, VoiceIn, VoiceOut};
@@ -334,7 +335,7 @@ impl RoomState {
                     .push(now, now as i64 - (index * self.pace_us as u64) as i64);
                 let bits = frame_bits(&packet)?;
                 let mut o = Vec::with_capacity(bits.len() + 4);
-                put_varint(&mut o, index);
+                varint::put(index, &mut o);
                 o.extend_from_slice(bits);
                 self.publish.push_back((Track::Video, o));
                 self.sent_frames += 1;
@@ -439,7 +440,7 @@ impl RoomState {
                 }
                 Err(e) => Some(format!("setup unreadable: {e}")),
             },
-            Track::Video => match get_varint(&payload) {
+            Track::Video => match varint_get(&payload) {
                 Some((index, used)) => {
                     if let Some(jb) = p.jitter.as_mut() {
                         p.counts.video_objects += 1;
@@ -734,23 +735,10 @@ fn play(p: Playout, now: u64) -> Inbound {
     Inbound::played(p, now, now)
 }
 
-fn put_varint(o: &mut Vec<u8>, mut v: u64) {
-    while v >= 0x80 {
-        o.push((v as u8) | 0x80);
-        v >>= 7;
-    }
-    o.push(v as u8);
-}
-
-fn get_varint(b: &[u8]) -> Option<(u64, usize)> {
-    let mut v = 0u64;
-    for (i, &x) in b.iter().enumerate().take(10) {
-        v |= ((x & 0x7F) as u64) << (7 * i);
-        if x & 0x80 == 0 {
-            return Some((v, i + 1));
-        }
-    }
-    None
+/// A frame object's index and the bytes it took.
+fn varint_get(b: &[u8]) -> Option<(u64, usize)> {
+    let mut pos = 0;
+    varint::get(b, &mut pos).map(|v| (v, pos))
 }
 
 #[cfg(test)]
