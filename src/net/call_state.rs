@@ -1280,6 +1280,17 @@ mod tests {
         assert_eq!(s.peer_generation(), Some(1));
     }
 
+    /// A path whose round trip sits `excess_us` over its least.
+    fn queued(excess_us: u64) -> PathStats {
+        PathStats {
+            rtt_us: 20_000 + excess_us,
+            min_rtt_us: 20_000,
+            cwnd_bytes: 100_000,
+            max_datagram: 1_200,
+            send_drops: 0,
+        }
+    }
+
     /// A side whose quick setup the peer has and whose trained one is on its way.
     fn upgrading(voice: bool) -> CallState {
         use crate::net::testing::setup_of_generation;
@@ -1329,13 +1340,7 @@ mod tests {
         use crate::net::testing::setup_of_generation;
         let voice_while_crossing = |excess_us: u64| {
             let mut s = state(true);
-            s.set_path(PathStats {
-                rtt_us: 20_000 + excess_us,
-                min_rtt_us: 20_000,
-                cwnd_bytes: 100_000,
-                max_datagram: 1_200,
-                send_drops: 0,
-            });
+            s.set_path(queued(excess_us));
             s.handle(Event::LocalSetup(setup_of_generation(0)), 0)
                 .unwrap();
             drain(&mut s);
@@ -1362,13 +1367,7 @@ mod tests {
         );
         // A standing queue: the target falls to what the voice's least and the video's floor
         // take, and the setup no longer adds its least to them.
-        s.set_path(PathStats {
-            rtt_us: 600_000,
-            min_rtt_us: 20_000,
-            cwnd_bytes: 100_000,
-            max_datagram: 1_200,
-            send_drops: 0,
-        });
+        s.set_path(queued(580_000));
         for t in 1..=80 {
             let now = 200_000 + t * 250_000;
             let report = Control::Report {
@@ -1422,13 +1421,7 @@ mod tests {
     fn the_probe_multiplies_where_the_round_trip_stays_put_and_adds_where_it_moves() {
         let probe_after_4s = |excess_us: u64| {
             let mut s = upgrading(false);
-            s.set_path(PathStats {
-                rtt_us: 20_000 + excess_us,
-                min_rtt_us: 20_000,
-                cwnd_bytes: 100_000,
-                max_datagram: 1_200,
-                send_drops: 0,
-            });
+            s.set_path(queued(excess_us));
             for t in 1..=16 {
                 s.handle_timeout(200_000 + t * 250_000).unwrap();
             }
