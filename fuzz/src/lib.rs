@@ -178,6 +178,9 @@ pub fn setup_with(kind: MotionBasis) -> (Setup, bool) {
         blend: BlendParams::default(),
         residual: true,
         novelty: true,
+        generation: None,
+        mesh_step: facecall::codec::setup::VERTEX_STEP,
+        mesh_map: None,
     };
     (setup, from_place)
 }
