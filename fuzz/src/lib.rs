@@ -242,7 +242,7 @@ pub fn frames(layout: &packet::FrameLayout) -> Vec<Vec<u8>> {
         ([-20, 12, -10, 6, -9, 9], -5, 2),
         ([1, 1, 1, 1, 1, 1], 1, 3),
     ];
-    for (seq, (base, m, which)) in variants.into_iter().enumerate() {
+    for (i, (base, m, which)) in variants.into_iter().enumerate() {
         let pose: [i32; POSE] = std::array::from_fn(|k| base[k % base.len()]);
         let textures = layout
             .area_coeffs
@@ -272,14 +272,14 @@ pub fn frames(layout: &packet::FrameLayout) -> Vec<Vec<u8>> {
             .collect();
         out.push(
             FrameParams {
-                // Frame i is sequence number i, as in a file.
-                seq: seq as u8,
+                // Frame i is sequence number i, as in a file (the empty frame is 0).
+                seq: i as u8 + 1,
                 face: Some(FaceParams {
                     pose,
                     motion,
                     textures,
                     // Every other frame's motion as the change from the one before's.
-                    from_last: seq % 2 == 1,
+                    from_last: i % 2 == 1,
                 }),
                 novelty: novelty_blocks(layout, which),
             }
