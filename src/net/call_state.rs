@@ -190,8 +190,8 @@ pub struct CallState {
     clock_sent: bool,
     rc: RateControl,
     /// What the trained setup may take beyond its share of the video's rate, kbit/s: bulk
-    /// data, so it probes for room the path has spare (4 kbit/s more a second while no queue
-    /// shows, halved when one does).
+    /// data, so it probes for room the path has spare (grown while no queue shows, halved
+    /// when one does: `PROBE_STEP_KBPS`).
     setup_probe_kbps: f32,
     /// When our quick setup went out, and its bytes: what the path carried it at says where
     /// the trained one's probe may start.
@@ -483,7 +483,7 @@ impl CallState {
                     }
                 }
                 self.pipeline
-                    .push(now, now as i64 - (index * self.cfg.pace_us as u64) as i64);
+                    .push_frame(now, index, self.cfg.pace_us as u64);
                 let max = self.path.max_datagram;
                 if let Some(ds) = self.outbox.push(index, &packet, times, now, max) {
                     self.send_video(ds);
@@ -820,7 +820,7 @@ impl CallState {
     fn rate_step(&mut self, now: u64) -> Result<()> {
         let p = self.path;
         let excess = (p.rtt_us.saturating_sub(p.min_rtt_us) / 1000) as u32;
-        let peer_queue_ms = self.path_queue_ms(now);
+        let path_queue_ms = self.path_queue_ms(now);
         let t = self.rc.update(
             now,
             &PathSample {
@@ -829,14 +829,14 @@ impl CallState {
                 send_drops: p.send_drops,
                 // Before both setups are through the round trip is the handshake's.
                 queue_ms: if excess > OWN_QUEUE_MS && self.media_started() {
-                    peer_queue_ms.max(excess)
+                    path_queue_ms.max(excess)
                 } else {
-                    peer_queue_ms
+                    path_queue_ms
                 },
                 // A standing queue the peer sees is ours whatever our round trip says: its
                 // least may have been measured through the call's first queue.
-                rtt_excess_ms: if peer_queue_ms > OWN_QUEUE_MS {
-                    excess.max(peer_queue_ms)
+                rtt_excess_ms: if path_queue_ms > OWN_QUEUE_MS {
+                    excess.max(path_queue_ms)
                 } else {
                     excess
                 },
@@ -848,19 +848,22 @@ impl CallState {
             // is the fresh signal (the peer reports a calm path only every few seconds), but
             // on a narrow path it also holds the pieces' own serialization (a 240-byte packet
             // is 120 ms at 16 kbit/s): only a queue's level stops the probe.
-            self.setup_probe_kbps = if excess > OWN_QUEUE_MS || peer_queue_ms > QUEUE_MS {
+            self.setup_probe_kbps = if excess > OWN_QUEUE_MS || path_queue_ms > QUEUE_MS {
                 self.setup_probe_kbps * 0.5
-            } else if excess < QUEUE_MS && peer_queue_ms < CLEAR_MS {
+            } else if excess < QUEUE_MS && path_queue_ms < CLEAR_MS {
                 let wide = excess < CLEAR_MS;
-                let step =
-                    PROBE_STEP_KBPS + wide as u8 as f32 * self.setup_probe_kbps * PROBE_GROWTH;
-                (self.setup_probe_kbps + step).min(MAX_SETUP_KBPS)
+                let growth = if wide {
+                    self.setup_probe_kbps * PROBE_GROWTH
+                } else {
+                    0.0
+                };
+                (self.setup_probe_kbps + PROBE_STEP_KBPS + growth).min(MAX_SETUP_KBPS)
             } else {
                 self.setup_probe_kbps
             };
             tracing::trace!(
                 "trained setup at {} ms: probe {:.1} kbit/s, own excess {excess} ms, \
-                 path's queue {peer_queue_ms} ms (the peer's {}), target {t:.1}",
+                 path's queue {path_queue_ms} ms (the peer's {}), target {t:.1}",
                 now / 1000,
                 self.setup_probe_kbps,
                 self.peer_queue_ms
@@ -876,7 +879,7 @@ impl CallState {
         if let (Some(v), Some(k)) = (self.voice_out.as_mut(), self.share.voice_kbps) {
             let narrow = crossing && excess > CLEAR_MS;
             v.set_kbps(if narrow { k.min(MIN_KBPS) } else { k })?;
-            v.set_congested(crossing || excess > QUEUE_MS || peer_queue_ms > QUEUE_MS);
+            v.set_congested(crossing || excess > QUEUE_MS || path_queue_ms > QUEUE_MS);
         }
         Ok(())
     }

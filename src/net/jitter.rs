@@ -72,6 +72,13 @@ pub struct TransitFloor {
 }
 
 impl TransitFloor {
+    /// Frame `index` of a stream of period `period_us`, seen at `now`; its transit.
+    pub fn push_frame(&mut self, now: u64, index: u64, period_us: u64) -> i64 {
+        let transit = now as i64 - (index * period_us) as i64;
+        self.push(now, transit);
+        transit
+    }
+
     pub fn push(&mut self, now: u64, transit: i64) {
         self.history.push_back((now, transit));
         while self.history.len() > 1024
@@ -158,9 +165,8 @@ impl JitterBuffer {
             return;
         }
         self.frames.insert(seq, (index, packet));
-        let transit = now as i64 - (index * self.cfg.period_us) as i64;
+        let transit = self.history.push_frame(now, index, self.cfg.period_us);
         self.samples.push_back((now, transit));
-        self.history.push(now, transit);
         while self
             .samples
             .front()

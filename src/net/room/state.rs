@@ -331,8 +331,7 @@ impl RoomState {
                 if self.local_done_at.is_some() {
                     return Ok(());
                 }
-                self.pipeline
-                    .push(now, now as i64 - (index * self.pace_us as u64) as i64);
+                self.pipeline.push_frame(now, index, self.pace_us as u64);
                 let bits = frame_bits(&packet)?;
                 let mut o = Vec::with_capacity(bits.len() + 4);
                 varint::put(index, &mut o);
@@ -423,6 +422,8 @@ impl RoomState {
         if track != Track::Setup && p.jitter.is_some() {
             p.counts.media_bytes += sealed as u64;
         }
+        // A frame object's index, and then the bytes it took.
+        let mut used = 0;
         let bad = match track {
             Track::Setup => match open_setup(&payload).and_then(|b| Setup::from_bytes(&b)) {
                 Ok(setup) => {
@@ -440,8 +441,8 @@ impl RoomState {
                 }
                 Err(e) => Some(format!("setup unreadable: {e}")),
             },
-            Track::Video => match varint_get(&payload) {
-                Some((index, used)) => {
+            Track::Video => match varint::get(&payload, &mut used) {
+                Some(index) => {
                     if let Some(jb) = p.jitter.as_mut() {
                         p.counts.video_objects += 1;
                         p.counts.first_frame_us.get_or_insert(now);
@@ -733,12 +734,6 @@ impl RoomState {
 
 fn play(p: Playout, now: u64) -> Inbound {
     Inbound::played(p, now, now)
-}
-
-/// A frame object's index and the bytes it took.
-fn varint_get(b: &[u8]) -> Option<(u64, usize)> {
-    let mut pos = 0;
-    varint::get(b, &mut pos).map(|v| (v, pos))
 }
 
 #[cfg(test)]
