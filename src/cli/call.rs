@@ -248,8 +248,12 @@ impl CallArgs {
             report.rtt_ms
         );
         if report.audio_sent_frames + report.audio_received_frames > 0 {
+            let held = match report.audio_held_frames {
+                0 => String::new(),
+                n => format!(" ({n} held back for the first picture on a narrow path)"),
+            };
             eprintln!(
-                "call: voice sent {} frames, received {} ({} ms concealed, longest gap {} ms); \
+                "call: voice sent {} frames{held}, received {} ({} ms concealed, longest gap {} ms); \
                  lip sync {:+.0} ms median, {:.0} ms p95",
                 report.audio_sent_frames,
                 report.audio_received_frames,

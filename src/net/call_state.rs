@@ -145,6 +145,10 @@ const MAX_SETUP_KBPS: f32 = 4000.0;
 const QUICK_BURST: f32 = 2.0;
 /// The rate is reconsidered this often, µs.
 const RATE_STEP_US: u64 = 250_000;
+/// The longest the voice is held back for the first picture on a narrow path, and a round
+/// trip that marks one from the start.
+const VOICE_HOLD_MAX_US: u64 = 3_000_000;
+const NARROW_RTT_US: u64 = 250_000;
 
 /// Counts for the report that only the protocol sees.
 #[derive(Clone, Debug, Default)]
@@ -196,6 +200,8 @@ pub struct CallState {
     /// When our quick setup went out, and its bytes: what the path carried it at says where
     /// the trained one's probe may start.
     quick_sent: Option<(u64, usize)>,
+    /// The call's start, as the voice's hold for the first picture counts it.
+    voice_hold_from: Option<u64>,
     share: Share,
     path: PathStats,
     last_rate_us: u64,
@@ -232,6 +238,7 @@ impl CallState {
             rc: RateControl::for_media(cfg.video_kbps, cfg.voice_kbps),
             setup_probe_kbps: 0.0,
             quick_sent: None,
+            voice_hold_from: None,
             cfg,
             go: false,
             peer_decoded: None,
@@ -501,6 +508,7 @@ impl CallState {
                 }
             }
             Event::Voice(pcm) => {
+                self.hold_voice(now);
                 if let Some(v) = self.voice_out.as_mut() {
                     if !self.local_done {
                         v.push(&pcm, now)?;
@@ -747,6 +755,7 @@ impl CallState {
     }
 
     pub fn handle_timeout(&mut self, now: u64) -> Result<()> {
+        self.hold_voice(now);
         if self.outbox.due(now) {
             if let Some(ds) = self.outbox.flush(now, self.path.max_datagram) {
                 self.send_video(ds);
@@ -817,6 +826,40 @@ impl CallState {
         self.peer_queue_ms.saturating_sub(own)
     }
 
+    /// A path that shows a queue, or that is long from the start: the handshake's packets
+    /// crossed its bottleneck (over rate=16kbit one side's first round trip is 400 ms with no
+    /// excess, the other's 800 over 24).
+    fn narrow(p: &PathStats) -> bool {
+        p.rtt_us.saturating_sub(p.min_rtt_us) / 1000 > u64::from(CLEAR_MS)
+            || p.rtt_us > NARROW_RTT_US
+    }
+
+    /// On a narrow path the voice is held back from the call's start until the peer has
+    /// decoded our first setup (or for VOICE_HOLD_MAX_US): at 12 kbit/s, with its headers, it
+    /// filled a 16 kbit/s path alone and the first picture took 3-7 s; at its least, 6
+    /// kbit/s, it still took about 10 of the 16 (2.6-3.9 s); held only once the setup went,
+    /// what it had queued meanwhile still held the picture to 1.7-2.5 s. Neither side sees
+    /// the other meanwhile, and sound alone could not be kept in step with a picture.
+    fn hold_voice(&mut self, now: u64) {
+        let start = *self.voice_hold_from.get_or_insert(now);
+        let open = self.peer_generation.is_none() && now < start + VOICE_HOLD_MAX_US;
+        let narrow = Self::narrow(&self.path);
+        let p = self.path;
+        if let Some(v) = self.voice_out.as_mut() {
+            let hold = open && (narrow || v.held());
+            if hold != v.held() {
+                tracing::debug!(
+                    "voice {} at {} ms (round trip {} ms, least {} ms)",
+                    if hold { "held back" } else { "let go" },
+                    now / 1000,
+                    p.rtt_us / 1000,
+                    p.min_rtt_us / 1000
+                );
+            }
+            v.set_held(hold);
+        }
+    }
+
     fn rate_step(&mut self, now: u64) -> Result<()> {
         let p = self.path;
         let excess = (p.rtt_us.saturating_sub(p.min_rtt_us) / 1000) as u32;
@@ -870,14 +913,11 @@ impl CallState {
             );
         }
         self.share = share(t, self.cfg.voice_kbps);
-        // No copies while our first setup crosses either: it has the path first. Where our
-        // round trip shows a queue then (a narrow path: the handshake's or the voice's own),
-        // the voice codes at its least too: at 12 kbit/s, with its headers, it filled a
-        // 16 kbit/s path alone, the quick setup's pieces overflowed the queue, and the first
-        // picture took 3-7 s (2.7-3.9 s now, and less voice concealed).
+        // No copies while our first setup crosses either: it has the path first, and on a
+        // narrow path the voice codes at its least then (after `hold_voice`).
         let crossing = self.first_setup_crossing();
         if let (Some(v), Some(k)) = (self.voice_out.as_mut(), self.share.voice_kbps) {
-            let narrow = crossing && excess > CLEAR_MS;
+            let narrow = crossing && Self::narrow(&p);
             v.set_kbps(if narrow { k.min(MIN_KBPS) } else { k })?;
             v.set_congested(crossing || excess > QUEUE_MS || path_queue_ms > QUEUE_MS);
         }
@@ -1338,26 +1378,58 @@ mod tests {
         assert_eq!(probe_when_ready_after(at_pace * 4), (4.0, 4.0));
     }
 
-    #[test]
-    fn on_a_narrow_path_the_voice_codes_at_its_least_until_the_first_setup_is_through() {
+    /// A call's first `ms` with speech from the start, the quick setup sent at 50 ms and
+    /// decoded by the peer at `ready_ms` (None: never): per 250 ms, the voice datagrams that
+    /// went, and the voice's rate at the end.
+    fn voice_at_the_start(path: PathStats, ready_ms: Option<u64>, ms: u64) -> (Vec<usize>, f32) {
         use crate::net::testing::setup_of_generation;
-        let voice_while_crossing = |excess_us: u64| {
-            let mut s = state(true);
-            s.set_path(queued(excess_us));
-            s.handle(Event::LocalSetup(setup_of_generation(0)), 0)
-                .unwrap();
-            drain(&mut s);
-            s.handle_timeout(300_000).unwrap();
-            let crossing = s.voice_kbps();
-            s.handle(Event::Control(Control::Ready { generation: 0 }), 400_000)
-                .unwrap();
-            s.handle_timeout(700_000).unwrap();
-            (crossing, s.voice_kbps())
+        let mut s = state(true);
+        s.set_path(path);
+        let mut sent = vec![0; (ms / 250) as usize];
+        for now in (0..ms * 1000).step_by(FRAME_US as usize) {
+            if now == 50_000 {
+                s.handle(Event::LocalSetup(setup_of_generation(0)), now)
+                    .unwrap();
+            }
+            if ready_ms.is_some_and(|r| r * 1000 == now) {
+                s.handle(Event::Control(Control::Ready { generation: 0 }), now)
+                    .unwrap();
+            }
+            s.handle(Event::Voice(speech()), now).unwrap();
+            s.handle_timeout(now).unwrap();
+            sent[(now / 250_000) as usize] += drain(&mut s)
+                .iter()
+                .filter(|t| matches!(t, Transmit::Datagram(d) if d[0] == voice_wire::TAG_VOICE))
+                .count();
+        }
+        (sent, s.voice_kbps().unwrap_or(0.0))
+    }
+
+    #[test]
+    fn on_a_narrow_path_the_voice_waits_for_the_first_picture() {
+        let long = PathStats {
+            rtt_us: 400_000,
+            min_rtt_us: 400_000,
+            ..queued(0)
         };
-        // A round trip 100 ms over its least: the setup has the path first.
-        assert_eq!(voice_while_crossing(100_000), (Some(MIN_KBPS), Some(12.0)));
-        // A wide path: the voice keeps its rate all along.
-        assert_eq!(voice_while_crossing(0), (Some(12.0), Some(12.0)));
+        for narrow in [queued(100_000), long] {
+            let (sent, kbps) = voice_at_the_start(narrow, Some(1_100), 2_000);
+            // Held from the first rate step (at the call's start) until the peer has the
+            // setup; then it goes at its rate again.
+            assert_eq!(&sent[..4], &[0, 0, 0, 0], "{sent:?}");
+            assert!(sent[5..].iter().all(|&n| n > 0), "{sent:?}");
+            assert_eq!(kbps, 12.0);
+            // A setup that does not get through holds the voice no longer than
+            // VOICE_HOLD_MAX_US.
+            let (sent, _) = voice_at_the_start(narrow, None, 4_000);
+            let hold = (VOICE_HOLD_MAX_US / 250_000) as usize;
+            assert!(sent[..hold].iter().all(|&n| n == 0), "{sent:?}");
+            assert!(sent[hold + 1..].iter().all(|&n| n > 0), "{sent:?}");
+        }
+        // A wide path: the voice goes from the start, at its rate.
+        let (sent, kbps) = voice_at_the_start(queued(0), Some(1_100), 2_000);
+        assert!(sent.iter().all(|&n| n > 0), "{sent:?}");
+        assert_eq!(kbps, 12.0);
     }
 
     #[test]

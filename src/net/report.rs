@@ -93,6 +93,8 @@ pub struct CallReport {
     /// Voice datagrams that rode in front of a video datagram, and those sent alone.
     pub audio_with_video: u64,
     pub audio_alone: u64,
+    /// Frames held back (never sent) while the first picture crossed a narrow path.
+    pub audio_held_frames: u64,
     /// The voice play-out buffer's counts (played, rebuilt, concealed, late, skipped and
     /// added silent frames, jumps).
     pub audio_jitter: crate::audio::jitter::JitterStats,
@@ -221,6 +223,7 @@ impl CallReport {
             self.audio_redundant_frames = s.redundant_frames;
             self.audio_with_video = s.with_video;
             self.audio_alone = s.alone;
+            self.audio_held_frames = s.held_frames;
         }
         let i = st.voice_in().stats();
         self.audio_received_frames = i.received;

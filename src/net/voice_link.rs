@@ -34,6 +34,9 @@ pub struct VoiceOutStats {
     /// Datagrams of voice alone, and voice parts that rode with a video datagram.
     pub alone: u64,
     pub with_video: u64,
+    /// Frames coded but never sent: held back while the call's first picture crossed a
+    /// narrow path (`VoiceOut::set_held`).
+    pub held_frames: u64,
 }
 
 pub struct VoiceOut {
@@ -47,6 +50,9 @@ pub struct VoiceOut {
     copies: usize,
     /// The path holds a queue: its loss is ours, and copies would only add to it.
     congested: bool,
+    /// Frames are coded (the sequence numbers, the voice clock and the coder's state go on)
+    /// but not sent.
+    held: bool,
     pub stats: VoiceOutStats,
 }
 
@@ -62,6 +68,7 @@ impl VoiceOut {
             // words (a second of doubled voice on a clean path).
             copies: 1,
             congested: false,
+            held: false,
             stats: VoiceOutStats::default(),
         })
     }
@@ -99,11 +106,30 @@ impl VoiceOut {
         self.congested = congested;
     }
 
+    /// Hold the voice back (what waits is dropped) or let it go again. Held frames are lost
+    /// to the peer, not delayed: sent late they would add their delay to the whole call.
+    pub fn set_held(&mut self, held: bool) {
+        if held && !self.held {
+            self.stats.held_frames += self.pending.len() as u64;
+            self.pending.clear();
+        }
+        self.held = held;
+    }
+
+    pub fn held(&self) -> bool {
+        self.held
+    }
+
     /// One captured frame ([`FRAME_SAMPLES`] samples) at `now`.
     pub fn push(&mut self, pcm: &[f32], now_us: u64) -> Result<()> {
         let p = self.enc.encode(pcm)?;
         self.stats.frames += 1;
         self.stats.dtx_frames += u64::from(p.len() <= DTX_MAX_BYTES);
+        if self.held {
+            self.stats.held_frames += 1;
+            self.next_seq += 1;
+            return Ok(());
+        }
         if self.pending.is_empty() {
             self.since_us = now_us;
         }
@@ -527,6 +553,21 @@ mod tests {
             s.floor_us(now + 600_000, Some(now + 600_000 - 165_000), 10_000, f),
             None
         );
+    }
+
+    #[test]
+    fn held_voice_is_counted_and_its_clock_goes_on() {
+        let mut v = VoiceOut::new(12.0).unwrap();
+        v.push(&tone(0), 0).unwrap();
+        v.set_held(true);
+        v.push(&tone(0), 20_000).unwrap();
+        assert!(!v.has_pending(), "what waited is dropped");
+        v.set_held(false);
+        v.push(&tone(0), 40_000).unwrap();
+        let d = v.take(false, 1_200).unwrap();
+        let got = voice_wire::parse(&d).unwrap();
+        assert_eq!((got.seq, got.fresh), (2, 1), "the third frame, alone");
+        assert_eq!((v.stats.frames, v.stats.held_frames), (3, 2));
     }
 
     #[test]
