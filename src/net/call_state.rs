@@ -141,8 +141,12 @@ const TRICKLE_KBPS: f32 = 0.5;
 const PROBE_STEP_KBPS: f32 = 1.0;
 const PROBE_GROWTH: f32 = 0.5;
 const MAX_SETUP_KBPS: f32 = 4000.0;
-/// The quick setup's pace over the video's rate.
+/// The quick setup's pace over the video's rate: on a narrow path (`CallState::narrow`), and
+/// on one that shows none. On loopback at 8× a single_face call's first picture came at
+/// 0.6 s, not 0.95-1.45, and the trained setup's probe started from what carried the quick
+/// one, 56 kbit/s past the video's rate rather than 8.
 const QUICK_BURST: f32 = 2.0;
+const QUICK_BURST_WIDE: f32 = 8.0;
 /// The rate is reconsidered this often, µs.
 const RATE_STEP_US: u64 = 250_000;
 /// The longest the voice is held back for the first picture on a narrow path, and a round
@@ -302,7 +306,7 @@ impl CallState {
                 .is_none_or(|p| p < self.my_generation.unwrap_or(0))
     }
 
-    /// What a setup is paced at now, kbit/s: a quick one at `QUICK_BURST` times the user's
+    /// What a setup is paced at now, kbit/s: a quick one at `QUICK_BURST` (`_WIDE`) times the user's
     /// video rate (no frame flows before it, as an intra frame is a burst; all at once it would
     /// overflow a narrow path's queue and wait on QUIC's loss recovery), a trained one at its
     /// share of the video's plus its probe, or the probe alone once that is the video's rate
@@ -322,7 +326,12 @@ impl CallState {
     /// The quick setup's pace.
     fn quick_kbps(&self) -> f32 {
         let video = self.rc.user() - self.cfg.voice_kbps.unwrap_or(0.0);
-        (video * QUICK_BURST).max(MIN_SETUP_KBPS)
+        let burst = if Self::narrow(&self.path) {
+            QUICK_BURST
+        } else {
+            QUICK_BURST_WIDE
+        };
+        (video * burst).max(MIN_SETUP_KBPS)
     }
 
     /// Our first setup is sent and the peer has not said it decoded it.
@@ -1255,10 +1264,12 @@ mod tests {
         assert!(matches!(out[0], Transmit::Control(Control::Pace { .. })));
         assert!(matches!(out[1], Transmit::Setup(_)));
         assert!(s.setup_paced() && !s.upgrading());
-        // The quick setup goes at twice the video's rate; no frame before it is decoded.
-        assert_eq!(s.setup_kbps(), 16.0);
+        // The quick setup goes at eight times the video's rate on a path that shows no
+        // queue; no frame before it is decoded.
+        assert_eq!(s.setup_kbps(), 64.0);
         assert!(!s.go());
-        // The handshake's queue in the round trip does not slow it.
+        // Where the round trip is long (the handshake's queue on a narrow path), at twice
+        // the video's rate, and no slower.
         let clean = PathStats {
             rtt_us: 20_000,
             min_rtt_us: 20_000,
@@ -1364,18 +1375,22 @@ mod tests {
                 .unwrap();
             (s.setup_kbps(), s.coder_kbps())
         };
-        // Carried at its pace (16 kbit/s, twice the video's): the path had the video's rate
-        // to spare; the frames keep theirs and the setup goes at what is left.
-        let at_pace = quick.len() as u64 * 8 * 1000 / 16;
+        // Carried at its pace (64 kbit/s on this path, eight times the video's): the path had
+        // 56 kbit/s to spare; the frames keep their rate and the setup goes at what is left.
+        let at_pace = quick.len() as u64 * 8 * 1000 / 64;
         let (setup, coder) = probe_when_ready_after(at_pace);
         assert!(
-            (setup - 8.0).abs() < 0.01 && coder == 8.0,
+            (setup - 56.0).abs() < 0.01 && coder == 8.0,
             "{setup} {coder}"
         );
         // Faster than its pace proves no more than the pace.
-        assert_eq!(probe_when_ready_after(at_pace / 10), (8.0, 8.0));
-        // At a quarter of it (a narrow path): no head start, the share of the video's.
-        assert_eq!(probe_when_ready_after(at_pace * 4), (4.0, 4.0));
+        let (setup, _) = probe_when_ready_after(at_pace / 10);
+        assert!((setup - 56.0).abs() < 0.01, "{setup}");
+        // At 16 kbit/s, 8 past the video's.
+        let (setup, coder) = probe_when_ready_after(at_pace * 4);
+        assert!((setup - 8.0).abs() < 0.01 && coder == 8.0, "{setup} {coder}");
+        // At 4 kbit/s (a narrow path): no head start, the share of the video's.
+        assert_eq!(probe_when_ready_after(at_pace * 16), (4.0, 4.0));
     }
 
     /// A call's first `ms` with speech from the start, the quick setup sent at 50 ms and
