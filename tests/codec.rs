@@ -642,7 +642,7 @@ fn a_hand_over_the_face_is_drawn_by_the_novelty_layer_and_not_by_the_model() {
 fn a_quick_setup_is_small_decodes_and_refuses_mutations_without_a_panic() {
     // A progressive call's first setup: from the first face, reference at a quarter size
     // without its JPEG tables, the mesh predicted at 1/4 px, generation 0.
-    let mut cfg = EncoderConfig::new(8.0).quick();
+    let mut cfg = EncoderConfig::new(8.0).quick(true);
     cfg.train_frames = Some(1);
     let (file, enc) = encoded(&cfg);
     assert!(enc.setup.len() < 2_400, "{} bytes", enc.setup.len());
@@ -663,6 +663,23 @@ fn a_quick_setup_is_small_decodes_and_refuses_mutations_without_a_panic() {
         enc.setup.len()
     );
     assert!(ssim > 0.8, "{ssim}");
+    // On a path that shows no queue: the reference at half size, a larger setup that the
+    // frames start from sharper.
+    let mut wide = EncoderConfig::new(8.0).quick(false);
+    wide.train_frames = Some(1);
+    let (wide_file, wide_enc) = encoded(&wide);
+    let (wide_frames, _) = decode(&fcv::parse(&wide_file).unwrap());
+    let wide_ssim = face_ssim(&wide_frames);
+    println!(
+        "wide path's quick setup: {} bytes, face SSIM {wide_ssim:.4}",
+        wide_enc.setup.len()
+    );
+    assert!(
+        wide_enc.setup.len() > enc.setup.len() && wide_enc.setup.len() < 3 * enc.setup.len(),
+        "{} bytes",
+        wide_enc.setup.len()
+    );
+    assert!(wide_ssim > ssim, "{wide_ssim} against {ssim}");
     // Flipped bytes anywhere in the body: an error or a setup, never a panic.
     let mut seed = 0x2545_f491_u32;
     let mut next = || {

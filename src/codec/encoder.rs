@@ -116,10 +116,13 @@ impl EncoderConfig {
 
     /// A call's quick first setup, generation 0: made from the first face alone (no bases,
     /// so residuals and novelty blocks carry what changes), its reference at a quarter of the
-    /// frame's size and its mesh at 1/4 px: about 2 KB, a second of a 16 kbit/s link. The trained setup follows as generation 1 (`progressive`).
-    pub fn quick(&self) -> Self {
+    /// frame's size and its mesh at 1/4 px: about 2 KB, a second of a 16 kbit/s link. On a
+    /// path that shows no queue (`narrow` false) the reference is at half the frame's size:
+    /// about 4.4 KB for 640×360, and the quick phase of a loopback call scores about 0.04
+    /// face SSIM more. The trained setup follows as generation 1 (`progressive`).
+    pub fn quick(&self, narrow: bool) -> Self {
         Self {
-            reference_scale: 4,
+            reference_scale: if narrow { 4 } else { 2 },
             jpeg_quality: QUICK_JPEG_QUALITY,
             mesh_step: 1.0,
             generation: Some(0),

@@ -102,6 +102,7 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
     // The highest setup generation the peer decoded, + 1 (0: none yet); the rate its pieces go at.
     let peer_generation = Arc::new(AtomicU32::new(0));
     let setup_pace = Arc::new(AtomicU32::new(0f32.to_bits()));
+    let narrow = Arc::new(AtomicBool::new(true));
     let CallIo {
         media,
         decode_kernels,
@@ -155,6 +156,7 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
             step: step.clone(),
             go: go.clone(),
             peer_generation: peer_generation.clone(),
+            narrow: narrow.clone(),
             counters: send_counters.clone(),
         };
         spawn_sender("call-send", media, opts.clone(), net)?
@@ -373,6 +375,7 @@ pub async fn run(session: Session, io: CallIo, opts: CallOptions) -> Result<Call
             st.peer_generation().map_or(0, |g| g as u32 + 1),
             Ordering::Relaxed,
         );
+        narrow.store(st.narrow_path(), Ordering::Relaxed);
         let share = st.share();
         rate.store(st.coder_kbps().to_bits(), Ordering::Relaxed);
         setup_pace.store(st.setup_kbps().to_bits(), Ordering::Relaxed);

@@ -760,6 +760,7 @@ impl CallState {
 
     /// The shell's latest view of the connection.
     pub fn set_path(&mut self, p: PathStats) {
+        tracing::trace!("path: rtt {} us, least {} us", p.rtt_us, p.min_rtt_us);
         self.path = p;
     }
 
@@ -833,6 +834,11 @@ impl CallState {
     fn path_queue_ms(&self, now: u64) -> u32 {
         let own = (self.pipeline.queue_us(now) / 1000) as u32;
         self.peer_queue_ms.saturating_sub(own)
+    }
+
+    /// Whether the path may be narrow (`narrow`): the pipeline makes its quick setup smaller.
+    pub fn narrow_path(&self) -> bool {
+        Self::narrow(&self.path)
     }
 
     /// A path that shows a queue, or that is long from the start: the handshake's packets
@@ -1388,7 +1394,10 @@ mod tests {
         assert!((setup - 56.0).abs() < 0.01, "{setup}");
         // At 16 kbit/s, 8 past the video's.
         let (setup, coder) = probe_when_ready_after(at_pace * 4);
-        assert!((setup - 8.0).abs() < 0.01 && coder == 8.0, "{setup} {coder}");
+        assert!(
+            (setup - 8.0).abs() < 0.01 && coder == 8.0,
+            "{setup} {coder}"
+        );
         // At 4 kbit/s (a narrow path): no head start, the share of the video's.
         assert_eq!(probe_when_ready_after(at_pace * 16), (4.0, 4.0));
     }

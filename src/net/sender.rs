@@ -79,6 +79,8 @@ pub(super) struct ToNet {
     pub(super) go: Arc<AtomicBool>,
     /// The highest of this side's setup generations the peer decoded, + 1 (0: none yet).
     pub(super) peer_generation: Arc<AtomicU32>,
+    /// The path may be narrow (`CallState::narrow_path`; true until the network side knows).
+    pub(super) narrow: Arc<AtomicBool>,
     pub(super) counters: Arc<SenderCounters>,
 }
 
@@ -161,6 +163,7 @@ pub(super) fn sender_pipeline(
         if let Some(g) = net.peer_generation.load(Ordering::Relaxed).checked_sub(1) {
             sender.set_peer_generation(g.min(255) as u8);
         }
+        sender.set_narrow_path(net.narrow.load(Ordering::Relaxed));
         let out = sender.frame(k.as_ref(), &frame.rgba, net.go())?;
         if let Some(setup) = out.upgrade {
             if net.tx.blocking_send(Outgoing::Setup(setup)).is_err() {

@@ -333,6 +333,8 @@ pub struct Sender {
     trained: Trained,
     /// The highest setup generation the other side has decoded.
     peer_generation: Option<u8>,
+    /// The path to the other side may be narrow (the quick setup's size follows).
+    narrow_path: bool,
 }
 
 impl Sender {
@@ -358,6 +360,7 @@ impl Sender {
             progressive: false,
             trained: Trained::None,
             peer_generation: None,
+            narrow_path: true,
         })
     }
 
@@ -372,6 +375,12 @@ impl Sender {
     /// The other side decoded this side's setup of this generation (`Setup::generation`).
     pub fn set_peer_generation(&mut self, g: u8) {
         self.peer_generation = Some(self.peer_generation.map_or(g, |p| p.max(g)));
+    }
+
+    /// Whether the path to the other side may be narrow (until told otherwise it may): the
+    /// quick setup is made smaller for one.
+    pub fn set_narrow_path(&mut self, narrow: bool) {
+        self.narrow_path = narrow;
     }
 
     /// Tracks and shows, keeps nothing for bases, codes nothing (the self view).
@@ -434,7 +443,7 @@ impl Sender {
                 let quick = self
                     .tracker
                     .peek_analysis()
-                    .map(|an| prepare(&an, &self.config.quick()))
+                    .map(|an| prepare(&an, &self.config.quick(self.narrow_path)))
                     .transpose()?;
                 match quick {
                     Some(c) => {
@@ -499,6 +508,16 @@ impl Sender {
                     let mut c = c?;
                     c.set_kbps(self.config.kbps);
                     let setup = c.setup_packet.clone();
+                    tracing::debug!(
+                        "trained setup: {} B, reference {} B, bases {:?}",
+                        setup.len(),
+                        c.setup.reference_jpeg.len(),
+                        c.setup
+                            .areas
+                            .iter()
+                            .map(|a| a.basis.as_ref().map_or((0, 0), |b| (b.rows.len(), b.dim())))
+                            .collect::<Vec<_>>()
+                    );
                     self.trained = Trained::Ready(Box::new(c));
                     Ok(Some(setup))
                 }

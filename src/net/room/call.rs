@@ -293,6 +293,7 @@ pub async fn run(mut link: RoomLink, io: RoomIo, ro: RoomOptions) -> Result<Room
             go: go.clone(),
             // A room's setup is one (a late joiner takes it from the relay as it is).
             peer_generation: Arc::new(AtomicU32::new(0)),
+            narrow: Arc::new(AtomicBool::new(true)),
             counters: send_counters.clone(),
         };
         spawn_sender("room-send", media, opts.clone(), net)?
