@@ -255,7 +255,7 @@ impl CallArgs {
             eprintln!(
                 "call: voice sent {} frames{held}, received {} ({} ms concealed, longest gap {} ms); \
                  lip sync {:+.0} ms median, {:.0} ms p95",
-                report.audio_sent_frames,
+                report.audio_sent_frames.saturating_sub(report.audio_held_frames),
                 report.audio_received_frames,
                 report.audio_concealed_ms,
                 report.audio_longest_gap_ms,

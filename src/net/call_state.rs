@@ -141,7 +141,7 @@ const TRICKLE_KBPS: f32 = 0.5;
 const PROBE_STEP_KBPS: f32 = 1.0;
 const PROBE_GROWTH: f32 = 0.5;
 const MAX_SETUP_KBPS: f32 = 4000.0;
-/// The quick setup's pace over the video's rate: on a narrow path (`CallState::narrow`), and
+/// The quick setup's pace over the video's rate: on a narrow path (`CallState::narrow_path`), and
 /// on one that shows none. On loopback at 8× a single_face call's first picture came at
 /// 0.6 s, not 0.95-1.45, and the trained setup's probe started from what carried the quick
 /// one, 56 kbit/s past the video's rate rather than 8.
@@ -306,9 +306,9 @@ impl CallState {
                 .is_none_or(|p| p < self.my_generation.unwrap_or(0))
     }
 
-    /// What a setup is paced at now, kbit/s: a quick one at `QUICK_BURST` (`_WIDE`) times the user's
-    /// video rate (no frame flows before it, as an intra frame is a burst; all at once it would
-    /// overflow a narrow path's queue and wait on QUIC's loss recovery), a trained one at its
+    /// What a setup is paced at now, kbit/s: a quick one at `QUICK_BURST` (`QUICK_BURST_WIDE`)
+    /// times the user's video rate (no frame flows before it, as an intra frame is a burst; all
+    /// at once it would overflow a narrow path's queue and wait on QUIC's loss recovery), a trained one at its
     /// share of the video's plus its probe, or the probe alone once that is the video's rate
     /// (`setup_taken_kbps`). The quick one is not paced by the rate
     /// control: before anything of ours has crossed, the round trip shows the handshake's
@@ -326,7 +326,7 @@ impl CallState {
     /// The quick setup's pace.
     fn quick_kbps(&self) -> f32 {
         let video = self.rc.user() - self.cfg.voice_kbps.unwrap_or(0.0);
-        let burst = if Self::narrow(&self.path) {
+        let burst = if self.narrow_path() {
             QUICK_BURST
         } else {
             QUICK_BURST_WIDE
@@ -590,8 +590,8 @@ impl CallState {
     /// Where the trained setup's probe starts: what the path carried the quick one at (its
     /// bytes over the time to the peer's `Ready`, which its round trip and decoding only
     /// lower), past the video's rate, as frames did not flow meanwhile. On loopback the quick
-    /// one crossed at its pace, 16 kbit/s; over rate=16kbit with voice at 3-4 kbit/s (no
-    /// head start there).
+    /// one crosses at its pace (`quick_kbps`); over rate=16kbit it was carried at 3-9 kbit/s
+    /// (no head start there).
     fn carried_beyond_video(&self, bytes: usize, took_us: u64) -> f32 {
         let carried = bytes as f64 * 8.0 * 1e3 / took_us.max(1) as f64;
         ((carried as f32).min(self.quick_kbps()) - self.share.video_kbps).max(0.0)
@@ -836,15 +836,12 @@ impl CallState {
         self.peer_queue_ms.saturating_sub(own)
     }
 
-    /// Whether the path may be narrow (`narrow`): the pipeline makes its quick setup smaller.
+    /// Whether the path may be narrow: it shows a queue, or it is long from the start, as the
+    /// handshake's packets crossed its bottleneck (over rate=16kbit one side's first round
+    /// trip is 400 ms with no excess, the other's 800 over 24). The quick setup is smaller
+    /// and slower then, and the voice waits for the first picture.
     pub fn narrow_path(&self) -> bool {
-        Self::narrow(&self.path)
-    }
-
-    /// A path that shows a queue, or that is long from the start: the handshake's packets
-    /// crossed its bottleneck (over rate=16kbit one side's first round trip is 400 ms with no
-    /// excess, the other's 800 over 24).
-    fn narrow(p: &PathStats) -> bool {
+        let p = &self.path;
         p.rtt_us.saturating_sub(p.min_rtt_us) / 1000 > u64::from(CLEAR_MS)
             || p.rtt_us > NARROW_RTT_US
     }
@@ -858,7 +855,7 @@ impl CallState {
     fn hold_voice(&mut self, now: u64) {
         let start = *self.voice_hold_from.get_or_insert(now);
         let open = self.peer_generation.is_none() && now < start + VOICE_HOLD_MAX_US;
-        let narrow = Self::narrow(&self.path);
+        let narrow = self.narrow_path();
         let p = self.path;
         if let Some(v) = self.voice_out.as_mut() {
             let hold = open && (narrow || v.held());
@@ -931,8 +928,8 @@ impl CallState {
         // No copies while our first setup crosses either: it has the path first, and on a
         // narrow path the voice codes at its least then (after `hold_voice`).
         let crossing = self.first_setup_crossing();
+        let narrow = crossing && self.narrow_path();
         if let (Some(v), Some(k)) = (self.voice_out.as_mut(), self.share.voice_kbps) {
-            let narrow = crossing && Self::narrow(&p);
             v.set_kbps(if narrow { k.min(MIN_KBPS) } else { k })?;
             v.set_congested(crossing || excess > QUEUE_MS || path_queue_ms > QUEUE_MS);
         }
@@ -1438,8 +1435,8 @@ mod tests {
         };
         for narrow in [queued(100_000), long] {
             let (sent, kbps) = voice_at_the_start(narrow, Some(1_100), 2_000);
-            // Held from the first rate step (at the call's start) until the peer has the
-            // setup; then it goes at its rate again.
+            // Held from the call's start until the peer has the setup; then it goes at its
+            // rate again.
             assert_eq!(&sent[..4], &[0, 0, 0, 0], "{sent:?}");
             assert!(sent[5..].iter().all(|&n| n > 0), "{sent:?}");
             assert_eq!(kbps, 12.0);
