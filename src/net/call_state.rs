@@ -836,13 +836,15 @@ impl CallState {
         self.peer_queue_ms.saturating_sub(own)
     }
 
-    /// Whether the path may be narrow: it shows a queue, or it is long from the start, as the
-    /// handshake's packets crossed its bottleneck (over rate=16kbit one side's first round
-    /// trip is 400 ms with no excess, the other's 800 over 24). The quick setup is smaller
-    /// and slower then, and the voice waits for the first picture.
+    /// Whether the path may be narrow: it is long from the start, as the handshake's packets
+    /// crossed its bottleneck (over rate=16kbit one side's first round trip is 400 ms with no
+    /// excess, the other's 800 over 24), or it holds a standing queue. The quick setup is
+    /// smaller and slower then, and the voice waits for the first picture. Not a round trip
+    /// merely `CLEAR_MS` over its least: on loopback, with both pipelines starting on a busy
+    /// 2-core machine, that held a clean call's first words back.
     pub fn narrow_path(&self) -> bool {
         let p = &self.path;
-        p.rtt_us.saturating_sub(p.min_rtt_us) / 1000 > u64::from(CLEAR_MS)
+        p.rtt_us.saturating_sub(p.min_rtt_us) / 1000 > u64::from(OWN_QUEUE_MS)
             || p.rtt_us > NARROW_RTT_US
     }
 
@@ -1433,7 +1435,7 @@ mod tests {
             min_rtt_us: 400_000,
             ..queued(0)
         };
-        for narrow in [queued(100_000), long] {
+        for narrow in [queued(200_000), long] {
             let (sent, kbps) = voice_at_the_start(narrow, Some(1_100), 2_000);
             // Held from the call's start until the peer has the setup; then it goes at its
             // rate again.
@@ -1447,10 +1449,13 @@ mod tests {
             assert!(sent[..hold].iter().all(|&n| n == 0), "{sent:?}");
             assert!(sent[hold + 1..].iter().all(|&n| n > 0), "{sent:?}");
         }
-        // A wide path: the voice goes from the start, at its rate.
-        let (sent, kbps) = voice_at_the_start(queued(0), Some(1_100), 2_000);
-        assert!(sent.iter().all(|&n| n > 0), "{sent:?}");
-        assert_eq!(kbps, 12.0);
+        // A wide path, or one whose round trip only wavers (a busy machine): the voice goes
+        // from the start, at its rate.
+        for wide in [queued(0), queued(60_000)] {
+            let (sent, kbps) = voice_at_the_start(wide, Some(1_100), 2_000);
+            assert!(sent.iter().all(|&n| n > 0), "{sent:?}");
+            assert_eq!(kbps, 12.0);
+        }
     }
 
     #[test]
